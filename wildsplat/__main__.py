@@ -1,0 +1,5 @@
+import sys
+
+from wildsplat.cli import main
+
+sys.exit(main())

@@ -1,0 +1,255 @@
+"""``wildsplat``: a thin command line over the Python API (tyro subcommands)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from wildsplat.errors import WildsplatError
+from wildsplat.export import ExportConfig, export
+from wildsplat.ingest import IngestConfig
+from wildsplat.io.colmap import read_model
+from wildsplat.pipeline import Engine, ReferenceSpec, RunConfig, evaluate, load_run_model, parse_crop, run_pipeline
+from wildsplat.report import summary_tables
+from wildsplat.runfolder import RunFolder
+from wildsplat.sfm.colmap import ColmapConfig
+from wildsplat.synthetic import SceneConfig, write_scene
+
+log = logging.getLogger("wildsplat")
+
+Out = Annotated[Path, tyro.conf.arg(aliases=("-o",))]
+Input = tyro.conf.Positional[Path]
+
+
+@contextmanager
+def _fresh_output(out: Path) -> Iterator[None]:
+    """Remove ``out`` again when this command created it and then failed."""
+    existed = out.exists()
+    try:
+        yield
+    except BaseException:
+        if not existed:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
+def _reference(path: Path | None, images: Path | None, crop: tuple[float, float], scale: float) -> ReferenceSpec | None:
+    return None if path is None else ReferenceSpec(path, images, parse_crop(crop), scale)
+
+
+def _print_summary(summary: dict[str, object], out: Path) -> None:
+    for name, _header, rows in summary_tables(summary):  # type: ignore[arg-type]
+        print(f"\n{name}")
+        for row in rows:
+            print(f"  {row[0]:<45} {row[1]}")
+    print(f"\nrun folder: {out}\nreport: {out / 'report.html'}")
+
+
+def demo(out: Out = Path("demo_run"), views: int = 12, quiet: bool = False) -> None:
+    """Render the synthetic ground-truth scene and run the whole pipeline on it.
+
+    Args:
+        out: Run folder to write.
+        views: Number of synthetic views on the orbit.
+        quiet: No progress bars.
+    """
+    with _fresh_output(out):
+        scene_dir = out / "scene"
+        cfg = SceneConfig(num_views=views)
+        if not (scene_dir / "scene.json").exists() or json.loads((scene_dir / "scene.json").read_text()).get("num_views") != views:
+            write_scene(scene_dir, cfg, progress=not quiet)
+        reference = ReferenceSpec(scene_dir / "transforms.json")
+        summary = run_pipeline(scene_dir / "images", out, RunConfig(), reference, scene_dir / "masks", progress=not quiet)
+        RunFolder(out).update_summary(command="demo")
+    _print_summary(summary, out)
+
+
+def run(
+    input: Input,
+    out: Out,
+    engine: Engine = "colmap",
+    max_size: int = 512,
+    fps: float = 2.0,
+    camera_model: str = "SIMPLE_RADIAL",
+    camera_mode: Literal["single", "per-image"] = "single",
+    threads: int = -1,
+    masks: Path | None = None,
+    reference: Path | None = None,
+    reference_images: Path | None = None,
+    reference_crop: tuple[float, float] = (0.0, 0.0),
+    reference_scale: float = 1.0,
+    colmap_text: bool = False,
+    quiet: bool = False,
+) -> None:
+    """Images or a video in, a splat-ready run folder with a report out.
+
+    Args:
+        input: A folder of images or a video file.
+        out: Run folder to write (reruns reuse finished stages).
+        engine: Camera solver.
+        max_size: Long side of the working images (0 keeps the original size).
+        fps: Frames per second sampled from a video.
+        camera_model: COLMAP camera model to estimate.
+        camera_mode: One camera for all images, or one per image.
+        threads: Threads for the camera solver (-1: all cores).
+        masks: Folder of object masks named <image name>.png.
+        reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
+        reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
+        reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
+        reference_scale: For cameras.npz: scale from original to reference_images.
+        colmap_text: Also write sparse/0 as text.
+        quiet: No progress bars.
+    """
+    cfg = RunConfig(
+        engine=engine,
+        ingest=IngestConfig(max_size=max_size, fps=fps),
+        colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=threads),
+        export=ExportConfig(colmap_text=colmap_text),
+    )
+    ref = _reference(reference, reference_images, reference_crop, reference_scale)
+    with _fresh_output(out):
+        summary = run_pipeline(input, out, cfg, ref, masks, progress=not quiet)
+    _print_summary(summary, out)
+
+
+def sfm(
+    input: Input,
+    out: Out,
+    engine: Engine = "colmap",
+    max_size: int = 512,
+    camera_model: str = "SIMPLE_RADIAL",
+    camera_mode: Literal["single", "per-image"] = "single",
+    threads: int = -1,
+    quiet: bool = False,
+) -> None:
+    """Cameras and a sparse cloud from images or a video, exported as a run folder.
+
+    Args:
+        input: A folder of images or a video file.
+        out: Run folder to write.
+        engine: Camera solver.
+        max_size: Long side of the working images (0 keeps the original size).
+        camera_model: COLMAP camera model to estimate.
+        camera_mode: One camera for all images, or one per image.
+        threads: Threads for the camera solver (-1: all cores).
+        quiet: No progress bars.
+    """
+    cfg = RunConfig(
+        engine=engine,
+        ingest=IngestConfig(max_size=max_size),
+        colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=threads),
+    )
+    with _fresh_output(out):
+        summary = run_pipeline(input, out, cfg, progress=not quiet)
+        RunFolder(out).update_summary(command="sfm")
+    _print_summary(summary, out)
+
+
+def eval(
+    run_dir: Input,
+    reference: Path,
+    reference_images: Path | None = None,
+    reference_crop: tuple[float, float] = (0.0, 0.0),
+    reference_scale: float = 1.0,
+    json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
+) -> None:
+    """Compare the cameras of a run folder (or a COLMAP model folder) with reference cameras.
+
+    Args:
+        run_dir: Run folder, or a COLMAP model folder.
+        reference: Reference cameras (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
+        reference_images: Image folder that a numbered reference refers to, in sorted order.
+        reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
+        reference_scale: For cameras.npz: scale from original to reference_images.
+        json_output: Print the metrics as JSON.
+    """
+    est = load_run_model(run_dir)
+    spec = ReferenceSpec(reference, reference_images, parse_crop(reference_crop), reference_scale)
+    target = RunFolder(run_dir if (run_dir / "sparse").is_dir() else run_dir.parent)
+    metrics = evaluate(target, est, spec)
+    if json_output:
+        print(json.dumps(metrics, indent=2))
+        return
+    for name, _header, rows in summary_tables({"metrics": metrics}):
+        print(name)
+        for row in rows:
+            print(f"  {row[0]:<45} {row[1]}")
+
+
+def export_cmd(run_dir: Input, out: Out | None = None, colmap_text: bool = False, quiet: bool = False) -> None:
+    """Write a run's cameras as COLMAP binary (and text), transforms.json and PLY.
+
+    Args:
+        run_dir: Run folder with a camera model (cameras/ or sparse/0).
+        out: Folder to write (default: the run folder itself).
+        colmap_text: Also write sparse/0 as text.
+        quiet: No progress bars.
+    """
+    run = RunFolder(run_dir)
+    source = run.cameras if run.cameras.is_dir() else run.sparse
+    rec = read_model(source)
+    image_dir = run.input if run.input.is_dir() else run.images
+    target = out or run_dir
+    with _fresh_output(target):
+        export(rec, image_dir, target, ExportConfig(colmap_text=colmap_text), run.masks if run.masks.is_dir() else None, not quiet)
+    print(f"exported {len(rec.images)} cameras to {target}")
+
+
+def _later(issue: int, what: str) -> Callable[[], None]:
+    def command() -> None:
+        raise WildsplatError(f"'{what}' is not available in this version yet (tracked as issue {issue})")
+
+    command.__doc__ = f"Not available yet: {what} (issue {issue})."
+    return command
+
+
+COMMANDS: dict[str, Callable[..., None]] = {
+    "run": run,
+    "demo": demo,
+    "sfm": sfm,
+    "pointmap": _later(4, "pointmap"),
+    "hybrid": _later(4, "hybrid"),
+    "clean": _later(5, "clean"),
+    "train": _later(6, "train"),
+    "eval": eval,
+    "export": export_cmd,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="wildsplat: %(message)s", stream=sys.stderr)
+    logging.getLogger("matplotlib").setLevel(logging.WARNING)
+    logging.getLogger("PIL").setLevel(logging.WARNING)
+    try:
+        import pycolmap
+
+        pycolmap.logging.minloglevel = 2 if not os.environ.get("WILDSPLAT_VERBOSE") else 0
+    except ImportError:
+        pass
+    try:
+        tyro.extras.subcommand_cli_from_dict(COMMANDS, prog="wildsplat", args=argv)
+    except WildsplatError as exc:
+        print(f"wildsplat: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("wildsplat: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # a bug, not bad input: one line, and the traceback on request
+        if os.environ.get("WILDSPLAT_DEBUG"):
+            raise
+        print(f"wildsplat: internal error: {type(exc).__name__}: {exc} (set WILDSPLAT_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

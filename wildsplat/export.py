@@ -1,0 +1,120 @@
+"""Export a reconstruction as the folder that splatting trainers read.
+
+The original 3DGS code takes only PINHOLE / SIMPLE_PINHOLE cameras and 2DGS wants the principal
+point at the image centre, so cameras with distortion or an off-centre principal point are
+resampled to an ideal PINHOLE camera of the same size and focal length first.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from wildsplat.errors import WildsplatError
+from wildsplat.io.atomic import atomic_dir
+from wildsplat.io.colmap import write_model
+from wildsplat.io.ply import write_cloud
+from wildsplat.io.transforms import write_transforms
+from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    colmap_text: bool = False
+    """Also write sparse/0 as .txt next to the .bin files."""
+    center_principal_point: bool = True
+    """Resample so the principal point is the image centre (2DGS needs it)."""
+
+
+def ideal_camera(cam: Camera, center_principal_point: bool = True) -> Camera:
+    (fx, fy), (cx, cy) = cam.focal, cam.principal_point
+    if center_principal_point:
+        cx, cy = cam.width / 2, cam.height / 2
+    return Camera(cam.id, "PINHOLE", cam.width, cam.height, np.array([fx, fy, cx, cy]))
+
+
+def _needs_resampling(cam: Camera, ideal: Camera) -> bool:
+    return cam.has_distortion or not np.allclose(cam.principal_point, ideal.principal_point, atol=1e-6)
+
+
+def undistort(
+    rec: Reconstruction, image_dir: Path, out_dir: Path, center_principal_point: bool = True, progress: bool = True
+) -> Reconstruction:
+    """Write undistorted images of ``rec`` to ``out_dir`` and return the matching PINHOLE model."""
+    ideal = {cid: ideal_camera(c, center_principal_point) for cid, c in rec.cameras.items()}
+    maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for cid, cam in rec.cameras.items():
+        if _needs_resampling(cam, ideal[cid]):
+            new = ideal[cid]
+            xs, ys = np.meshgrid(np.arange(new.width) + 0.5, np.arange(new.height) + 0.5)
+            rays = new.pixels_to_rays(np.stack([xs.ravel(), ys.ravel()], 1))
+            src = cam.cam_to_pixels(rays) - 0.5  # cv2.remap counts pixel centres from 0
+            maps[cid] = (
+                src[:, 0].reshape(new.height, new.width).astype(np.float32),
+                src[:, 1].reshape(new.height, new.width).astype(np.float32),
+            )
+    out = Reconstruction(cameras=ideal, points3D=dict(rec.points3D), dense=rec.dense)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for iid, im in tqdm(rec.images.items(), desc="undistort images", disable=not progress):
+        src_path = image_dir / im.name
+        if not src_path.exists():
+            raise WildsplatError(f"image {im.name} of the model is missing from {image_dir}")
+        keypoints = im.keypoints
+        if im.camera_id in maps:
+            img = cv2.imread(str(src_path), cv2.IMREAD_UNCHANGED)
+            mx, my = maps[im.camera_id]
+            cv2.imwrite(str(out_dir / im.name), cv2.remap(img, mx, my, cv2.INTER_LANCZOS4, borderMode=cv2.BORDER_CONSTANT))
+            rays = rec.cameras[im.camera_id].pixels_to_rays(keypoints)
+            keypoints = rays[:, :2] * np.array(ideal[im.camera_id].focal) + np.array(ideal[im.camera_id].principal_point)
+        else:
+            _link_or_copy(src_path, out_dir / im.name)
+        out.images[iid] = Image(im.id, im.name, im.camera_id, im.qvec, im.tvec, keypoints, im.point3D_ids)
+    return out
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def splat_init_cloud(rec: Reconstruction) -> DenseCloud:
+    """The dense cloud when there is one, else the sparse points; normals zero when unknown,
+    because the 3DGS loader reads nx, ny, nz."""
+    if rec.dense is not None and len(rec.dense):
+        cloud = rec.dense
+    else:
+        cloud = DenseCloud(rec.points_xyz().astype(np.float32), rec.points_rgb())
+    if cloud.normals is None:
+        cloud = DenseCloud(cloud.xyz, cloud.rgb, cloud.confidence, np.zeros_like(cloud.xyz, dtype=np.float32))
+    return cloud
+
+
+def export(
+    rec: Reconstruction,
+    image_dir: Path,
+    out: Path,
+    cfg: ExportConfig = ExportConfig(),
+    masks_dir: Path | None = None,
+    progress: bool = True,
+) -> Reconstruction:
+    """Write ``images/``, ``sparse/0/``, ``points3D.ply`` and ``transforms.json`` into ``out``."""
+    if not rec.images:
+        raise WildsplatError("nothing to export: the reconstruction has no registered images")
+    with atomic_dir(out / "images") as tmp_images:
+        ideal = undistort(rec, image_dir, tmp_images, cfg.center_principal_point, progress)
+    cloud = splat_init_cloud(ideal)
+    write_model(ideal, out / "sparse" / "0", "both" if cfg.colmap_text else "bin")
+    # 3DGS converts points3D.bin to this file on first use unless it exists: ours may be dense.
+    write_cloud(out / "sparse" / "0" / "points3D.ply", cloud)
+    write_cloud(out / "points3D.ply", cloud)
+    has_masks = masks_dir is not None and masks_dir.is_dir()
+    write_transforms(ideal, out / "transforms.json", mask_dir="masks" if has_masks else None)
+    return ideal

@@ -1,0 +1,1 @@
+"""File formats: COLMAP sparse models, PLY clouds, transforms.json, reference poses."""

@@ -1,0 +1,186 @@
+"""The main job: images or a video in, a splat-ready run folder with metrics and a report out.
+
+    ingest -> cameras -> export -> evaluate -> report
+
+Each stage is a function over a ``RunFolder``; a stage that finished before with the same
+parameters is reused, so a rerun after a failure or a change of a late setting is cheap.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+
+from wildsplat.errors import WildsplatError
+from wildsplat.export import ExportConfig, export
+from wildsplat.ingest import IngestConfig, IngestResult, ingest, load_ingest
+from wildsplat.io.atomic import atomic_dir
+from wildsplat.io.colmap import read_model, write_model
+from wildsplat.io.reference import read_reference
+from wildsplat.metrics import pose_metrics, reprojection_stats
+from wildsplat.reconstruction import Reconstruction
+from wildsplat.report import write_report
+from wildsplat.runfolder import RunFolder
+from wildsplat.sfm.colmap import ColmapConfig, run_colmap
+
+log = logging.getLogger(__name__)
+
+Engine = Literal["colmap", "colmap-global"]
+
+
+@dataclass(frozen=True)
+class ReferenceSpec:
+    """Where the reference cameras are, for evaluation."""
+
+    path: Path
+    image_dir: Path | None = None
+    """Images that a numbered reference (cameras.npz, poses_bounds.npy) refers to, in sorted order."""
+    crop: tuple[float, float] = (0.0, 0.0)
+    """For cameras.npz: left and top crop, in original pixels, applied before ``scale``."""
+    scale: float = 1.0
+    """For cameras.npz: resize factor from the original images to ``image_dir``'s."""
+
+    def load(self) -> Reconstruction:
+        return read_reference(self.path, self.image_dir, self.crop, self.scale)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    engine: Engine = "colmap"
+    """Camera solver: COLMAP's incremental mapper, or its global mapper."""
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+    colmap: ColmapConfig = field(default_factory=ColmapConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
+
+
+def _fingerprint(path: Path) -> list[Any]:
+    """Cheap identity of the input: names, sizes and modification times."""
+    files = sorted(path.iterdir()) if path.is_dir() else [path]
+    return [[p.name, p.stat().st_size, int(p.stat().st_mtime)] for p in files if p.is_file()]
+
+
+def stage_ingest(run: RunFolder, input_path: Path, cfg: IngestConfig, progress: bool = True) -> IngestResult:
+    params = {"config": cfg, "input": str(input_path.resolve()), "files": _fingerprint(input_path)}
+    if run.is_done("ingest", params, [run.input / "ingest.json"]):
+        log.info("ingest: reusing the finished stage")
+        return load_ingest(run.input)
+    t0 = time.perf_counter()
+    result = ingest(input_path, run.input, cfg, progress)
+    run.mark_done("ingest", params)
+    run.update_summary(
+        timings={"ingest": time.perf_counter() - t0},
+        parameters={"ingest": cfg},
+        ingest={"skipped": result.skipped, "duplicates": result.duplicates, "focal_prior_px": result.focal_prior()},
+        counts={"images_given": len(result.images) + len(result.skipped) + len(result.duplicates),
+                "images_used": len(result.images)},
+    )  # fmt: skip
+    return result
+
+
+def stage_cameras(run: RunFolder, ingested: IngestResult, engine: Engine, cfg: ColmapConfig) -> Reconstruction:
+    params = {"engine": engine, "config": cfg, "images": [i.name for i in ingested.images]}
+    if run.is_done("cameras", params, [run.cameras / "images.bin"]):
+        log.info("cameras: reusing the finished stage")
+        return read_model(run.cameras)
+    names = [i.name for i in ingested.images]
+    sizes = {i.size for i in ingested.images}
+    colmap_cfg = cfg if engine == "colmap" else ColmapConfig(**{**cfg.__dict__, "mapper": "global"})
+    focal = ingested.focal_prior()
+    result = run_colmap(run.input, names, colmap_cfg, focal, next(iter(sizes)) if len(sizes) == 1 else None)
+    rec = result.reconstruction
+    write_model(rec, run.cameras)
+    run.mark_done("cameras", params)
+    errors = rec.reprojection_errors()
+    run.update_summary(
+        timings={f"cameras.{k}": v for k, v in result.timings.items()},
+        parameters={"cameras": {"engine": engine, **colmap_cfg.__dict__}},
+        unregistered=result.unregistered,
+        counts={"images_registered": len(rec.images), "sparse_points": len(rec.points3D),
+                "mean_track_length": rec.mean_track_length()},
+        metrics={"reprojection": reprojection_stats(errors)},
+    )  # fmt: skip
+    if result.unregistered:
+        log.warning("%d image(s) not registered: %s", len(result.unregistered), ", ".join(result.unregistered))
+    return rec
+
+
+def stage_masks(run: RunFolder, masks: Path, rec: Reconstruction) -> None:
+    """Copy ``masks/<image name>.png`` at working resolution (nearest neighbour)."""
+    with atomic_dir(run.masks) as tmp:
+        missing = []
+        for im in rec.images.values():
+            src = masks / f"{im.name}.png"
+            if not src.exists():
+                missing.append(im.name)
+                continue
+            m = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
+            if m is None:
+                raise WildsplatError(f"mask {src} is not a readable image")
+            cam = rec.cameras[im.camera_id]
+            if m.shape[:2] != (cam.height, cam.width):
+                m = cv2.resize(m, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
+            cv2.imwrite(str(tmp / f"{im.name}.png"), m)
+    if missing:
+        log.warning("no mask for %d image(s): %s", len(missing), ", ".join(missing))
+
+
+def stage_export(run: RunFolder, rec: Reconstruction, cfg: ExportConfig, progress: bool = True) -> Reconstruction:
+    t0 = time.perf_counter()
+    ideal = export(rec, run.input, run.root, cfg, run.masks if run.masks.is_dir() else None, progress)
+    run.update_summary(timings={"export": time.perf_counter() - t0}, counts={"points_exported": len(ideal.points_xyz()) if ideal.dense is None else len(ideal.dense)})
+    return ideal
+
+
+def evaluate(run: RunFolder, est: Reconstruction, reference: ReferenceSpec) -> dict[str, Any]:
+    """Pose metrics against the reference and reprojection statistics, stored in summary.json."""
+    ref = reference.load()
+    metrics = {"poses": pose_metrics(est, ref).as_dict(), "reprojection": reprojection_stats(est.reprojection_errors())}
+    run.update_summary(metrics=metrics, reference=str(reference.path))
+    return metrics
+
+
+def run_pipeline(
+    input_path: Path,
+    out: Path,
+    cfg: RunConfig = RunConfig(),
+    reference: ReferenceSpec | None = None,
+    masks: Path | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run every stage on ``input_path`` into the run folder ``out``; returns summary.json."""
+    run = RunFolder(out)
+    run.root.mkdir(parents=True, exist_ok=True)
+    run.update_summary(input=str(input_path), command="run")
+    ingested = stage_ingest(run, input_path, cfg.ingest, progress)
+    rec = stage_cameras(run, ingested, cfg.engine, cfg.colmap)
+    if masks is not None:
+        stage_masks(run, masks, rec)
+    ideal = stage_export(run, rec, cfg.export, progress)
+    ref = None
+    if reference is not None:
+        evaluate(run, ideal, reference)
+        ref = reference.load()
+    summary = run.summary()
+    write_report(run.root, summary, ideal, ref)
+    return summary
+
+
+def parse_crop(values: Sequence[float]) -> tuple[float, float]:
+    if len(values) != 2:
+        raise WildsplatError("--reference-crop takes two numbers: LEFT TOP")
+    return float(values[0]), float(values[1])
+
+
+def load_run_model(path: Path) -> Reconstruction:
+    """The exported model of a run folder, or a COLMAP model folder given directly."""
+    for candidate in (path / "sparse" / "0", path):
+        if (candidate / "images.bin").exists() or (candidate / "images.txt").exists():
+            return read_model(candidate)
+    raise WildsplatError(f"{path} holds no sparse/0 model: run 'wildsplat run' or 'wildsplat sfm' first")

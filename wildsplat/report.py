@@ -1,0 +1,143 @@
+"""The report a person reads: ``report.md`` and a self-contained ``report.html`` with plots."""
+
+from __future__ import annotations
+
+import base64
+import html
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wildsplat.io.atomic import atomic_file, write_text
+from wildsplat.metrics import align_reconstruction
+from wildsplat.reconstruction import Reconstruction
+
+Table = tuple[str, list[str], list[list[str]]]  # title, header, rows
+
+
+def _fmt(v: Any, digits: int = 3) -> str:
+    if isinstance(v, float):
+        return f"{v:.{digits}f}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
+    return str(v)
+
+
+def plot_trajectory(est: Reconstruction, ref: Reconstruction, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sim, names = align_reconstruction(est, ref)
+    e, r = est.image_by_name(), ref.image_by_name()
+    C_est = sim.apply(np.stack([e[n].center for n in names]))
+    C_ref = np.stack([r[n].center for n in names])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
+    for ax, (i, j), title in zip(axes, [(0, 1), (0, 2)], ["top view (x, y)", "side view (x, z)"], strict=True):
+        ax.plot(C_ref[:, i], C_ref[:, j], "o", color="tab:green", label="reference", ms=7, mfc="none")
+        ax.plot(C_est[:, i], C_est[:, j], "x", color="tab:red", label="estimated (Sim(3)-aligned)")
+        for a, b in zip(C_ref, C_est, strict=True):
+            ax.plot([a[i], b[i]], [a[j], b[j]], "-", color="gray", lw=0.8)
+        ax.set_title(title)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+
+
+def plot_reprojection(errors: np.ndarray, path: Path, max_px: float = 4.0) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.hist(np.minimum(errors, max_px), bins=40, range=(0, max_px), color="tab:blue")
+    ax.set_xlabel(f"reprojection error (px, values above {max_px:g} in the last bin)")
+    ax.set_ylabel("observations")
+    ax.set_title(f"{len(errors)} observations, mean {errors.mean():.3f} px, median {np.median(errors):.3f} px")
+    fig.tight_layout()
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+
+
+def summary_tables(summary: dict[str, Any]) -> list[Table]:
+    tables: list[Table] = []
+    counts = summary.get("counts", {})
+    if counts:
+        tables.append(("Counts", ["quantity", "value"], [[k.replace("_", " "), _fmt(v)] for k, v in counts.items()]))
+    poses = summary.get("metrics", {}).get("poses")
+    if poses:
+        rows = [
+            ["images matched to the reference", f"{poses['num_matched']} / {poses['num_reference']}"],
+            ["ATE RMSE", f"{_fmt(poses['ate_rmse'], 5)} ({poses['ate_rmse_pct']:.3f}% of the trajectory diameter)"],
+            ["ATE mean / max", f"{_fmt(poses['ate_mean'], 5)} / {_fmt(poses['ate_max'], 5)} ({poses['ate_mean_pct']:.3f}% / {poses['ate_max_pct']:.3f}%)"],
+            ["rotation error mean / median / max", f"{poses['rot_error_mean_deg']:.3f} / {poses['rot_error_median_deg']:.3f} / {poses['rot_error_max_deg']:.3f} deg"],
+            ["rotation error, constant offset removed", f"{poses['rot_error_offset_removed_mean_deg']:.3f} deg"],
+            ["RRA@15 / RTA@15 / AUC@30", f"{poses['rra15']:.3f} / {poses['rta15']:.3f} / {poses['auc30']:.3f}"],
+            ["trajectory diameter (reference units)", _fmt(poses["trajectory_diameter"])],
+        ]  # fmt: skip
+        tables.append(("Poses against the reference (after Sim(3) alignment)", ["metric", "value"], rows))
+    reproj = summary.get("metrics", {}).get("reprojection")
+    if reproj and reproj.get("count"):
+        rows = [[k, _fmt(reproj[k])] for k in ("count", "mean", "median", "p90", "max")]
+        tables.append(("Reprojection error (px)", ["statistic", "value"], rows))
+    timings = summary.get("timings", {})
+    if timings:
+        tables.append(("Time per stage", ["stage", "seconds"], [[k, f"{v:.2f}"] for k, v in timings.items()]))
+    return tables
+
+
+def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: Reconstruction | None) -> Path:
+    """Write ``report.md``, ``report.html`` and their plots under ``report/``; returns the HTML."""
+    figdir = root / "report"
+    figdir.mkdir(exist_ok=True)
+    figures: list[tuple[str, Path]] = []
+    if ref is not None and len(est.images) >= 3:
+        plot_trajectory(est, ref, figdir / "trajectory.png")
+        figures.append(("Camera centres, estimated vs reference", figdir / "trajectory.png"))
+    errors = est.reprojection_errors()
+    if len(errors):
+        plot_reprojection(errors, figdir / "reprojection.png")
+        figures.append(("Reprojection errors", figdir / "reprojection.png"))
+    title = f"wildsplat report: {summary.get('input', root.name)}"
+    tables = summary_tables(summary)
+    headline = []
+    poses = summary.get("metrics", {}).get("poses")
+    if poses:
+        headline.append(f"ATE RMSE {poses['ate_rmse_pct']:.3f}% of the trajectory diameter, mean rotation error {poses['rot_error_mean_deg']:.3f} deg.")
+    if summary.get("unregistered"):
+        headline.append("Unregistered images: " + ", ".join(summary["unregistered"]))
+
+    md = [f"# {title}", "", *headline, ""]
+    for name, header, rows in tables:
+        md += [f"## {name}", "", _markdown_table(header, rows), ""]
+    for caption, path in figures:
+        md += [f"## {caption}", "", f"![{caption}](report/{path.name})", ""]
+    write_text(root / "report.md", "\n".join(md))
+
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
+             "<style>body{font-family:sans-serif;max-width:960px;margin:2em auto}table{border-collapse:collapse}"
+             "td,th{border:1px solid #ccc;padding:4px 8px;text-align:left}</style></head><body>",
+             f"<h1>{html.escape(title)}</h1>"]  # fmt: skip
+    parts += [f"<p>{html.escape(h)}</p>" for h in headline]
+    for name, header, rows in tables:
+        parts.append(f"<h2>{html.escape(name)}</h2><table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in header) + "</tr>")
+        parts += ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows]
+        parts.append("</table>")
+    for caption, path in figures:
+        data = base64.b64encode(path.read_bytes()).decode()
+        parts.append(f"<h2>{html.escape(caption)}</h2><img alt='{html.escape(caption)}' src='data:image/png;base64,{data}'>")
+    parts.append("</body></html>")
+    write_text(root / "report.html", "\n".join(parts))
+    return root / "report.html"

@@ -1,0 +1,1 @@
+"""Camera solvers that produce a sparse ``Reconstruction`` from images."""
