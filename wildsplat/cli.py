@@ -65,7 +65,10 @@ def demo(out: Out = Path("demo_run"), views: int = 12, quiet: bool = False) -> N
     with _fresh_output(out):
         scene_dir = out / "scene"
         cfg = SceneConfig(num_views=views)
-        if not (scene_dir / "scene.json").exists() or json.loads((scene_dir / "scene.json").read_text()).get("num_views") != views:
+        if (
+            not (scene_dir / "scene.json").exists()
+            or json.loads((scene_dir / "scene.json").read_text()).get("num_views") != views
+        ):
             write_scene(scene_dir, cfg, progress=not quiet)
         reference = ReferenceSpec(scene_dir / "transforms.json")
         summary = run_pipeline(scene_dir / "images", out, RunConfig(), reference, scene_dir / "masks", progress=not quiet)
@@ -200,7 +203,9 @@ def export_cmd(run_dir: Input, out: Out | None = None, colmap_text: bool = False
     image_dir = run.input if run.input.is_dir() else run.images
     target = out or run_dir
     with _fresh_output(target):
-        export(rec, image_dir, target, ExportConfig(colmap_text=colmap_text), run.masks if run.masks.is_dir() else None, not quiet)
+        export(
+            rec, image_dir, target, ExportConfig(colmap_text=colmap_text), run.masks if run.masks.is_dir() else None, not quiet
+        )
     print(f"exported {len(rec.images)} cameras to {target}")
 
 
@@ -246,7 +251,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # a bug, not bad input: one line, and the traceback on request
         if os.environ.get("WILDSPLAT_DEBUG"):
             raise
-        print(f"wildsplat: internal error: {type(exc).__name__}: {exc} (set WILDSPLAT_DEBUG=1 for the traceback)", file=sys.stderr)
+        print(
+            f"wildsplat: internal error: {type(exc).__name__}: {exc} (set WILDSPLAT_DEBUG=1 for the traceback)", file=sys.stderr
+        )
         return 1
     return 0
 

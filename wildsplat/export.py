@@ -68,6 +68,8 @@ def undistort(
         keypoints = im.keypoints
         if im.camera_id in maps:
             img = cv2.imread(str(src_path), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise WildsplatError(f"image {src_path} is not readable")
             mx, my = maps[im.camera_id]
             cv2.imwrite(str(out_dir / im.name), cv2.remap(img, mx, my, cv2.INTER_LANCZOS4, borderMode=cv2.BORDER_CONSTANT))
             rays = rec.cameras[im.camera_id].pixels_to_rays(keypoints)

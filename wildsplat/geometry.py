@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 Array = NDArray[np.float64]
 
@@ -28,7 +28,7 @@ def qvec_to_rotmat(q: Array) -> Array:
     )
 
 
-def rotmat_to_qvec(R: Array) -> Array:
+def rotmat_to_qvec(R: ArrayLike) -> Array:
     """Unit Hamilton quaternion ``(w, x, y, z)`` with ``w >= 0`` of a rotation matrix.
 
     Uses the eigenvector of the symmetric 4x4 matrix of Bar-Itzhack, which stays accurate for

@@ -14,6 +14,7 @@ import json
 import logging
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -74,12 +75,14 @@ class IngestResult:
         }
 
     @classmethod
-    def from_json(cls, data: dict[str, object]) -> IngestResult:
-        imgs = [
-            IngestedImage(**{**d, "original_size": tuple(d["original_size"]), "size": tuple(d["size"]), "scale": tuple(d["scale"])})
-            for d in data["images"]  # type: ignore[attr-defined]
-        ]
-        return cls(imgs, list(data["skipped"]), [tuple(p) for p in data["duplicates"]], str(data["source"]))  # type: ignore[arg-type, misc, union-attr]
+    def from_json(cls, data: dict[str, Any]) -> IngestResult:
+        tuples = ("original_size", "size", "scale")
+        imgs = []
+        for d in data["images"]:
+            fields: dict[str, Any] = {k: tuple(v) if k in tuples else v for k, v in d.items()}
+            imgs.append(IngestedImage(**fields))
+        duplicates = [(str(a), str(b)) for a, b in data["duplicates"]]
+        return cls(imgs, list(data["skipped"]), duplicates, str(data["source"]))
 
     def focal_prior(self) -> float | None:
         """Median EXIF focal over images, when every image has one."""
@@ -208,7 +211,9 @@ def ingest_video(path: Path, out: Path, cfg: IngestConfig, progress: bool = True
     return result
 
 
-def ingest(input_path: str | Path, out_dir: str | Path, cfg: IngestConfig = IngestConfig(), progress: bool = True) -> IngestResult:
+def ingest(
+    input_path: str | Path, out_dir: str | Path, cfg: IngestConfig = IngestConfig(), progress: bool = True
+) -> IngestResult:
     """Write working images to ``out_dir`` (atomically, as a whole) and return what was used."""
     input_path, out_dir = Path(input_path), Path(out_dir)
     if not input_path.exists():

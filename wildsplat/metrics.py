@@ -69,7 +69,11 @@ def _relative_errors(R_est: Array, C_est: Array, R_ref: Array, C_ref: Array) -> 
 
 
 def pose_auc(errors_deg: Array, max_threshold: float = 30.0) -> float:
-    """Area under the accuracy-vs-threshold curve on [0, max_threshold], normalised to [0, 1]."""
+    """Area under the recall-vs-threshold curve on [0, max_threshold], normalised to [0, 1].
+
+    As SuperGlue defines it (and LoFTR and others report it): the curve runs through (0, 0) and
+    each sorted error and is interpolated linearly.
+    """
     e = np.sort(np.asarray(errors_deg, dtype=np.float64))
     if len(e) == 0:
         return 0.0
@@ -94,9 +98,7 @@ def align_reconstruction(est: Reconstruction, ref: Reconstruction) -> tuple[Sim3
     est_by_name = est.image_by_name()
     names = sorted(set(ref_by_name) & set(est_by_name))
     if len(names) < 3:
-        raise WildsplatError(
-            f"only {len(names)} image names are shared with the reference; at least 3 are needed"
-        )
+        raise WildsplatError(f"only {len(names)} image names are shared with the reference; at least 3 are needed")
     C_est = np.stack([est_by_name[n].center for n in names])
     C_ref = np.stack([ref_by_name[n].center for n in names])
     return umeyama(C_est, C_ref), names
@@ -116,9 +118,7 @@ def pose_metrics(est: Reconstruction, ref: Reconstruction, threshold_deg: float 
     R_aligned = R_est @ sim.R.T
     rot_err = np.array([rotation_angle_deg(Ra @ Rr.T) for Ra, Rr in zip(R_aligned, R_ref, strict=True)])
     offset = _mean_rotation(R_ref @ np.transpose(R_aligned, (0, 2, 1)))
-    rot_err_offset = np.array(
-        [rotation_angle_deg(offset @ Ra @ Rr.T) for Ra, Rr in zip(R_aligned, R_ref, strict=True)]
-    )
+    rot_err_offset = np.array([rotation_angle_deg(offset @ Ra @ Rr.T) for Ra, Rr in zip(R_aligned, R_ref, strict=True)])
     rel_rot, rel_trans = _relative_errors(R_est, C_est, R_ref, C_ref)
     pct = 100.0 / diameter if diameter > 0 else float("nan")
     return PoseMetrics(

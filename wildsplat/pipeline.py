@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import cv2
-import numpy as np
 
 from wildsplat.errors import WildsplatError
 from wildsplat.export import ExportConfig, export
@@ -134,7 +133,10 @@ def stage_masks(run: RunFolder, masks: Path, rec: Reconstruction) -> None:
 def stage_export(run: RunFolder, rec: Reconstruction, cfg: ExportConfig, progress: bool = True) -> Reconstruction:
     t0 = time.perf_counter()
     ideal = export(rec, run.input, run.root, cfg, run.masks if run.masks.is_dir() else None, progress)
-    run.update_summary(timings={"export": time.perf_counter() - t0}, counts={"points_exported": len(ideal.points_xyz()) if ideal.dense is None else len(ideal.dense)})
+    run.update_summary(
+        timings={"export": time.perf_counter() - t0},
+        counts={"points_exported": len(ideal.points_xyz()) if ideal.dense is None else len(ideal.dense)},
+    )
     return ideal
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from wildsplat.errors import WildsplatError
 from wildsplat.geometry import qvec_to_rotmat, rotmat_to_qvec
@@ -53,9 +53,7 @@ def camera_model(name_or_id: str | int) -> CameraModel:
         return table[name_or_id]  # type: ignore[index]
     except KeyError:
         supported = ", ".join(CAMERA_MODELS)
-        raise WildsplatError(
-            f"camera model {name_or_id!r} is not supported (supported: {supported})"
-        ) from None
+        raise WildsplatError(f"camera model {name_or_id!r} is not supported (supported: {supported})") from None
 
 
 @dataclass
@@ -70,10 +68,7 @@ class Camera:
         self.params = np.asarray(self.params, dtype=np.float64)
         expected = len(camera_model(self.model).params)
         if self.params.shape != (expected,):
-            raise WildsplatError(
-                f"camera {self.id}: model {self.model} takes {expected} parameters, "
-                f"got {self.params.size}"
-            )
+            raise WildsplatError(f"camera {self.id}: model {self.model} takes {expected} parameters, got {self.params.size}")
 
     @property
     def focal(self) -> tuple[float, float]:
@@ -176,7 +171,7 @@ class Image:
             raise WildsplatError(f"image {self.name}: keypoints and point3D ids differ in length")
 
     @classmethod
-    def from_Rt(cls, id: int, name: str, camera_id: int, R: Array, t: Array, **kw: object) -> Image:
+    def from_Rt(cls, id: int, name: str, camera_id: int, R: ArrayLike, t: ArrayLike, **kw: object) -> Image:
         return cls(id, name, camera_id, rotmat_to_qvec(R), np.asarray(t, dtype=np.float64), **kw)  # type: ignore[arg-type]
 
     @property
@@ -285,6 +280,6 @@ class Reconstruction:
                     raise WildsplatError(f"image {im.name} refers to missing point {pid}")
         for pid, pt in self.points3D.items():
             for image_id, idx in pt.track:
-                im = self.images.get(int(image_id))
-                if im is None or idx >= len(im.point3D_ids) or im.point3D_ids[idx] != pid:
+                obs = self.images.get(int(image_id))
+                if obs is None or idx >= len(obs.point3D_ids) or obs.point3D_ids[idx] != pid:
                     raise WildsplatError(f"point {pid}: track element ({image_id}, {idx}) is inconsistent")

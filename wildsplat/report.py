@@ -75,8 +75,10 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
         rows = [
             ["images matched to the reference", f"{poses['num_matched']} / {poses['num_reference']}"],
             ["ATE RMSE", f"{_fmt(poses['ate_rmse'], 5)} ({poses['ate_rmse_pct']:.3f}% of the trajectory diameter)"],
-            ["ATE mean / max", f"{_fmt(poses['ate_mean'], 5)} / {_fmt(poses['ate_max'], 5)} ({poses['ate_mean_pct']:.3f}% / {poses['ate_max_pct']:.3f}%)"],
-            ["rotation error mean / median / max", f"{poses['rot_error_mean_deg']:.3f} / {poses['rot_error_median_deg']:.3f} / {poses['rot_error_max_deg']:.3f} deg"],
+            ["ATE mean / max", f"{_fmt(poses['ate_mean'], 5)} / {_fmt(poses['ate_max'], 5)} "
+                               f"({poses['ate_mean_pct']:.3f}% / {poses['ate_max_pct']:.3f}%)"],
+            ["rotation error mean / median / max", f"{poses['rot_error_mean_deg']:.3f} / {poses['rot_error_median_deg']:.3f} / "
+                                                   f"{poses['rot_error_max_deg']:.3f} deg"],
             ["rotation error, constant offset removed", f"{poses['rot_error_offset_removed_mean_deg']:.3f} deg"],
             ["RRA@15 / RTA@15 / AUC@30", f"{poses['rra15']:.3f} / {poses['rta15']:.3f} / {poses['auc30']:.3f}"],
             ["trajectory diameter (reference units)", _fmt(poses["trajectory_diameter"])],
@@ -115,7 +117,10 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
     headline = []
     poses = summary.get("metrics", {}).get("poses")
     if poses:
-        headline.append(f"ATE RMSE {poses['ate_rmse_pct']:.3f}% of the trajectory diameter, mean rotation error {poses['rot_error_mean_deg']:.3f} deg.")
+        headline.append(
+            f"ATE RMSE {poses['ate_rmse_pct']:.3f}% of the trajectory diameter, "
+            f"mean rotation error {poses['rot_error_mean_deg']:.3f} deg."
+        )
     if summary.get("unregistered"):
         headline.append("Unregistered images: " + ", ".join(summary["unregistered"]))
 

@@ -80,7 +80,9 @@ class RunFolder:
     def is_done(self, stage: str, params: Any, outputs: list[Path]) -> bool:
         """True when ``stage`` finished before with the same parameters and its outputs exist."""
         entry = self._state().get(stage)
-        return bool(entry) and entry["params"] == params_key(params) and all(p.exists() for p in outputs)
+        if entry is None:
+            return False
+        return bool(entry["params"] == params_key(params)) and all(p.exists() for p in outputs)
 
     def mark_done(self, stage: str, params: Any) -> None:
         state = self._state()

@@ -56,11 +56,11 @@ def _rgb(img: NDArray[np.generic], tint: tuple[float, float, float] = (1.0, 1.0,
         a = a.astype(np.uint8) * 255
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=2)
-    return (a[..., :3].astype(np.float32) * np.array(tint, dtype=np.float32)).clip(0, 255)
+    return np.asarray((a[..., :3].astype(np.float32) * np.array(tint, dtype=np.float32)).clip(0, 255), dtype=np.float32)
 
 
 def _fit(img: NDArray[np.float32], width: int, height: int) -> NDArray[np.float32]:
-    return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+    return np.asarray(cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA), dtype=np.float32)
 
 
 def _textures() -> dict[str, NDArray[np.float32]]:
@@ -68,9 +68,7 @@ def _textures() -> dict[str, NDArray[np.float32]]:
 
     retina, hubble = data.retina(), data.hubble_deep_field()
     wall_parts = [data.astronaut(), data.coffee(), data.rocket(), hubble[:436], retina[:705, :705]]
-    wall = np.concatenate(
-        [_fit(_rgb(p), int(round(p.shape[1] * 256 / p.shape[0])), 256) for p in wall_parts], axis=1
-    )
+    wall = np.concatenate([_fit(_rgb(p), round(p.shape[1] * 256 / p.shape[0]), 256) for p in wall_parts], axis=1)
     tints = [(1.0, 0.8, 0.6), (0.7, 1.0, 0.7), (1.0, 0.6, 0.6), (0.8, 0.8, 1.0), (1.0, 1.0, 0.6),
              (0.6, 1.0, 1.0), (1.0, 0.7, 1.0), (0.9, 0.9, 0.9), (0.7, 0.8, 1.0)]  # fmt: skip
     ground_parts = [data.gravel(), data.grass(), data.brick(), data.moon(), data.coins(), data.cell(),
@@ -99,7 +97,7 @@ def _sample(tex: NDArray[np.float32], u: Array, v: Array, wrap: bool = False) ->
     mx[:n], my[:n] = u * w - 0.5, v * h - 0.5
     border = cv2.BORDER_WRAP if wrap else cv2.BORDER_REFLECT
     out = cv2.remap(tex, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
-    return out.reshape(-1, 3)[:n]
+    return np.asarray(out, dtype=np.float32).reshape(-1, 3)[:n]
 
 
 class SyntheticScene:
@@ -167,7 +165,9 @@ class SyntheticScene:
         col = np.zeros((len(p), 3), dtype=np.float32)
         normal = np.zeros((len(p), 3))
         m = surf == 0
-        col[m] = _sample(tex["ground"], (p[m, 0] + c.wall_radius) / (2 * c.wall_radius), (c.wall_radius - p[m, 1]) / (2 * c.wall_radius))
+        col[m] = _sample(
+            tex["ground"], (p[m, 0] + c.wall_radius) / (2 * c.wall_radius), (c.wall_radius - p[m, 1]) / (2 * c.wall_radius)
+        )
         normal[m] = [0, 0, 1]
         m = surf == 1
         ang = np.arctan2(p[m, 1], p[m, 0])

@@ -26,9 +26,7 @@ def detect_format(folder: Path) -> str:
         return "bin"
     if all((folder / f"{n}.txt").exists() for n in ("cameras", "images", "points3D")):
         return "txt"
-    raise WildsplatError(
-        f"{folder} holds no COLMAP model (cameras, images and points3D as .bin or .txt)"
-    )
+    raise WildsplatError(f"{folder} holds no COLMAP model (cameras, images and points3D as .bin or .txt)")
 
 
 def read_model(folder: str | Path) -> Reconstruction:
@@ -142,9 +140,7 @@ def _write_text(rec: Reconstruction, folder: Path) -> None:
     for im in rec.images.values():
         pose = map(repr, [*im.qvec.tolist(), *im.tvec.tolist()])
         lines.append(" ".join([str(im.id), *pose, str(im.camera_id), im.name]))
-        lines.append(
-            " ".join(f"{x!r} {y!r} {int(p)}" for (x, y), p in zip(im.keypoints.tolist(), im.point3D_ids, strict=True))
-        )
+        lines.append(" ".join(f"{x!r} {y!r} {int(p)}" for (x, y), p in zip(im.keypoints.tolist(), im.point3D_ids, strict=True)))
     (folder / "images.txt").write_text("\n".join(lines) + "\n")
 
     lines = [

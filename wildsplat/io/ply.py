@@ -21,7 +21,16 @@ _PLY_TYPES = {
     "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }  # fmt: skip
-_NUMPY_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint", "f4": "float", "f8": "double"}
+_NUMPY_TO_PLY = {
+    "i1": "char",
+    "u1": "uchar",
+    "i2": "short",
+    "u2": "ushort",
+    "i4": "int",
+    "u4": "uint",
+    "f4": "float",
+    "f8": "double",
+}
 
 
 def write_vertices(path: str | Path, table: dict[str, NDArray[np.generic]]) -> None:
@@ -49,7 +58,8 @@ def read_vertices(path: str | Path) -> dict[str, NDArray[np.generic]]:
         with open(path, "rb") as f:
             if f.readline().strip() != b"ply":
                 raise WildsplatError(f"{path} is not a PLY file")
-            fmt, elements = "", []  # (name, count, [(prop, dtype)])
+            fmt = ""
+            elements: list[tuple[str, int, list[tuple[str, str]]]] = []
             while True:
                 line = f.readline()
                 if not line:

@@ -66,7 +66,7 @@ def read_idr_cameras(
         P = data[f"world_mat_{i}"].astype(np.float64)
         if normalize and f"scale_mat_{i}" in data:
             P = P @ data[f"scale_mat_{i}"].astype(np.float64)
-        K, R, c_h = cv2.decomposeProjectionMatrix(P[:3, :4])[:3]
+        K, R, c_h = (np.asarray(a, dtype=np.float64) for a in cv2.decomposeProjectionMatrix(P[:3, :4])[:3])
         K = K / K[2, 2]
         center = (c_h[:3] / c_h[3]).reshape(3)
         fx, fy = K[0, 0] * scale, K[1, 1] * scale
@@ -99,7 +99,7 @@ def read_llff_poses(path: str | Path, image_dir: str | Path) -> Reconstruction:
     rec = Reconstruction()
     for i, row in enumerate(arr.astype(np.float64)):
         m = row[:15].reshape(3, 5)
-        h0, w0, f0 = m[:, 4]
+        _h0, w0, f0 = m[:, 4]
         c2w = np.eye(4)
         c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = m[:, 1], m[:, 0], -m[:, 2], m[:, 3]
         w2c = np.linalg.inv(c2w)

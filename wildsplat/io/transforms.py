@@ -87,10 +87,13 @@ def read_transforms(path: str | Path) -> Reconstruction:
     """
     path = Path(path)
     try:
-        meta = json.loads(path.read_text())
-        frames = meta["frames"]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise WildsplatError(f"{path}: not a readable transforms.json ({exc})") from None
+        return _parse_transforms(json.loads(path.read_text()), path)
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError, IndexError) as exc:
+        raise WildsplatError(f"{path}: not a readable transforms.json ({type(exc).__name__}: {exc})") from None
+
+
+def _parse_transforms(meta: dict[str, Any], path: Path) -> Reconstruction:
+    frames = meta["frames"]
     rec = Reconstruction()
     cam_ids: dict[tuple[Any, ...], int] = {}
     for iid, frame in enumerate(frames, start=1):
