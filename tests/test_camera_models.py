@@ -37,7 +37,7 @@ def test_opencv_model_matches_cv2_projectpoints_with_half_pixel_shift():
     cam = Camera(1, "OPENCV", 512, 384, np.array(params, dtype=float))
     x = _points()
     K = np.array([[400, 0, 250 - 0.5], [0, 410, 190 - 0.5], [0, 0, 1.0]])
-    ref, _ = cv2.projectPoints(x, np.zeros(3), np.zeros(3), K, np.array(params[4:] + [0.0]))
+    ref, _ = cv2.projectPoints(x, np.zeros(3), np.zeros(3), K, np.array([*params[4:], 0.0]))
     np.testing.assert_allclose(cam.cam_to_pixels(x), ref.reshape(-1, 2) + 0.5, atol=1e-9)
 
 

@@ -72,7 +72,9 @@ def test_pycolmap_reads_our_files_value_for_value(tmp_path, fmt):
 def test_round_trip_bin_and_txt_agree(tmp_path):
     rec = Reconstruction()
     rec.cameras[3] = Camera(3, "OPENCV", 640, 480, np.array([500, 505, 320.5, 240.25, -0.1, 0.01, 1e-3, -2e-4]))
-    rec.images[7] = Image.from_Rt(7, "a b.jpg", 3, np.eye(3), [0.1, 0.2, 0.3], keypoints=[[1.5, 2.5], [3.0, 4.0]], point3D_ids=[11, -1])
+    rec.images[7] = Image.from_Rt(
+        7, "a b.jpg", 3, np.eye(3), [0.1, 0.2, 0.3], keypoints=[[1.5, 2.5], [3.0, 4.0]], point3D_ids=[11, -1]
+    )
     rec.images[8] = Image(8, "c.png", 3, [0.9, 0.1, 0.0, 0.1], [1.0, 0, 0])
     rec.points3D[11] = Point3D([1 / 3, 2.0, 5.0], [1, 2, 3], 0.123456789, [[7, 0]])
     for fmt in ("bin", "txt"):

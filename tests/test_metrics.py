@@ -71,7 +71,7 @@ def test_auc_known_values():
 def test_chamfer_of_shifted_plane():
     g = np.stack(np.meshgrid(np.linspace(0, 1, 200), np.linspace(0, 1, 200)), -1).reshape(-1, 2)
     a = np.c_[g, np.zeros(len(g))]
-    c = chamfer(a + [0, 0, 0.05], a)
+    c = chamfer(a + np.array([0.0, 0.0, 0.05]), a)
     assert c["accuracy"] == pytest.approx(0.05, abs=1e-6) and c["chamfer"] == pytest.approx(0.05, abs=1e-6)
     half = a[a[:, 0] < 0.5]
     c = chamfer(half, a)
@@ -85,7 +85,9 @@ def test_psnr_and_ssim_against_reference_implementation():
     img = np.clip(ref + rng.normal(0, 0.05, ref.shape), 0, 1)
     mse = np.mean((img - ref) ** 2)
     assert psnr(img, ref) == pytest.approx(10 * np.log10(1 / mse))
-    expected = structural_similarity(img, ref, data_range=1.0, channel_axis=2, gaussian_weights=True, sigma=1.5, use_sample_covariance=False)
+    expected = structural_similarity(
+        img, ref, data_range=1.0, channel_axis=2, gaussian_weights=True, sigma=1.5, use_sample_covariance=False
+    )
     assert ssim(img, ref) == pytest.approx(expected, abs=1e-6)
     assert ssim(ref, ref) == pytest.approx(1.0)
     assert psnr(ref, ref) == float("inf")

@@ -21,7 +21,12 @@ def test_round_trip(tmp_path):
     cloud = _cloud()
     write_cloud(tmp_path / "c.ply", cloud)
     back = read_cloud(tmp_path / "c.ply")
-    for a, b in [(cloud.xyz, back.xyz), (cloud.rgb, back.rgb), (cloud.confidence, back.confidence), (cloud.normals, back.normals)]:
+    for a, b in [
+        (cloud.xyz, back.xyz),
+        (cloud.rgb, back.rgb),
+        (cloud.confidence, back.confidence),
+        (cloud.normals, back.normals),
+    ]:
         assert np.array_equal(a, b)
 
 
@@ -52,14 +57,17 @@ def test_reads_ascii_and_big_endian(tmp_path):
     c = read_cloud(tmp_path / "a.ply")
     np.testing.assert_array_equal(c.xyz, [[1, 2, 3], [4, 5, 6]])
     np.testing.assert_array_equal(c.rgb, [[10, 20, 30], [40, 50, 60]])
-    header = b"ply\nformat binary_big_endian 1.0\nelement vertex 1\nproperty double x\nproperty double y\nproperty double z\nend_header\n"
+    header = b"ply\nformat binary_big_endian 1.0\nelement vertex 1\n"
+    header += b"property double x\nproperty double y\nproperty double z\nend_header\n"
     (tmp_path / "b.ply").write_bytes(header + np.array([1.5, -2.0, 3.25], dtype=">f8").tobytes())
     np.testing.assert_array_equal(read_cloud(tmp_path / "b.ply").xyz, [[1.5, -2.0, 3.25]])
 
 
 def test_3dgs_layout_columns_survive(tmp_path):
     n = 5
-    table = {k: np.arange(n, dtype=np.float32) + i for i, k in enumerate(["x", "y", "z", "f_dc_0", "opacity", "scale_0", "rot_0"])}
+    table = {
+        k: np.arange(n, dtype=np.float32) + i for i, k in enumerate(["x", "y", "z", "f_dc_0", "opacity", "scale_0", "rot_0"])
+    }
     write_vertices(tmp_path / "g.ply", table)
     back = read_vertices(tmp_path / "g.ply")
     assert list(back) == list(table)

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
+from conftest import dataset
 from epipolar import epipolar_errors, sift_matches
 
-from conftest import dataset
 from wildsplat.errors import WildsplatError
 from wildsplat.io.reference import read_idr_cameras, read_llff_poses, read_reference
 from wildsplat.metrics import pose_metrics

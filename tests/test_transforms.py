@@ -2,9 +2,9 @@ import json
 
 import numpy as np
 import pytest
+from conftest import dataset
 from epipolar import epipolar_errors, sift_matches
 
-from conftest import dataset
 from wildsplat.io.transforms import read_transforms, write_transforms
 from wildsplat.reconstruction import Camera, Image, Reconstruction
 from wildsplat.synthetic import SceneConfig, SyntheticScene

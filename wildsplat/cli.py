@@ -54,7 +54,7 @@ def _print_summary(summary: dict[str, object], out: Path) -> None:
     print(f"\nrun folder: {out}\nreport: {out / 'report.html'}")
 
 
-def demo(out: Out = Path("demo_run"), views: int = 12, quiet: bool = False) -> None:
+def demo(out: Out = Path("demo_run"), views: int = 16, quiet: bool = False) -> None:
     """Render the synthetic ground-truth scene and run the whole pipeline on it.
 
     Args:
@@ -188,7 +188,12 @@ def eval(
             print(f"  {row[0]:<45} {row[1]}")
 
 
-def export_cmd(run_dir: Input, out: Out | None = None, colmap_text: bool = False, quiet: bool = False) -> None:
+def export_cmd(
+    run_dir: Input,
+    out: Annotated[Path | None, tyro.conf.arg(aliases=("-o",))] = None,
+    colmap_text: bool = False,
+    quiet: bool = False,
+) -> None:
     """Write a run's cameras as COLMAP binary (and text), transforms.json and PLY.
 
     Args:

@@ -28,8 +28,9 @@ Array = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class SceneConfig:
-    num_views: int = 12
-    """Cameras evenly spaced on a full orbit around the object."""
+    num_views: int = 16
+    """Cameras evenly spaced on a full orbit around the object. COLMAP registers all 16 (22.5
+    degrees apart) and all 20, but only 4 of 10 (36 degrees): SIFT stops matching the box faces."""
     width: int = 512
     height: int = 384
     focal: float = 420.0

@@ -1,0 +1,103 @@
+import json
+import logging
+import shutil
+
+import numpy as np
+import pycolmap
+import pytest
+
+from wildsplat.cli import main
+from wildsplat.io.colmap import read_model
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "run"
+    assert main(["demo", "-o", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_demo_writes_a_usable_run_folder_and_report(demo_run):
+    summary = json.loads((demo_run / "summary.json").read_text())
+    poses = summary["metrics"]["poses"]
+    assert poses["num_matched"] == 16
+    assert poses["ate_rmse_pct"] < 1.0  # measured 0.05%
+    assert poses["rot_error_mean_deg"] < 0.5
+    assert summary["counts"]["images_registered"] == 16 and summary["counts"]["sparse_points"] > 100
+    assert summary["metrics"]["reprojection"]["mean"] < 1.0
+    assert {"ingest", "cameras.features", "cameras.matching", "cameras.mapping", "export"} <= set(summary["timings"])
+    assert "pycolmap" in summary["versions"]
+    html = (demo_run / "report.html").read_text()
+    assert "ATE RMSE" in html and "data:image/png;base64" in html
+    assert "% of the trajectory diameter" in (demo_run / "report.md").read_text()
+    model = pycolmap.Reconstruction(str(demo_run / "sparse" / "0"))
+    assert model.num_reg_images() == 16
+    assert all(c.model.name == "PINHOLE" for c in model.cameras.values())
+    meta = json.loads((demo_run / "transforms.json").read_text())
+    assert meta["ply_file_path"] == "points3D.ply" and len(meta["frames"]) == 16
+    assert meta["frames"][0]["mask_path"].startswith("masks/")
+    assert len(list((demo_run / "masks").iterdir())) == 16
+    assert sorted(p.name for p in (demo_run / "images").iterdir()) == [f"view_{i:03d}.png" for i in range(16)]
+
+
+def test_rerun_reuses_finished_stages(demo_run, caplog):
+    before = (demo_run / "cameras" / "images.bin").stat().st_mtime_ns
+    with caplog.at_level(logging.INFO):
+        assert main(["demo", "-o", str(demo_run), "--quiet"]) == 0
+    assert "ingest: reusing" in caplog.text and "cameras: reusing" in caplog.text
+    assert (demo_run / "cameras" / "images.bin").stat().st_mtime_ns == before
+
+
+def test_eval_json_and_table(demo_run, capsys):
+    ref = demo_run / "scene" / "transforms.json"
+    assert main(["eval", str(demo_run), "--reference", str(ref), "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert metrics["poses"]["ate_rmse_pct"] < 1.0
+    assert main(["eval", str(demo_run), "--reference", str(ref)]) == 0
+    assert "ATE RMSE" in capsys.readouterr().out
+
+
+def test_export_colmap_text(demo_run, tmp_path):
+    out = tmp_path / "exported"
+    assert main(["export", str(demo_run), "-o", str(out), "--colmap-text", "--quiet"]) == 0
+    assert (out / "sparse" / "0" / "images.txt").exists() and (out / "sparse" / "0" / "images.bin").exists()
+    a = read_model(out / "sparse" / "0")
+    shutil.move(out / "sparse" / "0" / "images.bin", tmp_path / "images.bin")
+    b = read_model(out / "sparse" / "0")  # now read from text
+    for iid, im in a.images.items():
+        assert np.array_equal(im.qvec, b.images[iid].qvec) and np.array_equal(im.keypoints, b.images[iid].keypoints)
+
+
+def _one_line_error(capsys, argv, match):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    errors = [ln for ln in err if ln.startswith("wildsplat: error:")]
+    assert len(errors) == 1 and match in errors[0], err
+    assert not any("Traceback" in ln for ln in err)
+
+
+def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys):
+    out = tmp_path / "out"
+    _one_line_error(capsys, ["run", str(tmp_path / "missing"), "-o", str(out), "--quiet"], "does not exist")
+    assert not out.exists()
+    (tmp_path / "empty").mkdir()
+    _one_line_error(capsys, ["run", str(tmp_path / "empty"), "-o", str(out), "--quiet"], "is empty")
+    assert not out.exists()
+    (tmp_path / "junk.txt").write_text("x")
+    _one_line_error(capsys, ["run", str(tmp_path / "junk.txt"), "-o", str(out), "--quiet"], "neither a folder")
+    assert not out.exists()
+    _one_line_error(capsys, ["eval", str(tmp_path), "--reference", str(tmp_path / "r.json")], "no sparse/0")
+    _one_line_error(capsys, ["train"], "not available")
+
+
+def test_unrelated_images_register_nothing_and_leave_no_output(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    src = tmp_path / "noise"
+    src.mkdir()
+    import cv2
+
+    for i in range(3):
+        cv2.imwrite(str(src / f"{i}.png"), (rng.random((200, 200, 3)) * 255).astype(np.uint8))
+    out = tmp_path / "out"
+    _one_line_error(capsys, ["sfm", str(src), "-o", str(out), "--quiet"], "registered none")
+    assert not out.exists()
