@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_foundation.py [--out /tmp/wildsplat-bench]
 
-Prints a Markdown table (docs/BENCHMARKS.md keeps the latest one).
+Prints Markdown tables (docs/BENCHMARKS.md keeps the latest one).
 """
 
 from __future__ import annotations
@@ -15,7 +15,28 @@ import time
 from pathlib import Path
 
 from wildsplat.cli import main
+from wildsplat.errors import WildsplatError
+from wildsplat.io.transforms import read_transforms
+from wildsplat.metrics import pose_metrics
+from wildsplat.sfm.colmap import run_colmap
 from wildsplat.synthetic import SceneConfig, write_scene
+
+
+def view_sweep(out: Path) -> None:
+    """COLMAP on the synthetic orbit as the spacing between views grows."""
+    print("\n| views (spacing) | registered | models | points | ATE RMSE % |\n|---|---|---|---|---|")
+    for n in (8, 10, 12, 16, 20):
+        d = out / f"sweep{n}"
+        write_scene(d, SceneConfig(num_views=n), progress=False)
+        names = sorted(p.name for p in (d / "images").iterdir())
+        try:
+            r = run_colmap(d / "images", names)
+        except WildsplatError:
+            print(f"| {n} ({360 / n:g} deg) | 0 | 0 | 0 | - |")
+            continue
+        rec = r.reconstruction
+        ate = pose_metrics(rec, read_transforms(d / "transforms.json")).ate_rmse_pct if len(rec.images) >= 3 else float("nan")
+        print(f"| {n} ({360 / n:g} deg) | {len(rec.images)} | {r.num_models} | {len(rec.points3D)} | {ate:.3f} |")
 
 
 def main_bench() -> None:
@@ -40,6 +61,7 @@ def main_bench() -> None:
     print("| measurement | value |\n|---|---|")
     for name, value in rows:
         print(f"| {name} | {value} |")
+    view_sweep(args.out)
 
 
 if __name__ == "__main__":
