@@ -101,3 +101,19 @@ def test_unrelated_images_register_nothing_and_leave_no_output(tmp_path, capsys)
     out = tmp_path / "out"
     _one_line_error(capsys, ["sfm", str(src), "-o", str(out), "--quiet"], "registered none")
     assert not out.exists()
+
+
+def test_clean_keeps_the_raw_cloud_and_counts_stages(demo_run, capsys):
+    from wildsplat.io.ply import read_cloud
+
+    raw = len(read_cloud(demo_run / "points3D.ply"))
+    assert main(["clean", str(demo_run), "--sor-k", "8"]) == 0
+    summary = json.loads((demo_run / "summary.json").read_text())
+    counts = summary["clean"]["counts"]
+    assert counts["raw"] == raw and counts["sor"] <= counts["mask"] <= raw
+    assert len(read_cloud(demo_run / "points3D.ply")) == counts["sor"]
+    assert len(read_cloud(demo_run / "points3D.raw.ply")) == raw
+    assert "Cleaning" in (demo_run / "report.md").read_text() and "trajectory.png" in (demo_run / "report.md").read_text()
+    assert main(["clean", str(demo_run), "--sor-k", "8", "--masks", "none"]) == 0
+    assert json.loads((demo_run / "summary.json").read_text())["clean"]["counts"]["raw"] == raw
+    _one_line_error(capsys, ["clean", str(demo_run), "--masks", str(demo_run / "nope")], "does not exist")

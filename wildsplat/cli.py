@@ -14,11 +14,22 @@ from typing import Annotated, Literal
 
 import tyro
 
+from wildsplat.clean import CleanConfig
 from wildsplat.errors import WildsplatError
 from wildsplat.export import ExportConfig, export
 from wildsplat.ingest import IngestConfig
 from wildsplat.io.colmap import read_model
-from wildsplat.pipeline import Engine, ReferenceSpec, RunConfig, evaluate, load_run_model, parse_crop, run_pipeline
+from wildsplat.pipeline import (
+    Engine,
+    ReferenceSpec,
+    RunConfig,
+    evaluate,
+    load_run_model,
+    parse_crop,
+    run_pipeline,
+    stage_clean,
+    write_run_report,
+)
 from wildsplat.report import summary_tables
 from wildsplat.runfolder import RunFolder
 from wildsplat.sfm.colmap import ColmapConfig
@@ -214,6 +225,35 @@ def export_cmd(
     print(f"exported {len(rec.images)} cameras to {target}")
 
 
+def clean(
+    run_dir: Input,
+    masks: str | None = None,
+    dilate: int = 5,
+    sor_k: int = 30,
+    sor_std: float = 2.0,
+    adaptive: bool = False,
+    radius: float = 0.0,
+    voxel: float = 0.0,
+) -> None:
+    """Remove background and floaters from a run's point cloud (points3D.ply, in place).
+
+    Args:
+        run_dir: Run folder with sparse/0 and points3D.ply.
+        masks: Mask folder (<image name>.png), 'auto' (GrabCut, offline), 'none'; default: the run's masks/.
+        dilate: 3x3 dilation iterations applied to every mask.
+        sor_k: Neighbours for statistical outlier removal (0: off).
+        sor_std: Standard deviations above the mean neighbour distance that are kept.
+        adaptive: Threshold from the cloud's median and MAD instead of mean and std.
+        radius: Radius outlier removal radius in scene units (0: off).
+        voxel: Voxel size for downsampling in scene units (0: off).
+    """
+    cfg = CleanConfig(dilate=dilate, sor_k=sor_k, sor_std=sor_std, adaptive=adaptive, radius=radius, voxel=voxel)
+    result = stage_clean(RunFolder(run_dir), cfg, masks)
+    for stage, points, removed in result.table():
+        print(f"  {stage:<14} {points:>10}  {removed:6.2f}% removed")
+    write_run_report(RunFolder(run_dir), load_run_model(run_dir))
+
+
 def _later(issue: int, what: str) -> Callable[[], None]:
     def command() -> None:
         raise WildsplatError(f"'{what}' is not available in this version yet (tracked as issue {issue})")
@@ -228,7 +268,7 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "sfm": sfm,
     "pointmap": _later(4, "pointmap"),
     "hybrid": _later(4, "hybrid"),
-    "clean": _later(5, "clean"),
+    "clean": clean,
     "train": _later(6, "train"),
     "eval": eval,
     "export": export_cmd,

@@ -9,6 +9,7 @@ parameters is reused, so a rerun after a failure or a change of a late setting i
 from __future__ import annotations
 
 import logging
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -16,12 +17,16 @@ from pathlib import Path
 from typing import Any, Literal
 
 import cv2
+import numpy as np
+from numpy.typing import NDArray
 
+from wildsplat.clean import CleanConfig, CleanResult, auto_masks, clean_cloud, load_masks, write_masks
 from wildsplat.errors import WildsplatError
 from wildsplat.export import ExportConfig, export
 from wildsplat.ingest import IngestConfig, IngestResult, ingest, load_ingest
 from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import read_model, write_model
+from wildsplat.io.ply import read_cloud, write_cloud
 from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics, reprojection_stats
 from wildsplat.reconstruction import Reconstruction
@@ -48,6 +53,15 @@ class ReferenceSpec:
 
     def load(self) -> Reconstruction:
         return read_reference(self.path, self.image_dir, self.crop, self.scale)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"path": str(self.path), "image_dir": None if self.image_dir is None else str(self.image_dir),
+                "crop": list(self.crop), "scale": self.scale}  # fmt: skip
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> ReferenceSpec:
+        image_dir = None if d["image_dir"] is None else Path(d["image_dir"])
+        return cls(Path(d["path"]), image_dir, (float(d["crop"][0]), float(d["crop"][1])), float(d["scale"]))
 
 
 @dataclass(frozen=True)
@@ -140,12 +154,58 @@ def stage_export(run: RunFolder, rec: Reconstruction, cfg: ExportConfig, progres
     return ideal
 
 
+def stage_clean(run: RunFolder, cfg: CleanConfig, masks: str | None = None) -> CleanResult:
+    """Clean the run's cloud in place; the unfiltered cloud stays as ``points3D.raw.ply``.
+
+    ``masks``: a folder of ``<image name>.png``, ``auto`` (GrabCut, written to ``masks_auto/``),
+    ``none``, or None for the run's own ``masks/`` when it has one.
+    """
+    rec = load_run_model(run.root)
+    raw_path = run.root / "points3D.raw.ply"
+    if not raw_path.exists():
+        if not run.ply.exists():
+            raise WildsplatError(f"{run.root} has no points3D.ply: run 'wildsplat run' or 'wildsplat sfm' first")
+        shutil.copy2(run.ply, raw_path)
+    cloud = read_cloud(raw_path)
+    mask_dict: dict[int, NDArray[np.bool_]] | None = None
+    missing: list[str] = []
+    if masks == "auto":
+        mask_dict = auto_masks(rec, run.images)
+        write_masks(mask_dict, rec, run.root / "masks_auto")
+    elif masks != "none":
+        folder = Path(masks) if masks is not None else run.masks
+        if masks is not None and not folder.is_dir():
+            raise WildsplatError(f"mask folder {folder} does not exist")
+        if folder.is_dir():
+            mask_dict, missing = load_masks(rec, folder)
+            if not mask_dict:
+                raise WildsplatError(f"{folder} has no mask named <image name>.png for any image of the model")
+    if missing:
+        log.warning("no mask for %d image(s), they do not vote: %s", len(missing), ", ".join(missing))
+    result = clean_cloud(cloud, rec, mask_dict, cfg)
+    write_cloud(run.ply, result.cloud)
+    write_cloud(run.sparse / "points3D.ply", result.cloud)
+    run.update_summary(
+        parameters={"clean": {**cfg.__dict__, "masks": masks or "run masks/"}},
+        clean={"counts": result.counts, "images_without_mask": missing},
+        timings={f"clean.{k}": v for k, v in result.timings.items()},
+    )
+    return result
+
+
 def evaluate(run: RunFolder, est: Reconstruction, reference: ReferenceSpec) -> dict[str, Any]:
     """Pose metrics against the reference and reprojection statistics, stored in summary.json."""
     ref = reference.load()
     metrics = {"poses": pose_metrics(est, ref).as_dict(), "reprojection": reprojection_stats(est.reprojection_errors())}
-    run.update_summary(metrics=metrics, reference=str(reference.path))
+    run.update_summary(metrics=metrics, reference=reference.to_json())
     return metrics
+
+
+def write_run_report(run: RunFolder, est: Reconstruction) -> None:
+    """(Re)write the report, with the reference that ``evaluate`` recorded, if any."""
+    summary = run.summary()
+    ref = ReferenceSpec.from_json(summary["reference"]).load() if "reference" in summary else None
+    write_report(run.root, summary, est, ref)
 
 
 def run_pipeline(
@@ -165,13 +225,10 @@ def run_pipeline(
     if masks is not None:
         stage_masks(run, masks, rec)
     ideal = stage_export(run, rec, cfg.export, progress)
-    ref = None
     if reference is not None:
         evaluate(run, ideal, reference)
-        ref = reference.load()
-    summary = run.summary()
-    write_report(run.root, summary, ideal, ref)
-    return summary
+    write_run_report(run, ideal)
+    return run.summary()
 
 
 def parse_crop(values: Sequence[float]) -> tuple[float, float]:

@@ -189,7 +189,7 @@ class Image:
         T[:3, :3], T[:3, 3] = self.R, self.tvec
         return T
 
-    def project(self, camera: Camera, x_world: Array) -> tuple[Array, Array]:
+    def project(self, camera: Camera, x_world: ArrayLike) -> tuple[Array, Array]:
         """Pixels ``(N, 2)`` and camera-frame depths ``(N,)`` of world points."""
         x_cam = np.asarray(x_world, dtype=np.float64) @ self.R.T + self.tvec
         return camera.cam_to_pixels(x_cam), x_cam[:, 2]

@@ -70,6 +70,11 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
     counts = summary.get("counts", {})
     if counts:
         tables.append(("Counts", ["quantity", "value"], [[k.replace("_", " "), _fmt(v)] for k, v in counts.items()]))
+    clean = summary.get("clean", {}).get("counts")
+    if clean:
+        raw = max(clean.get("raw", 0), 1)
+        rows = [[k, str(v), f"{100 * (raw - v) / raw:.2f}%"] for k, v in clean.items()]
+        tables.append(("Cleaning: points after each stage", ["stage", "points", "removed from raw"], rows))
     poses = summary.get("metrics", {}).get("poses")
     if poses:
         rows = [

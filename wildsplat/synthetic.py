@@ -21,7 +21,7 @@ from tqdm import tqdm
 from wildsplat.geometry import look_at
 from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.transforms import write_transforms
-from wildsplat.reconstruction import Camera, Image, Reconstruction
+from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
 
 Array = NDArray[np.float64]
 
@@ -247,6 +247,43 @@ class SyntheticScene:
             pts.append(p)
             count += len(p)
         return np.concatenate(pts)[:n]
+
+
+def noisy_dense_cloud(
+    scene: SyntheticScene,
+    num_surface: int = 1_500_000,
+    num_background: int = 750_000,
+    floater_fraction: float = 0.10,
+    noise: float = 0.003,
+    seed: int = 0,
+) -> tuple[DenseCloud, NDArray[np.int8]]:
+    """A dense cloud like a pointmap method gives, with labels: 0 object surface, 1 background
+    (floor and wall points back-projected from the depth maps), 2 floaters (uniform in a box
+    around the object). ``floater_fraction`` is relative to the other points; every point gets
+    Gaussian noise of ``noise`` scene units."""
+    rng = np.random.default_rng(seed)
+    surface = scene.sample_surface(num_surface, seed=seed)
+    rec = scene.reconstruction
+    background = []
+    per_view = num_background // len(rec.images) + 1
+    for iid, im in rec.images.items():
+        cam = rec.cameras[im.camera_id]
+        _, depth, mask = scene.render(iid)
+        rows, cols = np.nonzero(~mask & (depth > 0))
+        pick = rng.choice(len(rows), size=min(per_view, len(rows)), replace=False)
+        px = np.stack([cols[pick] + rng.random(len(pick)), rows[pick] + rng.random(len(pick))], 1)
+        z = depth[rows[pick], cols[pick]].astype(np.float64)
+        background.append((cam.pixels_to_rays(px) * z[:, None] - im.tvec) @ im.R)
+    bg = np.concatenate(background)[:num_background]
+    c = scene.config
+    lo = np.array([-1.5 * c.box_size, -1.5 * c.box_size, 0.0])
+    hi = np.array([1.5 * c.box_size, 1.5 * c.box_size, 2.5 * c.box_size])
+    floaters = rng.uniform(lo, hi, (int(floater_fraction * (len(surface) + len(bg))), 3))
+    xyz = np.concatenate([surface, bg, floaters])
+    xyz += rng.normal(0, noise, xyz.shape)
+    labels = np.concatenate([np.zeros(len(surface)), np.ones(len(bg)), np.full(len(floaters), 2)]).astype(np.int8)
+    rgb = np.full((len(xyz), 3), 128, dtype=np.uint8)
+    return DenseCloud(xyz.astype(np.float32), rgb), labels
 
 
 def write_scene(out: str | Path, config: SceneConfig = SceneConfig(), progress: bool = True) -> SyntheticScene:

@@ -1,0 +1,233 @@
+"""Point-cloud cleaning: projective mask filtering, statistical outlier removal, voxels.
+
+Masking the images before matching or inference hurts (the background carries the matches),
+so masks are applied afterwards, in 3D: a point is projected into every image and removed when
+it lands inside the image but outside that image's (dilated) object mask. Statistical outlier
+removal then drops the floaters that survive inside the visual hull.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+from tqdm import tqdm
+
+from wildsplat.errors import WildsplatError
+from wildsplat.reconstruction import DenseCloud, Reconstruction
+
+log = logging.getLogger(__name__)
+
+Mask = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class CleanConfig:
+    dilate: int = 5
+    """Iterations of a 3x3 dilation applied to every mask: a safety margin around the object."""
+    min_outside_fraction: float = 0.0
+    """A point is removed when the fraction of the views that see it and put it outside their
+    mask exceeds this; 0 removes it as soon as one view does."""
+    sor_k: int = 30
+    """Neighbours for statistical outlier removal; 0 turns it off."""
+    sor_std: float = 2.0
+    """Points whose mean neighbour distance exceeds mean + sor_std * std are removed."""
+    adaptive: bool = False
+    """Adaptive SOR: the threshold comes from the median and MAD of the neighbour distances,
+    which the outliers do not inflate, so one setting holds across noise levels."""
+    adaptive_mads: float = 5.0
+    """Adaptive SOR: remove points more than this many scaled MADs above the median."""
+    radius: float = 0.0
+    """Radius outlier removal: points with fewer than radius_min_points within this radius
+    are removed; 0 turns it off."""
+    radius_min_points: int = 4
+    voxel: float = 0.0
+    """Voxel size for downsampling after cleaning (points averaged per voxel); 0 keeps all."""
+
+
+@dataclass
+class CleanResult:
+    cloud: DenseCloud
+    counts: dict[str, int] = field(default_factory=dict)
+    """Points after each stage, in order (``raw`` first)."""
+    no_mask: list[str] = field(default_factory=list)
+    """Images without a mask: they did not vote."""
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def table(self) -> list[tuple[str, int, float]]:
+        """(stage, points, % of raw removed so far)."""
+        raw = max(self.counts.get("raw", 0), 1)
+        return [(k, v, 100.0 * (raw - v) / raw) for k, v in self.counts.items()]
+
+
+def load_masks(rec: Reconstruction, folder: Path) -> tuple[dict[int, Mask], list[str]]:
+    """Masks ``<image name>.png`` as booleans at each camera's size; 0/255, 0/1 and alpha all
+    work (a 4-channel mask uses its alpha). Returns the masks and the images that have none."""
+    masks: dict[int, Mask] = {}
+    missing: list[str] = []
+    for iid, im in rec.images.items():
+        path = folder / f"{im.name}.png"
+        if not path.exists():
+            missing.append(im.name)
+            continue
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            raise WildsplatError(f"mask {path} is not a readable image")
+        m = raw[..., 3] if raw.ndim == 3 and raw.shape[2] == 4 else raw if raw.ndim == 2 else raw.max(axis=2)
+        cam = rec.cameras[im.camera_id]
+        if m.shape != (cam.height, cam.width):
+            log.warning(
+                "mask %s is %dx%d, image is %dx%d: resized (nearest)", path.name, m.shape[1], m.shape[0], cam.width, cam.height
+            )
+            m = cv2.resize(m, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
+        masks[iid] = m > 0
+    return masks, missing
+
+
+def dilate(mask: Mask, iterations: int) -> Mask:
+    if iterations <= 0:
+        return mask
+    return cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=iterations) > 0
+
+
+def mask_filter(xyz: NDArray[np.floating], rec: Reconstruction, masks: dict[int, Mask], cfg: CleanConfig) -> NDArray[np.bool_]:
+    """Keep-mask of points: see ``CleanConfig.min_outside_fraction``. Views in which a point is
+    behind the camera or outside the frame do not vote."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    seen = np.zeros(len(xyz), dtype=np.int32)
+    outside = np.zeros(len(xyz), dtype=np.int32)
+    for iid, mask in tqdm(masks.items(), desc="mask filter", disable=len(xyz) < 200_000):
+        im = rec.images[iid]
+        cam = rec.cameras[im.camera_id]
+        big = dilate(mask, cfg.dilate)
+        xy, z = im.project(cam, xyz)
+        col, row = np.floor(xy[:, 0]).astype(np.int64), np.floor(xy[:, 1]).astype(np.int64)
+        ok = (z > 0) & (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height)
+        idx = np.flatnonzero(ok)
+        seen[idx] += 1
+        outside[idx[~big[row[idx], col[idx]]]] += 1
+    return outside <= cfg.min_outside_fraction * np.maximum(seen, 1)
+
+
+def _knn_mean_distance(xyz: NDArray[np.floating], k: int) -> NDArray[np.float64]:
+    """Mean distance of every point to its k nearest other points."""
+    dist, _ = cKDTree(xyz).query(xyz, k=k + 1, workers=-1)
+    return np.asarray(dist[:, 1:].mean(axis=1))
+
+
+def statistical_outliers(xyz: NDArray[np.floating], k: int = 30, std_ratio: float = 2.0) -> NDArray[np.bool_]:
+    """Keep-mask: mean distance to the k nearest neighbours at most mean + std_ratio * std
+    (Open3D's and PCL's rule)."""
+    if len(xyz) <= k:
+        return np.ones(len(xyz), dtype=bool)
+    d = _knn_mean_distance(xyz, k)
+    return d <= d.mean() + std_ratio * d.std()
+
+
+def adaptive_outliers(xyz: NDArray[np.floating], k: int = 30, mads: float = 5.0) -> NDArray[np.bool_]:
+    """Keep-mask with a threshold set from robust statistics of the cloud itself.
+
+    The fixed rule's mean and standard deviation are inflated by the very outliers it hunts, so
+    its threshold loosens as floaters and noise grow. The median and the scaled median absolute
+    deviation of the mean neighbour distances are not: points beyond median + ``mads`` * MAD go.
+    """
+    if len(xyz) <= k:
+        return np.ones(len(xyz), dtype=bool)
+    d = _knn_mean_distance(xyz, k)
+    med = float(np.median(d))
+    mad = 1.4826 * float(np.median(np.abs(d - med)))
+    return d <= med + mads * max(mad, 1e-12)
+
+
+def radius_outliers(xyz: NDArray[np.floating], radius: float, min_points: int) -> NDArray[np.bool_]:
+    """Keep-mask: at least ``min_points`` other points within ``radius``."""
+    counts = cKDTree(xyz).query_ball_point(xyz, r=radius, return_length=True, workers=-1)
+    return np.asarray(counts) - 1 >= min_points
+
+
+def voxel_downsample(cloud: DenseCloud, size: float) -> DenseCloud:
+    """One point per occupied voxel: the mean position, colour, confidence and normal."""
+    keys = np.floor(np.asarray(cloud.xyz, dtype=np.float64) / size).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+
+    def mean(a: NDArray[np.generic]) -> NDArray[np.float64]:
+        out = np.zeros((len(counts), a.shape[1]) if a.ndim == 2 else len(counts))
+        np.add.at(out, inverse, a.astype(np.float64))
+        return out / (counts[:, None] if a.ndim == 2 else counts)
+
+    normals = None
+    if cloud.normals is not None:
+        n = mean(cloud.normals)
+        normals = (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+    conf = None if cloud.confidence is None else mean(cloud.confidence).astype(np.float32)
+    return DenseCloud(mean(cloud.xyz).astype(np.float32), np.round(mean(cloud.rgb)).astype(np.uint8), conf, normals)
+
+
+def clean_cloud(
+    cloud: DenseCloud, rec: Reconstruction, masks: dict[int, Mask] | None, cfg: CleanConfig = CleanConfig()
+) -> CleanResult:
+    """Run mask filter -> SOR (or adaptive SOR) -> radius filter -> voxels, counting each stage.
+
+    Raises ``WildsplatError`` naming the stage and setting when nothing is left.
+    """
+    result = CleanResult(cloud, {"raw": len(cloud)})
+
+    def step(name: str, setting: str, keep: NDArray[np.bool_], t0: float) -> None:
+        if not keep.any():
+            raise WildsplatError(f"cleaning removed every point at the '{name}' stage ({setting}); the unfiltered cloud is kept")
+        result.cloud = result.cloud.subset(keep)
+        result.counts[name] = len(result.cloud)
+        result.timings[name] = time.perf_counter() - t0
+
+    if len(cloud) == 0:
+        raise WildsplatError("the cloud to clean is empty")
+    if masks:
+        t0 = time.perf_counter()
+        step("mask", f"--dilate {cfg.dilate}", mask_filter(result.cloud.xyz, rec, masks, cfg), t0)
+    if cfg.sor_k > 0:
+        t0 = time.perf_counter()
+        if cfg.adaptive:
+            keep = adaptive_outliers(result.cloud.xyz, cfg.sor_k, cfg.adaptive_mads)
+            step("adaptive_sor", f"--sor-k {cfg.sor_k} --adaptive", keep, t0)
+        else:
+            keep = statistical_outliers(result.cloud.xyz, cfg.sor_k, cfg.sor_std)
+            step("sor", f"--sor-k {cfg.sor_k} --sor-std {cfg.sor_std}", keep, t0)
+    if cfg.radius > 0:
+        t0 = time.perf_counter()
+        step("radius", f"--radius {cfg.radius}", radius_outliers(result.cloud.xyz, cfg.radius, cfg.radius_min_points), t0)
+    if cfg.voxel > 0:
+        t0 = time.perf_counter()
+        result.cloud = voxel_downsample(result.cloud, cfg.voxel)
+        result.counts["voxel"] = len(result.cloud)
+        result.timings["voxel"] = time.perf_counter() - t0
+    return result
+
+
+def auto_masks(rec: Reconstruction, image_dir: Path, border: float = 0.1, iterations: int = 4) -> dict[int, Mask]:
+    """Offline object masks: OpenCV GrabCut started from a centre rectangle that leaves
+    ``border`` of each side as sure background. No weights, no downloads."""
+    masks: dict[int, Mask] = {}
+    for iid, im in tqdm(rec.images.items(), desc="auto masks (GrabCut)"):
+        img = cv2.imread(str(image_dir / im.name))
+        if img is None:
+            raise WildsplatError(f"image {image_dir / im.name} is not readable")
+        h, w = img.shape[:2]
+        rect = (int(border * w), int(border * h), int((1 - 2 * border) * w), int((1 - 2 * border) * h))
+        gc = np.zeros((h, w), np.uint8)
+        bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+        cv2.grabCut(img, gc, rect, bgd, fgd, iterations, cv2.GC_INIT_WITH_RECT)
+        masks[iid] = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+    return masks
+
+
+def write_masks(masks: dict[int, Mask], rec: Reconstruction, folder: Path) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    for iid, m in masks.items():
+        cv2.imwrite(str(folder / f"{rec.images[iid].name}.png"), m.astype(np.uint8) * 255)
