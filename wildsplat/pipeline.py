@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -125,21 +124,12 @@ def stage_cameras(run: RunFolder, ingested: IngestResult, engine: Engine, cfg: C
 
 
 def stage_masks(run: RunFolder, masks: Path, rec: Reconstruction) -> None:
-    """Copy ``masks/<image name>.png`` at working resolution (nearest neighbour)."""
+    """Copy ``masks/<image name>.png`` as 0/255 at working resolution (nearest neighbour)."""
+    if not masks.is_dir():
+        raise WildsplatError(f"mask folder {masks} does not exist")
+    loaded, missing = load_masks(rec, masks)
     with atomic_dir(run.masks) as tmp:
-        missing = []
-        for im in rec.images.values():
-            src = masks / f"{im.name}.png"
-            if not src.exists():
-                missing.append(im.name)
-                continue
-            m = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
-            if m is None:
-                raise WildsplatError(f"mask {src} is not a readable image")
-            cam = rec.cameras[im.camera_id]
-            if m.shape[:2] != (cam.height, cam.width):
-                m = cv2.resize(m, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
-            cv2.imwrite(str(tmp / f"{im.name}.png"), m)
+        write_masks(loaded, rec, tmp)
     if missing:
         log.warning("no mask for %d image(s): %s", len(missing), ", ".join(missing))
 
