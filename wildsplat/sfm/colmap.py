@@ -50,7 +50,10 @@ def run_colmap(
     focal_prior: float | None = None,
     image_size: tuple[int, int] | None = None,
 ) -> SolverResult:
-    """Solve cameras for ``names`` in ``image_dir``; keeps the model with most registered images."""
+    """Solve cameras for ``names`` in ``image_dir``; keeps the model with most registered images.
+
+    ``image_size`` is the common size of all images, or None when they differ.
+    """
     import pycolmap
 
     pycolmap.set_random_seed(cfg.seed)
@@ -68,7 +71,15 @@ def run_colmap(
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.num_threads = cfg.num_threads
         extraction.sift.max_num_features = cfg.max_num_features
-        mode = pycolmap.CameraMode.SINGLE if cfg.camera_mode == "single" else pycolmap.CameraMode.PER_IMAGE
+        if cfg.camera_mode == "per-image":
+            mode = pycolmap.CameraMode.PER_IMAGE
+        elif image_size is None:
+            # Images of several sizes (a portrait among landscapes) cannot share one camera:
+            # COLMAP's AUTO mode makes one camera per distinct size.
+            log.warning("images differ in size: one camera per image size instead of a single camera")
+            mode = pycolmap.CameraMode.AUTO
+        else:
+            mode = pycolmap.CameraMode.SINGLE
         t0 = time.perf_counter()
         pycolmap.extract_features(
             db, image_dir, image_names=names, camera_mode=mode, reader_options=reader,
