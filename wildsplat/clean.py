@@ -56,19 +56,20 @@ class CleanResult:
     cloud: DenseCloud
     counts: dict[str, int] = field(default_factory=dict)
     """Points after each stage, in order (``raw`` first)."""
-    no_mask: list[str] = field(default_factory=list)
-    """Images without a mask: they did not vote."""
     timings: dict[str, float] = field(default_factory=dict)
 
-    def table(self) -> list[tuple[str, int, float]]:
-        """(stage, points, % of raw removed so far)."""
-        raw = max(self.counts.get("raw", 0), 1)
-        return [(k, v, 100.0 * (raw - v) / raw) for k, v in self.counts.items()]
+
+def removal_table(counts: dict[str, int]) -> list[tuple[str, int, float]]:
+    """(stage, points, % of the raw cloud removed so far) for the counts of ``CleanResult``."""
+    raw = max(counts.get("raw", 0), 1)
+    return [(k, v, 100.0 * (raw - v) / raw) for k, v in counts.items()]
 
 
 def load_masks(rec: Reconstruction, folder: Path) -> tuple[dict[int, Mask], list[str]]:
     """Masks ``<image name>.png`` as booleans at each camera's size; 0/255, 0/1 and alpha all
     work (a 4-channel mask uses its alpha). Returns the masks and the images that have none."""
+    if not folder.is_dir():
+        raise WildsplatError(f"mask folder {folder} does not exist")
     masks: dict[int, Mask] = {}
     missing: list[str] = []
     for iid, im in rec.images.items():

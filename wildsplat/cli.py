@@ -14,7 +14,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from wildsplat.clean import CleanConfig
+from wildsplat.clean import CleanConfig, removal_table
 from wildsplat.errors import WildsplatError
 from wildsplat.export import ExportConfig, export
 from wildsplat.ingest import IngestConfig
@@ -25,7 +25,6 @@ from wildsplat.pipeline import (
     RunConfig,
     evaluate,
     load_run_model,
-    parse_crop,
     run_pipeline,
     stage_clean,
     write_run_report,
@@ -54,7 +53,7 @@ def _fresh_output(out: Path) -> Iterator[None]:
 
 
 def _reference(path: Path | None, images: Path | None, crop: tuple[float, float], scale: float) -> ReferenceSpec | None:
-    return None if path is None else ReferenceSpec(path, images, parse_crop(crop), scale)
+    return None if path is None else ReferenceSpec(path, images, crop, scale)
 
 
 def _print_summary(summary: dict[str, object], out: Path) -> None:
@@ -187,7 +186,7 @@ def eval(
         json_output: Print the metrics as JSON.
     """
     est = load_run_model(run_dir)
-    spec = ReferenceSpec(reference, reference_images, parse_crop(reference_crop), reference_scale)
+    spec = ReferenceSpec(reference, reference_images, reference_crop, reference_scale)
     target = RunFolder(run_dir if (run_dir / "sparse").is_dir() else run_dir.parent)
     metrics = evaluate(target, est, spec)
     if json_output:
@@ -248,10 +247,12 @@ def clean(
         voxel: Voxel size for downsampling in scene units (0: off).
     """
     cfg = CleanConfig(dilate=dilate, sor_k=sor_k, sor_std=sor_std, adaptive=adaptive, radius=radius, voxel=voxel)
-    result = stage_clean(RunFolder(run_dir), cfg, masks)
-    for stage, points, removed in result.table():
+    run = RunFolder(run_dir)
+    rec = load_run_model(run_dir)
+    result = stage_clean(run, rec, cfg, masks)
+    for stage, points, removed in removal_table(result.counts):
         print(f"  {stage:<14} {points:>10}  {removed:6.2f}% removed")
-    write_run_report(RunFolder(run_dir), load_run_model(run_dir))
+    write_run_report(run, rec)
 
 
 def _later(issue: int, what: str) -> Callable[[], None]:

@@ -99,6 +99,16 @@ def splat_init_cloud(rec: Reconstruction) -> DenseCloud:
     return cloud
 
 
+def write_init_cloud(out: Path, cloud: DenseCloud) -> None:
+    """The cloud that initialises the splats, as ``points3D.ply`` and ``sparse/0/points3D.ply``.
+
+    3DGS converts points3D.bin to ``sparse/0/points3D.ply`` on first use unless that file
+    exists, so writing it there makes the original code start from our (dense, cleaned) cloud.
+    """
+    write_cloud(out / "sparse" / "0" / "points3D.ply", cloud)
+    write_cloud(out / "points3D.ply", cloud)
+
+
 def export(
     rec: Reconstruction,
     image_dir: Path,
@@ -114,9 +124,7 @@ def export(
         ideal = undistort(rec, image_dir, tmp_images, cfg.center_principal_point, progress)
     cloud = splat_init_cloud(ideal)
     write_model(ideal, out / "sparse" / "0", "both" if cfg.colmap_text else "bin")
-    # 3DGS converts points3D.bin to this file on first use unless it exists: ours may be dense.
-    write_cloud(out / "sparse" / "0" / "points3D.ply", cloud)
-    write_cloud(out / "points3D.ply", cloud)
+    write_init_cloud(out, cloud)
     has_masks = masks_dir is not None and masks_dir.is_dir()
     write_transforms(ideal, out / "transforms.json", mask_dir="masks" if has_masks else None)
     return ideal

@@ -11,21 +11,17 @@ from __future__ import annotations
 import logging
 import shutil
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
-from numpy.typing import NDArray
-
-from wildsplat.clean import CleanConfig, CleanResult, auto_masks, clean_cloud, load_masks, write_masks
+from wildsplat.clean import CleanConfig, CleanResult, Mask, auto_masks, clean_cloud, load_masks, write_masks
 from wildsplat.errors import WildsplatError
-from wildsplat.export import ExportConfig, export
+from wildsplat.export import ExportConfig, export, write_init_cloud
 from wildsplat.ingest import IngestConfig, IngestResult, ingest, load_ingest
 from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import read_model, write_model
-from wildsplat.io.ply import read_cloud, write_cloud
+from wildsplat.io.ply import read_cloud
 from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics, reprojection_stats
 from wildsplat.reconstruction import Reconstruction
@@ -103,7 +99,7 @@ def stage_cameras(run: RunFolder, ingested: IngestResult, engine: Engine, cfg: C
         return read_model(run.cameras)
     names = [i.name for i in ingested.images]
     sizes = {i.size for i in ingested.images}
-    colmap_cfg = cfg if engine == "colmap" else ColmapConfig(**{**cfg.__dict__, "mapper": "global"})
+    colmap_cfg = replace(cfg, mapper="global" if engine == "colmap-global" else "incremental")
     focal = ingested.focal_prior()
     result = run_colmap(run.input, names, colmap_cfg, focal, next(iter(sizes)) if len(sizes) == 1 else None)
     rec = result.reconstruction
@@ -125,8 +121,6 @@ def stage_cameras(run: RunFolder, ingested: IngestResult, engine: Engine, cfg: C
 
 def stage_masks(run: RunFolder, masks: Path, rec: Reconstruction) -> None:
     """Copy ``masks/<image name>.png`` as 0/255 at working resolution (nearest neighbour)."""
-    if not masks.is_dir():
-        raise WildsplatError(f"mask folder {masks} does not exist")
     loaded, missing = load_masks(rec, masks)
     with atomic_dir(run.masks) as tmp:
         write_masks(loaded, rec, tmp)
@@ -144,37 +138,34 @@ def stage_export(run: RunFolder, rec: Reconstruction, cfg: ExportConfig, progres
     return ideal
 
 
-def stage_clean(run: RunFolder, cfg: CleanConfig, masks: str | None = None) -> CleanResult:
-    """Clean the run's cloud in place; the unfiltered cloud stays as ``points3D.raw.ply``.
+def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: str | None = None) -> CleanResult:
+    """Clean the cloud of the run whose exported model is ``rec``, in place; the unfiltered cloud
+    stays as ``points3D.raw.ply``.
 
     ``masks``: a folder of ``<image name>.png``, ``auto`` (GrabCut, written to ``masks_auto/``),
     ``none``, or None for the run's own ``masks/`` when it has one.
     """
-    rec = load_run_model(run.root)
     raw_path = run.root / "points3D.raw.ply"
     if not raw_path.exists():
         if not run.ply.exists():
             raise WildsplatError(f"{run.root} has no points3D.ply: run 'wildsplat run' or 'wildsplat sfm' first")
         shutil.copy2(run.ply, raw_path)
     cloud = read_cloud(raw_path)
-    mask_dict: dict[int, NDArray[np.bool_]] | None = None
+    mask_dict: dict[int, Mask] | None = None
     missing: list[str] = []
     if masks == "auto":
         mask_dict = auto_masks(rec, run.images)
         write_masks(mask_dict, rec, run.root / "masks_auto")
     elif masks != "none":
-        folder = Path(masks) if masks is not None else run.masks
-        if masks is not None and not folder.is_dir():
-            raise WildsplatError(f"mask folder {folder} does not exist")
-        if folder.is_dir():
+        folder = run.masks if masks is None else Path(masks)
+        if masks is not None or folder.is_dir():  # the run's own masks/ are optional
             mask_dict, missing = load_masks(rec, folder)
             if not mask_dict:
                 raise WildsplatError(f"{folder} has no mask named <image name>.png for any image of the model")
     if missing:
         log.warning("no mask for %d image(s), they do not vote: %s", len(missing), ", ".join(missing))
     result = clean_cloud(cloud, rec, mask_dict, cfg)
-    write_cloud(run.ply, result.cloud)
-    write_cloud(run.sparse / "points3D.ply", result.cloud)
+    write_init_cloud(run.root, result.cloud)
     run.update_summary(
         parameters={"clean": {**cfg.__dict__, "masks": masks or "run masks/"}},
         clean={"counts": result.counts, "images_without_mask": missing},
@@ -219,12 +210,6 @@ def run_pipeline(
         evaluate(run, ideal, reference)
     write_run_report(run, ideal)
     return run.summary()
-
-
-def parse_crop(values: Sequence[float]) -> tuple[float, float]:
-    if len(values) != 2:
-        raise WildsplatError("--reference-crop takes two numbers: LEFT TOP")
-    return float(values[0]), float(values[1])
 
 
 def load_run_model(path: Path) -> Reconstruction:

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from wildsplat.clean import removal_table
 from wildsplat.io.atomic import atomic_file, write_text
 from wildsplat.metrics import align_reconstruction
 from wildsplat.reconstruction import Reconstruction
@@ -72,8 +73,7 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
         tables.append(("Counts", ["quantity", "value"], [[k.replace("_", " "), _fmt(v)] for k, v in counts.items()]))
     clean = summary.get("clean", {}).get("counts")
     if clean:
-        raw = max(clean.get("raw", 0), 1)
-        rows = [[k, str(v), f"{100 * (raw - v) / raw:.2f}%"] for k, v in clean.items()]
+        rows = [[stage, str(points), f"{removed:.2f}%"] for stage, points, removed in removal_table(clean)]
         tables.append(("Cleaning: points after each stage", ["stage", "points", "removed from raw"], rows))
     poses = summary.get("metrics", {}).get("poses")
     if poses:
