@@ -17,6 +17,7 @@ Layout (see docs/ARCHITECTURE.md)::
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import platform
@@ -30,7 +31,9 @@ from wildsplat.io.atomic import write_text
 _STATE = ".wildsplat-stages.json"
 
 
+@functools.cache
 def library_versions() -> dict[str, str]:
+    """Versions of the libraries that shape the results; they cannot change within a process."""
     versions = {"python": platform.python_version()}
     for dist in ("wildsplat", "numpy", "scipy", "opencv-python-headless", "pycolmap", "torch", "av", "pillow"):
         try:
@@ -101,7 +104,7 @@ class RunFolder:
     def update_summary(self, **sections: Any) -> dict[str, Any]:
         """Merge ``sections`` (dicts are merged one level deep) into ``summary.json``."""
         summary = self.summary()
-        summary["versions"] = library_versions()
+        summary["versions"] = dict(library_versions())
         for key, value in _jsonable(sections).items():
             if isinstance(value, dict) and isinstance(summary.get(key), dict):
                 summary[key].update(value)
