@@ -32,6 +32,8 @@ from wildsplat.pipeline import (
 from wildsplat.report import summary_tables
 from wildsplat.runfolder import RunFolder
 from wildsplat.sfm.colmap import ColmapConfig
+from wildsplat.sfm.features import FeatureConfig
+from wildsplat.sfm.incremental import MapperConfig, OwnSfmConfig
 from wildsplat.synthetic import SceneConfig, write_scene
 
 log = logging.getLogger("wildsplat")
@@ -54,6 +56,29 @@ def _fresh_output(out: Path) -> Iterator[None]:
 
 def _reference(path: Path | None, images: Path | None, crop: tuple[float, float], scale: float) -> ReferenceSpec | None:
     return None if path is None else ReferenceSpec(path, images, crop, scale)
+
+
+CameraMode = Literal["single", "per-image"]
+Features = Literal["auto", "sift", "asift", "orb"]
+
+
+def _run_config(
+    engine: Engine, max_size: int, fps: float, camera_model: str, camera_mode: CameraMode, threads: int, features: Features,
+    colmap_text: bool = False,
+) -> RunConfig:  # fmt: skip
+    if engine == "own" and camera_model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
+        raise WildsplatError(f"--engine own estimates SIMPLE_RADIAL or SIMPLE_PINHOLE cameras, not {camera_model}")
+    own_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE"] = "SIMPLE_RADIAL"
+    if camera_model == "SIMPLE_PINHOLE":
+        own_model = "SIMPLE_PINHOLE"
+    mapper = MapperConfig(camera_mode=camera_mode, camera_model=own_model)
+    return RunConfig(
+        engine=engine,
+        ingest=IngestConfig(max_size=max_size, fps=fps),
+        colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=threads),
+        own=OwnSfmConfig(features=FeatureConfig(kind=features), mapper=mapper, num_threads=threads),
+        export=ExportConfig(colmap_text=colmap_text),
+    )
 
 
 def _print_summary(summary: dict[str, object], out: Path) -> None:
@@ -93,8 +118,9 @@ def run(
     max_size: int = 512,
     fps: float = 2.0,
     camera_model: str = "SIMPLE_RADIAL",
-    camera_mode: Literal["single", "per-image"] = "single",
+    camera_mode: CameraMode = "single",
     threads: int = -1,
+    features: Features = "auto",
     masks: Path | None = None,
     reference: Path | None = None,
     reference_images: Path | None = None,
@@ -114,6 +140,7 @@ def run(
         camera_model: COLMAP camera model to estimate.
         camera_mode: One camera for all images, or one per image.
         threads: Threads for the camera solver (-1: all cores).
+        features: Local features of --engine own (auto: ASIFT up to 12 images, else SIFT).
         masks: Folder of object masks named <image name>.png.
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
@@ -122,12 +149,7 @@ def run(
         colmap_text: Also write sparse/0 as text.
         quiet: No progress bars.
     """
-    cfg = RunConfig(
-        engine=engine,
-        ingest=IngestConfig(max_size=max_size, fps=fps),
-        colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=threads),
-        export=ExportConfig(colmap_text=colmap_text),
-    )
+    cfg = _run_config(engine, max_size, fps, camera_model, camera_mode, threads, features, colmap_text)
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
     with _fresh_output(out):
         summary = run_pipeline(input, out, cfg, ref, masks, progress=not quiet)
@@ -137,11 +159,13 @@ def run(
 def sfm(
     input: Input,
     out: Out,
-    engine: Engine = "colmap",
+    engine: Engine = "own",
     max_size: int = 512,
+    fps: float = 2.0,
     camera_model: str = "SIMPLE_RADIAL",
-    camera_mode: Literal["single", "per-image"] = "single",
+    camera_mode: CameraMode = "single",
     threads: int = -1,
+    features: Features = "auto",
     quiet: bool = False,
 ) -> None:
     """Cameras and a sparse cloud from images or a video, exported as a run folder.
@@ -149,18 +173,16 @@ def sfm(
     Args:
         input: A folder of images or a video file.
         out: Run folder to write.
-        engine: Camera solver.
+        engine: Camera solver: our own incremental SfM, or COLMAP (incremental / global) through pycolmap.
         max_size: Long side of the working images (0 keeps the original size).
-        camera_model: COLMAP camera model to estimate.
-        camera_mode: One camera for all images, or one per image.
+        fps: Frames per second sampled from a video.
+        camera_model: Camera model to estimate (own engine: SIMPLE_RADIAL or SIMPLE_PINHOLE).
+        camera_mode: One camera for all images (one per image size), or one per image.
         threads: Threads for the camera solver (-1: all cores).
+        features: Local features of --engine own (auto: ASIFT up to 12 images, else SIFT).
         quiet: No progress bars.
     """
-    cfg = RunConfig(
-        engine=engine,
-        ingest=IngestConfig(max_size=max_size),
-        colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=threads),
-    )
+    cfg = _run_config(engine, max_size, fps, camera_model, camera_mode, threads, features)
     with _fresh_output(out):
         summary = run_pipeline(input, out, cfg, progress=not quiet)
         RunFolder(out).update_summary(command="sfm")

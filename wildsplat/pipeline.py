@@ -18,7 +18,7 @@ from typing import Any, Literal
 from wildsplat.clean import CleanConfig, CleanResult, Mask, auto_masks, clean_cloud, load_masks, write_masks
 from wildsplat.errors import WildsplatError
 from wildsplat.export import ExportConfig, export, write_init_cloud
-from wildsplat.ingest import IngestConfig, IngestResult, ingest, load_ingest
+from wildsplat.ingest import VIDEO_SUFFIXES, IngestConfig, IngestResult, ingest, load_ingest
 from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import read_model, write_model
 from wildsplat.io.ply import read_cloud
@@ -27,11 +27,12 @@ from wildsplat.metrics import pose_metrics, reprojection_stats
 from wildsplat.reconstruction import Reconstruction
 from wildsplat.report import write_report
 from wildsplat.runfolder import RunFolder
-from wildsplat.sfm.colmap import ColmapConfig, run_colmap
+from wildsplat.sfm.colmap import ColmapConfig, SolverResult, run_colmap
+from wildsplat.sfm.incremental import OwnSfmConfig, run_own
 
 log = logging.getLogger(__name__)
 
-Engine = Literal["colmap", "colmap-global"]
+Engine = Literal["own", "colmap", "colmap-global"]
 
 
 @dataclass(frozen=True)
@@ -62,9 +63,10 @@ class ReferenceSpec:
 @dataclass(frozen=True)
 class RunConfig:
     engine: Engine = "colmap"
-    """Camera solver: COLMAP's incremental mapper, or its global mapper."""
+    """Camera solver: our own incremental SfM, COLMAP's incremental mapper, or its global mapper."""
     ingest: IngestConfig = field(default_factory=IngestConfig)
     colmap: ColmapConfig = field(default_factory=ColmapConfig)
+    own: OwnSfmConfig = field(default_factory=OwnSfmConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
 
 
@@ -92,24 +94,35 @@ def stage_ingest(run: RunFolder, input_path: Path, cfg: IngestConfig, progress: 
     return result
 
 
-def stage_cameras(run: RunFolder, ingested: IngestResult, engine: Engine, cfg: ColmapConfig) -> Reconstruction:
-    params = {"engine": engine, "config": cfg, "images": [i.name for i in ingested.images]}
+def stage_cameras(run: RunFolder, ingested: IngestResult, cfg: RunConfig, progress: bool = True) -> Reconstruction:
+    engine = cfg.engine
+    solver_cfg: ColmapConfig | OwnSfmConfig
+    if engine == "own":
+        solver_cfg = cfg.own
+    else:
+        solver_cfg = replace(cfg.colmap, mapper="global" if engine == "colmap-global" else "incremental")
+    params = {"engine": engine, "config": solver_cfg, "images": [i.name for i in ingested.images]}
     if run.is_done("cameras", params, [run.cameras / "images.bin"]):
         log.info("cameras: reusing the finished stage")
         return read_model(run.cameras)
     names = [i.name for i in ingested.images]
     sizes = {i.size for i in ingested.images}
-    colmap_cfg = replace(cfg, mapper="global" if engine == "colmap-global" else "incremental")
     focal = ingested.focal_prior()
-    result = run_colmap(run.input, names, colmap_cfg, focal, next(iter(sizes)) if len(sizes) == 1 else None)
+    result: SolverResult
+    if isinstance(solver_cfg, OwnSfmConfig):
+        video = Path(ingested.source).suffix.lower() in VIDEO_SUFFIXES
+        result = run_own(run.input, names, solver_cfg, focal, video, progress)
+    else:
+        result = run_colmap(run.input, names, solver_cfg, focal, next(iter(sizes)) if len(sizes) == 1 else None)
     rec = result.reconstruction
     write_model(rec, run.cameras)
     run.mark_done("cameras", params)
     errors = rec.reprojection_errors()
     run.update_summary(
         timings={f"cameras.{k}": v for k, v in result.timings.items()},
-        parameters={"cameras": {"engine": engine, **colmap_cfg.__dict__}},
+        parameters={"cameras": {"engine": engine, "config": solver_cfg}},
         unregistered=result.unregistered,
+        cameras=result.details,
         counts={"images_registered": len(rec.images), "sparse_points": len(rec.points3D),
                 "mean_track_length": rec.mean_track_length()},
         metrics={"reprojection": reprojection_stats(errors)},
@@ -202,7 +215,7 @@ def run_pipeline(
     run.root.mkdir(parents=True, exist_ok=True)
     run.update_summary(input=str(input_path), command="run")
     ingested = stage_ingest(run, input_path, cfg.ingest, progress)
-    rec = stage_cameras(run, ingested, cfg.engine, cfg.colmap)
+    rec = stage_cameras(run, ingested, cfg, progress)
     if masks is not None:
         stage_masks(run, masks, rec)
     ideal = stage_export(run, rec, cfg.export, progress)

@@ -12,7 +12,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from wildsplat.errors import WildsplatError
 from wildsplat.io.colmap import read_model
@@ -41,6 +41,8 @@ class SolverResult:
     unregistered: list[str]
     timings: dict[str, float] = field(default_factory=dict)
     num_models: int = 1
+    details: dict[str, Any] = field(default_factory=dict)
+    """Solver-specific counts for summary.json."""
 
 
 def run_colmap(

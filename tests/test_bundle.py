@@ -1,0 +1,99 @@
+"""Bundle adjustment on synthetic problems with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from wildsplat.geometry import look_at
+from wildsplat.sfm.bundle import BundleConfig, BundleProblem, _apply, _camera_columns, _cost, _jacobians, bundle_adjust, residuals
+
+
+def make_problem(num_images: int = 8, num_points: int = 300, seed: int = 0) -> BundleProblem:
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-1, 1, (num_points, 3))
+    R, t = [], []
+    for a in np.linspace(0, np.pi / 2, num_images):
+        center = np.array([4 * np.sin(a), -1.0, -4 * np.cos(a)])
+        Ri, ti = look_at(center, np.zeros(3), np.array([0, -1.0, 0]))
+        R.append(Ri)
+        t.append(ti)
+    intr = np.array([[500.0, 256.0, 192.0, -0.05]])
+    obs_image = np.repeat(np.arange(num_images), num_points)
+    obs_point = np.tile(np.arange(num_points), num_images)
+    p = BundleProblem(np.array(R), np.array(t), np.zeros(num_images, np.int64), intr, points, obs_image, obs_point,
+                      np.zeros((len(obs_image), 2)))  # fmt: skip
+    p.obs_xy = residuals(p) + rng.normal(0, 0.3, (len(obs_image), 2))
+    return p
+
+
+def perturb(p: BundleProblem, seed: int = 1) -> BundleProblem:
+    rng = np.random.default_rng(seed)
+    points = p.points + rng.normal(0, 0.02, p.points.shape)
+    q = BundleProblem(p.R.copy(), p.t.copy(), p.camera, p.intrinsics * [1.05, 1, 1, 0], points, p.obs_image, p.obs_point,
+                      p.obs_xy, p.image_fixed.copy())  # fmt: skip
+    for i in range(1, len(q.R)):
+        q.R[i] = Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix() @ q.R[i]
+        q.t[i] += rng.normal(0, 0.03, 3)
+    q.image_fixed[0] = True
+    return q
+
+
+def test_jacobian_matches_finite_differences() -> None:
+    p = perturb(make_problem(3, 20))
+    p.image_fixed[:] = False
+    cfg = BundleConfig(refine=("f", "cx", "cy", "k"))
+    pose_col, intr_col, nc = _camera_columns(p, cfg)
+    res, J_pose, J_intr, J_pt = _jacobians(p)
+    eps = 1e-6
+    obs = 5
+    for col in range(6):
+        dc = np.zeros(nc)
+        dc[pose_col[p.obs_image[obs], col]] = eps
+        num = (residuals(_apply(p, pose_col, intr_col, dc, np.zeros(3 * len(p.points))))[obs] - res[obs]) / eps
+        np.testing.assert_allclose(num, J_pose[obs, :, col], rtol=1e-4, atol=1e-3)
+    for col in range(4):
+        dc = np.zeros(nc)
+        dc[intr_col[0, col]] = eps
+        num = (residuals(_apply(p, pose_col, intr_col, dc, np.zeros(3 * len(p.points))))[obs] - res[obs]) / eps
+        np.testing.assert_allclose(num, J_intr[obs, :, col], rtol=1e-4, atol=1e-3)
+    for col in range(3):
+        dp = np.zeros(3 * len(p.points))
+        dp[3 * p.obs_point[obs] + col] = eps
+        num = (residuals(_apply(p, pose_col, intr_col, np.zeros(nc), dp))[obs] - res[obs]) / eps
+        np.testing.assert_allclose(num, J_pt[obs, :, col], rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("loss", ["cauchy", "huber", "linear"])
+def test_schur_recovers_cameras_and_focal(loss: str) -> None:
+    truth = make_problem()
+    start = perturb(truth)
+    cfg = BundleConfig(loss=loss)
+    out, report = bundle_adjust(start, cfg)
+    assert report.final_cost <= _cost(truth, cfg)  # at least as good as the true cameras
+    # 0.3 px noise: the optimum sits at ~0.3 px RMS per coordinate.
+    assert np.sqrt(np.mean(report.residuals**2) / 2) < 0.35
+    assert abs(out.intrinsics[0, 0] / 500.0 - 1) < 0.01
+    assert abs(out.intrinsics[0, 3] + 0.05) < 0.01
+    np.testing.assert_array_equal(out.R[0], start.R[0])  # the gauge image stays put
+
+
+def test_schur_and_scipy_reach_the_same_cost() -> None:
+    start = perturb(make_problem(5, 80))
+    # Least squares proper: scipy's trust region stalls early under the non-convex Cauchy loss.
+    _, a = bundle_adjust(start, BundleConfig(loss="linear", max_iterations=100))
+    _, b = bundle_adjust(start, BundleConfig(solver="scipy", loss="linear", max_iterations=200, function_tolerance=1e-10))
+    assert a.final_cost == pytest.approx(b.final_cost, rel=1e-3)
+
+
+def test_robust_loss_survives_gross_outliers() -> None:
+    truth = make_problem()
+    start = perturb(truth)
+    bad = np.random.default_rng(3).choice(len(start.obs_xy), len(start.obs_xy) // 10, replace=False)
+    start.obs_xy = start.obs_xy.copy()
+    start.obs_xy[bad] += np.random.default_rng(4).uniform(-40, 40, (len(bad), 2))
+    out, report = bundle_adjust(start)
+    good = np.setdiff1d(np.arange(len(start.obs_xy)), bad)
+    assert np.median(report.residuals[good]) < 0.5
+    assert abs(out.intrinsics[0, 0] / 500.0 - 1) < 0.01

@@ -1,0 +1,137 @@
+"""Our own incremental SfM: its parts on constructed inputs, the whole on scenes with known cameras."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from wildsplat.cli import main
+from wildsplat.errors import WildsplatError
+from wildsplat.geometry import look_at
+from wildsplat.io.reference import read_reference, sorted_image_names
+from wildsplat.metrics import pose_metrics
+from wildsplat.sfm.features import Features, MatchConfig, Matcher
+from wildsplat.sfm.incremental import OwnSfmConfig, run_own
+from wildsplat.sfm.tracks import build_tracks
+from wildsplat.sfm.verify import TwoView, estimate_focal
+
+from .conftest import dataset
+
+
+def two_view(matches: list[tuple[int, int]]) -> TwoView:
+    return TwoView(np.array(matches, np.int64), np.eye(3), 0, False)
+
+
+def test_tracks_join_transitively_and_drop_conflicts() -> None:
+    # 0:0 - 1:0 - 2:0 is one track; 0:1 - 1:1 - 2:1 - 0:2 claims two keypoints of image 0.
+    geoms = {(0, 1): two_view([(0, 0), (1, 1)]), (1, 2): two_view([(0, 0), (1, 1)]), (0, 2): two_view([(2, 1)])}
+    tracks = build_tracks([3, 2, 2], geoms)
+    assert tracks.num_tracks == 2
+    assert tracks.num_conflicting == 1
+    obs = sorted(zip(tracks.track.tolist(), tracks.image.tolist(), tracks.keypoint.tolist(), strict=True))
+    first = [o for o in obs if o[0] == obs[0][0]]
+    assert {(i, k) for _, i, k in first} in ({(0, 0), (1, 0), (2, 0)}, {(1, 1), (2, 1)})
+    # The conflicting track keeps only the images it claims once.
+    assert sorted(tracks.lengths().tolist()) == [2, 3]
+
+
+def test_brute_force_and_flann_matchers_agree() -> None:
+    rng = np.random.default_rng(0)
+    a = rng.random((800, 128)).astype(np.float32)
+    b = np.concatenate([a[:500] + rng.normal(0, 0.01, (500, 128)), rng.random((300, 128))]).astype(np.float32)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    feats = [Features(np.zeros((len(d), 2)), d, np.zeros((len(d), 3), np.uint8), (64, 64)) for d in (a, b)]
+    brute = Matcher(feats, MatchConfig(matcher="brute")).match(0, 1)
+    flann = Matcher(feats, MatchConfig(matcher="flann", flann_checks=256)).match(0, 1)
+    assert len(brute) >= 480 and np.all(brute[:, 0] == brute[:, 1])  # the perturbed copies, and only they
+    common = len({tuple(m) for m in brute} & {tuple(m) for m in flann})
+    assert common >= 0.95 * len(brute)
+
+
+def test_focal_from_fundamental_matrices() -> None:
+    rng = np.random.default_rng(1)
+    f, w, h = 700.0, 640, 480
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
+    geoms = []
+    for _ in range(8):
+        # General motion: optical axes that do not meet (the degenerate case of pair-wise calibration).
+        offset = np.array([0, 0, -5.0])
+        c1, c2 = rng.normal(0, 1, 3) + offset, rng.normal(0, 1, 3) + offset
+        R1, t1 = look_at(c1, rng.normal(0, 1.5, 3), np.array([0, -1.0, 0]))
+        R2, t2 = look_at(c2, rng.normal(0, 1.5, 3), np.array([0, -1.0, 0]))
+        R, t = R2 @ R1.T, t2 - R2 @ R1.T @ t1
+        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        F = np.linalg.inv(K).T @ tx @ R @ np.linalg.inv(K)
+        geoms.append(TwoView(np.zeros((100, 2), np.int64), F / np.linalg.norm(F), 0, False))
+    est = estimate_focal(geoms, (w / 2, h / 2), 1.2 * w)
+    assert est is not None and abs(est / f - 1) < 0.01
+
+
+def test_synthetic_scene_recovers_true_cameras(scene_dir: Path) -> None:
+    """Ten views of the synthetic scene, where COLMAP registers 4 (bench_foundation.py)."""
+    names = sorted_image_names(scene_dir / "images")
+    result = run_own(scene_dir / "images", names, OwnSfmConfig(num_threads=2), progress=False)
+    rec = result.reconstruction
+    rec.validate()
+    metrics = pose_metrics(rec, read_reference(scene_dir / "transforms.json"))
+    assert len(rec.images) >= 9, result.unregistered
+    assert metrics.ate_rmse_pct < 1.0
+    assert metrics.rot_error_mean_deg < 0.5
+    assert abs(next(iter(rec.cameras.values())).focal[0] / 420.0 - 1) < 0.02
+    errors = rec.reprojection_errors()
+    assert errors.mean() < 1.0 and errors.max() <= 4.0 + 1e-6
+
+
+def test_sparse_dtu_views_register_where_colmap_registers_none() -> None:
+    image_dir = dataset("dtu24") / "image"
+    names = sorted_image_names(image_dir)
+    sel = [names[round(k)] for k in np.linspace(0, len(names) - 1, 10)]
+    result = run_own(image_dir, sel, OwnSfmConfig(num_threads=2), progress=False)
+    ref = read_reference(image_dir.parent / "cameras.npz", image_dir, (200.0, 0.0), 0.32)
+    metrics = pose_metrics(result.reconstruction, ref)
+    assert len(result.reconstruction.images) >= 9
+    assert metrics.ate_rmse_pct < 2.0  # the issue's target; measured 0.2-0.4%
+
+
+def _write(folder: Path, images: list[np.ndarray]) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    for k, img in enumerate(images):
+        cv2.imwrite(str(folder / f"img_{k}.png"), img)
+    return folder
+
+
+def test_identical_images_are_reported_not_reconstructed(tmp_path: Path, scene_dir: Path) -> None:
+    img = cv2.imread(str(scene_dir / "images" / "view_000.png"))
+    folder = _write(tmp_path / "same", [img, img.copy(), img.copy()])
+    with pytest.raises(WildsplatError, match=r"homography|overlap"):
+        run_own(folder, sorted_image_names(folder), OwnSfmConfig(num_threads=1), progress=False)
+
+
+def test_unrelated_images_say_that_nothing_overlaps(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    folder = _write(
+        tmp_path / "noise", [cv2.GaussianBlur(rng.integers(0, 255, (200, 240, 3), np.uint8), (3, 3), 0) for _ in range(3)]
+    )
+    assert main(["sfm", str(folder), "-o", str(tmp_path / "run"), "--quiet"]) == 2
+    assert not (tmp_path / "run").exists()
+
+
+def test_cli_partial_registration_names_the_rest_and_succeeds(tmp_path: Path, scene_dir: Path) -> None:
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for name in sorted_image_names(scene_dir / "images"):
+        (folder / name).write_bytes((scene_dir / "images" / name).read_bytes())
+    rng = np.random.default_rng(2)
+    cv2.imwrite(str(folder / "zz_noise.png"), cv2.GaussianBlur(rng.integers(0, 255, (384, 512, 3), np.uint8), (3, 3), 0))
+    out = tmp_path / "run"
+    assert main(["sfm", str(folder), "-o", str(out), "--quiet", "--features", "sift"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert "zz_noise.png" in summary["unregistered"]
+    assert summary["counts"]["images_registered"] >= 9
+    assert summary["cameras"]["features"] == "sift"
+    assert (out / "sparse" / "0" / "images.bin").exists()

@@ -1,0 +1,273 @@
+"""Bundle adjustment of poses, points and intrinsics (SIMPLE_RADIAL cameras).
+
+Two solvers minimise the same robust reprojection cost:
+
+* ``schur`` (default): Levenberg-Marquardt on the normal equations, with the point blocks
+  eliminated by the Schur complement, so each step solves a system whose size is the number of
+  camera parameters. Analytic Jacobians; rotations are updated on the left,
+  ``R <- exp(dw) R``, so the derivative is exact at every step.
+* ``scipy``: ``scipy.optimize.least_squares`` (trust region, ``jac_sparsity`` with finite
+  differences): the reference the Schur solver is checked against and benchmarked with.
+
+Residuals are in COLMAP pixels; the robust loss (Cauchy or Huber with scale ``loss_scale`` px)
+enters the Schur solver by iteratively reweighted least squares. Images marked fixed fix the
+gauge (the first image of a model); the remaining scale freedom is held by the damping.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+Array = NDArray[np.float64]
+
+#: SIMPLE_RADIAL parameter order: f, cx, cy, k.
+INTRINSICS = ("f", "cx", "cy", "k")
+
+
+@dataclass(frozen=True)
+class BundleConfig:
+    solver: Literal["schur", "scipy"] = "schur"
+    loss: Literal["cauchy", "huber", "linear"] = "cauchy"
+    loss_scale: float = 1.0
+    """Pixels at which the robust loss starts to down-weight a residual."""
+    max_iterations: int = 50
+    function_tolerance: float = 1e-4
+    """Stop when an accepted step lowers the cost by less than this fraction."""
+    refine: tuple[str, ...] = ("f", "k")
+    """Intrinsics refined (of f, cx, cy, k); empty to keep the cameras fixed."""
+
+
+@dataclass
+class BundleProblem:
+    R: Array
+    """``(I, 3, 3)`` world-to-camera rotations."""
+    t: Array
+    """``(I, 3)``."""
+    camera: NDArray[np.int64]
+    """``(I,)`` camera index of every image."""
+    intrinsics: Array
+    """``(C, 4)`` SIMPLE_RADIAL parameters."""
+    points: Array
+    """``(P, 3)``."""
+    obs_image: NDArray[np.int64]
+    obs_point: NDArray[np.int64]
+    obs_xy: Array
+    image_fixed: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
+    camera_fixed: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
+
+    def __post_init__(self) -> None:
+        if len(self.image_fixed) != len(self.R):
+            self.image_fixed = np.zeros(len(self.R), bool)
+        if len(self.camera_fixed) != len(self.intrinsics):
+            self.camera_fixed = np.zeros(len(self.intrinsics), bool)
+
+
+@dataclass
+class BundleReport:
+    initial_cost: float
+    final_cost: float
+    iterations: int
+    residuals: Array
+    """``(N,)`` final reprojection error of every observation in pixels."""
+
+
+def project(R: Array, t: Array, intr: Array, X: Array) -> Array:
+    """SIMPLE_RADIAL projection of points ``X`` with per-row ``R``, ``t``, ``intr``."""
+    Xc = np.einsum("nij,nj->ni", R, X) + t
+    u, v = Xc[:, 0] / Xc[:, 2], Xc[:, 1] / Xc[:, 2]
+    d = 1 + intr[:, 3] * (u * u + v * v)
+    return np.stack([intr[:, 0] * d * u + intr[:, 1], intr[:, 0] * d * v + intr[:, 2]], axis=1)
+
+
+def residuals(p: BundleProblem) -> Array:
+    """``(N, 2)`` projected minus observed pixels."""
+    i = p.obs_image
+    return project(p.R[i], p.t[i], p.intrinsics[p.camera[i]], p.points[p.obs_point]) - p.obs_xy
+
+
+def _robust(s: Array, cfg: BundleConfig) -> tuple[Array, Array]:
+    """Cost ``rho(s)`` and IRLS weight ``rho'(s)`` of squared residual norms ``s``."""
+    c2 = cfg.loss_scale**2
+    if cfg.loss == "cauchy":
+        return c2 * np.log1p(s / c2), 1 / (1 + s / c2)
+    if cfg.loss == "huber":
+        big = s > c2
+        root = np.sqrt(np.maximum(s, 1e-300))
+        return np.where(big, 2 * cfg.loss_scale * root - c2, s), np.where(big, cfg.loss_scale / root, 1.0)
+    return s, np.ones_like(s)
+
+
+def _skew(v: Array) -> Array:
+    z = np.zeros(len(v))
+    return np.stack(
+        [np.stack([z, -v[:, 2], v[:, 1]], 1), np.stack([v[:, 2], z, -v[:, 0]], 1), np.stack([-v[:, 1], v[:, 0], z], 1)], 1
+    )
+
+
+def _jacobians(p: BundleProblem) -> tuple[Array, Array, Array, Array]:
+    """Residuals ``(N, 2)`` and the Jacobians per observation w.r.t. the pose ``(N, 2, 6)``
+    (left rotation increment, then translation), the intrinsics ``(N, 2, 4)`` and the point
+    ``(N, 2, 3)``."""
+    i = p.obs_image
+    R, intr, X = p.R[i], p.intrinsics[p.camera[i]], p.points[p.obs_point]
+    RX = np.einsum("nij,nj->ni", R, X)
+    Xc = RX + p.t[i]
+    z = Xc[:, 2]
+    u, v = Xc[:, 0] / z, Xc[:, 1] / z
+    f, k = intr[:, 0], intr[:, 3]
+    r2 = u * u + v * v
+    d = 1 + k * r2
+    res = np.stack([f * d * u + intr[:, 1], f * d * v + intr[:, 2]], axis=1) - p.obs_xy
+    J_uv = np.empty((len(u), 2, 2))
+    J_uv[:, 0, 0] = f * (d + 2 * k * u * u)
+    J_uv[:, 0, 1] = J_uv[:, 1, 0] = f * 2 * k * u * v
+    J_uv[:, 1, 1] = f * (d + 2 * k * v * v)
+    J_proj = np.zeros((len(u), 2, 3))
+    J_proj[:, 0, 0] = J_proj[:, 1, 1] = 1 / z
+    J_proj[:, 0, 2], J_proj[:, 1, 2] = -u / z, -v / z
+    J_xc = J_uv @ J_proj
+    J_pose = np.concatenate([J_xc @ -_skew(RX), J_xc], axis=2)
+    J_intr = np.zeros((len(u), 2, 4))
+    J_intr[:, :, 0] = np.stack([d * u, d * v], 1)
+    J_intr[:, 0, 1] = J_intr[:, 1, 2] = 1.0
+    J_intr[:, :, 3] = np.stack([f * u * r2, f * v * r2], 1)
+    return res, J_pose, J_intr, J_xc @ R
+
+
+def _camera_columns(p: BundleProblem, cfg: BundleConfig) -> tuple[NDArray[np.int64], NDArray[np.int64], int]:
+    """Column of every pose parameter ``(I, 6)`` and intrinsic ``(C, 4)``; -1 where fixed."""
+    pose_col = -np.ones((len(p.R), 6), np.int64)
+    var = np.flatnonzero(~p.image_fixed)
+    pose_col[var] = np.arange(6 * len(var)).reshape(-1, 6)
+    n = 6 * len(var)
+    intr_col = -np.ones((len(p.intrinsics), 4), np.int64)
+    refine = [INTRINSICS.index(name) for name in cfg.refine]
+    for c in np.flatnonzero(~p.camera_fixed):
+        intr_col[c, refine] = n + np.arange(len(refine))
+        n += len(refine)
+    return pose_col, intr_col, n
+
+
+def _apply(p: BundleProblem, pose_col: NDArray[np.int64], intr_col: NDArray[np.int64], dc: Array, dp: Array) -> BundleProblem:
+    var = np.flatnonzero(~p.image_fixed)
+    R, t, intr = p.R.copy(), p.t.copy(), p.intrinsics.copy()
+    if len(var):
+        d = dc[pose_col[var]]
+        R[var] = Rotation.from_rotvec(d[:, :3]).as_matrix() @ R[var]
+        t[var] += d[:, 3:]
+    has = intr_col >= 0
+    intr[has] += dc[intr_col[has]]
+    return BundleProblem(R, t, p.camera, intr, p.points + dp.reshape(-1, 3), p.obs_image, p.obs_point, p.obs_xy,
+                         p.image_fixed, p.camera_fixed)  # fmt: skip
+
+
+def _cost(p: BundleProblem, cfg: BundleConfig) -> float:
+    res = residuals(p)
+    return float(_robust((res**2).sum(1), cfg)[0].sum())
+
+
+def _solve_schur(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, float, int]:
+    pose_col, intr_col, nc = _camera_columns(p, cfg)
+    n_pts = len(p.points)
+    # Camera-side columns of every observation; fixed parameters go to a scratch column ``nc``.
+    cols = np.concatenate([pose_col[p.obs_image], intr_col[p.camera[p.obs_image]]], axis=1)
+    cols[cols < 0] = nc
+    m = nc + 1
+    u_index = (cols[:, :, None] * m + cols[:, None, :]).ravel()
+    # W's sparsity is the same at every iteration: find once which CSR slot each per-observation
+    # entry adds into, so each iteration only sums (bincount) instead of sorting a COO matrix.
+    w_keys = (np.repeat(cols[:, :, None], 3, axis=2) * (3 * n_pts) + 3 * p.obs_point[:, None, None] + np.arange(3)).ravel()
+    uniq, w_slot = np.unique(w_keys, return_inverse=True)
+    w_indptr = np.searchsorted(uniq // (3 * n_pts), np.arange(m + 1))
+    w_indices = uniq % (3 * n_pts)
+
+    def sparse_w(blocks: Array) -> sp.csr_matrix:
+        data = np.bincount(w_slot, blocks.ravel(), len(uniq))
+        return sp.csr_matrix((data, w_indices, w_indptr), shape=(m, 3 * n_pts))
+
+    cost = _cost(p, cfg)
+    lam, improvement, it = 1e-4, 0.0, 0
+    for it in range(1, cfg.max_iterations + 1):
+        res, J_pose, J_intr, J_pt = _jacobians(p)
+        sw = np.sqrt(_robust((res**2).sum(1), cfg)[1])[:, None]
+        res, J_pt = res * sw, J_pt * sw[..., None]
+        Jc = np.concatenate([J_pose, J_intr], axis=2) * sw[..., None]  # (N, 2, 10)
+        # Normal equations in blocks: U (cameras), W (cameras x points, per observation), V (3x3
+        # per point). The scratch row and column of fixed parameters are dropped.
+        JcT, JpT = Jc.transpose(0, 2, 1), J_pt.transpose(0, 2, 1)
+        U = np.bincount(u_index, (JcT @ Jc).ravel(), m * m).reshape(m, m)[:nc, :nc]
+        W_obs = JcT @ J_pt
+        W = sparse_w(W_obs)
+        gc = np.bincount(cols.ravel(), (JcT @ res[:, :, None]).ravel(), m)[:nc]
+        V = np.stack([np.bincount(p.obs_point, x, n_pts) for x in (JpT @ J_pt).reshape(-1, 9).T], 1).reshape(-1, 3, 3)
+        gp = np.stack([np.bincount(p.obs_point, x, n_pts) for x in (JpT @ res[:, :, None]).reshape(-1, 3).T], 1)
+        while True:
+            Ud = U + np.diag(lam * np.diag(U) + 1e-12)
+            Vd = V + (lam * np.einsum("nii->ni", V) + 1e-12)[:, :, None] * np.eye(3)
+            Vinv = np.linalg.inv(Vd)
+            # W V^-1 has W's sparsity: build it from the per-observation products.
+            Y = sparse_w(W_obs @ Vinv[p.obs_point])
+            S = Ud - (Y @ W.T).toarray()[:nc, :nc]
+            rhs = -gc + (Y @ gp.ravel())[:nc]
+            try:
+                dc = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), rhs) if nc else np.zeros(0)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                if lam > 1e10:
+                    return p, cost, it
+                continue
+            dp = np.einsum("nij,nj->ni", Vinv, -gp - (W[:nc].T @ dc).reshape(-1, 3))
+            trial = _apply(p, pose_col, intr_col, dc, dp.ravel())
+            new = _cost(trial, cfg)
+            if np.isfinite(new) and new < cost:
+                p, improvement, cost = trial, (cost - new) / max(cost, 1e-300), new
+                lam = max(lam / 3, 1e-9)
+                break
+            lam *= 4
+            if lam > 1e10:
+                return p, cost, it
+        if improvement < cfg.function_tolerance:
+            break
+    return p, cost, it
+
+
+def _solve_scipy(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, float, int]:
+    pose_col, intr_col, nc = _camera_columns(p, cfg)
+    n_obs, n_pts = len(p.obs_xy), len(p.points)
+
+    def unpack(x: Array) -> BundleProblem:
+        return _apply(p, pose_col, intr_col, x[:nc], x[nc:])
+
+    def fun(x: Array) -> Array:
+        return residuals(unpack(x)).ravel()
+
+    cols = np.concatenate(
+        [pose_col[p.obs_image], intr_col[p.camera[p.obs_image]], nc + 3 * p.obs_point[:, None] + np.arange(3)], 1
+    )
+    rows = np.repeat(np.arange(n_obs), cols.shape[1])
+    keep = cols.ravel() >= 0
+    pattern = sp.coo_matrix((np.ones(keep.sum()), (rows[keep], cols.ravel()[keep])), shape=(n_obs, nc + 3 * n_pts)).tocsr()
+    sparsity = sp.vstack([pattern, pattern]).tocsr()[np.argsort(np.concatenate([2 * np.arange(n_obs), 2 * np.arange(n_obs) + 1]))]
+    loss = "linear" if cfg.loss == "linear" else cfg.loss
+    x0 = np.zeros(nc + 3 * n_pts)
+    sol = least_squares(fun, x0, jac_sparsity=sparsity, method="trf", loss=loss, f_scale=cfg.loss_scale, x_scale="jac",
+                        ftol=cfg.function_tolerance, max_nfev=cfg.max_iterations)  # fmt: skip
+    out = unpack(sol.x)
+    return out, _cost(out, cfg), int(sol.nfev)
+
+
+def bundle_adjust(p: BundleProblem, cfg: BundleConfig = BundleConfig()) -> tuple[BundleProblem, BundleReport]:
+    """Minimise the robust reprojection cost; returns the refined problem and a report."""
+    initial = _cost(p, cfg)
+    if len(p.obs_xy) == 0:
+        return p, BundleReport(initial, initial, 0, np.zeros(0))
+    out, final, iterations = (_solve_schur if cfg.solver == "schur" else _solve_scipy)(p, cfg)
+    return out, BundleReport(initial, final, iterations, np.linalg.norm(residuals(out), axis=1))

@@ -1,0 +1,243 @@
+"""Local features and descriptor matching for our own SfM.
+
+SIFT (OpenCV) with RootSIFT descriptors, or ORB as the fast option. Matching keeps a
+correspondence when it passes Lowe's ratio test and is the mutual nearest neighbour. Two
+matchers give the same kind of answer: a FLANN kd-tree (approximate, for large feature sets)
+and an exact brute-force search through one BLAS matrix product, which is faster while
+``n1 * n2`` is small (a few thousand features per image, as at 512 px); ``auto`` picks by size.
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from wildsplat.errors import WildsplatError
+from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL
+
+log = logging.getLogger(__name__)
+
+Pair = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    kind: Literal["auto", "sift", "asift", "orb"] = "auto"
+    """SIFT with RootSIFT descriptors; ASIFT (SIFT on affinely warped copies of the image, OpenCV's
+    AffineFeature), which matches across wide baselines at several times the cost; ORB (binary,
+    faster, less accurate). ``auto``: ASIFT up to ``asift_max_images`` images, SIFT beyond."""
+    asift_max_images: int = 12
+    asift_max_tilt: int = 2
+    """Largest simulated tilt; 2 gives about 8x the features of SIFT and 4-6x the verified matches
+    between DTU views 20-40 degrees apart."""
+    max_features: int = 8192
+    """Feature budget per image (strongest responses kept)."""
+    contrast_threshold: float = 0.02
+    """SIFT peak threshold; OpenCV's default 0.04 finds about 20% fewer features and COLMAP's
+    is lower still."""
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    ratio: float = 0.75
+    """Lowe's ratio test on descriptor distances."""
+    mutual: bool = True
+    """Keep a match only when it is the nearest neighbour in both directions."""
+    matcher: Literal["auto", "flann", "brute"] = "auto"
+    """``auto``: exact brute force while n1*n2 <= ``brute_max``, else the FLANN kd-tree."""
+    brute_max: int = 4_000_000
+    flann_checks: int = 32
+    pairs: Literal["auto", "exhaustive", "sequential"] = "auto"
+    """``auto``: exhaustive up to ``exhaustive_max`` images, else sequential with loop candidates."""
+    exhaustive_max: int = 100
+    window: int = 10
+    """Sequential pairing: each frame with its next ``window`` frames."""
+    loop_candidates: int = 5
+    """Sequential pairing: extra pairs per frame with the most similar frames outside the window."""
+    min_matches: int = 15
+
+
+@dataclass
+class Features:
+    keypoints: NDArray[np.float64]
+    """``(N, 2)`` in COLMAP pixels."""
+    descriptors: NDArray[np.float32] | NDArray[np.uint8]
+    colors: NDArray[np.uint8]
+    """``(N, 3)`` RGB at each keypoint."""
+    size: tuple[int, int]
+
+
+def read_image(path: Path) -> NDArray[np.uint8]:
+    """RGB image; a one-line error when the file is not an image."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise WildsplatError(f"cannot read image {path}")
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def _detect(rgb: NDArray[np.uint8], kind: str, cfg: FeatureConfig) -> Features:
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    detector: cv2.Feature2D
+    if kind == "orb":
+        detector = cv2.ORB.create(nfeatures=cfg.max_features)
+    else:
+        detector = cv2.SIFT.create(nfeatures=cfg.max_features, contrastThreshold=cfg.contrast_threshold)
+        if kind == "asift":
+            detector = cv2.AffineFeature.create(detector, maxTilt=cfg.asift_max_tilt, minTilt=0)
+    kps, desc = detector.detectAndCompute(gray, None)
+    if desc is None or not kps:
+        h, w = gray.shape
+        dim, dtype = (32, np.uint8) if kind == "orb" else (128, np.float32)
+        return Features(np.zeros((0, 2)), np.zeros((0, dim), dtype), np.zeros((0, 3), np.uint8), (w, h))  # type: ignore[arg-type]
+    xy = np.array([k.pt for k in kps], dtype=np.float64)
+    if kind != "orb":
+        # RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise then square-root, so that the
+        # Euclidean distance compares descriptors like the Hellinger kernel.
+        desc = np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-7)).astype(np.float32)
+    h, w = gray.shape
+    ij = np.clip(np.round(xy).astype(int), 0, [w - 1, h - 1])
+    colors = rgb[ij[:, 1], ij[:, 0]]
+    return Features(xy + OPENCV_TO_COLMAP_PIXEL, np.asarray(desc), colors, (w, h))
+
+
+def extract_features(
+    image_dir: Path, names: list[str], cfg: FeatureConfig = FeatureConfig(), threads: int = 1, progress: bool = True
+) -> list[Features]:
+    kind = cfg.kind
+    if kind == "auto":
+        kind = "asift" if len(names) <= cfg.asift_max_images else "sift"
+
+    def one(name: str) -> Features:
+        return _detect(read_image(image_dir / name), kind, cfg)
+
+    with ThreadPoolExecutor(max(threads, 1)) as pool:
+        it = pool.map(one, names)
+        return list(tqdm(it, total=len(names), desc="features", disable=not progress, leave=False))
+
+
+def _ratio_mutual_brute(d1: NDArray[np.float32], d2: NDArray[np.float32], cfg: MatchConfig) -> NDArray[np.int64]:
+    # Unit-norm descriptors: squared distance = 2 - 2 * similarity.
+    sim = d1 @ d2.T
+    top2 = np.argpartition(-sim, 1, axis=1)[:, :2]
+    rows = np.arange(len(d1))
+    s_a, s_b = sim[rows, top2[:, 0]], sim[rows, top2[:, 1]]
+    first = np.where(s_a >= s_b, top2[:, 0], top2[:, 1])
+    dist1 = np.sqrt(np.maximum(2 - 2 * np.maximum(s_a, s_b), 0))
+    dist2 = np.sqrt(np.maximum(2 - 2 * np.minimum(s_a, s_b), 0))
+    keep = dist1 < cfg.ratio * dist2
+    if cfg.mutual:
+        keep &= np.argmax(sim, axis=0)[first] == rows
+    return np.stack([rows[keep], first[keep]], axis=1)
+
+
+class Matcher:
+    """Matches pairs of images; FLANN indices are built once per image and reused."""
+
+    def __init__(self, features: list[Features], cfg: MatchConfig) -> None:
+        self.features = features
+        self.cfg = cfg
+        self._index: dict[int, cv2.flann.Index] = {}
+
+    def flann(self, i: int) -> cv2.flann.Index:
+        if i not in self._index:
+            desc = self.features[i].descriptors
+            params: dict[str, bool | int | float | str]
+            if desc.dtype == np.uint8:
+                params = {"algorithm": 6, "table_number": 6, "key_size": 12, "multi_probe_level": 1}
+            else:
+                params = {"algorithm": 1, "trees": 4}
+            self._index[i] = cv2.flann.Index(desc, params)
+        return self._index[i]
+
+    def _knn(self, query: int, train: int) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        idx, dist = self.flann(train).knnSearch(self.features[query].descriptors, 2, params={"checks": self.cfg.flann_checks})
+        return idx.astype(np.int64), dist.astype(np.float64)
+
+    def uses_flann(self, i: int, j: int) -> bool:
+        d1, d2 = self.features[i].descriptors, self.features[j].descriptors
+        if d1.dtype == np.uint8 or self.cfg.matcher == "flann":
+            return True
+        return self.cfg.matcher == "auto" and len(d1) * len(d2) > self.cfg.brute_max
+
+    def match(self, i: int, j: int) -> NDArray[np.int64]:
+        """``(M, 2)`` keypoint indices ``(in i, in j)``."""
+        d1, d2 = self.features[i].descriptors, self.features[j].descriptors
+        if len(d1) < 2 or len(d2) < 2:
+            return np.zeros((0, 2), np.int64)
+        if not self.uses_flann(i, j):
+            return _ratio_mutual_brute(d1, d2, self.cfg)  # type: ignore[arg-type]
+        idx12, dist12 = self._knn(i, j)
+        # The kd-tree reports squared L2 distances; the LSH index for ORB reports Hamming distances.
+        ratio = self.cfg.ratio**2 if d1.dtype == np.float32 else self.cfg.ratio
+        keep = dist12[:, 0] < ratio * dist12[:, 1]
+        rows = np.flatnonzero(keep)
+        cols = idx12[rows, 0]
+        if self.cfg.mutual:
+            idx21, _ = self._knn(j, i)
+            back = idx21[cols, 0] == rows
+            rows, cols = rows[back], cols[back]
+        return np.stack([rows, cols], axis=1)
+
+
+def _vlad(features: list[Features], clusters: int = 32, seed: int = 0) -> NDArray[np.float64]:
+    """A VLAD global descriptor per image, for finding loop-closure candidates in a video."""
+    rng = np.random.default_rng(seed)
+    sample = np.concatenate([f.descriptors[rng.permutation(len(f.descriptors))[:300]] for f in features]).astype(np.float32)
+    if len(sample) < clusters:
+        return np.zeros((len(features), 1))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 1e-3)
+    cv2.setRNGSeed(seed)
+    _, _, centers = cv2.kmeans(sample, clusters, None, criteria, 1, cv2.KMEANS_PP_CENTERS)  # type: ignore[call-overload]
+    out = np.zeros((len(features), clusters * sample.shape[1]))
+    for n, f in enumerate(features):
+        d = f.descriptors.astype(np.float32)
+        if not len(d):
+            continue
+        nearest = np.argmin(((d[:, None, :] - centers[None]) ** 2).sum(-1), axis=1)
+        v = np.zeros_like(centers)
+        np.add.at(v, nearest, d - centers[nearest])
+        v = np.sign(v) * np.sqrt(np.abs(v))  # power normalisation against bursty features
+        out[n] = v.ravel() / max(float(np.linalg.norm(v)), 1e-12)
+    return out
+
+
+def select_pairs(features: list[Features], cfg: MatchConfig, video: bool = False) -> list[Pair]:
+    """Image pairs to match: all pairs, or for video frames a window plus loop candidates."""
+    n = len(features)
+    mode = cfg.pairs
+    if mode == "auto":
+        mode = "sequential" if video and n > cfg.exhaustive_max else "exhaustive"
+    if mode == "exhaustive":
+        return [(i, j) for i in range(n) for j in range(i + 1, n)]
+    pairs = {(i, j) for i in range(n) for j in range(i + 1, min(i + 1 + cfg.window, n))}
+    if cfg.loop_candidates > 0 and n > cfg.window + 1:
+        g = _vlad(features)
+        sim = g @ g.T
+        for i in range(n):
+            far = [j for j in np.argsort(-sim[i]) if abs(int(j) - i) > cfg.window]
+            pairs |= {(min(i, int(j)), max(i, int(j))) for j in far[: cfg.loop_candidates]}
+    return sorted(pairs)
+
+
+def match_pairs(
+    features: list[Features], pairs: list[Pair], cfg: MatchConfig = MatchConfig(), threads: int = 1, progress: bool = True
+) -> dict[Pair, NDArray[np.int64]]:
+    """Putative matches of every pair with at least ``cfg.min_matches``."""
+    matcher = Matcher(features, cfg)
+    for i in sorted({k for p in pairs if matcher.uses_flann(*p) for k in p}):
+        matcher.flann(i)  # built up front: building indices from several threads is not safe
+    with ThreadPoolExecutor(max(threads, 1)) as pool:
+        results = list(
+            tqdm(
+                pool.map(lambda p: matcher.match(*p), pairs), total=len(pairs), desc="matching", disable=not progress, leave=False
+            )
+        )
+    return {p: m for p, m in zip(pairs, results, strict=True) if len(m) >= cfg.min_matches}

@@ -1,0 +1,589 @@
+"""Our own incremental Structure-from-Motion: features -> verified pairs -> tracks -> mapping.
+
+Mapping follows the incremental scheme of COLMAP (Schoenberger & Frahm 2016): start from a
+well-conditioned pair, then repeatedly register the image that sees the most triangulated
+tracks (PnP RANSAC), triangulate what it adds, bundle-adjust locally around it and globally
+whenever the model has grown by ``global_ba_ratio``, filter outliers after every adjustment,
+and give failed tracks another chance (retriangulation, track completion). When no image can
+be added, a new model starts from the remaining images; the largest model is returned.
+
+Cameras are SIMPLE_RADIAL (or SIMPLE_PINHOLE) with the principal point at the image centre;
+the focal starts from EXIF, else from a self-calibration over the fundamental matrices, else
+``1.2 * max(W, H)``, and is refined by bundle adjustment.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from wildsplat.errors import WildsplatError
+from wildsplat.ingest import default_focal
+from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
+from wildsplat.sfm.bundle import BundleConfig, BundleProblem, bundle_adjust
+from wildsplat.sfm.colmap import SolverResult
+from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, extract_features, match_pairs, select_pairs
+from wildsplat.sfm.tracks import Tracks, build_tracks
+from wildsplat.sfm.verify import TwoView, VerifyConfig, estimate_focal, relative_pose, verify_pairs
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    camera_mode: Literal["single", "per-image"] = "single"
+    """One camera per image size (one device), or one camera per image."""
+    camera_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE"] = "SIMPLE_RADIAL"
+    init_min_inliers: int = 50
+    init_min_angle: float = 4.0
+    """Median triangulation angle (degrees) the initial pair needs."""
+    pnp_max_error: float = 6.0
+    """PnP RANSAC inlier threshold in pixels."""
+    pnp_min_inliers: int = 25
+    pnp_min_inlier_ratio: float = 0.25
+    min_angle: float = 1.5
+    """Tracks seen under a smaller triangulation angle (degrees) are not kept."""
+    max_error: float = 4.0
+    """Observations reprojecting worse than this (pixels) are dropped after every adjustment."""
+    local_ba_images: int = 6
+    global_ba_ratio: float = 1.1
+    """Global adjustment whenever the number of registered images grew by this factor."""
+    max_models: int = 5
+    focal_search_max_images: int = 20
+    """Without an EXIF focal, sets up to this size are mapped once per focal hypothesis (0.6 to 3.4
+    times the long side, and the estimate from the fundamental matrices) and the model with the
+    most images and points wins: few views rarely pin the focal down from pairs alone, and views
+    that all look at one object are the degenerate case of pairwise self-calibration."""
+    bundle: BundleConfig = field(default_factory=BundleConfig)
+
+
+@dataclass(frozen=True)
+class OwnSfmConfig:
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    matching: MatchConfig = field(default_factory=MatchConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    mapper: MapperConfig = field(default_factory=MapperConfig)
+    num_threads: int = -1
+    """Threads for features, matching and verification; -1 uses every core."""
+
+
+def undistort(xy: Array, intr: Array, iterations: int = 10) -> Array:
+    """Normalised rays ``(N, 3)`` of SIMPLE_RADIAL pixels, ``intr`` per row ``(N, 4)``."""
+    ud = (xy[:, 0] - intr[:, 1]) / intr[:, 0]
+    vd = (xy[:, 1] - intr[:, 2]) / intr[:, 0]
+    u, v = ud.copy(), vd.copy()
+    for _ in range(iterations):
+        d = 1 + intr[:, 3] * (u * u + v * v)
+        u, v = ud / d, vd / d
+    return np.stack([u, v, np.ones_like(u)], axis=1)
+
+
+@dataclass
+class Model:
+    """One connected model: poses of its registered images, its cameras' intrinsics, its points."""
+
+    registered: list[int]
+    R: Array
+    t: Array
+    intrinsics: Array
+    X: Array
+    valid: NDArray[np.bool_]
+    usable: NDArray[np.bool_]
+    """Per observation of ``Tracks``: in the model and not rejected as an outlier."""
+
+
+class IncrementalMapper:
+    def __init__(
+        self, features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
+        intrinsics: Array, cfg: MapperConfig,
+    ) -> None:  # fmt: skip
+        self.features, self.tracks, self.geometries, self.cfg = features, tracks, geometries, cfg
+        self.camera_of = camera_of
+        self.intrinsics0 = intrinsics
+        self.tried: set[tuple[int, int]] = set()
+        n = len(features)
+        self.obs_xy = np.zeros((len(tracks.image), 2))
+        self.obs_by_image: list[NDArray[np.int64]] = []
+        order = np.argsort(tracks.image, kind="stable")
+        bounds = np.searchsorted(tracks.image[order], np.arange(n + 1))
+        for i in range(n):
+            idx = order[bounds[i] : bounds[i + 1]]
+            self.obs_by_image.append(idx)
+            self.obs_xy[idx] = features[i].keypoints[tracks.keypoint[idx]]
+
+    # ---- state of the model being built ----
+    def _reset(self) -> None:
+        n, t = len(self.features), self.tracks.num_tracks
+        self.registered = np.zeros(n, bool)
+        self.order: list[int] = []
+        self.R = np.tile(np.eye(3), (n, 1, 1))
+        self.t = np.zeros((n, 3))
+        self.intr = self.intrinsics0.copy()
+        self.X = np.zeros((t, 3))
+        self.valid = np.zeros(t, bool)
+        self.bad = np.zeros(len(self.obs_xy), bool)
+        self.failed = np.zeros(n, np.int64)
+
+    def _usable(self) -> NDArray[np.bool_]:
+        return self.registered[self.tracks.image] & ~self.bad
+
+    def _obs_intr(self, obs: NDArray[np.int64]) -> Array:
+        return self.intr[self.camera_of[self.tracks.image[obs]]]
+
+    def _reproject(self, obs: NDArray[np.int64]) -> tuple[Array, Array]:
+        """Pixel error and depth of observations against their track's current point."""
+        img = self.tracks.image[obs]
+        Xc = np.einsum("nij,nj->ni", self.R[img], self.X[self.tracks.track[obs]]) + self.t[img]
+        intr = self._obs_intr(obs)
+        z = Xc[:, 2]
+        u, v = Xc[:, 0] / z, Xc[:, 1] / z
+        d = 1 + intr[:, 3] * (u * u + v * v)
+        xy = np.stack([intr[:, 0] * d * u + intr[:, 1], intr[:, 0] * d * v + intr[:, 2]], 1)
+        return np.linalg.norm(xy - self.obs_xy[obs], axis=1), z
+
+    # ---- triangulation ----
+    def _triangulate(self, track_ids: NDArray[np.int64]) -> int:
+        """Multi-view DLT of the given tracks over their usable observations, twice: after the first
+        pass, observations with a large error are dropped. Returns the number of new points."""
+        cfg = self.cfg
+        if not len(track_ids):
+            return 0
+        tr = self.tracks
+        sel = np.zeros(tr.num_tracks, bool)
+        sel[track_ids] = True
+        for _ in range(2):
+            obs = np.flatnonzero(sel[tr.track] & self._usable())
+            if not len(obs):
+                return 0
+            local, inv = np.unique(tr.track[obs], return_inverse=True)
+            img = tr.image[obs]
+            rays = undistort(self.obs_xy[obs], self._obs_intr(obs))
+            P = np.concatenate([self.R[img], self.t[img][:, :, None]], axis=2)  # (N, 3, 4)
+            rows = np.stack([rays[:, 0:1] * P[:, 2] - P[:, 0], rays[:, 1:2] * P[:, 2] - P[:, 1]], axis=1)
+            AtA = np.zeros((len(local), 4, 4))
+            np.add.at(AtA, inv, np.einsum("nki,nkj->nij", rows, rows))
+            _, vecs = np.linalg.eigh(AtA)
+            Xh = vecs[:, :, 0]
+            ok = np.abs(Xh[:, 3]) > 1e-12
+            X = Xh[:, :3] / np.where(ok, Xh[:, 3], 1.0)[:, None]
+            self.X[local] = X
+            self.valid[local] = False
+            err, z = self._reproject(obs)
+            wrong = (err > cfg.max_error) | (z <= 0) | ~ok[inv]
+            self.bad[obs[wrong]] = True
+        obs = np.flatnonzero(sel[tr.track] & self._usable())
+        counts = np.bincount(tr.track[obs], minlength=tr.num_tracks)
+        angle = self._max_angle(obs)
+        good = sel & (counts >= 2) & (angle >= cfg.min_angle)
+        self.valid[good] = True
+        return int(good.sum())
+
+    def _max_angle(self, obs: NDArray[np.int64]) -> Array:
+        """Per track, twice the largest angle (degrees) between a viewing ray and the mean ray: the
+        triangulation angle for two views and a close bound for more."""
+        tr = self.tracks
+        out = np.zeros(tr.num_tracks)
+        if not len(obs):
+            return out
+        img = tr.image[obs]
+        centers = -np.einsum("nji,nj->ni", self.R[img], self.t[img])
+        d = self.X[tr.track[obs]] - centers
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        mean = np.zeros((tr.num_tracks, 3))
+        np.add.at(mean, tr.track[obs], d)
+        mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
+        ang = np.degrees(np.arccos(np.clip((d * mean[tr.track[obs]]).sum(1), -1, 1)))
+        np.maximum.at(out, tr.track[obs], 2 * ang)
+        return out
+
+    def _complete_tracks(self) -> None:
+        """Give rejected observations of registered images back to their points when they fit now."""
+        tr = self.tracks
+        obs = np.flatnonzero(self.bad & self.registered[tr.image] & self.valid[tr.track])
+        if len(obs):
+            err, z = self._reproject(obs)
+            self.bad[obs[(err <= self.cfg.max_error) & (z > 0)]] = False
+
+    def _retriangulate(self) -> None:
+        tr = self.tracks
+        usable = self._usable()
+        counts = np.bincount(tr.track[usable], minlength=tr.num_tracks)
+        self._triangulate(np.flatnonzero(~self.valid & (counts >= 2)))
+
+    def _filter(self, images: NDArray[np.int64] | None = None) -> None:
+        """Reject observations with large errors or behind the camera, then points left with fewer
+        than two observations or too small a triangulation angle."""
+        tr = self.tracks
+        mask = self._usable() & self.valid[tr.track]
+        if images is not None:
+            mask &= np.isin(tr.image, images)
+        obs = np.flatnonzero(mask)
+        if len(obs):
+            err, z = self._reproject(obs)
+            self.bad[obs[(err > self.cfg.max_error) | (z <= 0)]] = True
+        obs = np.flatnonzero(self._usable() & self.valid[tr.track])
+        counts = np.bincount(tr.track[obs], minlength=tr.num_tracks)
+        angle = self._max_angle(obs)
+        self.valid &= (counts >= 2) & (angle >= self.cfg.min_angle)
+
+    # ---- bundle adjustment ----
+    def _adjust(self, variable: NDArray[np.int64], refine_intrinsics: bool, max_iterations: int) -> None:
+        tr = self.tracks
+        usable = self._usable()
+        in_var = np.zeros(len(self.features), bool)
+        in_var[variable] = True
+        pts = np.unique(tr.track[usable & in_var[tr.image] & self.valid[tr.track]])
+        if not len(pts):
+            return
+        in_pts = np.zeros(tr.num_tracks, bool)
+        in_pts[pts] = True
+        obs = np.flatnonzero(usable & in_pts[tr.track])
+        imgs, obs_img = np.unique(tr.image[obs], return_inverse=True)
+        cams, img_cam = np.unique(self.camera_of[imgs], return_inverse=True)
+        _, obs_pt = np.unique(tr.track[obs], return_inverse=True)
+        fixed = ~in_var[imgs] | (imgs == self.order[0])
+        cam_fixed = np.ones(len(cams), bool)
+        if refine_intrinsics:
+            cam_fixed = ~np.isin(cams, self.camera_of[variable])
+        bcfg = self.cfg.bundle
+        if self.cfg.camera_model == "SIMPLE_PINHOLE":
+            bcfg = replace(bcfg, refine=tuple(p for p in bcfg.refine if p != "k"))
+        problem = BundleProblem(self.R[imgs], self.t[imgs], img_cam, self.intr[cams], self.X[pts], obs_img, obs_pt,
+                                self.obs_xy[obs], fixed, cam_fixed)  # fmt: skip
+        out, _ = bundle_adjust(problem, replace(bcfg, max_iterations=max_iterations))
+        self.R[imgs], self.t[imgs], self.intr[cams], self.X[pts] = out.R, out.t, out.intrinsics, out.points
+
+    def _global_adjust(self) -> None:
+        self._adjust(np.array(self.order), True, self.cfg.bundle.max_iterations)
+        self._filter()
+        self._retriangulate()
+        self._complete_tracks()
+
+    # ---- initialisation ----
+    def _init_pair(self, allowed: NDArray[np.bool_]) -> tuple[int, int, Array, Array] | None:
+        cfg = self.cfg
+        pairs = [
+            (p, g)
+            for p, g in self.geometries.items()
+            if allowed[p[0]] and allowed[p[1]] and g.num_inliers >= cfg.init_min_inliers and p not in self.tried
+        ]
+        degree = np.zeros(len(self.features), np.int64)
+        for i, j in self.geometries:
+            degree[[i, j]] += 1
+        # Non-degenerate pairs first, then pairs of well-connected images (a model started on an
+        # island stays small), then by inliers; planar pairs serve only when nothing else can.
+        pairs.sort(key=lambda pg: (pg[1].degenerate, min(degree[list(pg[0])]) < 3, -pg[1].num_inliers))
+        for (i, j), g in pairs[:40]:
+            self.tried.add((i, j))
+            f1, f2 = self.features[i], self.features[j]
+            r1 = undistort(f1.keypoints[g.matches[:, 0]], np.broadcast_to(self.intr[self.camera_of[i]], (len(g.matches), 4)))
+            r2 = undistort(f2.keypoints[g.matches[:, 1]], np.broadcast_to(self.intr[self.camera_of[j]], (len(g.matches), 4)))
+            pose = relative_pose(r1, r2, 2.0 / self.intr[self.camera_of[i], 0])
+            if pose is None:
+                continue
+            R, t, inl = pose
+            if inl.sum() < cfg.init_min_inliers:
+                continue
+            X = cv2.triangulatePoints(np.eye(3, 4), np.hstack([R, t[:, None]]), r1[inl, :2].T, r2[inl, :2].T)
+            X = (X[:3] / X[3]).T
+            d1 = X / np.linalg.norm(X, axis=1, keepdims=True)
+            c2 = -R.T @ t
+            d2 = (X - c2) / np.linalg.norm(X - c2, axis=1, keepdims=True)
+            angle = np.degrees(np.median(np.arccos(np.clip((d1 * d2).sum(1), -1, 1))))
+            if angle >= cfg.init_min_angle:
+                log.debug("initial pair %d-%d: %d inliers, median angle %.1f deg", i, j, inl.sum(), angle)
+                return i, j, R, t
+        return None
+
+    def _register_pair(self, i: int, j: int, R: Array, t: Array) -> None:
+        self.R[i], self.t[i] = np.eye(3), np.zeros(3)
+        self.R[j], self.t[j] = R, t
+        self.registered[[i, j]] = True
+        self.order += [i, j]
+        tr = self.tracks
+        both = np.bincount(tr.track[np.isin(tr.image, [i, j])], minlength=tr.num_tracks) >= 2
+        self._triangulate(np.flatnonzero(both))
+        self._adjust(np.array([i, j]), False, self.cfg.bundle.max_iterations)
+        self._filter()
+
+    # ---- registration ----
+    def _correspondences(self, i: int) -> NDArray[np.int64]:
+        obs = self.obs_by_image[i]
+        return obs[self.valid[self.tracks.track[obs]] & ~self.bad[obs]]
+
+    def _register(self, i: int) -> bool:
+        cfg = self.cfg
+        obs = self._correspondences(i)
+        if len(obs) < cfg.pnp_min_inliers:
+            return False
+        X = self.X[self.tracks.track[obs]]
+        cam = self.camera_of[i]
+        camera_known = self.registered[self.camera_of == cam].any()
+        focals = [self.intr[cam, 0]] if camera_known else list(self.intr[cam, 0] * np.exp(np.linspace(-0.7, 0.7, 9)))
+        best: tuple[int, Array, Array, NDArray[np.int64], float] | None = None
+        for f in focals:
+            intr = self.intr[cam].copy()
+            intr[0] = f
+            rays = undistort(self.obs_xy[obs], np.broadcast_to(intr, (len(obs), 4)))
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                X, rays[:, :2], np.eye(3), None, iterationsCount=2000, reprojectionError=cfg.pnp_max_error / f,
+                confidence=0.9999, flags=cv2.SOLVEPNP_AP3P,
+            )  # fmt: skip
+            if not ok or inliers is None:
+                continue
+            if best is None or len(inliers) > best[0]:
+                best = (len(inliers), np.asarray(rvec), np.asarray(tvec), np.asarray(inliers, np.int64).ravel(), float(f))
+        if best is None:
+            return False
+        n_inl, rvec, tvec, inliers, f = best
+        if n_inl < cfg.pnp_min_inliers or n_inl < cfg.pnp_min_inlier_ratio * len(obs):
+            return False
+        intr = self.intr[cam].copy()
+        intr[0] = f
+        rays = undistort(self.obs_xy[obs[inliers]], np.broadcast_to(intr, (len(inliers), 4)))
+        rvec, tvec = cv2.solvePnPRefineLM(X[inliers], rays[:, :2], np.eye(3), None, rvec, tvec)
+        self.intr[cam, 0] = f
+        self.R[i], self.t[i] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        self.registered[i] = True
+        self.order.append(i)
+        outliers = np.setdiff1d(np.arange(len(obs)), inliers)
+        self.bad[obs[outliers]] = True
+        return True
+
+    def _local_adjust(self, i: int) -> None:
+        tr = self.tracks
+        obs = self._correspondences(i)
+        shared = self.valid[tr.track] & self._usable() & np.isin(tr.track, tr.track[obs]) & (tr.image != i)
+        covis = np.bincount(tr.image[shared], minlength=len(self.features))
+        neighbours = [int(k) for k in np.argsort(-covis)[: self.cfg.local_ba_images - 1] if covis[k] > 0]
+        refine = self.cfg.camera_mode == "per-image"
+        self._adjust(np.array([i, *neighbours]), refine, 25)
+        self._filter(np.array([i, *neighbours]))
+
+    def build(self, allowed: NDArray[np.bool_], progress: bool) -> Model | None:
+        self._reset()
+        init = self._init_pair(allowed)
+        if init is None:
+            return None
+        self._register_pair(*init)
+        last_global = 2
+        with tqdm(total=int(allowed.sum()), initial=2, desc="mapping", disable=not progress, leave=False) as bar:
+            while True:
+                candidates = np.flatnonzero(allowed & ~self.registered)
+                counts = np.array([len(self._correspondences(int(i))) for i in candidates])
+                order = candidates[np.argsort(-counts, kind="stable")]
+                added = None
+                for i in order[: 2 + len(order) // 4]:
+                    if self.failed[i] and len(self._correspondences(int(i))) <= self.failed[i]:
+                        continue  # nothing changed since it last failed
+                    if self._register(int(i)):
+                        added = int(i)
+                        break
+                    self.failed[i] = len(self._correspondences(int(i)))
+                if added is None:
+                    break
+                bar.update(1)
+                tr = self.tracks
+                new = self.obs_by_image[added]
+                self._triangulate(np.unique(tr.track[new][~self.valid[tr.track[new]]]))
+                self._local_adjust(added)
+                self._complete_tracks()
+                if len(self.order) >= self.cfg.global_ba_ratio * last_global:
+                    self._global_adjust()
+                    last_global = len(self.order)
+        self._global_adjust()
+        self._global_adjust()  # the retriangulated points join the final adjustment
+        return Model(list(self.order), self.R.copy(), self.t.copy(), self.intr.copy(), self.X.copy(), self.valid.copy(),
+                     self._usable())  # fmt: skip
+
+
+def _camera_groups(sizes: list[tuple[int, int]], mode: str) -> NDArray[np.int64]:
+    if mode == "per-image":
+        return np.arange(len(sizes))
+    _, inverse = np.unique(np.array(sizes), axis=0, return_inverse=True)
+    return inverse.ravel().astype(np.int64)
+
+
+def initial_intrinsics(
+    features: list[Features], camera_of: NDArray[np.int64], geometries: dict[tuple[int, int], TwoView], focal_prior: float | None
+) -> tuple[Array, list[str]]:
+    """SIMPLE_RADIAL parameters per camera, and where each focal came from."""
+    intr, sources = [], []
+    for c in range(int(camera_of.max()) + 1):
+        members = np.flatnonzero(camera_of == c)
+        w, h = features[members[0]].size
+        guess = default_focal(w, h)
+        focal, source = focal_prior, "exif"
+        if focal is None:
+            group = {int(k) for k in members} if len(members) > 1 else None
+            same = [g for (i, j), g in geometries.items() if group is None or (i in group and j in group)]
+            focal, source = estimate_focal(same, (w / 2, h / 2), guess), "fundamental matrices"
+        if focal is None:
+            focal, source = guess, "1.2 x max(W, H)"
+        intr.append([focal, w / 2, h / 2, 0.0])
+        sources.append(source)
+    return np.array(intr), sources
+
+
+def to_reconstruction(model: Model, features: list[Features], tracks: Tracks, camera_of: NDArray[np.int64],
+                      names: list[str], camera_model: str) -> Reconstruction:  # fmt: skip
+    rec = Reconstruction()
+    cams = sorted({int(camera_of[i]) for i in model.registered})
+    for c in cams:
+        w, h = features[int(np.flatnonzero(camera_of == c)[0])].size
+        f, cx, cy, k = model.intrinsics[c]
+        params = [f, cx, cy, k] if camera_model == "SIMPLE_RADIAL" else [f, cx, cy]
+        rec.cameras[c + 1] = Camera(c + 1, camera_model, w, h, np.array(params))
+    keep = model.usable & model.valid[tracks.track]
+    point_id = -np.ones(tracks.num_tracks, np.int64)
+    kept_tracks = np.flatnonzero(model.valid)
+    point_id[kept_tracks] = np.arange(1, len(kept_tracks) + 1)
+    for i in sorted(model.registered):
+        ids = -np.ones(len(features[i].keypoints), np.int64)
+        obs = np.flatnonzero(keep & (tracks.image == i))
+        ids[tracks.keypoint[obs]] = point_id[tracks.track[obs]]
+        rec.images[i + 1] = Image.from_Rt(i + 1, names[i], int(camera_of[i]) + 1, model.R[i], model.t[i],
+                                          keypoints=features[i].keypoints, point3D_ids=ids)  # fmt: skip
+    obs = np.flatnonzero(keep)
+    by_track = np.argsort(tracks.track[obs], kind="stable")
+    obs = obs[by_track]
+    bounds = np.searchsorted(tracks.track[obs], kept_tracks), np.searchsorted(tracks.track[obs], kept_tracks, side="right")
+    for t, a, b in zip(kept_tracks, *bounds, strict=True):
+        o = obs[a:b]
+        colors = np.stack([features[int(tracks.image[k])].colors[int(tracks.keypoint[k])] for k in o])
+        track = np.stack([tracks.image[o] + 1, tracks.keypoint[o]], axis=1)
+        rec.points3D[int(point_id[t])] = Point3D(model.X[t], colors.mean(0).round().astype(np.uint8), 0.0, track)
+    errors: dict[int, list[float]] = {}
+    for im in rec.images.values():
+        has = im.point3D_ids >= 0
+        xy, _ = im.project(rec.cameras[im.camera_id], np.stack([rec.points3D[int(p)].xyz for p in im.point3D_ids[has]]))
+        for pid, e in zip(im.point3D_ids[has], np.linalg.norm(xy - im.keypoints[has], axis=1), strict=True):
+            errors.setdefault(int(pid), []).append(float(e))
+    for pid, errs in errors.items():
+        rec.points3D[pid].error = float(np.mean(errs))
+    return rec
+
+
+def _score(model: Model) -> tuple[int, int]:
+    return len(model.registered), int(model.valid.sum())
+
+
+def _build_models(mapper: IncrementalMapper, num_images: int, cfg: MapperConfig, progress: bool) -> list[Model]:
+    """Models, largest first, each from the images that earlier ones left out."""
+    models: list[Model] = []
+    allowed = np.ones(num_images, bool)
+    for _ in range(3 * cfg.max_models):
+        if len(models) == cfg.max_models or allowed.sum() < 2:
+            break
+        model = mapper.build(allowed, progress)
+        if model is None:
+            break
+        # A model of two images is a pair that could not grow; its images may join another model.
+        if len(model.registered) >= 3 or num_images == 2:
+            models.append(model)
+            allowed[model.registered] = False
+    return sorted(models, key=_score, reverse=True)
+
+
+def run_own(
+    image_dir: Path,
+    names: list[str],
+    cfg: OwnSfmConfig = OwnSfmConfig(),
+    focal_prior: float | None = None,
+    video: bool = False,
+    progress: bool = True,
+) -> SolverResult:
+    """Solve cameras for ``names`` in ``image_dir`` with our own pipeline; keeps the largest model.
+
+    With ``features.kind == "auto"`` SIFT runs first; when it leaves images out of a set of at
+    most ``asift_max_images``, the set is solved again with ASIFT and the better model is kept
+    (timings add up both attempts).
+    """
+    threads = (os.cpu_count() or 1) if cfg.num_threads < 0 else cfg.num_threads
+    cv2.setNumThreads(threads)
+    timings: dict[str, float] = {}
+    kinds: list[Literal["sift", "asift", "orb"]] = ["sift", "asift"] if cfg.features.kind == "auto" else [cfg.features.kind]
+    best: SolverResult | None = None
+    error: WildsplatError | None = None
+    for kind in kinds:
+        if kind == "asift" and (len(names) > cfg.features.asift_max_images or (best is not None and not best.unregistered)):
+            break
+        try:
+            result = _solve(image_dir, names, replace(cfg, features=replace(cfg.features, kind=kind)), focal_prior, video,
+                            threads, progress, timings)  # fmt: skip
+        except WildsplatError as exc:
+            error = exc
+            continue
+        if best is None or len(result.reconstruction.images) > len(best.reconstruction.images):
+            best = result
+    if best is None:
+        assert error is not None
+        raise error
+    best.timings = timings
+    return best
+
+
+def _solve(
+    image_dir: Path, names: list[str], cfg: OwnSfmConfig, focal_prior: float | None, video: bool, threads: int,
+    progress: bool, timings: dict[str, float],
+) -> SolverResult:  # fmt: skip
+    def lap(stage: str, t0: float) -> float:
+        now = time.perf_counter()
+        timings[stage] = timings.get(stage, 0.0) + now - t0
+        return now
+
+    t0 = time.perf_counter()
+    features = extract_features(image_dir, names, cfg.features, threads, progress)
+    t0 = lap("features", t0)
+    pairs = select_pairs(features, cfg.matching, video)
+    matches = match_pairs(features, pairs, cfg.matching, threads, progress)
+    t0 = lap("matching", t0)
+    geometries = verify_pairs(features, matches, cfg.verify, threads)
+    t0 = lap("verification", t0)
+    if not geometries:
+        raise WildsplatError(f"no two of the {len(names)} images overlap (no pair has {cfg.verify.min_inliers} verified matches)")
+    tracks = build_tracks([len(f.keypoints) for f in features], geometries)
+    camera_of = _camera_groups([f.size for f in features], cfg.mapper.camera_mode)
+    intrinsics, focal_sources = initial_intrinsics(features, camera_of, geometries, focal_prior)
+    hypotheses = [intrinsics]
+    if focal_prior is None and len(names) <= cfg.mapper.focal_search_max_images:
+        sizes = np.array([features[int(np.flatnonzero(camera_of == c)[0])].size for c in range(len(intrinsics))])
+        for ratio in (0.6, 0.85, 1.2, 1.7, 2.4, 3.4):
+            h = intrinsics.copy()
+            h[:, 0] = ratio * sizes.max(axis=1)
+            hypotheses.append(h)
+    models: list[Model] = []
+    for intr in tqdm(hypotheses, desc="focal hypotheses", disable=not progress or len(hypotheses) == 1, leave=False):
+        mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg.mapper)
+        found = _build_models(mapper, len(names), cfg.mapper, progress and len(hypotheses) == 1)
+        if found and (not models or _score(found[0]) > _score(models[0])):
+            models = found
+    lap("mapping", t0)
+    degenerate = sum(g.degenerate for g in geometries.values())
+    if not models:
+        raise WildsplatError(
+            f"could not start a model: no image pair has {cfg.mapper.init_min_inliers} verified matches seen under "
+            f"{cfg.mapper.init_min_angle} degrees of parallax ({degenerate} of {len(geometries)} verified pairs fit a "
+            "homography: identical views, a rotating camera or a flat scene)"
+        )
+    best = models[0]
+    rec = to_reconstruction(best, features, tracks, camera_of, names, cfg.mapper.camera_model)
+    unregistered = sorted(set(names) - {names[i] for i in best.registered})
+    details = {
+        "features": cfg.features.kind, "keypoints_mean": float(np.mean([len(f.keypoints) for f in features])),
+        "pairs_matched": len(pairs), "pairs_verified": len(geometries), "pairs_degenerate": degenerate,
+        "tracks": tracks.num_tracks, "tracks_conflicting": tracks.num_conflicting, "focal_source": focal_sources,
+        "focal_hypotheses": len(hypotheses), "models": [len(m.registered) for m in models],
+    }  # fmt: skip
+    return SolverResult(rec, unregistered, timings, num_models=len(models), details=details)

@@ -1,0 +1,72 @@
+"""Multi-view tracks: connected components (union-find) of the verified matches of all images."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from wildsplat.sfm.features import Pair
+from wildsplat.sfm.verify import TwoView
+
+
+@dataclass
+class Tracks:
+    """Observations sorted by track: ``image[k]``, ``keypoint[k]`` belong to ``track[k]``."""
+
+    image: NDArray[np.int64]
+    keypoint: NDArray[np.int64]
+    track: NDArray[np.int64]
+    start: NDArray[np.int64]
+    """Observations of track ``t`` are ``start[t]:start[t + 1]``."""
+    num_conflicting: int
+    """Tracks that had two keypoints in one image; those observations were dropped."""
+
+    @property
+    def num_tracks(self) -> int:
+        return len(self.start) - 1
+
+    def lengths(self) -> NDArray[np.int64]:
+        return np.diff(self.start)
+
+
+def build_tracks(num_keypoints: list[int], geometries: dict[Pair, TwoView]) -> Tracks:
+    """Join verified matches transitively into tracks.
+
+    A component that holds two keypoints of one image cannot be a single 3D point; its
+    observations in that image are dropped (both: we cannot tell which is right), and the
+    track is kept when at least two images remain.
+    """
+    offset = np.concatenate([[0], np.cumsum(num_keypoints)]).astype(np.int64)
+    n = int(offset[-1])
+    if not geometries:
+        empty = np.zeros(0, np.int64)
+        return Tracks(empty, empty, empty, np.zeros(1, np.int64), 0)
+    a = np.concatenate([offset[i] + g.matches[:, 0] for (i, _), g in geometries.items()])
+    b = np.concatenate([offset[j] + g.matches[:, 1] for (_, j), g in geometries.items()])
+    graph = coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    used = np.zeros(n, bool)
+    used[a] = used[b] = True
+    node = np.flatnonzero(used)
+    image = np.searchsorted(offset, node, side="right") - 1
+    comp = label[node]
+    # Drop every observation whose (component, image) occurs more than once.
+    key = comp * len(num_keypoints) + image
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    dup = counts[inverse] > 1
+    num_conflicting = len(np.unique(comp[dup]))
+    node, image, comp = node[~dup], image[~dup], comp[~dup]
+    order = np.lexsort((image, comp))
+    node, image, comp = node[order], image[order], comp[order]
+    _, counts = np.unique(comp, return_counts=True)
+    keep_comp = counts >= 2
+    keep = np.repeat(keep_comp, counts)
+    node, image, comp = node[keep], image[keep], comp[keep]
+    counts = counts[keep_comp]
+    track = np.repeat(np.arange(len(counts)), counts)
+    start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return Tracks(image, node - offset[image], track, start, num_conflicting)

@@ -1,0 +1,130 @@
+"""Geometric verification of putative matches, and a focal estimate from the verified pairs.
+
+Every pair gets a fundamental matrix by OpenCV's USAC MAGSAC++ (valid whatever the intrinsics);
+its inliers are the verified matches. A homography fitted to those inliers flags pairs that
+are planar or a pure rotation (``degenerate``): they join tracks but never start a model. With
+a focal length, the essential matrix ``K^T F K`` gives the relative pose and the median
+triangulation angle that the initial-pair choice needs.
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from wildsplat.sfm.features import Features, Pair
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    max_error: float = 2.0
+    """Epipolar inlier threshold in pixels (MAGSAC++'s maximum)."""
+    confidence: float = 0.9999
+    max_iters: int = 10_000
+    min_inliers: int = 15
+    homography_ratio: float = 0.85
+    """A pair is degenerate (planar or pure rotation) when a homography explains this fraction of
+    the fundamental matrix's inliers."""
+
+
+@dataclass
+class TwoView:
+    matches: NDArray[np.int64]
+    """Verified ``(M, 2)`` keypoint indices."""
+    F: NDArray[np.float64]
+    homography_inliers: int
+    degenerate: bool
+
+    @property
+    def num_inliers(self) -> int:
+        return len(self.matches)
+
+
+def verify_pair(f1: Features, f2: Features, matches: NDArray[np.int64], cfg: VerifyConfig) -> TwoView | None:
+    p1, p2 = f1.keypoints[matches[:, 0]], f2.keypoints[matches[:, 1]]
+    try:  # OpenCV's USAC asserts instead of failing softly on some degenerate samples
+        F, mask = cv2.findFundamentalMat(p1, p2, cv2.USAC_MAGSAC, cfg.max_error, cfg.confidence, cfg.max_iters)
+    except cv2.error:
+        return None
+    if F is None or F.shape != (3, 3) or mask is None:
+        return None
+    inl = mask.ravel().astype(bool)
+    if inl.sum() < cfg.min_inliers:
+        return None
+    try:
+        _, hmask = cv2.findHomography(p1[inl], p2[inl], cv2.USAC_MAGSAC, 2 * cfg.max_error, maxIters=cfg.max_iters)
+    except cv2.error:
+        hmask = None
+    h_inl = int(hmask.sum()) if hmask is not None else 0
+    return TwoView(matches[inl], np.asarray(F, np.float64), h_inl, bool(h_inl >= cfg.homography_ratio * inl.sum()))
+
+
+def verify_pairs(
+    features: list[Features], matches: dict[Pair, NDArray[np.int64]], cfg: VerifyConfig = VerifyConfig(), threads: int = 1
+) -> dict[Pair, TwoView]:
+    pairs = list(matches)
+    with ThreadPoolExecutor(max(threads, 1)) as pool:
+        out = list(pool.map(lambda p: verify_pair(features[p[0]], features[p[1]], matches[p], cfg), pairs))
+    return {p: tv for p, tv in zip(pairs, out, strict=True) if tv is not None}
+
+
+def _essential_gap(F: NDArray[np.float64], K: NDArray[np.float64]) -> float:
+    """``(s1 - s2) / (s1 + s2)`` of ``K^T F K``: zero when K makes F an essential matrix."""
+    s = np.linalg.svd(K.T @ F @ K, compute_uv=False)
+    return float((s[0] - s[1]) / max(s[0] + s[1], 1e-300))
+
+
+def estimate_focal(
+    geometries: list[TwoView], principal_point: tuple[float, float], guess: float, max_pairs: int = 50
+) -> float | None:
+    """The focal length shared by the views, from their fundamental matrices.
+
+    With the principal point known (the image centre), an essential matrix has two equal
+    singular values; we search the focal (0.25 to 4 times ``guess``) that brings the pairs with
+    the most inliers closest to that, by the median gap over pairs (self-calibration in the
+    spirit of Hartley & Zisserman 19.3, robust to a few bad pairs). None when too few usable
+    pairs exist or the minimum sits at the edge of the range (no information).
+    """
+    usable = sorted((g for g in geometries if not g.degenerate), key=lambda g: -g.num_inliers)[:max_pairs]
+    if len(usable) < 3:
+        return None
+    cx, cy = principal_point
+    grid = guess * np.exp(np.linspace(np.log(0.25), np.log(4.0), 161))
+    gaps = []
+    for f in grid:
+        K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+        gaps.append(np.median([_essential_gap(g.F, K) for g in usable]))
+    best = int(np.argmin(gaps))
+    if best in (0, len(grid) - 1):
+        return None
+    lo, hi = grid[best - 1], grid[best + 1]
+    for _ in range(30):  # golden-section refinement between the grid neighbours
+        a, b = lo + 0.382 * (hi - lo), lo + 0.618 * (hi - lo)
+        ga = np.median([_essential_gap(g.F, np.array([[a, 0, cx], [0, a, cy], [0, 0, 1.0]])) for g in usable])
+        gb = np.median([_essential_gap(g.F, np.array([[b, 0, cx], [0, b, cy], [0, 0, 1.0]])) for g in usable])
+        lo, hi = (lo, b) if ga < gb else (a, hi)
+    return float((lo + hi) / 2)
+
+
+def relative_pose(
+    rays1: NDArray[np.float64], rays2: NDArray[np.float64], max_error_norm: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]] | None:
+    """R, t of camera 2 relative to camera 1 from normalised rays (z = 1), and the inliers with
+    positive depth in both views."""
+    x1, x2 = rays1[:, :2], rays2[:, :2]
+    try:
+        E, mask = cv2.findEssentialMat(x1, x2, np.eye(3), cv2.USAC_MAGSAC, 0.9999, max_error_norm)
+    except cv2.error:
+        return None
+    if E is None or E.shape != (3, 3):
+        return None
+    _, R, t, pose_mask = cv2.recoverPose(E, x1, x2, np.eye(3), mask=mask.copy())
+    inl = pose_mask.ravel() > 0
+    return np.asarray(R, np.float64), np.asarray(t, np.float64).ravel(), inl
