@@ -8,18 +8,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import dataset
 
 from wildsplat.cli import main
 from wildsplat.errors import WildsplatError
-from wildsplat.geometry import look_at
+from wildsplat.geometry import look_at, rotation_about_axis
 from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import pose_metrics
-from wildsplat.sfm.features import Features, MatchConfig, Matcher
+from wildsplat.reconstruction import Image
+from wildsplat.sfm.features import Features, MatchConfig, Matcher, select_pairs
 from wildsplat.sfm.incremental import OwnSfmConfig, run_own
 from wildsplat.sfm.tracks import build_tracks
 from wildsplat.sfm.verify import TwoView, estimate_focal
-
-from .conftest import dataset
+from wildsplat.synthetic import SceneConfig, SyntheticScene, write_scene
 
 
 def two_view(matches: list[tuple[int, int]]) -> TwoView:
@@ -121,17 +122,39 @@ def test_unrelated_images_say_that_nothing_overlaps(tmp_path: Path) -> None:
     assert not (tmp_path / "run").exists()
 
 
-def test_cli_partial_registration_names_the_rest_and_succeeds(tmp_path: Path, scene_dir: Path) -> None:
-    folder = tmp_path / "images"
-    folder.mkdir()
-    for name in sorted_image_names(scene_dir / "images"):
-        (folder / name).write_bytes((scene_dir / "images" / name).read_bytes())
+def test_cli_partial_registration_names_the_rest_and_succeeds(tmp_path: Path) -> None:
+    scene = tmp_path / "scene"
+    write_scene(scene, SceneConfig(num_views=16), progress=False)  # 16 views: close enough for plain SIFT
+    folder = scene / "images"
     rng = np.random.default_rng(2)
     cv2.imwrite(str(folder / "zz_noise.png"), cv2.GaussianBlur(rng.integers(0, 255, (384, 512, 3), np.uint8), (3, 3), 0))
     out = tmp_path / "run"
     assert main(["sfm", str(folder), "-o", str(out), "--quiet", "--features", "sift"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert "zz_noise.png" in summary["unregistered"]
-    assert summary["counts"]["images_registered"] >= 9
+    assert summary["unregistered"] == ["zz_noise.png"]
+    assert summary["counts"]["images_registered"] == 16
     assert summary["cameras"]["features"] == "sift"
     assert (out / "sparse" / "0" / "images.bin").exists()
+
+
+def test_pure_rotation_is_reported_not_reconstructed(tmp_path: Path) -> None:
+    scene = SyntheticScene(SceneConfig(num_views=1))
+    base = scene.reconstruction.images[1]
+    scene.reconstruction.images = {}
+    for k, yaw in enumerate((-10.0, 0.0, 10.0)):
+        R = rotation_about_axis(np.array([0, 1.0, 0]), np.radians(yaw)) @ base.R
+        scene.reconstruction.images[k + 1] = Image.from_Rt(k + 1, f"rot_{k}.png", 1, R, -R @ base.center)
+    folder = _write(tmp_path / "rot", [scene.render(k + 1)[0][:, :, ::-1] for k in range(3)])
+    with pytest.raises(WildsplatError, match="homography"):
+        run_own(folder, sorted_image_names(folder), OwnSfmConfig(num_threads=1), progress=False)
+
+
+def test_video_frames_pair_with_a_window_and_loop_candidates() -> None:
+    rng = np.random.default_rng(0)
+    base = rng.random((40, 128)).astype(np.float32)
+    # 60 frames of a loop: frame k looks like frame k - 50 again.
+    feats = [Features(np.zeros((40, 2)), base * (1 + (k % 50) / 10), np.zeros((40, 3), np.uint8), (64, 64)) for k in range(60)]
+    pairs = select_pairs(feats, MatchConfig(pairs="sequential", window=5, loop_candidates=2), video=True)
+    assert all(((i, i + d) in pairs) for i in range(55) for d in range(1, 6))
+    assert (3, 53) in pairs or (2, 53) in pairs or (4, 53) in pairs
+    assert len(pairs) < 60 * 59 / 2 / 3

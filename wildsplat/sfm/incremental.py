@@ -147,7 +147,8 @@ class IncrementalMapper:
         Xc = np.einsum("nij,nj->ni", self.R[img], self.X[self.tracks.track[obs]]) + self.t[img]
         intr = self._obs_intr(obs)
         z = Xc[:, 2]
-        u, v = Xc[:, 0] / z, Xc[:, 1] / z
+        safe = np.where(np.abs(z) > 1e-12, z, 1e-12)  # points at infinity fail the depth test below anyway
+        u, v = Xc[:, 0] / safe, Xc[:, 1] / safe
         d = 1 + intr[:, 3] * (u * u + v * v)
         xy = np.stack([intr[:, 0] * d * u + intr[:, 1], intr[:, 0] * d * v + intr[:, 2]], 1)
         return np.linalg.norm(xy - self.obs_xy[obs], axis=1), z
@@ -276,7 +277,11 @@ class IncrementalMapper:
         pairs = [
             (p, g)
             for p, g in self.geometries.items()
-            if allowed[p[0]] and allowed[p[1]] and g.num_inliers >= cfg.init_min_inliers and p not in self.tried
+            if allowed[p[0]]
+            and allowed[p[1]]
+            and g.num_inliers >= cfg.init_min_inliers
+            and p not in self.tried
+            and not g.rotation_only
         ]
         degree = np.zeros(len(self.features), np.int64)
         for i, j in self.geometries:
@@ -571,18 +576,23 @@ def _solve(
             models = found
     lap("mapping", t0)
     degenerate = sum(g.degenerate for g in geometries.values())
+    rotations = sum(g.rotation_only for g in geometries.values())
     if not models:
         raise WildsplatError(
             f"could not start a model: no image pair has {cfg.mapper.init_min_inliers} verified matches seen under "
             f"{cfg.mapper.init_min_angle} degrees of parallax ({degenerate} of {len(geometries)} verified pairs fit a "
-            "homography: identical views, a rotating camera or a flat scene)"
+            f"homography, {rotations} of them a pure rotation: identical views, a camera turning on the spot, or a flat scene)"
         )
+    if degenerate > len(geometries) / 2:
+        log.warning("%d of %d verified pairs fit a homography (a flat scene or a rotating camera): the cameras may be "
+                    "poorly constrained", degenerate, len(geometries))  # fmt: skip
     best = models[0]
     rec = to_reconstruction(best, features, tracks, camera_of, names, cfg.mapper.camera_model)
     unregistered = sorted(set(names) - {names[i] for i in best.registered})
     details = {
         "features": cfg.features.kind, "keypoints_mean": float(np.mean([len(f.keypoints) for f in features])),
         "pairs_matched": len(pairs), "pairs_verified": len(geometries), "pairs_degenerate": degenerate,
+        "pairs_rotation_only": rotations,
         "tracks": tracks.num_tracks, "tracks_conflicting": tracks.num_conflicting, "focal_source": focal_sources,
         "focal_hypotheses": len(hypotheses), "models": [len(m.registered) for m in models],
     }  # fmt: skip

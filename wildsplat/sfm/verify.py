@@ -32,6 +32,9 @@ class VerifyConfig:
     homography_ratio: float = 0.85
     """A pair is degenerate (planar or pure rotation) when a homography explains this fraction of
     the fundamental matrix's inliers."""
+    rotation_tolerance: float = 0.02
+    """A degenerate pair is a pure rotation when its homography's eigenvalues are this close to
+    unit modulus."""
 
 
 @dataclass
@@ -41,6 +44,9 @@ class TwoView:
     F: NDArray[np.float64]
     homography_inliers: int
     degenerate: bool
+    rotation_only: bool = False
+    """The homography is a rotation (its eigenvalues lie on the unit circle, whatever the
+    intrinsics): no parallax, nothing to triangulate."""
 
     @property
     def num_inliers(self) -> int:
@@ -59,11 +65,17 @@ def verify_pair(f1: Features, f2: Features, matches: NDArray[np.int64], cfg: Ver
     if inl.sum() < cfg.min_inliers:
         return None
     try:
-        _, hmask = cv2.findHomography(p1[inl], p2[inl], cv2.USAC_MAGSAC, 2 * cfg.max_error, maxIters=cfg.max_iters)
+        H, hmask = cv2.findHomography(p1[inl], p2[inl], cv2.USAC_MAGSAC, 2 * cfg.max_error, maxIters=cfg.max_iters)
     except cv2.error:
-        hmask = None
+        H, hmask = None, None
     h_inl = int(hmask.sum()) if hmask is not None else 0
-    return TwoView(matches[inl], np.asarray(F, np.float64), h_inl, bool(h_inl >= cfg.homography_ratio * inl.sum()))
+    degenerate = H is not None and h_inl >= cfg.homography_ratio * inl.sum()
+    rotation_only = False
+    if degenerate and abs(np.linalg.det(H)) > 1e-12:
+        # K R K^-1 has the eigenvalues of R for any K: 1 and a unit-modulus conjugate pair.
+        eig = np.linalg.eigvals(H / np.cbrt(np.linalg.det(H)))
+        rotation_only = bool(np.max(np.abs(np.abs(eig) - 1)) < cfg.rotation_tolerance)
+    return TwoView(matches[inl], np.asarray(F, np.float64), h_inl, bool(degenerate), rotation_only)
 
 
 def verify_pairs(
