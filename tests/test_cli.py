@@ -90,7 +90,8 @@ def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys):
     _one_line_error(capsys, ["train"], "not available")
 
 
-def test_unrelated_images_register_nothing_and_leave_no_output(tmp_path, capsys):
+@pytest.mark.parametrize(("engine", "message"), [("colmap", "registered none"), ("own", "no two of the 3 images overlap")])
+def test_unrelated_images_register_nothing_and_leave_no_output(tmp_path, capsys, engine, message):
     rng = np.random.default_rng(0)
     src = tmp_path / "noise"
     src.mkdir()
@@ -99,7 +100,7 @@ def test_unrelated_images_register_nothing_and_leave_no_output(tmp_path, capsys)
     for i in range(3):
         cv2.imwrite(str(src / f"{i}.png"), (rng.random((200, 200, 3)) * 255).astype(np.uint8))
     out = tmp_path / "out"
-    _one_line_error(capsys, ["sfm", str(src), "-o", str(out), "--quiet"], "registered none")
+    _one_line_error(capsys, ["sfm", str(src), "-o", str(out), "--quiet", "--engine", engine], message)
     assert not out.exists()
 
 

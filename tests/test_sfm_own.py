@@ -113,15 +113,6 @@ def test_identical_images_are_reported_not_reconstructed(tmp_path: Path, scene_d
         run_own(folder, sorted_image_names(folder), OwnSfmConfig(num_threads=1), progress=False)
 
 
-def test_unrelated_images_say_that_nothing_overlaps(tmp_path: Path) -> None:
-    rng = np.random.default_rng(0)
-    folder = _write(
-        tmp_path / "noise", [cv2.GaussianBlur(rng.integers(0, 255, (200, 240, 3), np.uint8), (3, 3), 0) for _ in range(3)]
-    )
-    assert main(["sfm", str(folder), "-o", str(tmp_path / "run"), "--quiet"]) == 2
-    assert not (tmp_path / "run").exists()
-
-
 def test_cli_partial_registration_names_the_rest_and_succeeds(tmp_path: Path) -> None:
     scene = tmp_path / "scene"
     write_scene(scene, SceneConfig(num_views=16), progress=False)  # 16 views: close enough for plain SIFT
