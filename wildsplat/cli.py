@@ -34,6 +34,8 @@ from wildsplat.runfolder import RunFolder
 from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.features import FeatureConfig
 from wildsplat.sfm.incremental import MapperConfig, OwnSfmConfig
+from wildsplat.splat.train import TrainConfig, resolve_config
+from wildsplat.splat.train import train as train_splats
 from wildsplat.synthetic import SceneConfig, write_scene
 
 log = logging.getLogger("wildsplat")
@@ -277,6 +279,59 @@ def clean(
     write_run_report(run, rec)
 
 
+def train(
+    run_dir: Input,
+    model: Literal["3dgs", "2dgs"] = "3dgs",
+    preset: Literal["none", "cpu"] = "none",
+    iterations: int = 30_000,
+    resolution: int = 0,
+    init_gaussians: int = 100_000,
+    max_gaussians: int = 1_000_000,
+    sh_degree: int = 3,
+    test_every: int = 8,
+    resume: bool = False,
+    threads: int = -1,
+    quiet: bool = False,
+) -> None:
+    """Train Gaussian splats on a run folder (its undistorted cameras, images and points3D.ply).
+
+    Writes splats/point_cloud.ply (3DGS layout: SuperSplat, nerfstudio, the 3DGS viewers),
+    splats/renders/ (held-out views beside their renders), splats/orbit.gif, splats/checkpoint.pt.
+
+    Args:
+        run_dir: Run folder written by 'wildsplat run' or 'wildsplat sfm' (then optionally 'clean').
+        model: 3dgs (2dgs is not available yet).
+        preset: cpu: 3,000 iterations at long side 256 with at most 200k Gaussians (about 15 min here); it overrides
+            --iterations, --resolution and the Gaussian budgets.
+        iterations: Training iterations; the 3DGS schedule is scaled to this.
+        resolution: Long side of the training images (0: the run's images).
+        init_gaussians: The initial cloud is voxel-downsampled to about this many points.
+        max_gaussians: Densification stops growing the model here.
+        sh_degree: Spherical-harmonics degree of the colours (0-3).
+        test_every: Every n-th image is held out for evaluation (0: none).
+        resume: Continue from splats/checkpoint.pt.
+        threads: Threads for the rasterizer and PyTorch (-1: all cores).
+        quiet: No progress bar.
+    """
+    if model == "2dgs":
+        raise WildsplatError("--model 2dgs is not available in this version yet (tracked as issue 6); use --model 3dgs")
+    if not 0 <= sh_degree <= 3:
+        raise WildsplatError(f"--sh-degree must be 0 to 3, not {sh_degree}")
+    cfg = TrainConfig(iterations=iterations, resolution=resolution, init_gaussians=init_gaussians, max_gaussians=max_gaussians,
+                      sh_degree=sh_degree, test_every=test_every, threads=threads)  # fmt: skip
+    cfg = resolve_config(cfg, None if preset == "none" else preset)
+    run = RunFolder(run_dir)
+    result = train_splats(run_dir, cfg, resume=resume, progress=not quiet)
+    run.update_summary(train=result.metrics, timings={f"train.{k}": v for k, v in result.timings.items()},
+                       parameters={"train": cfg})  # fmt: skip
+    if (run_dir / "sparse" / "0").is_dir():
+        write_run_report(run, load_run_model(run_dir))
+    test = result.metrics["test"]
+    split = "held-out" if test["held_out"] else "training"
+    print(f"{result.metrics['gaussians']} Gaussians, {split} PSNR {test['psnr']:.2f} dB, SSIM {test['ssim']:.4f}")
+    print(f"splats: {run_dir / 'splats' / 'point_cloud.ply'}")
+
+
 def _later(issue: int, what: str) -> Callable[[], None]:
     def command() -> None:
         raise WildsplatError(f"'{what}' is not available in this version yet (tracked as issue {issue})")
@@ -292,7 +347,7 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "pointmap": _later(4, "pointmap"),
     "hybrid": _later(4, "hybrid"),
     "clean": clean,
-    "train": _later(6, "train"),
+    "train": train,
     "eval": eval,
     "export": export_cmd,
 }

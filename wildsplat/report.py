@@ -93,6 +93,20 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
     if reproj and reproj.get("count"):
         rows = [[k, _fmt(reproj[k])] for k in ("count", "mean", "median", "p90", "max")]
         tables.append(("Reprojection error (px)", ["statistic", "value"], rows))
+    train = summary.get("train")
+    if train:
+        test = train["test"]
+        split = "held-out" if test["held_out"] else "training (no view held out)"
+        rows = [
+            ["model", train["model"]],
+            ["iterations", str(train["iterations"])],
+            ["Gaussians", str(train["gaussians"])],
+            ["resolution", "x".join(map(str, train["resolution"]))],
+            ["train / test views", f"{train['train_views']} / {train['test_views']}"],
+        ]
+        for h in train["history"]:
+            rows.append([f"PSNR / SSIM at {h['iteration']} ({split})", f"{h['psnr']:.2f} dB / {h['ssim']:.4f}"])
+        tables.append(("Gaussian splats", ["quantity", "value"], rows))
     timings = summary.get("timings", {})
     if timings:
         tables.append(("Time per stage", ["stage", "seconds"], [[k, f"{v:.2f}"] for k, v in timings.items()]))
@@ -117,6 +131,8 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
     if len(errors):
         plot_reprojection(errors, figdir / "reprojection.png")
         figures.append(("Reprojection errors", figdir / "reprojection.png"))
+    renders = sorted((root / "splats" / "renders").glob("*.png"))[:3]
+    figures += [(f"Splats: {p.stem}, reference (left) and render (right)", p) for p in renders]
     title = f"wildsplat report: {summary.get('input', root.name)}"
     tables = summary_tables(summary)
     headline = []
@@ -133,7 +149,7 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
     for name, header, rows in tables:
         md += [f"## {name}", "", _markdown_table(header, rows), ""]
     for caption, path in figures:
-        md += [f"## {caption}", "", f"![{caption}](report/{path.name})", ""]
+        md += [f"## {caption}", "", f"![{caption}]({path.relative_to(root).as_posix()})", ""]
     write_text(root / "report.md", "\n".join(md))
 
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",

@@ -20,6 +20,8 @@ from tqdm import tqdm
 
 from wildsplat.geometry import look_at
 from wildsplat.io.atomic import atomic_dir
+from wildsplat.io.colmap import write_model
+from wildsplat.io.ply import write_cloud
 from wildsplat.io.transforms import write_transforms
 from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
 
@@ -301,4 +303,33 @@ def write_scene(out: str | Path, config: SceneConfig = SceneConfig(), progress: 
             np.save(tmp / "depths" / f"{Path(im.name).stem}.npy", depth)
         write_transforms(scene.reconstruction, tmp / "transforms.json", ply_file_path=None, mask_dir="masks", depth_dir="depths")
         (tmp / "scene.json").write_text(json.dumps({"generator": "wildsplat.synthetic", **asdict(config)}, indent=2))
+    return scene
+
+
+def write_training_run(
+    out: str | Path, config: SceneConfig = SceneConfig(), num_points: int = 200_000, seed: int = 0
+) -> SyntheticScene:
+    """A run folder with the true cameras, as ``wildsplat export`` writes it: ``images/``,
+    ``sparse/0`` (PINHOLE) and ``points3D.ply`` (coloured points back-projected from the true
+    depth maps). Splat training on it measures the trainer alone, free of camera errors."""
+    scene = SyntheticScene(config)
+    rec = scene.reconstruction
+    rng = np.random.default_rng(seed)
+    out = Path(out)
+    with atomic_dir(out) as tmp:
+        (tmp / "images").mkdir()
+        xyz, rgb = [], []
+        per_view = num_points // len(rec.images) + 1
+        for iid, im in rec.images.items():
+            cam = rec.cameras[im.camera_id]
+            image, depth, _ = scene.render(iid)
+            cv2.imwrite(str(tmp / "images" / im.name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            rows, cols = np.nonzero(depth > 0)
+            pick = rng.choice(len(rows), size=min(per_view, len(rows)), replace=False)
+            px = np.stack([cols[pick] + 0.5, rows[pick] + 0.5], 1)
+            z = depth[rows[pick], cols[pick]].astype(np.float64)
+            xyz.append((cam.pixels_to_rays(px) * z[:, None] - im.tvec) @ im.R)
+            rgb.append(image[rows[pick], cols[pick]])
+        write_model(rec, tmp / "sparse" / "0")
+        write_cloud(tmp / "points3D.ply", DenseCloud(np.concatenate(xyz).astype(np.float32), np.concatenate(rgb)))
     return scene

@@ -1,0 +1,93 @@
+"""Splat training end to end on a small synthetic run with true cameras."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from wildsplat.cli import main
+from wildsplat.errors import WildsplatError
+from wildsplat.io.colmap import read_model, write_model
+from wildsplat.io.ply import read_vertices
+from wildsplat.splat.model import Gaussians
+from wildsplat.splat.train import TrainConfig, Trainer, load_views, train
+from wildsplat.synthetic import SceneConfig, write_training_run
+
+SMALL = SceneConfig(num_views=9, width=128, height=96, focal=105.0)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("train") / "run"
+    write_training_run(out, SMALL, num_points=30_000)
+    return out
+
+
+def test_training_raises_held_out_psnr(small_run: Path) -> None:
+    cfg = TrainConfig(iterations=300, init_gaussians=8_000, max_gaussians=30_000, sh_degree=1, evaluations=0, threads=1)
+    views, _ = load_views(small_run, 0)
+    xyz = np.random.default_rng(0).uniform(-1, 1, (8_000, 3))
+    untrained = Trainer(views, Gaussians.from_points(xyz, np.full((8_000, 3), 128, np.uint8), 1), cfg, 4.0).evaluate()
+    result = train(small_run, cfg, progress=False)
+    test = result.metrics["test"]
+    assert test["held_out"] and result.metrics["test_views"] == 2 and result.metrics["train_views"] == 7
+    # Measured: 10.2 dB / SSIM 0.07 untrained, 18.8 dB / 0.52 after 300 iterations at 128x96.
+    assert test["psnr"] > untrained["psnr"] + 7
+    assert test["psnr"] > 17.0 and test["ssim"] > 0.45
+    assert (small_run / "splats" / "orbit.gif").stat().st_size > 1000
+    assert len(list((small_run / "splats" / "renders").glob("*.png"))) == 2
+
+
+def test_ply_has_the_3dgs_layout_and_round_trips(tmp_path: Path) -> None:
+    g = Gaussians.from_points(np.random.default_rng(1).normal(size=(50, 3)), np.full((50, 3), 200, np.uint8), 3)
+    g.sh_rest = torch.randn_like(g.sh_rest)
+    g.write_ply(tmp_path / "p.ply")
+    names = list(read_vertices(tmp_path / "p.ply"))
+    expected = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", *[f"f_rest_{k}" for k in range(45)],
+                "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]  # fmt: skip
+    assert names == expected
+    back = Gaussians.read_ply(tmp_path / "p.ply")
+    for k, v in g.tensors().items():
+        assert torch.equal(getattr(back, k), v), k
+    # f_rest is channel-major: the first 15 values are the red channel's coefficients.
+    assert np.allclose(read_vertices(tmp_path / "p.ply")["f_rest_1"], g.sh_rest[:, 1, 0].numpy())
+
+
+def test_resume_continues_from_the_checkpoint(small_run: Path, tmp_path: Path) -> None:
+    cfg = TrainConfig(iterations=20, init_gaussians=3_000, sh_degree=0, evaluations=0, threads=1)
+    train(small_run, cfg, progress=False)
+    first = Gaussians.read_ply(small_run / "splats" / "point_cloud.ply")
+    again = train(small_run, cfg, resume=True, progress=False)  # nothing left to do
+    assert torch.equal(again.gaussians.means, first.means)
+    longer = train(small_run, TrainConfig(iterations=30, init_gaussians=3_000, sh_degree=0, evaluations=0, threads=1),
+                   resume=True, progress=False)  # fmt: skip
+    assert longer.metrics["iterations"] == 30 and [h["iteration"] for h in longer.metrics["history"]] == [20, 30]
+
+
+def test_bad_run_folders_are_refused(small_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["train", str(empty), "--quiet"]) == 2
+    assert "run 'wildsplat run' or 'wildsplat sfm' first" in capsys.readouterr().err
+    with pytest.raises(WildsplatError, match="needs about"):
+        train(small_run, TrainConfig(iterations=1, max_gaussians=10**10), progress=False)
+    distorted = tmp_path / "distorted"
+    (distorted / "sparse").mkdir(parents=True)
+    rec = read_model(small_run / "sparse" / "0")
+    for cam in rec.cameras.values():
+        cam.model, cam.params = "OPENCV", np.array([*cam.params, 0.1, 0.0, 0.0, 0.0])
+    write_model(rec, distorted / "sparse" / "0")
+    (distorted / "points3D.ply").write_bytes((small_run / "points3D.ply").read_bytes())
+    with pytest.raises(WildsplatError, match="undistorted cameras"):
+        train(distorted, TrainConfig(iterations=1), progress=False)
+
+
+def test_cli_trains_and_reports(small_run: Path) -> None:
+    assert main(["train", str(small_run), "--iterations", "30", "--init-gaussians", "3000", "--sh-degree", "0", "--quiet"]) == 0
+    summary = json.loads((small_run / "summary.json").read_text())
+    assert summary["train"]["iterations"] == 30 and "train.train" in summary["timings"]
+    assert "Gaussian splats" in (small_run / "report.md").read_text()

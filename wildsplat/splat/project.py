@@ -1,0 +1,252 @@
+"""Fused CPU projection of 3D Gaussians (EWA splatting + spherical harmonics) with its
+hand-written backward pass, compiled with numba, one Gaussian per task.
+
+It computes exactly what ``render.project`` computes with PyTorch ops (which is its test
+reference), without autograd's hundreds of small tensor operations per step: on 100k Gaussians
+the PyTorch version costs more than the rasterizer.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from wildsplat.splat.render import LOW_PASS, NEAR, SH_C0, SH_C1, SH_C2, SH_C3
+
+C2_0, C2_1, C2_2, C2_3, C2_4 = SH_C2
+C3_0, C3_1, C3_2, C3_3, C3_4, C3_5, C3_6 = SH_C3
+
+
+@numba.njit(cache=True, inline="always")
+def _basis(x, y, z, degree, out):  # type: ignore[no-untyped-def]
+    out[0] = SH_C0
+    if degree >= 1:
+        out[1], out[2], out[3] = -SH_C1 * y, SH_C1 * z, -SH_C1 * x
+    if degree >= 2:
+        xx, yy, zz = x * x, y * y, z * z
+        out[4], out[5], out[6] = C2_0 * x * y, C2_1 * y * z, C2_2 * (2 * zz - xx - yy)
+        out[7], out[8] = C2_3 * x * z, C2_4 * (xx - yy)
+    if degree >= 3:
+        xx, yy, zz = x * x, y * y, z * z
+        out[9] = C3_0 * y * (3 * xx - yy)
+        out[10] = C3_1 * x * y * z
+        out[11] = C3_2 * y * (4 * zz - xx - yy)
+        out[12] = C3_3 * z * (2 * zz - 3 * xx - 3 * yy)
+        out[13] = C3_4 * x * (4 * zz - xx - yy)
+        out[14] = C3_5 * z * (xx - yy)
+        out[15] = C3_6 * x * (xx - 3 * yy)
+
+
+@numba.njit(cache=True, inline="always")
+def _basis_grad(x, y, z, degree, gx, gy, gz):  # type: ignore[no-untyped-def]
+    """d basis_k / d(x, y, z)."""
+    for k in range(16):
+        gx[k] = gy[k] = gz[k] = 0.0
+    if degree >= 1:
+        gy[1], gz[2], gx[3] = -SH_C1, SH_C1, -SH_C1
+    if degree >= 2:
+        gx[4], gy[4] = C2_0 * y, C2_0 * x
+        gy[5], gz[5] = C2_1 * z, C2_1 * y
+        gx[6], gy[6], gz[6] = -2 * C2_2 * x, -2 * C2_2 * y, 4 * C2_2 * z
+        gx[7], gz[7] = C2_3 * z, C2_3 * x
+        gx[8], gy[8] = 2 * C2_4 * x, -2 * C2_4 * y
+    if degree >= 3:
+        xx, yy, zz = x * x, y * y, z * z
+        gx[9], gy[9] = C3_0 * 6 * x * y, C3_0 * (3 * xx - 3 * yy)
+        gx[10], gy[10], gz[10] = C3_1 * y * z, C3_1 * x * z, C3_1 * x * y
+        gx[11], gy[11], gz[11] = C3_2 * -2 * x * y, C3_2 * (4 * zz - xx - 3 * yy), C3_2 * 8 * y * z
+        gx[12], gy[12], gz[12] = C3_3 * -6 * x * z, C3_3 * -6 * y * z, C3_3 * (6 * zz - 3 * xx - 3 * yy)
+        gx[13], gy[13], gz[13] = C3_4 * (4 * zz - 3 * xx - yy), C3_4 * -2 * x * y, C3_4 * 8 * x * z
+        gx[14], gy[14], gz[14] = C3_5 * 2 * x * z, C3_5 * -2 * y * z, C3_5 * (xx - yy)
+        gx[15], gy[15] = C3_6 * (3 * xx - 3 * yy), C3_6 * -6 * x * y
+
+
+@numba.njit(cache=True, inline="always")
+def _rotation(q, R):  # type: ignore[no-untyped-def]
+    """Rotation of the (unnormalised) quaternion ``q`` into ``R``; returns |q| and the unit one."""
+    n = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    w, x, y, z = q[0] / n, q[1] / n, q[2] / n, q[3] / n
+    R[0, 0], R[0, 1], R[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    R[1, 0], R[1, 1], R[1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    R[2, 0], R[2, 1], R[2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    return n, w, x, y, z
+
+
+@numba.njit(cache=True, inline="always")
+def _clamp_limits(fx, fy, cx, cy, width, height):  # type: ignore[no-untyped-def]
+    mid_x, mid_y = (0.5 * width - cx) / fx, (0.5 * height - cy) / fy
+    lim_x, lim_y = 1.3 * 0.5 * width / fx, 1.3 * 0.5 * height / fy
+    return mid_x - lim_x, mid_x + lim_x, mid_y - lim_y, mid_y + lim_y
+
+
+@numba.njit(cache=True, inline="always")
+def _covariance(g, xc, z, ux, uy, fx, fy, Rc, quats, log_scales, Rg, S, M, T, TM):  # type: ignore[no-untyped-def]
+    """Fill Rg, S, M = Rg diag(S), T = J Rc and TM = T M of Gaussian ``g`` (scratch rows ``g``);
+    returns the 2D covariance (a, b, c) with the low-pass added, and the quaternion terms."""
+    qn, w, qx, qy, qz = _rotation(quats[g], Rg[g])
+    for j in range(3):
+        S[g, j] = np.exp(log_scales[g, j])
+    for i in range(3):
+        for j in range(3):
+            M[g, i, j] = Rg[g, i, j] * S[g, j]
+    j00, j02, j11, j12 = fx / z, -fx * ux / z, fy / z, -fy * uy / z
+    for k in range(3):
+        T[g, 0, k] = j00 * Rc[0, k] + j02 * Rc[2, k]
+        T[g, 1, k] = j11 * Rc[1, k] + j12 * Rc[2, k]
+    for i in range(2):
+        for j in range(3):
+            TM[g, i, j] = T[g, i, 0] * M[g, 0, j] + T[g, i, 1] * M[g, 1, j] + T[g, i, 2] * M[g, 2, j]
+    a = TM[g, 0, 0] ** 2 + TM[g, 0, 1] ** 2 + TM[g, 0, 2] ** 2 + LOW_PASS
+    b = TM[g, 0, 0] * TM[g, 1, 0] + TM[g, 0, 1] * TM[g, 1, 1] + TM[g, 0, 2] * TM[g, 1, 2]
+    c = TM[g, 1, 0] ** 2 + TM[g, 1, 1] ** 2 + TM[g, 1, 2] ** 2 + LOW_PASS
+    return a, b, c, qn, w, qx, qy, qz
+
+
+@numba.njit(parallel=True, cache=True)
+def project_forward(means, log_scales, quats, logits, sh, degree, Rc, tc, fx, fy, cx, cy, width, height):  # type: ignore[no-untyped-def]
+    n = means.shape[0]
+    means2d = np.zeros((n, 2), np.float32)
+    conics = np.zeros((n, 3), np.float32)
+    colors = np.zeros((n, 3), np.float32)
+    opacities = np.zeros(n, np.float32)
+    depths = np.zeros(n, np.float32)
+    radii = np.zeros(n, np.int32)
+    # Per-Gaussian scratch, allocated once: allocations inside the parallel loop are slow.
+    basis = np.empty((n, 16))
+    Rg, M = np.empty((n, 3, 3)), np.empty((n, 3, 3))
+    S, T, TM = np.empty((n, 3)), np.empty((n, 2, 3)), np.empty((n, 2, 3))
+    center = -(Rc.T @ tc)
+    lo_x, hi_x, lo_y, hi_y = _clamp_limits(fx, fy, cx, cy, width, height)
+    K = (degree + 1) ** 2
+    for g in numba.prange(n):
+        x = Rc[0, 0] * means[g, 0] + Rc[0, 1] * means[g, 1] + Rc[0, 2] * means[g, 2] + tc[0]
+        y = Rc[1, 0] * means[g, 0] + Rc[1, 1] * means[g, 1] + Rc[1, 2] * means[g, 2] + tc[1]
+        z = Rc[2, 0] * means[g, 0] + Rc[2, 1] * means[g, 1] + Rc[2, 2] * means[g, 2] + tc[2]
+        depths[g] = z
+        opacities[g] = 1.0 / (1.0 + np.exp(-logits[g]))
+        vx, vy, vz = means[g, 0] - center[0], means[g, 1] - center[1], means[g, 2] - center[2]
+        dn = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-12)
+        _basis(vx / dn, vy / dn, vz / dn, degree, basis[g])
+        for c in range(3):
+            v = 0.0
+            for k in range(K):
+                v += basis[g, k] * sh[g, k, c]
+            colors[g, c] = max(v + 0.5, 0.0)
+        if z <= NEAR:
+            continue
+        ux = min(max(x / z, lo_x), hi_x)
+        uy = min(max(y / z, lo_y), hi_y)
+        a, b, c, _, _, _, _, _ = _covariance(g, (x, y, z), z, ux, uy, fx, fy, Rc, quats, log_scales, Rg, S, M, T, TM)
+        det = a * c - b * b
+        if det <= 0:
+            continue
+        conics[g, 0], conics[g, 1], conics[g, 2] = c / det, -b / det, a / det
+        mid = 0.5 * (a + c)
+        lam = mid + np.sqrt(max(mid * mid - det, 0.1))
+        radii[g] = int(np.ceil(3.0 * np.sqrt(lam)))
+        means2d[g, 0] = fx * x / z + cx
+        means2d[g, 1] = fy * y / z + cy
+    return means2d, conics, colors, opacities, depths, radii
+
+
+@numba.njit(parallel=True, cache=True)
+def project_backward(means, log_scales, quats, logits, sh, degree, Rc, tc, fx, fy, cx, cy, width, height,  # type: ignore[no-untyped-def]
+                     radii, colors, g_means2d, g_conics, g_colors, g_opac):  # fmt: skip
+    n = means.shape[0]
+    d_means = np.zeros((n, 3), np.float32)
+    d_scales = np.zeros((n, 3), np.float32)
+    d_quats = np.zeros((n, 4), np.float32)
+    d_logits = np.zeros(n, np.float32)
+    d_sh = np.zeros(sh.shape, np.float32)
+    basis, gx, gy, gz = np.empty((n, 16)), np.empty((n, 16)), np.empty((n, 16)), np.empty((n, 16))
+    Rg, M = np.empty((n, 3, 3)), np.empty((n, 3, 3))
+    S, T, TM = np.empty((n, 3)), np.empty((n, 2, 3)), np.empty((n, 2, 3))
+    dTM, dM = np.empty((n, 2, 3)), np.empty((n, 3, 3))
+    center = -(Rc.T @ tc)
+    lo_x, hi_x, lo_y, hi_y = _clamp_limits(fx, fy, cx, cy, width, height)
+    K = (degree + 1) ** 2
+    for g in numba.prange(n):
+        op = 1.0 / (1.0 + np.exp(-logits[g]))
+        d_logits[g] = g_opac[g] * op * (1.0 - op)
+        # Colour through the view direction; clamped channels pass no gradient.
+        vx, vy, vz = means[g, 0] - center[0], means[g, 1] - center[1], means[g, 2] - center[2]
+        dn = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-12)
+        ex, ey, ez = vx / dn, vy / dn, vz / dn
+        _basis(ex, ey, ez, degree, basis[g])
+        _basis_grad(ex, ey, ez, degree, gx[g], gy[g], gz[g])
+        ddx = ddy = ddz = 0.0
+        for c in range(3):
+            if colors[g, c] <= 0.0:
+                continue
+            gc = g_colors[g, c]
+            for k in range(K):
+                d_sh[g, k, c] = basis[g, k] * gc
+                s = sh[g, k, c] * gc
+                ddx += gx[g, k] * s
+                ddy += gy[g, k] * s
+                ddz += gz[g, k] * s
+        dot = ddx * ex + ddy * ey + ddz * ez
+        d_means[g, 0] += (ddx - ex * dot) / dn
+        d_means[g, 1] += (ddy - ey * dot) / dn
+        d_means[g, 2] += (ddz - ez * dot) / dn
+        if radii[g] <= 0:
+            continue
+        x = Rc[0, 0] * means[g, 0] + Rc[0, 1] * means[g, 1] + Rc[0, 2] * means[g, 2] + tc[0]
+        y = Rc[1, 0] * means[g, 0] + Rc[1, 1] * means[g, 1] + Rc[1, 2] * means[g, 2] + tc[1]
+        z = Rc[2, 0] * means[g, 0] + Rc[2, 1] * means[g, 1] + Rc[2, 2] * means[g, 2] + tc[2]
+        # means2d = (fx x / z + cx, fy y / z + cy)
+        dxc0 = g_means2d[g, 0] * fx / z
+        dxc1 = g_means2d[g, 1] * fy / z
+        dxc2 = -(g_means2d[g, 0] * fx * x + g_means2d[g, 1] * fy * y) / (z * z)
+        ux_raw, uy_raw = x / z, y / z
+        ux, uy = min(max(ux_raw, lo_x), hi_x), min(max(uy_raw, lo_y), hi_y)
+        a, b, c, qn, w, qx, qy, qz = _covariance(g, (x, y, z), z, ux, uy, fx, fy, Rc, quats, log_scales, Rg, S, M, T, TM)
+        det = a * c - b * b
+        # The conic is the inverse of [[a, b], [b, c]]; the rasterizer's B multiplies dx*dy once.
+        qa, qb, qc = c / det, -b / det, a / det
+        ga, gb, gc2 = g_conics[g, 0], 0.5 * g_conics[g, 1], g_conics[g, 2]
+        p00, p01 = qa * ga + qb * gb, qa * gb + qb * gc2
+        p10, p11 = qb * ga + qc * gb, qb * gb + qc * gc2
+        s00, s01 = -(p00 * qa + p01 * qb), -(p00 * qb + p01 * qc)
+        s10, s11 = -(p10 * qa + p11 * qb), -(p10 * qb + p11 * qc)
+        for j in range(3):
+            dTM[g, 0, j] = 2.0 * (s00 * TM[g, 0, j] + s01 * TM[g, 1, j])
+            dTM[g, 1, j] = 2.0 * (s10 * TM[g, 0, j] + s11 * TM[g, 1, j])
+        for k in range(3):
+            for j in range(3):
+                dM[g, k, j] = T[g, 0, k] * dTM[g, 0, j] + T[g, 1, k] * dTM[g, 1, j]
+        # dJ = dTM M^T Rc^T; only J's four non-zero entries matter.
+        dJ00 = dJ02 = dJ11 = dJ12 = 0.0
+        for k in range(3):
+            dT0k = dTM[g, 0, 0] * M[g, k, 0] + dTM[g, 0, 1] * M[g, k, 1] + dTM[g, 0, 2] * M[g, k, 2]
+            dT1k = dTM[g, 1, 0] * M[g, k, 0] + dTM[g, 1, 1] * M[g, k, 1] + dTM[g, 1, 2] * M[g, k, 2]
+            dJ00 += dT0k * Rc[0, k]
+            dJ02 += dT0k * Rc[2, k]
+            dJ11 += dT1k * Rc[1, k]
+            dJ12 += dT1k * Rc[2, k]
+        for j in range(3):
+            d_scales[g, j] = S[g, j] * (dM[g, 0, j] * Rg[g, 0, j] + dM[g, 1, j] * Rg[g, 1, j] + dM[g, 2, j] * Rg[g, 2, j])
+        # d L / d Rg = dM diag(S), then through the quaternion's rotation matrix.
+        G00, G01, G02 = dM[g, 0, 0] * S[g, 0], dM[g, 0, 1] * S[g, 1], dM[g, 0, 2] * S[g, 2]
+        G10, G11, G12 = dM[g, 1, 0] * S[g, 0], dM[g, 1, 1] * S[g, 1], dM[g, 1, 2] * S[g, 2]
+        G20, G21, G22 = dM[g, 2, 0] * S[g, 0], dM[g, 2, 1] * S[g, 1], dM[g, 2, 2] * S[g, 2]
+        dw = 2 * (-qz * G01 + qy * G02 + qz * G10 - qx * G12 - qy * G20 + qx * G21)
+        dx = 2 * (qy * G01 + qz * G02 + qy * G10 - 2 * qx * G11 - w * G12 + qz * G20 + w * G21 - 2 * qx * G22)
+        dy = 2 * (-2 * qy * G00 + qx * G01 + w * G02 + qx * G10 + qz * G12 - w * G20 + qz * G21 - 2 * qy * G22)
+        dz = 2 * (-2 * qz * G00 - w * G01 + qx * G02 + w * G10 - 2 * qz * G11 + qy * G12 + qx * G20 + qy * G21)
+        qdot = dw * w + dx * qx + dy * qy + dz * qz
+        d_quats[g, 0] = (dw - w * qdot) / qn
+        d_quats[g, 1] = (dx - qx * qdot) / qn
+        d_quats[g, 2] = (dy - qy * qdot) / qn
+        d_quats[g, 3] = (dz - qz * qdot) / qn
+        # J = [[fx/z, 0, -fx u/z], [0, fy/z, -fy v/z]] with u, v the clamped x/z, y/z.
+        free_x = 1.0 if lo_x < ux_raw < hi_x else 0.0
+        free_y = 1.0 if lo_y < uy_raw < hi_y else 0.0
+        z2 = z * z
+        dxc2 += -dJ00 * fx / z2 - dJ11 * fy / z2
+        dxc2 += dJ02 * (fx * ux / z2 + free_x * fx * x / (z2 * z)) + dJ12 * (fy * uy / z2 + free_y * fy * y / (z2 * z))
+        dxc0 -= dJ02 * free_x * fx / z2
+        dxc1 -= dJ12 * free_y * fy / z2
+        for i in range(3):
+            d_means[g, i] += Rc[0, i] * dxc0 + Rc[1, i] * dxc1 + Rc[2, i] * dxc2
+    return d_means, d_scales, d_quats, d_logits, d_sh

@@ -1,0 +1,262 @@
+"""CPU rasterizer for 3D Gaussian splats: tile binning, front-to-back compositing, and its
+hand-written backward pass, compiled with numba (``parallel=True``, one tile per task).
+
+The rules are those of the 3DGS CUDA rasterizer (Kerbl et al. 2023): 16x16 tiles, Gaussians
+sorted by depth per tile, ``alpha = min(0.99, opacity * exp(power))``, splats below 1/255 are
+skipped, and a pixel stops once its transmittance would drop below 1e-4. Pixel centres are at
+``(x + 0.5, y + 0.5)`` (COLMAP convention), so ``means2d`` are COLMAP pixel coordinates.
+
+Within a tile the loops are splat-major: each splat visits only the pixels of its footprint
+(where its alpha can reach 1/255, an exact bound), with per-pixel transmittance kept in arrays;
+every pixel still sees its splats in depth order, so the result is the pixel-major one. The
+backward pass walks the splats back to front and rebuilds the transmittance by division, as the
+CUDA code does. Each (tile, Gaussian) entry owns its own gradient slot, so tiles run in
+parallel without atomics; the slots are summed per Gaussian afterwards.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+TILE = 16
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.99
+T_MIN = 1e-4
+
+F32 = NDArray[np.float32]
+
+
+@dataclass
+class Binning:
+    ids: NDArray[np.int32]
+    """Gaussian of every (tile, Gaussian) entry, sorted by tile, then depth."""
+    ranges: NDArray[np.int64]
+    """``(tiles, 2)`` start and end of each tile's entries."""
+    tiles_x: int
+    tiles_y: int
+
+
+@numba.njit(cache=True)
+def _bin(means2d, radii, order, tiles_x, tiles_y):  # type: ignore[no-untyped-def]
+    n = means2d.shape[0]
+    rect = np.zeros((n, 4), np.int64)
+    counts = np.zeros(tiles_x * tiles_y + 1, np.int64)
+    for g in range(n):
+        r = radii[g]
+        if r <= 0:
+            continue
+        x0 = max(0, min(tiles_x, int(np.floor((means2d[g, 0] - r) / TILE))))
+        x1 = max(0, min(tiles_x, int(np.floor((means2d[g, 0] + r) / TILE)) + 1))
+        y0 = max(0, min(tiles_y, int(np.floor((means2d[g, 1] - r) / TILE))))
+        y1 = max(0, min(tiles_y, int(np.floor((means2d[g, 1] + r) / TILE)) + 1))
+        rect[g, 0], rect[g, 1], rect[g, 2], rect[g, 3] = x0, x1, y0, y1
+        for ty in range(y0, y1):
+            for tx in range(x0, x1):
+                counts[ty * tiles_x + tx + 1] += 1
+    starts = np.cumsum(counts)
+    fill = starts[:-1].copy()
+    ids = np.empty(starts[-1], np.int32)
+    for k in range(n):  # in depth order, so each tile's list comes out sorted (counting sort)
+        g = order[k]
+        for ty in range(rect[g, 2], rect[g, 3]):
+            for tx in range(rect[g, 0], rect[g, 1]):
+                t = ty * tiles_x + tx
+                ids[fill[t]] = g
+                fill[t] += 1
+    ranges = np.empty((tiles_x * tiles_y, 2), np.int64)
+    ranges[:, 0] = starts[:-1]
+    ranges[:, 1] = starts[1:]
+    return ids, ranges
+
+
+def bin_gaussians(means2d: F32, radii: NDArray[np.int32], depths: F32, width: int, height: int) -> Binning:
+    tiles_x, tiles_y = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
+    order = np.argsort(depths, kind="stable").astype(np.int64)
+    ids, ranges = _bin(means2d, radii, order, tiles_x, tiles_y)
+    return Binning(ids, ranges, tiles_x, tiles_y)
+
+
+@numba.njit(cache=True, inline="always", fastmath=True)
+def _footprint(means2d, conics, opacity, g, x_lo, x_hi, y_lo, y_hi):  # type: ignore[no-untyped-def]
+    """Pixel box (inclusive) of the tile where splat ``g`` can reach alpha >= 1/255; empty when
+    ``x0 > x1``. Outside the ellipse ``d^T S^-1 d = 2 ln(255 opacity)`` alpha is below 1/255,
+    so visiting only this box changes nothing but the work."""
+    a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
+    det = a * c - b * b
+    if opacity * 255.0 <= 1.0 or det <= 0.0:
+        return 1, 0, 1, 0
+    r2 = 2.0 * np.log(opacity * 255.0)
+    hx, hy = np.sqrt(r2 * c / det), np.sqrt(r2 * a / det)
+    mx, my = means2d[g, 0], means2d[g, 1]
+    x0 = max(x_lo, int(np.ceil(mx - hx - 0.5)))
+    x1 = min(x_hi, int(np.floor(mx + hx - 0.5)))
+    y0 = max(y_lo, int(np.ceil(my - hy - 0.5)))
+    y1 = min(y_hi, int(np.floor(my + hy - 0.5)))
+    return x0, x1, y0, y1
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _forward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opacities, background):  # type: ignore[no-untyped-def]
+    image = np.zeros((height, width, 3), np.float32)
+    final_t = np.ones((height, width), np.float32)
+    last = np.zeros((height, width), np.int64)
+    for t in numba.prange(ranges.shape[0]):
+        start, end = ranges[t, 0], ranges[t, 1]
+        ty, tx = t // tiles_x, t % tiles_x
+        X0, Y0 = tx * TILE, ty * TILE
+        X1, Y1 = min(X0 + TILE, width) - 1, min(Y0 + TILE, height) - 1
+        npix = (X1 - X0 + 1) * (Y1 - Y0 + 1)
+        # Splat-major: each splat visits only its footprint; per-pixel state lives in these.
+        T = np.ones(TILE * TILE)
+        acc = np.zeros((TILE * TILE, 3))
+        stop = np.full(TILE * TILE, start)
+        done = np.zeros(TILE * TILE, np.bool_)
+        n_done = 0
+        for k in range(start, end):
+            g = ids[k]
+            op = opacities[g]
+            x0, x1, y0, y1 = _footprint(means2d, conics, op, g, X0, X1, Y0, Y1)
+            for py in range(y0, y1 + 1):
+                for px in range(x0, x1 + 1):
+                    i = (py - Y0) * TILE + (px - X0)
+                    if done[i]:
+                        continue
+                    dx, dy = means2d[g, 0] - (px + 0.5), means2d[g, 1] - (py + 0.5)
+                    power = -0.5 * (conics[g, 0] * dx * dx + conics[g, 2] * dy * dy) - conics[g, 1] * dx * dy
+                    if power > 0.0:
+                        continue
+                    alpha = min(ALPHA_MAX, op * np.exp(power))
+                    if alpha < ALPHA_MIN:
+                        continue
+                    test_t = T[i] * (1.0 - alpha)
+                    if test_t < T_MIN:
+                        done[i] = True
+                        n_done += 1
+                        continue
+                    w = alpha * T[i]
+                    acc[i, 0] += colors[g, 0] * w
+                    acc[i, 1] += colors[g, 1] * w
+                    acc[i, 2] += colors[g, 2] * w
+                    T[i] = test_t
+                    stop[i] = k + 1
+            if n_done == npix:
+                break
+        for py in range(Y0, Y1 + 1):
+            for px in range(X0, X1 + 1):
+                i = (py - Y0) * TILE + (px - X0)
+                for ch in range(3):
+                    image[py, px, ch] = acc[i, ch] + T[i] * background[ch]
+                final_t[py, px] = T[i]
+                last[py, px] = stop[i]
+    return image, final_t, last
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _backward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opacities, background, final_t, last, grad_image):  # type: ignore[no-untyped-def]
+    # Per entry: d mean (2), d conic (3), d colour (3), d opacity (1).
+    grads = np.zeros((ids.shape[0], 9), np.float32)
+    for t in numba.prange(ranges.shape[0]):
+        start = ranges[t, 0]
+        ty, tx = t // tiles_x, t % tiles_x
+        X0, Y0 = tx * TILE, ty * TILE
+        X1, Y1 = min(X0 + TILE, width) - 1, min(Y0 + TILE, height) - 1
+        T = np.ones(TILE * TILE)
+        t_final = np.ones(TILE * TILE)
+        stop = np.zeros(TILE * TILE, np.int64)
+        dpix = np.zeros((TILE * TILE, 3))
+        bg_dot = np.zeros(TILE * TILE)
+        acc = np.zeros((TILE * TILE, 3))
+        last_alpha = np.zeros(TILE * TILE)
+        last_color = np.zeros((TILE * TILE, 3))
+        end = start
+        for py in range(Y0, Y1 + 1):
+            for px in range(X0, X1 + 1):
+                i = (py - Y0) * TILE + (px - X0)
+                T[i] = t_final[i] = final_t[py, px]
+                stop[i] = last[py, px]
+                end = max(end, stop[i])
+                for ch in range(3):
+                    dpix[i, ch] = grad_image[py, px, ch]
+                bg_dot[i] = background[0] * dpix[i, 0] + background[1] * dpix[i, 1] + background[2] * dpix[i, 2]
+        for k in range(end - 1, start - 1, -1):
+            g = ids[k]
+            op = opacities[g]
+            x0, x1, y0, y1 = _footprint(means2d, conics, op, g, X0, X1, Y0, Y1)
+            gm0 = gm1 = gc0 = gc1 = gc2 = gr = gg = gb = go = 0.0
+            for py in range(y0, y1 + 1):
+                for px in range(x0, x1 + 1):
+                    i = (py - Y0) * TILE + (px - X0)
+                    if k >= stop[i]:
+                        continue
+                    dx, dy = means2d[g, 0] - (px + 0.5), means2d[g, 1] - (py + 0.5)
+                    power = -0.5 * (conics[g, 0] * dx * dx + conics[g, 2] * dy * dy) - conics[g, 1] * dx * dy
+                    if power > 0.0:
+                        continue
+                    G = np.exp(power)
+                    raw = op * G
+                    alpha = min(ALPHA_MAX, raw)
+                    if alpha < ALPHA_MIN:
+                        continue
+                    T[i] = T[i] / (1.0 - alpha)
+                    w = alpha * T[i]
+                    gr += w * dpix[i, 0]
+                    gg += w * dpix[i, 1]
+                    gb += w * dpix[i, 2]
+                    # Colour of everything behind this splat, as seen through it.
+                    la = last_alpha[i]
+                    d_alpha = 0.0
+                    for ch in range(3):
+                        acc[i, ch] = la * last_color[i, ch] + (1.0 - la) * acc[i, ch]
+                        last_color[i, ch] = colors[g, ch]
+                        d_alpha += (colors[g, ch] - acc[i, ch]) * dpix[i, ch]
+                    last_alpha[i] = alpha
+                    d_alpha = d_alpha * T[i] - t_final[i] / (1.0 - alpha) * bg_dot[i]
+                    if raw >= ALPHA_MAX:
+                        continue  # clamped: alpha does not depend on the splat
+                    d_power = G * op * d_alpha
+                    gm0 += d_power * -(conics[g, 0] * dx + conics[g, 1] * dy)
+                    gm1 += d_power * -(conics[g, 2] * dy + conics[g, 1] * dx)
+                    gc0 += d_power * (-0.5 * dx * dx)
+                    gc1 += d_power * (-dx * dy)
+                    gc2 += d_power * (-0.5 * dy * dy)
+                    go += G * d_alpha
+            grads[k, 0], grads[k, 1], grads[k, 2], grads[k, 3], grads[k, 4] = gm0, gm1, gc0, gc1, gc2
+            grads[k, 5], grads[k, 6], grads[k, 7], grads[k, 8] = gr, gg, gb, go
+    return grads
+
+
+@numba.njit(cache=True)
+def _reduce(ids, grads, n):  # type: ignore[no-untyped-def]
+    out = np.zeros((n, 9), np.float32)
+    for k in range(ids.shape[0]):
+        g = ids[k]
+        for c in range(9):
+            out[g, c] += grads[k, c]
+    return out
+
+
+def rasterize_forward(
+    means2d: F32, conics: F32, colors: F32, opacities: F32, depths: F32, radii: NDArray[np.int32],
+    width: int, height: int, background: F32,
+) -> tuple[F32, F32, NDArray[np.int64], Binning]:  # fmt: skip
+    """Image ``(H, W, 3)``, final transmittance, per-pixel list ends, and the binning (for backward)."""
+    binning = bin_gaussians(means2d, radii, depths, width, height)
+    image, final_t, last = _forward(binning.ids, binning.ranges, binning.tiles_x, width, height, means2d, conics, colors,
+                                    opacities, background)  # fmt: skip
+    return image, final_t, last, binning
+
+
+def rasterize_backward(
+    binning: Binning, means2d: F32, conics: F32, colors: F32, opacities: F32, background: F32, final_t: F32,
+    last: NDArray[np.int64], grad_image: F32,
+) -> tuple[F32, F32, F32, F32]:  # fmt: skip
+    """Gradients w.r.t. means2d ``(N, 2)``, conics ``(N, 3)``, colours ``(N, 3)``, opacities ``(N,)``."""
+    h, w = final_t.shape
+    grads = _backward(binning.ids, binning.ranges, binning.tiles_x, w, h, means2d, conics, colors, opacities, background,
+                      final_t, last, grad_image)  # fmt: skip
+    total = _reduce(binning.ids, grads, len(means2d))
+    return total[:, 0:2], total[:, 2:5], total[:, 5:8], total[:, 8]

@@ -1,0 +1,469 @@
+"""3DGS training on the CPU (or gsplat-free CUDA tensors): L1 + D-SSIM, Adam with 3DGS's
+per-parameter learning rates, adaptive density control, held-out evaluation, checkpoints.
+
+The schedule follows Kerbl et al. 2023 for 30,000 iterations (densify every 100 from 500 to
+15,000, opacity reset every 3,000, one more SH degree every 1,000) and is scaled to the
+iteration count, so a short CPU run keeps the same shape.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from wildsplat.errors import WildsplatError
+from wildsplat.io.atomic import atomic_file
+from wildsplat.io.colmap import read_model
+from wildsplat.io.ply import read_cloud
+from wildsplat.metrics import psnr, ssim
+from wildsplat.reconstruction import Reconstruction
+from wildsplat.splat.model import PARAMS, Gaussians
+from wildsplat.splat.render import Camera, RenderInfo, quat_to_rotmat, render
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: Literal["3dgs"] = "3dgs"
+    iterations: int = 30_000
+    resolution: int = 0
+    """Long side of the training images in pixels; 0 keeps the run's images."""
+    sh_degree: int = 3
+    init_gaussians: int = 100_000
+    """The initial cloud is voxel-downsampled to about this many points."""
+    max_gaussians: int = 1_000_000
+    """Densification never grows the model beyond this (memory)."""
+    lambda_dssim: float = 0.2
+    lr_means: float = 1.6e-4
+    """Times the scene extent; decays exponentially to ``lr_means_final``."""
+    lr_means_final: float = 1.6e-6
+    lr_sh_dc: float = 2.5e-3
+    lr_sh_rest: float = 2.5e-3 / 20
+    lr_opacity: float = 0.05
+    lr_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    densify_from: int = 500
+    densify_until: int = 15_000
+    densify_every: int = 100
+    """Not scaled: the positional-gradient statistics need this many views to mean anything."""
+    opacity_reset_every: int = 3_000
+    sh_up_every: int = 1_000
+    """Schedule steps for a 30,000-iteration run (all but ``densify_every``); scaled by
+    ``iterations / 30000``, the opacity reset to no less than every 1,000 iterations (the model
+    needs that long to recover from one)."""
+    densify_grad_threshold: float = 0.0002
+    """Mean view-space positional gradient (NDC units, as 3DGS) above which a Gaussian densifies."""
+    percent_dense: float = 0.01
+    """Clone below, split above this fraction of the scene extent."""
+    prune_opacity: float = 0.005
+    test_every: int = 8
+    """Every n-th image (sorted by name) is held out for evaluation."""
+    evaluations: int = 3
+    """Held-out evaluations during training, besides the final one."""
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    seed: int = 0
+    threads: int = -1
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": {"iterations": 3_000, "resolution": 256, "init_gaussians": 60_000, "max_gaussians": 200_000},
+}
+"""``cpu``: about 15 minutes on one core of the development machine (docs/BENCHMARKS.md)."""
+
+
+@dataclass
+class View:
+    name: str
+    camera: Camera
+    image: torch.Tensor
+    """``(H, W, 3)`` float in [0, 1]."""
+
+
+def _scaled_camera(rec: Reconstruction, image_id: int, scale: float, width: int, height: int) -> Camera:
+    im = rec.images[image_id]
+    cam = rec.cameras[im.camera_id]
+    (fx, fy), (cx, cy) = cam.focal, cam.principal_point
+    sx, sy = width / cam.width, height / cam.height
+    f32 = torch.float32
+    return Camera(
+        torch.tensor(im.R, dtype=f32), torch.tensor(im.tvec, dtype=f32), fx * sx, fy * sy, cx * sx, cy * sy, width, height
+    )
+
+
+def load_views(run_dir: Path, resolution: int) -> tuple[list[View], Reconstruction]:
+    """Undistorted cameras (sparse/0) and images (images/) of an exported run folder."""
+    sparse, images = run_dir / "sparse" / "0", run_dir / "images"
+    if not (sparse / "images.bin").exists() and not (sparse / "images.txt").exists():
+        raise WildsplatError(f"{run_dir} has no cameras (sparse/0): run 'wildsplat run' or 'wildsplat sfm' first")
+    rec = read_model(sparse)
+    for cam in rec.cameras.values():
+        if cam.has_distortion or cam.model not in ("PINHOLE", "SIMPLE_PINHOLE"):
+            raise WildsplatError(f"camera {cam.id} is {cam.model} with lens distortion; splats train on undistorted cameras: "
+                                 "run 'wildsplat export' on the run folder first")  # fmt: skip
+    views = []
+    for iid in sorted(rec.images, key=lambda i: rec.images[i].name):
+        im = rec.images[iid]
+        bgr = cv2.imread(str(images / im.name), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise WildsplatError(f"{images / im.name} is missing or not an image: run 'wildsplat export {run_dir}'")
+        h, w = bgr.shape[:2]
+        scale = 1.0 if resolution <= 0 else min(1.0, resolution / max(w, h))
+        if scale < 1.0:
+            w, h = round(w * scale), round(h * scale)
+            bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)
+        rgb = torch.from_numpy(np.ascontiguousarray(bgr[:, :, ::-1])).float() / 255.0
+        views.append(View(im.name, _scaled_camera(rec, iid, scale, w, h), rgb))
+    return views, rec
+
+
+def ssim_torch(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Differentiable SSIM (11x11 Gaussian window, sigma 1.5, zero padding as 3DGS's loss)."""
+    x = img.permute(2, 0, 1)[None]
+    y = ref.permute(2, 0, 1)[None]
+    g = torch.exp(-((torch.arange(11, dtype=x.dtype) - 5) ** 2) / (2 * 1.5**2))
+    g = g / g.sum()
+    # Five maps blurred at once, the separable window as two 1-D passes.
+    stack = torch.cat([x, y, x * x, y * y, x * y], 1)
+    rows = g.reshape(1, 1, 1, 11).expand(15, 1, 1, 11).contiguous()
+    blurred = F.conv2d(F.conv2d(stack, rows, padding=(0, 5), groups=15), rows.transpose(2, 3), padding=(5, 0), groups=15)
+    mu_x, mu_y, exx, eyy, exy = blurred.split(3, 1)
+    sxx, syy, sxy = exx - mu_x**2, eyy - mu_y**2, exy - mu_x * mu_y
+    c1, c2 = 0.01**2, 0.03**2
+    return (((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))).mean()
+
+
+class Adam:
+    """Adam over a dict of tensors whose first dimension (the Gaussians) changes with densification."""
+
+    def __init__(self, params: dict[str, torch.Tensor], betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-15) -> None:
+        self.m = {k: torch.zeros_like(v) for k, v in params.items()}
+        self.v = {k: torch.zeros_like(v) for k, v in params.items()}
+        self.step_count = 0
+        self.betas, self.eps = betas, eps
+
+    @torch.no_grad()
+    def step(self, params: dict[str, torch.Tensor], lrs: dict[str, float]) -> None:
+        self.step_count += 1
+        b1, b2 = self.betas
+        c1, c2 = 1 - b1**self.step_count, 1 - b2**self.step_count
+        for k, p in params.items():
+            if p.grad is None:
+                continue
+            self.m[k].mul_(b1).add_(p.grad, alpha=1 - b1)
+            self.v[k].mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
+            p.addcdiv_(self.m[k] / c1, (self.v[k] / c2).sqrt_().add_(self.eps), value=-lrs[k])
+
+    def select(self, keep: torch.Tensor) -> None:
+        for d in (self.m, self.v):
+            for k in d:
+                d[k] = d[k][keep]
+
+    def extend(self, count: int) -> None:
+        for d in (self.m, self.v):
+            for k in d:
+                d[k] = torch.cat([d[k], torch.zeros((count, *d[k].shape[1:]), dtype=d[k].dtype)])
+
+
+def _voxel_subsample(xyz: np.ndarray, rgb: np.ndarray, budget: int) -> tuple[np.ndarray, np.ndarray]:
+    """About ``budget`` points, one per occupied voxel, the voxel size found by bisection."""
+    if len(xyz) <= budget:
+        return xyz, rgb
+    lo, hi = 0.0, float(np.max(xyz.max(0) - xyz.min(0)))
+    keep = np.arange(len(xyz))
+    for _ in range(30):
+        size = (lo + hi) / 2
+        _, first = np.unique(np.floor((xyz - xyz.min(0)) / size).astype(np.int64), axis=0, return_index=True)
+        if len(first) > budget:
+            lo = size
+        else:
+            hi, keep = size, first
+        if abs(len(first) - budget) < 0.05 * budget:
+            keep = first
+            break
+    return xyz[keep], rgb[keep]
+
+
+@dataclass
+class TrainResult:
+    gaussians: Gaussians
+    metrics: dict[str, Any]
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class Trainer:
+    def __init__(self, views: list[View], gaussians: Gaussians, cfg: TrainConfig, extent: float) -> None:
+        self.cfg = cfg
+        self.test = [v for k, v in enumerate(views) if cfg.test_every > 0 and k % cfg.test_every == 0]
+        self.train = [v for k, v in enumerate(views) if not (cfg.test_every > 0 and k % cfg.test_every == 0)]
+        if not self.train:
+            raise WildsplatError("no training views left after holding out every n-th image; lower --test-every")
+        self.params = {k: v.detach().clone().requires_grad_(True) for k, v in gaussians.tensors().items()}
+        self.adam = Adam(self.params)
+        self.extent = extent
+        self.iteration = 0
+        self.sh_active = 0
+        self.background = torch.tensor(cfg.background, dtype=torch.float32)
+        self._reset_stats()
+        self.rng = np.random.default_rng(cfg.seed)
+        self.history: list[dict[str, float]] = []
+
+    # -- schedule, scaled to the run length
+    def at(self, step: int) -> int:
+        return max(1, round(step * self.cfg.iterations / 30_000))
+
+    def _reset_stats(self) -> None:
+        n = len(self.params["means"])
+        self.grad_accum = torch.zeros(n)
+        self.denom = torch.zeros(n)
+        self.max_radii = torch.zeros(n)
+
+    def gaussians(self) -> Gaussians:
+        return Gaussians.from_tensors({k: v.detach() for k, v in self.params.items()})
+
+    def render(self, cam: Camera, sh_degree: int | None = None) -> tuple[torch.Tensor, RenderInfo]:
+        p = self.params
+        degree = self.sh_active if sh_degree is None else sh_degree
+        sh = torch.cat([p["sh_dc"], p["sh_rest"]], 1)
+        info = RenderInfo()
+        image, _ = render(cam, p["means"], p["log_scales"], p["quats"], p["logit_opacities"], sh, degree, self.background, info)
+        return image, info
+
+    def lrs(self) -> dict[str, float]:
+        c = self.cfg
+        t = min(self.iteration / max(c.iterations, 1), 1.0)
+        lr_means = math.exp((1 - t) * math.log(c.lr_means) + t * math.log(c.lr_means_final)) * self.extent
+        return {"means": lr_means, "log_scales": c.lr_scales, "quats": c.lr_quats, "logit_opacities": c.lr_opacity,
+                "sh_dc": c.lr_sh_dc, "sh_rest": c.lr_sh_rest}  # fmt: skip
+
+    def step(self) -> dict[str, float]:
+        cfg = self.cfg
+        self.iteration += 1
+        if self.iteration % self.at(cfg.sh_up_every) == 0:
+            self.sh_active = min(self.sh_active + 1, cfg.sh_degree)
+        view = self.train[int(self.rng.integers(len(self.train)))]
+        image, info = self.render(view.camera)
+        l1 = (image - view.image).abs().mean()
+        loss = (1 - cfg.lambda_dssim) * l1 + cfg.lambda_dssim * (1 - ssim_torch(image, view.image))
+        for v in self.params.values():
+            v.grad = None
+        loss.backward()
+        with torch.no_grad():
+            radii = torch.from_numpy(info.radii)
+            visible = radii > 0
+            g = torch.from_numpy(info.means2d_grad)
+            ndc = torch.stack([g[:, 0] * view.camera.width / 2, g[:, 1] * view.camera.height / 2], 1).norm(dim=1)
+            self.grad_accum[visible] += ndc[visible]
+            self.denom[visible] += 1
+            self.max_radii[visible] = torch.maximum(self.max_radii[visible], radii[visible].float())
+        self.adam.step(self.params, self.lrs())
+        if self.at(cfg.densify_from) <= self.iteration <= self.at(cfg.densify_until):
+            reset_every = max(self.at(cfg.opacity_reset_every), min(1_000, cfg.opacity_reset_every))
+            if self.iteration % cfg.densify_every == 0:
+                self.densify(prune_big=self.iteration > reset_every)
+            if self.iteration % reset_every == 0:
+                self.reset_opacity()
+        mse = float(((image.detach() - view.image) ** 2).mean())
+        return {"loss": float(loss.detach()), "psnr": -10 * math.log10(max(mse, 1e-12))}
+
+    @torch.no_grad()
+    def densify(self, prune_big: bool) -> None:
+        cfg, p = self.cfg, self.params
+        grads = self.grad_accum / self.denom.clamp(min=1)
+        max_scale = torch.exp(p["log_scales"]).max(dim=1).values
+        hot = grads >= cfg.densify_grad_threshold
+        room = cfg.max_gaussians - len(grads)
+        if room <= 0:
+            hot[:] = False
+        elif int(hot.sum()) > room // 2:  # a split adds two; keep the hottest that fit
+            order = torch.argsort(torch.where(hot, grads, torch.zeros_like(grads)), descending=True)
+            hot[:] = False
+            hot[order[: room // 2]] = True
+        small = max_scale <= cfg.percent_dense * self.extent
+        clone, split = hot & small, hot & ~small
+        new: dict[str, torch.Tensor] = {k: v[clone] for k, v in p.items()}
+        if split.any():
+            # Two samples from each large Gaussian, 1.6 times smaller (3DGS's split).
+            s = torch.exp(p["log_scales"][split]).repeat(2, 1)
+            R = quat_to_rotmat(p["quats"][split]).repeat(2, 1, 1)
+            offset = (R @ (torch.randn_like(s) * s)[:, :, None])[:, :, 0]
+            part = {k: v[split].repeat(2, *([1] * (v.dim() - 1))) for k, v in p.items()}
+            part["means"] = part["means"] + offset
+            part["log_scales"] = torch.log(s / 1.6)
+            new = {k: torch.cat([new[k], part[k]]) for k in p}
+        n_old, n_new = len(grads), len(new["means"])
+        for k in PARAMS:
+            p[k] = torch.cat([p[k].detach(), new[k]]).requires_grad_(True)
+        self.adam.extend(n_new)
+        opacity = torch.sigmoid(p["logit_opacities"][:, 0])
+        prune = opacity < cfg.prune_opacity
+        prune[:n_old] |= split
+        if prune_big:
+            max_radii = torch.cat([self.max_radii, torch.zeros(n_new)])
+            prune |= (max_radii > 20) | (torch.exp(p["log_scales"]).max(dim=1).values > 0.1 * self.extent)
+        keep = ~prune
+        for k in PARAMS:
+            p[k] = p[k].detach()[keep].requires_grad_(True)
+        self.adam.select(keep)
+        self._reset_stats()
+
+    @torch.no_grad()
+    def reset_opacity(self) -> None:
+        p = self.params
+        cap = math.log(0.01 / 0.99)
+        p["logit_opacities"] = torch.clamp(p["logit_opacities"].detach(), max=cap).requires_grad_(True)
+        self.adam.m["logit_opacities"].zero_()
+        self.adam.v["logit_opacities"].zero_()
+
+    @torch.no_grad()
+    def evaluate(self, out_dir: Path | None = None) -> dict[str, float]:
+        views = self.test or self.train
+        ps, ss = [], []
+        for v in views:
+            image, _ = self.render(v.camera, self.sh_active)
+            img = image.clamp(0, 1).numpy()
+            ref = v.image.numpy()
+            ps.append(psnr(img, ref))
+            ss.append(ssim(img, ref))
+            if out_dir is not None:
+                side = (np.concatenate([ref, img], 1) * 255).round().astype(np.uint8)
+                out_dir.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(out_dir / f"{Path(v.name).stem}.png"), side[:, :, ::-1])
+        return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "views": len(views),
+                "held_out": bool(self.test)}  # fmt: skip
+
+    def state(self) -> dict[str, Any]:
+        return {"params": {k: v.detach() for k, v in self.params.items()}, "m": self.adam.m, "v": self.adam.v,
+                "adam_step": self.adam.step_count, "iteration": self.iteration, "sh_active": self.sh_active,
+                "rng": self.rng.bit_generator.state, "history": self.history, "config": asdict(self.cfg)}  # fmt: skip
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self.params = {k: v.clone().requires_grad_(True) for k, v in state["params"].items()}
+        self.adam.m, self.adam.v, self.adam.step_count = state["m"], state["v"], state["adam_step"]
+        self.iteration, self.sh_active = state["iteration"], state["sh_active"]
+        self.rng.bit_generator.state = state["rng"]
+        self.history = state["history"]
+        self._reset_stats()
+
+
+@torch.no_grad()
+def render_orbit(trainer: Trainer, views: list[View], path: Path, frames: int = 48) -> None:
+    """A GIF along the capture path: rotations slerped and centres interpolated between
+    consecutive cameras (by name), closed into a loop."""
+    from PIL import Image as PILImage
+    from scipy.spatial.transform import Rotation, Slerp
+
+    cams = [v.camera for v in views]
+    Rs = Rotation.from_matrix(np.stack([c.R.numpy() for c in cams]).astype(np.float64))
+    centers = np.stack([c.center.numpy() for c in cams]).astype(np.float64)
+    keys = np.arange(len(cams) + 1)
+    slerp = Slerp(keys, Rotation.concatenate([Rs, Rs[:1]]))
+    loop = np.concatenate([centers, centers[:1]])
+    images = []
+    for s in np.linspace(0, len(cams), frames, endpoint=False):
+        k, f = int(s), s - int(s)
+        R = slerp([s]).as_matrix()[0]
+        center = (1 - f) * loop[k] + f * loop[k + 1]
+        ref = cams[0]
+        cam = Camera(torch.tensor(R, dtype=torch.float32), torch.tensor(-R @ center, dtype=torch.float32), ref.fx, ref.fy,
+                     ref.cx, ref.cy, ref.width, ref.height)  # fmt: skip
+        image, _ = trainer.render(cam)
+        images.append(PILImage.fromarray((image.clamp(0, 1).numpy() * 255).round().astype(np.uint8)))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_file(path) as tmp:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=80, loop=0)
+
+
+def estimate_memory(num_gaussians: int, width: int, height: int, sh_degree: int) -> int:
+    """Bytes a training step needs at most, roughly: parameters with gradients and both Adam
+    moments, autograd intermediates of the projection, and the rasterizer's per-entry buffers
+    (about 8 tiles per Gaussian)."""
+    per = 4 * (3 + 3 + 4 + 1 + 3 * (sh_degree + 1) ** 2)
+    return int(num_gaussians * (per * 4 + 4 * 120 + 8 * 44) + width * height * 3 * 4 * 40)
+
+
+def resolve_config(cfg: TrainConfig, preset: str | None) -> TrainConfig:
+    if preset is None:
+        return cfg
+    if preset not in PRESETS:
+        raise WildsplatError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+    return replace(cfg, **PRESETS[preset])
+
+
+def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False, progress: bool = True) -> TrainResult:
+    """Train Gaussians on an exported run folder; writes ``splats/`` and returns the metrics."""
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+        os.environ["NUMBA_NUM_THREADS"] = str(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out = run_dir / "splats"
+    cloud_path = run_dir / "points3D.ply"
+    if not cloud_path.exists():
+        raise WildsplatError(f"{run_dir} has no points3D.ply: run 'wildsplat run' or 'wildsplat sfm' first")
+    t0 = time.perf_counter()
+    views, _ = load_views(run_dir, cfg.resolution)
+    cloud = read_cloud(cloud_path)
+    w, h = views[0].camera.width, views[0].camera.height
+    need = estimate_memory(cfg.max_gaussians, w, h, cfg.sh_degree)
+    available = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    if need > 0.8 * available:
+        raise WildsplatError(
+            f"--max-gaussians {cfg.max_gaussians} at {w}x{h} needs about {need / 2**30:.1f} GiB, more than 80% of this "
+            f"machine's {available / 2**30:.1f} GiB: lower --max-gaussians or --resolution"
+        )
+    xyz, rgb = _voxel_subsample(cloud.xyz.astype(np.float64), cloud.rgb, cfg.init_gaussians)
+    centers = torch.stack([v.camera.center for v in views])
+    extent = 1.1 * float((centers - centers.mean(0)).norm(dim=1).max())
+    trainer = Trainer(views, Gaussians.from_points(xyz, rgb, cfg.sh_degree), cfg, max(extent, 1e-6))
+    checkpoint = out / "checkpoint.pt"
+    if resume:
+        if not checkpoint.exists():
+            raise WildsplatError(f"nothing to resume: {checkpoint} does not exist")
+        trainer.load_state(torch.load(checkpoint, weights_only=False))
+        log.info("resuming at iteration %d", trainer.iteration)
+    timings = {"load": time.perf_counter() - t0}
+    eval_at = {round(cfg.iterations * (k + 1) / (cfg.evaluations + 1)) for k in range(cfg.evaluations)}
+    t0 = time.perf_counter()
+    with tqdm(total=cfg.iterations, initial=trainer.iteration, desc="train", disable=not progress) as bar:
+        while trainer.iteration < cfg.iterations:
+            t_step = time.perf_counter()
+            stats = trainer.step()
+            if trainer.iteration % 10 == 0 or trainer.iteration == cfg.iterations:
+                bar.set_postfix(loss=f"{stats['loss']:.4f}", psnr=f"{stats['psnr']:.2f}", n=len(trainer.params["means"]),
+                                s_it=f"{time.perf_counter() - t_step:.2f}")  # fmt: skip
+            bar.update(1)
+            if trainer.iteration in eval_at:
+                trainer.history.append({"iteration": trainer.iteration, **trainer.evaluate()})
+                _save(checkpoint, trainer.state())
+    timings["train"] = time.perf_counter() - t0
+    final = trainer.evaluate(out / "renders")
+    # A resumed run that had nothing left to do evaluates again; keep one entry per iteration.
+    trainer.history = [h for h in trainer.history if h["iteration"] != trainer.iteration]
+    trainer.history.append({"iteration": trainer.iteration, **final})
+    gaussians = trainer.gaussians()
+    gaussians.write_ply(out / "point_cloud.ply")
+    _save(checkpoint, trainer.state())
+    t0 = time.perf_counter()
+    render_orbit(trainer, trainer.train, out / "orbit.gif")
+    timings["orbit"] = time.perf_counter() - t0
+    metrics = {"model": cfg.model, "test": final, "history": trainer.history, "gaussians": len(gaussians),
+               "iterations": trainer.iteration, "resolution": [w, h], "train_views": len(trainer.train),
+               "test_views": len(trainer.test)}  # fmt: skip
+    return TrainResult(gaussians, metrics, timings)
+
+
+def _save(path: Path, state: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_file(path) as tmp:
+        torch.save(state, tmp)
