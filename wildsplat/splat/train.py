@@ -59,6 +59,7 @@ class TrainConfig:
     densify_every: int = 100
     """Not scaled: the positional-gradient statistics need this many views to mean anything."""
     opacity_reset_every: int = 3_000
+    """0: never reset opacities (short runs: a reset costs more than it can win back)."""
     sh_up_every: int = 1_000
     """Schedule steps for a 30,000-iteration run (all but ``densify_every``); scaled by
     ``iterations / 30000``, the opacity reset to no less than every 1,000 iterations (the model
@@ -78,9 +79,11 @@ class TrainConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "cpu": {"iterations": 3_000, "resolution": 256, "init_gaussians": 60_000, "max_gaussians": 200_000},
+    "cpu": {"iterations": 3_000, "resolution": 256, "init_gaussians": 60_000, "max_gaussians": 200_000, "opacity_reset_every": 0},
 }
-"""``cpu``: about 15 minutes on one core of the development machine (docs/BENCHMARKS.md)."""
+"""``cpu``: at most 15 minutes on one core of the development machine (docs/BENCHMARKS.md). No
+opacity reset: on the synthetic scene a reset at iteration 1,000 of 3,000 took the held-out PSNR
+from 32.6 dB to 19.5 dB, and 2,000 iterations won back only 29.2 dB."""
 
 
 @dataclass
@@ -271,8 +274,8 @@ class Trainer:
         if self.at(cfg.densify_from) <= self.iteration <= self.at(cfg.densify_until):
             reset_every = max(self.at(cfg.opacity_reset_every), min(1_000, cfg.opacity_reset_every))
             if self.iteration % cfg.densify_every == 0:
-                self.densify(prune_big=self.iteration > reset_every)
-            if self.iteration % reset_every == 0:
+                self.densify(prune_big=0 < reset_every < self.iteration)
+            if reset_every and self.iteration % reset_every == 0:
                 self.reset_opacity()
         mse = float(((image.detach() - view.image) ** 2).mean())
         return {"loss": float(loss.detach()), "psnr": -10 * math.log10(max(mse, 1e-12))}

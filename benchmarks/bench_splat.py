@@ -1,0 +1,165 @@
+"""CPU splatting: step time against a pure-PyTorch rasterizer, peak memory, and training quality.
+
+    NUMBA_NUM_THREADS=1 taskset -c 0 .venv/bin/python benchmarks/bench_splat.py [--only step,memory,synthetic,dtu24]
+
+step:      one training step (render + L1/D-SSIM loss + backward + Adam) at 512x384 with 100k
+           Gaussians on the synthetic scene: ours, and the same step with PyTorch's projection and
+           the pure-PyTorch tile rasterizer (autograd), in the same run.
+memory:    peak resident memory of training steps with 300k Gaussians at 512x384 (a subprocess).
+synthetic: the CPU preset on the synthetic scene (24 views, true cameras, every 8th held out),
+           256x192, 3,000 iterations.
+dtu24:     the CPU preset on dtu24 with its ground-truth cameras; the initial cloud is our own SfM's
+           sparse cloud, Sim(3)-aligned to the ground-truth frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import wildsplat  # noqa: F401 -- import order: cv2 before pycolmap
+from wildsplat.io.colmap import write_model
+from wildsplat.io.ply import write_cloud
+from wildsplat.io.reference import read_reference, sorted_image_names
+from wildsplat.metrics import align_reconstruction
+from wildsplat.reconstruction import DenseCloud
+from wildsplat.splat.model import Gaussians
+from wildsplat.splat.render import project
+from wildsplat.splat.torch_raster import rasterize_torch
+from wildsplat.splat.train import PRESETS, TrainConfig, Trainer, View, _scaled_camera, ssim_torch, train
+from wildsplat.synthetic import SceneConfig, SyntheticScene, noisy_dense_cloud, write_training_run
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def synthetic_trainer(n: int) -> Trainer:
+    scene = SyntheticScene(SceneConfig(num_views=8))
+    cloud, _ = noisy_dense_cloud(scene, num_surface=n * 2 // 3, num_background=n - n * 2 // 3, floater_fraction=0.0, noise=0.0)
+    gaussians = Gaussians.from_points(cloud.xyz[:n], np.full((n, 3), 128, np.uint8), 3)
+    rec = scene.reconstruction
+    views = [View(rec.images[i].name, _scaled_camera(rec, i, 1.0, 512, 384), torch.from_numpy(scene.render(i)[0]).float() / 255)
+             for i in sorted(rec.images)]  # fmt: skip
+    trainer = Trainer(views, gaussians, TrainConfig(densify_from=10**9), 5.0)
+    trainer.sh_active = 3
+    return trainer
+
+
+def torch_step(trainer: Trainer) -> None:
+    """The same step with autograd through PyTorch projection and the PyTorch rasterizer."""
+    p, view = trainer.params, trainer.train[0]
+    sh = torch.cat([p["sh_dc"], p["sh_rest"]], 1)
+    proj = project(view.camera, p["means"], p["log_scales"], p["quats"], p["logit_opacities"], sh, 3)
+    image = rasterize_torch(proj, view.camera.width, view.camera.height, trainer.background)
+    loss = 0.8 * (image - view.image).abs().mean() + 0.2 * (1 - ssim_torch(image, view.image))
+    for v in p.values():
+        v.grad = None
+    loss.backward()
+    trainer.adam.step(p, trainer.lrs())
+
+
+def bench_step() -> None:
+    torch.set_num_threads(1)
+    trainer = synthetic_trainer(100_000)
+    for _ in range(2):
+        trainer.step()  # compile / warm caches
+    ours = []
+    for _ in range(10):
+        t0 = time.perf_counter()
+        trainer.step()
+        ours.append(time.perf_counter() - t0)
+    ref = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        torch_step(trainer)
+        ref.append(time.perf_counter() - t0)
+    a, b = float(np.median(ours)), float(np.median(ref))
+    print(f"| step, 512x384, 100k Gaussians, one core | ours {a:.3f} s (median of 10) | PyTorch autograd {b:.2f} s "
+          f"(median of 2) | ratio {b / a:.1f}x |", flush=True)  # fmt: skip
+
+
+def bench_memory_child() -> None:
+    torch.set_num_threads(1)
+    trainer = synthetic_trainer(300_000)
+    for _ in range(3):
+        trainer.step()
+    print(
+        json.dumps({"maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, "gaussians": len(trainer.params["means"])})
+    )
+
+
+def bench_memory() -> None:
+    out = subprocess.run([sys.executable, __file__, "--memory-child"], capture_output=True, text=True, check=True)
+    stats = json.loads(out.stdout.strip().splitlines()[-1])
+    print(
+        f"| peak memory, 3 steps with {stats['gaussians']} Gaussians at 512x384 | {stats['maxrss_kb'] / 2**20:.2f} GiB |",
+        flush=True,
+    )
+
+
+def bench_train(name: str, run: Path) -> None:
+    cfg = TrainConfig(**PRESETS["cpu"], threads=1)
+    t0 = time.perf_counter()
+    result = train(run, cfg, progress=False)
+    dt = time.perf_counter() - t0
+    m = result.metrics
+    hist = ", ".join(f"{h['iteration']}: {h['psnr']:.2f}" for h in m["history"])
+    cells = [name, "x".join(map(str, m["resolution"])), str(m["iterations"]), str(m["gaussians"]),
+             f"{m['train_views']} / {m['test_views']}", f"{m['test']['psnr']:.2f} dB", f"{m['test']['ssim']:.4f}",
+             f"{dt / 60:.1f} min", hist]  # fmt: skip
+    print("| " + " | ".join(cells) + " |", flush=True)
+
+
+def dtu_run(out: Path) -> Path:
+    """dtu24 with its true cameras, and our SfM's points moved into their frame."""
+    from wildsplat.sfm.incremental import OwnSfmConfig, run_own
+
+    image_dir = DATA / "dtu24" / "image"
+    ref = read_reference(DATA / "dtu24" / "cameras.npz", image_dir, (200.0, 0.0), 0.32)
+    est = run_own(image_dir, sorted_image_names(image_dir), OwnSfmConfig(num_threads=1), progress=False).reconstruction
+    sim3, _ = align_reconstruction(est, ref)
+    xyz = sim3.apply(est.points_xyz()).astype(np.float32)
+    (out / "images").mkdir(parents=True)
+    for im in ref.images.values():
+        shutil.copy(image_dir / im.name, out / "images" / im.name)
+    write_model(ref, out / "sparse" / "0")
+    write_cloud(out / "points3D.ply", DenseCloud(xyz, est.points_rgb()))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--only", default="step,memory,synthetic,dtu24")
+    parser.add_argument("--memory-child", action="store_true")
+    args = parser.parse_args()
+    if args.memory_child:
+        bench_memory_child()
+        return
+    only = args.only.split(",")
+    torch.set_num_threads(1)
+    if "step" in only:
+        bench_step()
+    if "memory" in only:
+        bench_memory()
+    print("| scene | resolution | iterations | Gaussians | train / test views | test PSNR | test SSIM | time | PSNR history |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        if "synthetic" in only:
+            run = Path(tmp) / "synthetic"
+            write_training_run(run, SceneConfig(num_views=24), num_points=200_000)
+            bench_train("synthetic, true cameras", run)
+        if "dtu24" in only and (DATA / "dtu24").is_dir():
+            bench_train("dtu24, true cameras", dtu_run(Path(tmp) / "dtu24"))
+
+
+if __name__ == "__main__":
+    main()
