@@ -87,7 +87,8 @@ def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys):
     _one_line_error(capsys, ["run", str(tmp_path / "junk.txt"), "-o", str(out), "--quiet"], "neither a folder")
     assert not out.exists()
     _one_line_error(capsys, ["eval", str(tmp_path), "--reference", str(tmp_path / "r.json")], "no sparse/0")
-    _one_line_error(capsys, ["train"], "not available")
+    _one_line_error(capsys, ["pointmap"], "not available")
+    _one_line_error(capsys, ["train", str(tmp_path), "--model", "2dgs"], "not available")
 
 
 @pytest.mark.parametrize(("engine", "message"), [("colmap", "registered none"), ("own", "no two of the 3 images overlap")])
