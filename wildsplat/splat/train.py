@@ -272,7 +272,7 @@ class Trainer:
             self.max_radii[visible] = torch.maximum(self.max_radii[visible], radii[visible].float())
         self.adam.step(self.params, self.lrs())
         if self.at(cfg.densify_from) <= self.iteration <= self.at(cfg.densify_until):
-            reset_every = max(self.at(cfg.opacity_reset_every), min(1_000, cfg.opacity_reset_every))
+            reset_every = max(self.at(cfg.opacity_reset_every), 1_000) if cfg.opacity_reset_every else 0
             if self.iteration % cfg.densify_every == 0:
                 self.densify(prune_big=0 < reset_every < self.iteration)
             if reset_every and self.iteration % reset_every == 0:
