@@ -14,7 +14,7 @@ from wildsplat.errors import WildsplatError
 from wildsplat.io.colmap import read_model, write_model
 from wildsplat.io.ply import read_vertices
 from wildsplat.splat.model import Gaussians
-from wildsplat.splat.train import TrainConfig, Trainer, load_views, train
+from wildsplat.splat.train import TrainConfig, Trainer, load_views, schedule, train
 from wildsplat.synthetic import SceneConfig, write_training_run
 
 SMALL = SceneConfig(num_views=9, width=128, height=96, focal=105.0)
@@ -91,3 +91,15 @@ def test_cli_trains_and_reports(small_run: Path) -> None:
     summary = json.loads((small_run / "summary.json").read_text())
     assert summary["train"]["iterations"] == 30 and "train.train" in summary["timings"]
     assert "Gaussian splats" in (small_run / "report.md").read_text()
+
+
+def test_schedule_scales_with_the_run_length() -> None:
+    def events(cfg: TrainConfig) -> tuple[list[int], list[int]]:
+        steps = [schedule(cfg, it) for it in range(1, cfg.iterations + 1)]
+        return [i + 1 for i, s in enumerate(steps) if s[0]], [i + 1 for i, s in enumerate(steps) if s[2]]
+
+    densify, reset = events(TrainConfig(iterations=30_000))
+    assert densify[0] == 500 and densify[-1] == 15_000 and reset == [3_000, 6_000, 9_000, 12_000, 15_000]
+    densify, reset = events(TrainConfig(iterations=3_000))
+    assert densify == list(range(100, 1_501, 100)) and reset == [1_000]
+    assert events(TrainConfig(iterations=3_000, opacity_reset_every=0))[1] == []

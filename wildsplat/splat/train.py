@@ -205,6 +205,19 @@ class TrainResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+def scaled(cfg: TrainConfig, step: int) -> int:
+    """A step of the 30,000-iteration schedule, scaled to ``cfg.iterations``."""
+    return max(1, round(step * cfg.iterations / 30_000))
+
+
+def schedule(cfg: TrainConfig, iteration: int) -> tuple[bool, bool, bool]:
+    """Whether ``iteration`` densifies, prunes large Gaussians when it does, and resets opacities."""
+    if not scaled(cfg, cfg.densify_from) <= iteration <= scaled(cfg, cfg.densify_until):
+        return False, False, False
+    reset_every = max(scaled(cfg, cfg.opacity_reset_every), 1_000) if cfg.opacity_reset_every else 0
+    return iteration % cfg.densify_every == 0, 0 < reset_every < iteration, bool(reset_every) and iteration % reset_every == 0
+
+
 class Trainer:
     def __init__(self, views: list[View], gaussians: Gaussians, cfg: TrainConfig, extent: float) -> None:
         self.cfg = cfg
@@ -221,10 +234,6 @@ class Trainer:
         self._reset_stats()
         self.rng = np.random.default_rng(cfg.seed)
         self.history: list[dict[str, float]] = []
-
-    # -- schedule, scaled to the run length
-    def at(self, step: int) -> int:
-        return max(1, round(step * self.cfg.iterations / 30_000))
 
     def _reset_stats(self) -> None:
         n = len(self.params["means"])
@@ -253,7 +262,7 @@ class Trainer:
     def step(self) -> dict[str, float]:
         cfg = self.cfg
         self.iteration += 1
-        if self.iteration % self.at(cfg.sh_up_every) == 0:
+        if self.iteration % scaled(cfg, cfg.sh_up_every) == 0:
             self.sh_active = min(self.sh_active + 1, cfg.sh_degree)
         view = self.train[int(self.rng.integers(len(self.train)))]
         image, info = self.render(view.camera)
@@ -271,12 +280,11 @@ class Trainer:
             self.denom[visible] += 1
             self.max_radii[visible] = torch.maximum(self.max_radii[visible], radii[visible].float())
         self.adam.step(self.params, self.lrs())
-        if self.at(cfg.densify_from) <= self.iteration <= self.at(cfg.densify_until):
-            reset_every = max(self.at(cfg.opacity_reset_every), 1_000) if cfg.opacity_reset_every else 0
-            if self.iteration % cfg.densify_every == 0:
-                self.densify(prune_big=0 < reset_every < self.iteration)
-            if reset_every and self.iteration % reset_every == 0:
-                self.reset_opacity()
+        densify, prune_big, reset = schedule(cfg, self.iteration)
+        if densify:
+            self.densify(prune_big)
+        if reset:
+            self.reset_opacity()
         mse = float(((image.detach() - view.image) ** 2).mean())
         return {"loss": float(loss.detach()), "psnr": -10 * math.log10(max(mse, 1e-12))}
 
