@@ -23,6 +23,7 @@ from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import write_model
 from wildsplat.io.ply import write_cloud
 from wildsplat.io.transforms import write_transforms
+from wildsplat.pointmap import PairPointmaps
 from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
 
 Array = NDArray[np.float64]
@@ -333,3 +334,38 @@ def write_training_run(
         write_model(rec, tmp / "sparse" / "0")
         write_cloud(tmp / "points3D.ply", DenseCloud(np.concatenate(xyz).astype(np.float32), np.concatenate(rgb)))
     return scene
+
+
+def synthetic_pointmaps(
+    scene: SyntheticScene, pairs: list[tuple[int, int]], noise: float = 0.01, seed: int = 0
+) -> tuple[list[PairPointmaps], NDArray[np.uint8]]:
+    """Pairwise pointmaps as a perfect pointmap network would predict them, for image indices
+    ``pairs`` (0-based, in image-id order): both images' true points in camera i's frame, times a
+    random scale per pair (0.5 to 2), with Gaussian noise of ``noise`` times each point's distance;
+    confidence 1 where a surface was hit, 0 on the sky. Also returns the images ``(N, H, W, 3)``."""
+    rng = np.random.default_rng(seed)
+    rec = scene.reconstruction
+    ids = sorted(rec.images)
+    cam = rec.cameras[rec.images[ids[0]].camera_id]
+    h, w = cam.height, cam.width
+    xs, ys = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = cam.pixels_to_rays(np.stack([xs.ravel(), ys.ravel()], 1))
+    world, valid, images = [], [], []
+    for iid in ids:
+        rgb, depth, _ = scene.render(iid)
+        im = rec.images[iid]
+        world.append((rays * depth.reshape(-1, 1) - im.tvec) @ im.R)
+        valid.append(depth.reshape(-1) > 0)
+        images.append(rgb)
+    out = []
+    for i, j in pairs:
+        im = rec.images[ids[i]]
+        s = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
+        maps = []
+        for k in (i, j):
+            p = world[k] @ im.R.T + im.tvec
+            p = p + rng.normal(0, 1, p.shape) * noise * np.linalg.norm(p, axis=1, keepdims=True)
+            maps.append((s * p).reshape(h, w, 3).astype(np.float32))
+        out.append(PairPointmaps(i, j, maps[0], maps[1], valid[i].reshape(h, w).astype(np.float32),
+                                 valid[j].reshape(h, w).astype(np.float32)))  # fmt: skip
+    return out, np.stack(images)

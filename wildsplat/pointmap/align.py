@@ -1,0 +1,257 @@
+"""Global alignment of pairwise pointmaps (DUSt3R's, Wang et al. 2024), our own, in PyTorch.
+
+Unknowns: per image a depth map (log), a camera-to-world pose (quaternion, centre) and a focal
+length (log; the principal point stays at the image centre); per pair a similarity (quaternion,
+translation, log scale) that carries the pair's pointmaps into the world. The loss is the
+confidence-weighted distance between every image's world points and each pair's transformed
+pointmaps of it. Pair scales are normalised to a geometric mean of 1, so the scene cannot
+shrink to a point. The start comes from a maximum spanning tree over pair confidences: the
+pairs of the tree chain the images together by weighted Procrustes, which is most of the
+answer; Adam with a cosine schedule then makes every pair agree.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import minimum_spanning_tree
+from tqdm import tqdm
+
+from wildsplat.errors import WildsplatError
+from wildsplat.geometry import rotmat_to_qvec, umeyama
+from wildsplat.pointmap import PairPointmaps
+from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
+from wildsplat.splat.render import quat_to_rotmat
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AlignConfig:
+    iterations: int = 300
+    lr: float = 0.01
+    schedule: Literal["cosine", "linear"] = "cosine"
+    focal: float | None = None
+    """Known focal length in pixels (fixed); None estimates one per image."""
+    min_confidence: float = 0.0
+    """Pixels whose best confidence is at or below this leave the dense cloud out."""
+    threads: int = -1
+
+
+@dataclass
+class Alignment:
+    R: NDArray[np.float64]
+    """``(N, 3, 3)`` world-to-camera rotations."""
+    t: NDArray[np.float64]
+    focals: NDArray[np.float64]
+    depths: NDArray[np.float32]
+    """``(N, H, W)``."""
+    points: NDArray[np.float32]
+    """``(N, H, W, 3)`` world points."""
+    confidence: NDArray[np.float32]
+    """``(N, H, W)``: each pixel's highest confidence over the pairs that contain its image."""
+    losses: list[float] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def reconstruction(
+        self, names: list[str], colors: NDArray[np.uint8] | None = None, min_confidence: float = 0.0
+    ) -> Reconstruction:
+        """Cameras (PINHOLE, principal point at the centre), poses and the dense cloud."""
+        n, h, w = self.depths.shape
+        rec = Reconstruction()
+        for k in range(n):
+            rec.cameras[k + 1] = Camera(k + 1, "PINHOLE", w, h, np.array([self.focals[k], self.focals[k], w / 2, h / 2]))
+            rec.images[k + 1] = Image.from_Rt(k + 1, names[k], k + 1, self.R[k], self.t[k])
+        keep = self.confidence > min_confidence
+        rgb = np.full((n, h, w, 3), 128, np.uint8) if colors is None else colors
+        rec.dense = DenseCloud(self.points[keep].astype(np.float32), rgb[keep], self.confidence[keep].astype(np.float32))
+        return rec
+
+
+def _rays(h: int, w: int) -> torch.Tensor:
+    """Pixel offsets from the image centre ``(H*W, 2)``, COLMAP pixel centres."""
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5, indexing="ij")
+    return torch.stack([xs.reshape(-1) - w / 2, ys.reshape(-1) - h / 2], -1)
+
+
+def focal_from_pointmap(pts: NDArray[np.float64], conf: NDArray[np.float64], h: int, w: int) -> float:
+    """Least-squares focal that projects a camera-frame pointmap onto its pixels (centred principal point)."""
+    uv = _rays(h, w).numpy()
+    z = pts[:, 2]
+    ok = (z > 1e-9) & (conf > 0)
+    proj = pts[ok, :2] / z[ok, None]
+    wgt = conf[ok][:, None]
+    return float((wgt * uv[ok] * proj).sum() / max((wgt * proj * proj).sum(), 1e-12))
+
+
+def _procrustes(
+    src: NDArray[np.float64], dst: NDArray[np.float64], weight: NDArray[np.float64]
+) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
+    """Scale, rotation and translation with ``dst ~ s R src + t`` from the best-weighted points."""
+    finite = np.isfinite(src).all(1) & np.isfinite(dst).all(1) & (weight > 0)
+    if finite.sum() < 3:
+        raise WildsplatError("a pair has fewer than 3 confident points: its pointmaps cannot be aligned")
+    keep = finite & (weight >= np.quantile(weight[finite], 0.5))  # the more confident half
+    sim = umeyama(src[keep], dst[keep], with_scale=True)
+    return float(sim.scale), sim.R, sim.t
+
+
+def _mst_order(n: int, scores: dict[tuple[int, int], float]) -> list[tuple[int, int]]:
+    """Tree edges (parent, child) of a maximum spanning tree, in breadth-first order from the best-connected image."""
+    rows, cols, vals = [], [], []
+    for (i, j), s in scores.items():
+        rows.append(i)
+        cols.append(j)
+        vals.append(-s - 1.0)  # negative: scipy finds minimum trees; the offset keeps weights non-zero
+    tree = minimum_spanning_tree(coo_matrix((vals, (rows, cols)), shape=(n, n))).tocoo()
+    adj: dict[int, list[int]] = {k: [] for k in range(n)}
+    for i, j in zip(tree.row, tree.col, strict=True):
+        adj[int(i)].append(int(j))
+        adj[int(j)].append(int(i))
+    total = np.zeros(n)
+    for (i, j), s in scores.items():
+        total[[i, j]] += s
+    root = int(np.argmax(total))
+    order, seen, queue = [], {root}, deque([root])
+    while queue:
+        a = queue.popleft()
+        for b in sorted(adj[a], key=lambda b: -scores.get((min(a, b), max(a, b)), 0.0)):
+            if b not in seen:
+                seen.add(b)
+                order.append((a, b))
+                queue.append(b)
+    if len(seen) < n:
+        missing = sorted(set(range(n)) - seen)
+        raise WildsplatError(f"the pair graph does not connect every image: images {missing} are in no pair with the rest")
+    return [(root, root), *order]
+
+
+def global_align(
+    pairs: list[PairPointmaps], num_images: int, cfg: AlignConfig = AlignConfig(), progress: bool = True
+) -> Alignment:
+    """Poses, focals and depth maps of ``num_images`` images from their pairwise pointmaps."""
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    if not pairs:
+        raise WildsplatError("global alignment needs at least one pair of pointmaps")
+    h, w = pairs[0].pts_i.shape[:2]
+    t0 = time.perf_counter()
+    f64 = torch.float64
+    ei = torch.tensor([p.i for p in pairs])
+    ej = torch.tensor([p.j for p in pairs])
+    pts = torch.stack([torch.stack([torch.from_numpy(p.pts_i.reshape(-1, 3)), torch.from_numpy(p.pts_j.reshape(-1, 3))])
+                       for p in pairs]).to(f64)  # fmt: skip
+    conf = torch.stack([torch.stack([torch.from_numpy(p.conf_i.reshape(-1)), torch.from_numpy(p.conf_j.reshape(-1))])
+                        for p in pairs]).to(f64)  # fmt: skip
+    pts = torch.nan_to_num(pts)
+    ft = torch.float32  # the optimisation runs in float32: twice as fast, and ample for pixel-level fits
+    # ---- initialisation along a maximum spanning tree
+    scores: dict[tuple[int, int], float] = {}
+    best_edge: dict[tuple[int, int], int] = {}
+    for e, p in enumerate(pairs):
+        key = (min(p.i, p.j), max(p.i, p.j))
+        s = float(conf[e, 0].mean() * conf[e, 1].mean())
+        if s > scores.get(key, -1.0):
+            scores[key], best_edge[key] = s, e
+    own: dict[int, int] = {}
+    for e, p in enumerate(pairs):  # each image's own-frame pointmap: its most confident pair where it comes first
+        if p.i not in own or conf[e, 0].mean() > conf[own[p.i], 0].mean():
+            own[p.i] = e
+    for k in range(num_images):
+        if k not in own:
+            raise WildsplatError(f"image {k} is never the first image of a pair: use a symmetric pair graph")
+    order = _mst_order(num_images, scores)
+    world: dict[int, NDArray[np.float64]] = {}
+    root = order[0][0]
+    world[root] = pts[own[root], 0].numpy()
+    for a, b in order[1:]:
+        e = best_edge[(min(a, b), max(a, b))]
+        va, vb = (0, 1) if pairs[e].i == a else (1, 0)
+        s, R, t = _procrustes(pts[e, va].numpy(), world[a], conf[e, va].numpy())
+        world[b] = s * pts[e, vb].numpy() @ R.T + t
+    cam_q, cam_c, log_depth, log_f = [], [], [], []
+    for k in range(num_images):
+        e = own[k]
+        mine = pts[e, 0].numpy()
+        s, R, t = _procrustes(mine, world[k], conf[e, 0].numpy())
+        cam_q.append(rotmat_to_qvec(R))
+        cam_c.append(t)
+        log_depth.append(np.log(np.clip(s * mine[:, 2], 1e-6, None)))
+        f = cfg.focal if cfg.focal is not None else focal_from_pointmap(mine, conf[e, 0].numpy(), h, w)
+        log_f.append(math.log(max(f, 1e-3)))
+    edge_q, edge_t, edge_s = [], [], []
+    for e, p in enumerate(pairs):
+        s, R, t = _procrustes(pts[e, 0].numpy(), world[p.i], conf[e, 0].numpy())
+        edge_q.append(rotmat_to_qvec(R))
+        edge_t.append(t)
+        edge_s.append(math.log(s))
+    params = {
+        "cam_q": torch.tensor(np.array(cam_q), dtype=ft), "cam_c": torch.tensor(np.array(cam_c), dtype=ft),
+        "log_depth": torch.tensor(np.array(log_depth), dtype=ft), "log_f": torch.tensor(log_f, dtype=ft),
+        "edge_q": torch.tensor(np.array(edge_q), dtype=ft), "edge_t": torch.tensor(np.array(edge_t), dtype=ft),
+        "edge_s": torch.tensor(edge_s, dtype=ft),
+    }  # fmt: skip
+    timings = {"init": time.perf_counter() - t0}
+    # ---- optimisation
+    trainable = [name for name in params if not (name == "log_f" and cfg.focal is not None)]
+    for name in trainable:
+        params[name].requires_grad_(True)
+    opt = torch.optim.Adam([params[name] for name in trainable], lr=cfg.lr, betas=(0.9, 0.9))
+    uv = _rays(h, w).to(ft)
+    pts_t, conf_t = pts.to(ft), conf.to(ft)
+    wsum = conf_t.sum()
+
+    def world_points() -> torch.Tensor:
+        f = torch.exp(params["log_f"])[:, None, None]
+        rays = torch.cat([uv[None] / f, torch.ones(num_images, h * w, 1, dtype=ft)], -1)
+        local = rays * torch.exp(params["log_depth"])[:, :, None]
+        return local @ quat_to_rotmat(params["cam_q"]).transpose(1, 2) + params["cam_c"][:, None]
+
+    pair_images = torch.stack([ei, ej], 1)  # (E, 2)
+    flat = pts_t.reshape(len(pairs), 2 * h * w, 3)
+
+    def loss_fn() -> torch.Tensor:
+        # Few large tensor operations per step: one gather, one batched affine map, one norm.
+        X = world_points()[pair_images].reshape(len(pairs), 2 * h * w, 3)
+        s = torch.exp(params["edge_s"] - params["edge_s"].mean())
+        A = (s[:, None, None] * quat_to_rotmat(params["edge_q"])).transpose(1, 2)
+        mapped = torch.baddbmm(params["edge_t"][:, None, :], flat, A)
+        dist = (X - mapped).norm(dim=-1).reshape(len(pairs), 2, h * w)
+        return (conf_t * dist).sum() / wsum
+
+    losses = []
+    t0 = time.perf_counter()
+    for it in tqdm(range(cfg.iterations), desc="global alignment", disable=not progress, leave=False):
+        frac = it / max(cfg.iterations - 1, 1)
+        scale = 0.5 * (1 + math.cos(math.pi * frac)) if cfg.schedule == "cosine" else 1 - frac
+        for group in opt.param_groups:
+            group["lr"] = 1e-6 + (cfg.lr - 1e-6) * scale
+        opt.zero_grad()
+        loss = loss_fn()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    timings["optimise"] = time.perf_counter() - t0
+    with torch.no_grad():
+        X = world_points().reshape(num_images, h, w, 3).numpy()
+        R_cw = quat_to_rotmat(params["cam_q"]).numpy()
+        centers = params["cam_c"].numpy()
+        R = R_cw.transpose(0, 2, 1)
+        t = -np.einsum("nij,nj->ni", R, centers)
+        best_conf = np.zeros((num_images, h * w))
+        for e, p in enumerate(pairs):
+            best_conf[p.i] = np.maximum(best_conf[p.i], conf[e, 0].numpy())
+            best_conf[p.j] = np.maximum(best_conf[p.j], conf[e, 1].numpy())
+        focals = np.exp(params["log_f"].numpy())
+        depths = np.exp(params["log_depth"].numpy()).reshape(num_images, h, w)
+    return Alignment(R, t, focals, depths.astype(np.float32), X.astype(np.float32),
+                     best_conf.reshape(num_images, h, w).astype(np.float32), losses, timings)  # fmt: skip
