@@ -59,6 +59,8 @@ class Alignment:
     """``(N, H, W, 3)`` world points."""
     confidence: NDArray[np.float32]
     """``(N, H, W)``: each pixel's highest confidence over the pairs that contain its image."""
+    edges: list[tuple[float, NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=list)
+    """Per pair, the similarity ``(s, R, t)`` that carries its pointmaps into the world."""
     losses: list[float] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -253,5 +255,9 @@ def global_align(
             best_conf[p.j] = np.maximum(best_conf[p.j], conf[e, 1].numpy())
         focals = np.exp(params["log_f"].numpy())
         depths = np.exp(params["log_depth"].numpy()).reshape(num_images, h, w)
+        scales = torch.exp(params["edge_s"] - params["edge_s"].mean()).numpy()
+        Re = quat_to_rotmat(params["edge_q"]).numpy()
+        te = params["edge_t"].numpy().astype(np.float64)
+        edges = [(float(scales[e]), Re[e].astype(np.float64), te[e]) for e in range(len(pairs))]
     return Alignment(R, t, focals, depths.astype(np.float32), X.astype(np.float32),
-                     best_conf.reshape(num_images, h, w).astype(np.float32), losses, timings)  # fmt: skip
+                     best_conf.reshape(num_images, h, w).astype(np.float32), edges, losses, timings)  # fmt: skip
