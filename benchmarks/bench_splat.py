@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import shutil
 import subprocess
 import sys
@@ -92,9 +91,10 @@ def bench_memory_child() -> None:
     trainer = synthetic_trainer(300_000)
     for _ in range(3):
         trainer.step()
-    print(
-        json.dumps({"maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, "gaussians": len(trainer.params["means"])})
-    )
+    # VmHWM, not ru_maxrss: Linux keeps ru_maxrss across exec, so it would count the parent.
+    status = Path("/proc/self/status").read_text().splitlines()
+    hwm = next(int(line.split()[1]) for line in status if line.startswith("VmHWM"))
+    print(json.dumps({"maxrss_kb": hwm, "gaussians": len(trainer.params["means"])}))
 
 
 def bench_memory() -> None:

@@ -137,6 +137,24 @@ def _mst_order(n: int, scores: dict[tuple[int, int], float]) -> list[tuple[int, 
     return [(root, root), *order]
 
 
+class _WeightedDistance(torch.autograd.Function):
+    """``sum(w * |a - b|)`` with its gradient written out: autograd's generic norm backward
+    (masking zero norms, several temporaries) was a third of every alignment step."""
+
+    @staticmethod
+    def forward(ctx, a, b, w):  # type: ignore[no-untyped-def, override]
+        diff = a - b
+        dist = torch.linalg.vector_norm(diff, dim=-1)
+        ctx.save_for_backward(diff, dist, w)
+        return (w * dist).sum()
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[no-untyped-def, override]
+        diff, dist, w = ctx.saved_tensors
+        g = diff * (grad * w / dist.clamp(min=1e-12))[..., None]
+        return g, -g, None
+
+
 def global_align(
     pairs: list[PairPointmaps], num_images: int, cfg: AlignConfig = AlignConfig(), progress: bool = True
 ) -> Alignment:
@@ -219,6 +237,7 @@ def global_align(
         return local @ quat_to_rotmat(params["cam_q"]).transpose(1, 2) + params["cam_c"][:, None]
 
     pair_images = torch.stack([ei, ej], 1)  # (E, 2)
+    weights = (conf_t / wsum).reshape(len(pairs), 2 * h * w)
     flat = pts_t.reshape(len(pairs), 2 * h * w, 3)
 
     def loss_fn() -> torch.Tensor:
@@ -227,8 +246,7 @@ def global_align(
         s = torch.exp(params["edge_s"] - params["edge_s"].mean())
         A = (s[:, None, None] * quat_to_rotmat(params["edge_q"])).transpose(1, 2)
         mapped = torch.baddbmm(params["edge_t"][:, None, :], flat, A)
-        dist = (X - mapped).norm(dim=-1).reshape(len(pairs), 2, h * w)
-        return (conf_t * dist).sum() / wsum
+        return _WeightedDistance.apply(X, mapped, weights)
 
     losses = []
     t0 = time.perf_counter()
