@@ -104,6 +104,14 @@ class Model:
 
 
 class IncrementalMapper:
+    """Builds one model at a time over shared features, tracks and pair geometries.
+
+    State of the model being built: ``registered`` images with poses ``R``, ``t`` (world to
+    camera), intrinsics ``intr`` per camera, a point ``X`` per track that is ``valid`` once
+    triangulated, and per observation a ``bad`` flag for outliers (which track completion may
+    lift again). ``failed`` remembers how many correspondences an image had when PnP last failed,
+    so it is retried only once it sees more."""
+
     def __init__(
         self, features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
         intrinsics: Array, cfg: MapperConfig,
@@ -389,7 +397,7 @@ class IncrementalMapper:
                 counts = np.array([len(self._correspondences(int(i))) for i in candidates])
                 order = candidates[np.argsort(-counts, kind="stable")]
                 added = None
-                for i in order[: 2 + len(order) // 4]:
+                for i in order[: 2 + len(order) // 4]:  # the best-seen candidates; the rest wait for more points
                     if self.failed[i] and len(self._correspondences(int(i))) <= self.failed[i]:
                         continue  # nothing changed since it last failed
                     if self._register(int(i)):
