@@ -2,9 +2,10 @@
 
 Every pair gets a fundamental matrix by OpenCV's USAC MAGSAC++ (valid whatever the intrinsics);
 its inliers are the verified matches. A homography fitted to those inliers flags pairs that
-are planar or a pure rotation (``degenerate``): they join tracks but never start a model. With
-a focal length, the essential matrix ``K^T F K`` gives the relative pose and the median
-triangulation angle that the initial-pair choice needs.
+are planar or a pure rotation (``degenerate``): they join tracks and start a model only when
+nothing else can, and a pure rotation never does. With a focal length, an essential matrix
+(MAGSAC++ on the normalised inliers) gives the relative pose whose triangulation angle the
+initial-pair choice checks.
 """
 
 from __future__ import annotations
