@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import cv2
+import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -416,7 +417,7 @@ def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False,
     """Train Gaussians on an exported run folder; writes ``splats/`` and returns the metrics."""
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
-        os.environ["NUMBA_NUM_THREADS"] = str(cfg.threads)
+        numba.set_num_threads(min(cfg.threads, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
     torch.manual_seed(cfg.seed)
     out = run_dir / "splats"
     cloud_path = run_dir / "points3D.ply"
