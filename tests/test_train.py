@@ -13,8 +13,9 @@ from wildsplat.cli import main
 from wildsplat.errors import WildsplatError
 from wildsplat.io.colmap import read_model, write_model
 from wildsplat.io.ply import read_vertices
+from wildsplat.reconstruction import DenseCloud
 from wildsplat.splat.model import Gaussians
-from wildsplat.splat.train import TrainConfig, Trainer, load_views, schedule, train
+from wildsplat.splat.train import TrainConfig, Trainer, budget_cloud, load_views, schedule, train
 from wildsplat.synthetic import SceneConfig, write_training_run
 
 SMALL = SceneConfig(num_views=9, width=128, height=96, focal=105.0)
@@ -103,3 +104,11 @@ def test_schedule_scales_with_the_run_length() -> None:
     densify, reset = events(TrainConfig(iterations=3_000))
     assert densify == list(range(100, 1_501, 100)) and reset == [1_000]
     assert events(TrainConfig(iterations=3_000, opacity_reset_every=0))[1] == []
+
+
+def test_initial_cloud_meets_the_budget() -> None:
+    rng = np.random.default_rng(0)
+    cloud = DenseCloud(rng.uniform(-1, 1, (100_000, 3)).astype(np.float32), rng.integers(0, 255, (100_000, 3), np.uint8))
+    small = budget_cloud(cloud, 10_000)
+    assert abs(len(small) - 10_000) <= 500
+    assert budget_cloud(cloud, 200_000) is cloud

@@ -23,12 +23,13 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from wildsplat.clean import voxel_downsample
 from wildsplat.errors import WildsplatError
 from wildsplat.io.atomic import atomic_file
 from wildsplat.io.colmap import read_model
 from wildsplat.io.ply import read_cloud
 from wildsplat.metrics import psnr, ssim
-from wildsplat.reconstruction import Reconstruction
+from wildsplat.reconstruction import DenseCloud, Reconstruction
 from wildsplat.splat.model import PARAMS, Gaussians
 from wildsplat.splat.render import Camera, RenderInfo, quat_to_rotmat, render
 
@@ -180,23 +181,23 @@ class Adam:
                 d[k] = torch.cat([d[k], torch.zeros((count, *d[k].shape[1:]), dtype=d[k].dtype)])
 
 
-def _voxel_subsample(xyz: np.ndarray, rgb: np.ndarray, budget: int) -> tuple[np.ndarray, np.ndarray]:
-    """About ``budget`` points, one per occupied voxel, the voxel size found by bisection."""
-    if len(xyz) <= budget:
-        return xyz, rgb
+def budget_cloud(cloud: DenseCloud, budget: int) -> DenseCloud:
+    """About ``budget`` points: the cleaning stage's voxel downsampling at the voxel size, found by
+    bisection on the number of occupied voxels, that leaves that many."""
+    if len(cloud) <= budget:
+        return cloud
+    xyz = np.asarray(cloud.xyz, np.float64)
     lo, hi = 0.0, float(np.max(xyz.max(0) - xyz.min(0)))
-    keep = np.arange(len(xyz))
+    size = hi
     for _ in range(30):
-        size = (lo + hi) / 2
-        _, first = np.unique(np.floor((xyz - xyz.min(0)) / size).astype(np.int64), axis=0, return_index=True)
-        if len(first) > budget:
-            lo = size
-        else:
-            hi, keep = size, first
-        if abs(len(first) - budget) < 0.05 * budget:
-            keep = first
+        mid = (lo + hi) / 2
+        occupied = len(np.unique(np.floor(xyz / mid).astype(np.int64), axis=0))
+        if abs(occupied - budget) < 0.05 * budget:
+            size = mid
             break
-    return xyz[keep], rgb[keep]
+        lo, hi = (mid, hi) if occupied > budget else (lo, mid)
+        size = hi
+    return voxel_downsample(cloud, size)
 
 
 @dataclass
@@ -434,10 +435,10 @@ def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False,
             f"--max-gaussians {cfg.max_gaussians} at {w}x{h} needs about {need / 2**30:.1f} GiB, more than 80% of this "
             f"machine's {available / 2**30:.1f} GiB: lower --max-gaussians or --resolution"
         )
-    xyz, rgb = _voxel_subsample(cloud.xyz.astype(np.float64), cloud.rgb, cfg.init_gaussians)
+    init = budget_cloud(cloud, cfg.init_gaussians)
     centers = torch.stack([v.camera.center for v in views])
     extent = 1.1 * float((centers - centers.mean(0)).norm(dim=1).max())
-    trainer = Trainer(views, Gaussians.from_points(xyz, rgb, cfg.sh_degree), cfg, max(extent, 1e-6))
+    trainer = Trainer(views, Gaussians.from_points(init.xyz, init.rgb, cfg.sh_degree), cfg, max(extent, 1e-6))
     checkpoint = out / "checkpoint.pt"
     if resume:
         if not checkpoint.exists():
