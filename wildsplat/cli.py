@@ -34,8 +34,6 @@ from wildsplat.runfolder import RunFolder
 from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.features import FeatureConfig
 from wildsplat.sfm.incremental import MapperConfig, OwnSfmConfig
-from wildsplat.splat.train import TrainConfig, resolve_config
-from wildsplat.splat.train import train as train_splats
 from wildsplat.synthetic import SceneConfig, write_scene
 
 log = logging.getLogger("wildsplat")
@@ -313,6 +311,9 @@ def train(
         threads: Threads for the rasterizer and PyTorch (-1: all cores).
         quiet: No progress bar.
     """
+    from wildsplat.splat.train import TrainConfig, resolve_config  # PyTorch and numba load only for training
+    from wildsplat.splat.train import train as train_splats
+
     if model == "2dgs":
         raise WildsplatError("--model 2dgs is not available in this version yet (tracked as issue 6); use --model 3dgs")
     if not 0 <= sh_degree <= 3:
