@@ -1,9 +1,10 @@
-"""Rendering of Gaussian splats: projection and colours in PyTorch (autograd), compositing in
-the compiled CPU rasterizer (``rasterize.py``) through a custom autograd function.
+"""Rendering of Gaussian splats as PyTorch autograd functions over the compiled CPU kernels.
 
-The split follows gsplat: the per-Gaussian work (EWA projection with the 0.3 px low-pass,
-spherical harmonics) is cheap and differentiated by autograd; the per-pixel work is the hot
-loop and has its own backward pass. On CUDA, ``render`` calls gsplat when it is installed.
+``render`` (training): projection (``project.py``) and compositing (``rasterize.py``) both in
+numba kernels with hand-written backward passes. ``project`` is the same projection in PyTorch
+ops, differentiated by autograd; with ``rasterize`` (the compiled rasterizer over its output) or
+``torch_raster.rasterize_torch`` it is the reference the kernels are tested against. The split
+into a per-Gaussian and a per-pixel stage follows gsplat. CPU only for now.
 """
 
 from __future__ import annotations
@@ -13,16 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from wildsplat.splat.project import LOW_PASS, NEAR, SH_C1, SH_C2, SH_C3, project_backward, project_forward
+from wildsplat.splat.project import SH_C0 as SH_C0
 from wildsplat.splat.rasterize import Binning, rasterize_backward, rasterize_forward
-
-SH_C0 = 0.28209479177387814
-SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154, -0.4570457994644658,
-         1.445305721320277, -0.5900435899266435)  # fmt: skip
-
-NEAR = 0.2
-LOW_PASS = 0.3
 
 
 @dataclass
@@ -174,8 +168,6 @@ class RenderInfo:
 class _Render(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, log_scales, quats, logits, sh, cam, degree, background, info):  # type: ignore[no-untyped-def, override]
-        from wildsplat.splat.project import project_forward
-
         arrays = [
             np.ascontiguousarray(x.detach().numpy(), dtype=np.float32) for x in (means, log_scales, quats, logits.reshape(-1), sh)
         ]
@@ -192,8 +184,6 @@ class _Render(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_image, _grad_alpha):  # type: ignore[no-untyped-def, override]
-        from wildsplat.splat.project import project_backward
-
         arrays, view, degree, means2d, conics, colors, opac, radii, bg, final_t, last, binning, info = ctx.saved
         g2d, gcon, gcol, gop = rasterize_backward(binning, means2d, conics, colors, opac, bg, final_t, last,
                                                   np.ascontiguousarray(grad_image.numpy(), dtype=np.float32))  # fmt: skip
