@@ -79,18 +79,21 @@ class BundleReport:
     """``(N,)`` final reprojection error of every observation in pixels."""
 
 
-def project(R: Array, t: Array, intr: Array, X: Array) -> Array:
-    """SIMPLE_RADIAL projection of points ``X`` with per-row ``R``, ``t``, ``intr``."""
+def project(R: Array, t: Array, intr: Array, X: Array) -> tuple[Array, Array]:
+    """SIMPLE_RADIAL pixels ``(N, 2)`` and camera depths ``(N,)`` of points ``X`` with per-row
+    ``R``, ``t``, ``intr``."""
     Xc = np.einsum("nij,nj->ni", R, X) + t
-    u, v = Xc[:, 0] / Xc[:, 2], Xc[:, 1] / Xc[:, 2]
+    z = Xc[:, 2]
+    safe = np.where(np.abs(z) > 1e-12, z, 1e-12)  # a point in the camera plane: callers test the depth
+    u, v = Xc[:, 0] / safe, Xc[:, 1] / safe
     d = 1 + intr[:, 3] * (u * u + v * v)
-    return np.stack([intr[:, 0] * d * u + intr[:, 1], intr[:, 0] * d * v + intr[:, 2]], axis=1)
+    return np.stack([intr[:, 0] * d * u + intr[:, 1], intr[:, 0] * d * v + intr[:, 2]], axis=1), z
 
 
 def residuals(p: BundleProblem) -> Array:
     """``(N, 2)`` projected minus observed pixels."""
     i = p.obs_image
-    return project(p.R[i], p.t[i], p.intrinsics[p.camera[i]], p.points[p.obs_point]) - p.obs_xy
+    return project(p.R[i], p.t[i], p.intrinsics[p.camera[i]], p.points[p.obs_point])[0] - p.obs_xy
 
 
 def _robust(s: Array, cfg: BundleConfig) -> tuple[Array, Array]:

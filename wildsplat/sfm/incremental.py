@@ -29,7 +29,7 @@ from tqdm import tqdm
 from wildsplat.errors import WildsplatError
 from wildsplat.ingest import default_focal
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
-from wildsplat.sfm.bundle import BundleConfig, BundleProblem, bundle_adjust
+from wildsplat.sfm.bundle import BundleConfig, BundleProblem, bundle_adjust, project
 from wildsplat.sfm.colmap import SolverResult
 from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, extract_features, match_pairs, select_pairs
 from wildsplat.sfm.tracks import Tracks, build_tracks
@@ -152,13 +152,7 @@ class IncrementalMapper:
     def _reproject(self, obs: NDArray[np.int64]) -> tuple[Array, Array]:
         """Pixel error and depth of observations against their track's current point."""
         img = self.tracks.image[obs]
-        Xc = np.einsum("nij,nj->ni", self.R[img], self.X[self.tracks.track[obs]]) + self.t[img]
-        intr = self._obs_intr(obs)
-        z = Xc[:, 2]
-        safe = np.where(np.abs(z) > 1e-12, z, 1e-12)  # points at infinity fail the depth test below anyway
-        u, v = Xc[:, 0] / safe, Xc[:, 1] / safe
-        d = 1 + intr[:, 3] * (u * u + v * v)
-        xy = np.stack([intr[:, 0] * d * u + intr[:, 1], intr[:, 0] * d * v + intr[:, 2]], 1)
+        xy, z = project(self.R[img], self.t[img], self._obs_intr(obs), self.X[self.tracks.track[obs]])
         return np.linalg.norm(xy - self.obs_xy[obs], axis=1), z
 
     # ---- triangulation ----
@@ -191,12 +185,14 @@ class IncrementalMapper:
             err, z = self._reproject(obs)
             wrong = (err > cfg.max_error) | (z <= 0) | ~ok[inv]
             self.bad[obs[wrong]] = True
-        obs = np.flatnonzero(sel[tr.track] & self._usable())
-        counts = np.bincount(tr.track[obs], minlength=tr.num_tracks)
-        angle = self._max_angle(obs)
-        good = sel & (counts >= 2) & (angle >= cfg.min_angle)
+        good = sel & self._supported(np.flatnonzero(sel[tr.track] & self._usable()))
         self.valid[good] = True
         return int(good.sum())
+
+    def _supported(self, obs: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """Per track: at least two of ``obs`` see it, under the minimum triangulation angle or more."""
+        counts = np.bincount(self.tracks.track[obs], minlength=self.tracks.num_tracks)
+        return (counts >= 2) & (self._max_angle(obs) >= self.cfg.min_angle)
 
     def _max_angle(self, obs: NDArray[np.int64]) -> Array:
         """Per track, twice the largest angle (degrees) between a viewing ray and the mean ray: the
@@ -241,10 +237,7 @@ class IncrementalMapper:
         if len(obs):
             err, z = self._reproject(obs)
             self.bad[obs[(err > self.cfg.max_error) | (z <= 0)]] = True
-        obs = np.flatnonzero(self._usable() & self.valid[tr.track])
-        counts = np.bincount(tr.track[obs], minlength=tr.num_tracks)
-        angle = self._max_angle(obs)
-        self.valid &= (counts >= 2) & (angle >= self.cfg.min_angle)
+        self.valid &= self._supported(np.flatnonzero(self._usable() & self.valid[tr.track]))
 
     # ---- bundle adjustment ----
     def _adjust(self, variable: NDArray[np.int64], refine_intrinsics: bool, max_iterations: int) -> None:

@@ -109,20 +109,19 @@ def estimate_focal(
     if len(usable) < 3:
         return None
     cx, cy = principal_point
-    grid = guess * np.exp(np.linspace(np.log(0.25), np.log(4.0), 161))
-    gaps = []
-    for f in grid:
+
+    def median_gap(f: float) -> float:
         K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
-        gaps.append(np.median([_essential_gap(g.F, K) for g in usable]))
-    best = int(np.argmin(gaps))
+        return float(np.median([_essential_gap(g.F, K) for g in usable]))
+
+    grid = guess * np.exp(np.linspace(np.log(0.25), np.log(4.0), 161))
+    best = int(np.argmin([median_gap(f) for f in grid]))
     if best in (0, len(grid) - 1):
         return None
     lo, hi = grid[best - 1], grid[best + 1]
     for _ in range(30):  # golden-section refinement between the grid neighbours
         a, b = lo + 0.382 * (hi - lo), lo + 0.618 * (hi - lo)
-        ga = np.median([_essential_gap(g.F, np.array([[a, 0, cx], [0, a, cy], [0, 0, 1.0]])) for g in usable])
-        gb = np.median([_essential_gap(g.F, np.array([[b, 0, cx], [0, b, cy], [0, 0, 1.0]])) for g in usable])
-        lo, hi = (lo, b) if ga < gb else (a, hi)
+        lo, hi = (lo, b) if median_gap(a) < median_gap(b) else (a, hi)
     return float((lo + hi) / 2)
 
 
