@@ -35,7 +35,7 @@ from wildsplat.reconstruction import DenseCloud
 from wildsplat.splat.model import Gaussians
 from wildsplat.splat.render import project
 from wildsplat.splat.torch_raster import rasterize_torch
-from wildsplat.splat.train import PRESETS, TrainConfig, Trainer, View, _scaled_camera, ssim_torch, train
+from wildsplat.splat.train import PRESETS, TrainConfig, Trainer, View, ssim_torch, train, view_camera
 from wildsplat.synthetic import SceneConfig, SyntheticScene, noisy_dense_cloud, write_training_run
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -46,7 +46,7 @@ def synthetic_trainer(n: int) -> Trainer:
     cloud, _ = noisy_dense_cloud(scene, num_surface=n * 2 // 3, num_background=n - n * 2 // 3, floater_fraction=0.0, noise=0.0)
     gaussians = Gaussians.from_points(cloud.xyz[:n], np.full((n, 3), 128, np.uint8), 3)
     rec = scene.reconstruction
-    views = [View(rec.images[i].name, _scaled_camera(rec, i, 1.0, 512, 384), torch.from_numpy(scene.render(i)[0]).float() / 255)
+    views = [View(rec.images[i].name, view_camera(rec, i, 512, 384), torch.from_numpy(scene.render(i)[0]).float() / 255)
              for i in sorted(rec.images)]  # fmt: skip
     trainer = Trainer(views, gaussians, TrainConfig(densify_from=10**9), 5.0)
     trainer.sh_active = 3

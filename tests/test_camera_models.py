@@ -4,7 +4,8 @@ import pycolmap
 import pytest
 
 from wildsplat.errors import WildsplatError
-from wildsplat.reconstruction import Camera
+from wildsplat.geometry import look_at
+from wildsplat.reconstruction import Camera, Image
 
 
 def _points(n=200, seed=0):
@@ -53,3 +54,12 @@ def test_scaling_is_exact_in_pixel_corner_convention():
     half = cam.scaled(0.5, 0.5, 500, 400)
     x = _points()
     np.testing.assert_allclose(half.cam_to_pixels(x), cam.cam_to_pixels(x) * 0.5, atol=1e-9)
+
+
+def test_backproject_inverts_project():
+    cam = Camera(1, "OPENCV", 512, 384, np.array([400, 410, 250, 190, -0.1, 0.02, 0.001, -0.002]))
+    R, t = look_at(np.array([2.0, -1.0, 3.0]), np.zeros(3), np.array([0, 0, 1.0]))
+    im = Image.from_Rt(1, "a.png", 1, R, t)
+    world = np.random.default_rng(3).uniform(-0.5, 0.5, (100, 3))
+    xy, depth = im.project(cam, world)
+    np.testing.assert_allclose(im.backproject(cam, xy, depth), world, atol=1e-8)

@@ -38,7 +38,7 @@ def test_depth_maps_agree_across_views(scene):
     px = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], 1)
     z = d1[ys.ravel(), xs.ravel()].astype(np.float64)
     a, b = rec.images[1], rec.images[2]
-    X = (cam.pixels_to_rays(px) * z[:, None] - a.tvec) @ a.R
+    X = a.backproject(cam, px, z)
     xy, depth = b.project(cam, X)
     inside = (xy[:, 0] > 1) & (xy[:, 0] < 511) & (xy[:, 1] > 1) & (xy[:, 1] < 383) & (depth > 0)
     m = (xy[inside] - 0.5).astype(np.float32).reshape(1, -1, 2)

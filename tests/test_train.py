@@ -30,7 +30,7 @@ def small_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_training_raises_held_out_psnr(small_run: Path) -> None:
     cfg = TrainConfig(iterations=300, init_gaussians=8_000, max_gaussians=30_000, sh_degree=1, evaluations=0, threads=1)
-    views, _ = load_views(small_run, 0)
+    views = load_views(small_run, 0)
     xyz = np.random.default_rng(0).uniform(-1, 1, (8_000, 3))
     untrained = Trainer(views, Gaussians.from_points(xyz, np.full((8_000, 3), 128, np.uint8), 1), cfg, 4.0).evaluate()
     result = train(small_run, cfg, progress=False)

@@ -194,6 +194,12 @@ class Image:
         x_cam = np.asarray(x_world, dtype=np.float64) @ self.R.T + self.tvec
         return camera.cam_to_pixels(x_cam), x_cam[:, 2]
 
+    def backproject(self, camera: Camera, xy: ArrayLike, depth: ArrayLike) -> Array:
+        """World points at camera-frame depths ``depth`` ``(N,)`` behind COLMAP pixels ``xy``
+        ``(N, 2)``: the inverse of ``project``."""
+        x_cam = camera.pixels_to_rays(np.asarray(xy, dtype=np.float64)) * np.asarray(depth, dtype=np.float64)[:, None]
+        return (x_cam - self.tvec) @ self.R
+
 
 @dataclass
 class Point3D:

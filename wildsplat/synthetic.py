@@ -275,8 +275,7 @@ def noisy_dense_cloud(
         rows, cols = np.nonzero(~mask & (depth > 0))
         pick = rng.choice(len(rows), size=min(per_view, len(rows)), replace=False)
         px = np.stack([cols[pick] + rng.random(len(pick)), rows[pick] + rng.random(len(pick))], 1)
-        z = depth[rows[pick], cols[pick]].astype(np.float64)
-        background.append((cam.pixels_to_rays(px) * z[:, None] - im.tvec) @ im.R)
+        background.append(im.backproject(cam, px, depth[rows[pick], cols[pick]]))
     bg = np.concatenate(background)[:num_background]
     c = scene.config
     lo = np.array([-1.5 * c.box_size, -1.5 * c.box_size, 0.0])
@@ -328,8 +327,7 @@ def write_training_run(
             rows, cols = np.nonzero(depth > 0)
             pick = rng.choice(len(rows), size=min(per_view, len(rows)), replace=False)
             px = np.stack([cols[pick] + 0.5, rows[pick] + 0.5], 1)
-            z = depth[rows[pick], cols[pick]].astype(np.float64)
-            xyz.append((cam.pixels_to_rays(px) * z[:, None] - im.tvec) @ im.R)
+            xyz.append(im.backproject(cam, px, depth[rows[pick], cols[pick]]))
             rgb.append(image[rows[pick], cols[pick]])
         write_model(rec, tmp / "sparse" / "0")
         write_cloud(tmp / "points3D.ply", DenseCloud(np.concatenate(xyz).astype(np.float32), np.concatenate(rgb)))
@@ -349,12 +347,11 @@ def synthetic_pointmaps(
     cam = rec.cameras[rec.images[ids[0]].camera_id]
     h, w = cam.height, cam.width
     xs, ys = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    rays = cam.pixels_to_rays(np.stack([xs.ravel(), ys.ravel()], 1))
+    pixels = np.stack([xs.ravel(), ys.ravel()], 1)
     world, valid, images = [], [], []
     for iid in ids:
         rgb, depth, _ = scene.render(iid)
-        im = rec.images[iid]
-        world.append((rays * depth.reshape(-1, 1) - im.tvec) @ im.R)
+        world.append(rec.images[iid].backproject(cam, pixels, depth.ravel()))
         valid.append(depth.reshape(-1) > 0)
         images.append(rgb)
     out = []

@@ -96,7 +96,8 @@ class View:
     """``(H, W, 3)`` float in [0, 1]."""
 
 
-def _scaled_camera(rec: Reconstruction, image_id: int, scale: float, width: int, height: int) -> Camera:
+def view_camera(rec: Reconstruction, image_id: int, width: int, height: int) -> Camera:
+    """The rendering camera of an image of ``rec``, its intrinsics scaled to ``width x height``."""
     im = rec.images[image_id]
     cam = rec.cameras[im.camera_id]
     (fx, fy), (cx, cy) = cam.focal, cam.principal_point
@@ -107,7 +108,7 @@ def _scaled_camera(rec: Reconstruction, image_id: int, scale: float, width: int,
     )
 
 
-def load_views(run_dir: Path, resolution: int) -> tuple[list[View], Reconstruction]:
+def load_views(run_dir: Path, resolution: int) -> list[View]:
     """Undistorted cameras (sparse/0) and images (images/) of an exported run folder."""
     sparse, images = run_dir / "sparse" / "0", run_dir / "images"
     if not (sparse / "images.bin").exists() and not (sparse / "images.txt").exists():
@@ -129,8 +130,8 @@ def load_views(run_dir: Path, resolution: int) -> tuple[list[View], Reconstructi
             w, h = round(w * scale), round(h * scale)
             bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)
         rgb = torch.from_numpy(np.ascontiguousarray(bgr[:, :, ::-1])).float() / 255.0
-        views.append(View(im.name, _scaled_camera(rec, iid, scale, w, h), rgb))
-    return views, rec
+        views.append(View(im.name, view_camera(rec, iid, w, h), rgb))
+    return views
 
 
 def ssim_torch(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
@@ -223,8 +224,9 @@ def schedule(cfg: TrainConfig, iteration: int) -> tuple[bool, bool, bool]:
 class Trainer:
     def __init__(self, views: list[View], gaussians: Gaussians, cfg: TrainConfig, extent: float) -> None:
         self.cfg = cfg
-        self.test = [v for k, v in enumerate(views) if cfg.test_every > 0 and k % cfg.test_every == 0]
-        self.train = [v for k, v in enumerate(views) if not (cfg.test_every > 0 and k % cfg.test_every == 0)]
+        held_out = [cfg.test_every > 0 and k % cfg.test_every == 0 for k in range(len(views))]
+        self.test = [v for v, h in zip(views, held_out, strict=True) if h]
+        self.train = [v for v, h in zip(views, held_out, strict=True) if not h]
         if not self.train:
             raise WildsplatError("no training views left after holding out every n-th image; lower --test-every")
         self.params = {k: v.detach().clone().requires_grad_(True) for k, v in gaussians.tensors().items()}
@@ -287,8 +289,7 @@ class Trainer:
             self.densify(prune_big)
         if reset:
             self.reset_opacity()
-        mse = float(((image.detach() - view.image) ** 2).mean())
-        return {"loss": float(loss.detach()), "psnr": -10 * math.log10(max(mse, 1e-12))}
+        return {"loss": float(loss.detach()), "psnr": psnr(image.detach().numpy(), view.image.numpy())}
 
     @torch.no_grad()
     def densify(self, prune_big: bool) -> None:
@@ -384,11 +385,11 @@ def render_orbit(trainer: Trainer, views: list[View], path: Path, frames: int = 
     slerp = Slerp(keys, Rotation.concatenate([Rs, Rs[:1]]))
     loop = np.concatenate([centers, centers[:1]])
     images = []
+    ref = cams[0]
     for s in np.linspace(0, len(cams), frames, endpoint=False):
         k, f = int(s), s - int(s)
         R = slerp([s]).as_matrix()[0]
         center = (1 - f) * loop[k] + f * loop[k + 1]
-        ref = cams[0]
         cam = Camera(torch.tensor(R, dtype=torch.float32), torch.tensor(-R @ center, dtype=torch.float32), ref.fx, ref.fy,
                      ref.cx, ref.cy, ref.width, ref.height)  # fmt: skip
         image, _ = trainer.render(cam)
@@ -400,7 +401,7 @@ def render_orbit(trainer: Trainer, views: list[View], path: Path, frames: int = 
 
 def estimate_memory(num_gaussians: int, width: int, height: int, sh_degree: int) -> int:
     """Bytes a training step needs at most, roughly: parameters with gradients and both Adam
-    moments, autograd intermediates of the projection, and the rasterizer's per-entry buffers
+    moments, the projection kernels' per-Gaussian scratch, and the rasterizer's per-entry buffers
     (about 8 tiles per Gaussian)."""
     per = 4 * (3 + 3 + 4 + 1 + 3 * (sh_degree + 1) ** 2)
     return int(num_gaussians * (per * 4 + 4 * 120 + 8 * 44) + width * height * 3 * 4 * 40)
@@ -425,7 +426,7 @@ def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False,
     if not cloud_path.exists():
         raise WildsplatError(f"{run_dir} has no points3D.ply: run 'wildsplat run' or 'wildsplat sfm' first")
     t0 = time.perf_counter()
-    views, _ = load_views(run_dir, cfg.resolution)
+    views = load_views(run_dir, cfg.resolution)
     cloud = read_cloud(cloud_path)
     w, h = views[0].camera.width, views[0].camera.height
     need = estimate_memory(cfg.max_gaussians, w, h, cfg.sh_degree)
