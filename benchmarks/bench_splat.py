@@ -59,7 +59,8 @@ def torch_step(trainer: Trainer) -> None:
     sh = torch.cat([p["sh_dc"], p["sh_rest"]], 1)
     proj = project(view.camera, p["means"], p["log_scales"], p["quats"], p["logit_opacities"], sh, 3)
     image = rasterize_torch(proj, view.camera.width, view.camera.height, trainer.background)
-    loss = 0.8 * (image - view.image).abs().mean() + 0.2 * (1 - ssim_torch(image, view.image))
+    lam = trainer.cfg.lambda_dssim
+    loss = (1 - lam) * (image - view.image).abs().mean() + lam * (1 - ssim_torch(image, view.image))
     for v in p.values():
         v.grad = None
     loss.backward()

@@ -42,8 +42,6 @@ class AlignConfig:
     schedule: Literal["cosine", "linear"] = "cosine"
     focal: float | None = None
     """Known focal length in pixels (fixed); None estimates one per image."""
-    min_confidence: float = 0.0
-    """Pixels whose best confidence is at or below this leave the dense cloud out."""
     threads: int = -1
 
 
@@ -67,7 +65,8 @@ class Alignment:
     def reconstruction(
         self, names: list[str], colors: NDArray[np.uint8] | None = None, min_confidence: float = 0.0
     ) -> Reconstruction:
-        """Cameras (PINHOLE, principal point at the centre), poses and the dense cloud."""
+        """Cameras (PINHOLE, principal point at the centre), poses and the dense cloud of the pixels
+        whose best confidence exceeds ``min_confidence``."""
         n, h, w = self.depths.shape
         rec = Reconstruction()
         for k in range(n):
