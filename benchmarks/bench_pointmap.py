@@ -1,27 +1,45 @@
-"""Global alignment on synthetic pairwise pointmaps with known cameras.
+"""Global alignment on synthetic pairwise pointmaps with known cameras, and the stereo source.
 
-    taskset -c 0 .venv/bin/python benchmarks/bench_pointmap.py
+    taskset -c 0 .venv/bin/python benchmarks/bench_pointmap.py [--only align,stereo]
+
+align:
 
 10 views of the synthetic scene at 128x96 (focal 105 px), the complete graph (90 ordered pairs),
 each pair's pointmaps scaled by a random factor (0.5 to 2) with Gaussian noise of 1% of each
 point's distance; 300 iterations, lr 0.01, cosine schedule, one thread.
+
+stereo: the whole pointmap pipeline (``run_pointmaps``: stereo source, complete graph, alignment
+at long side 128) on 6 synthetic views over a 100 degree arc, and on 10 and 5 evenly spaced
+dtu24 views (ground-truth cameras), with the true focal length given and without (estimated
+from the fundamental matrices); one thread for PyTorch, two for matching.
 """
 
 from __future__ import annotations
 
+import argparse
+import os
 import resource
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from wildsplat.errors import WildsplatError
+from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics
 from wildsplat.pointmap.align import AlignConfig, global_align
 from wildsplat.pointmap.graph import make_pairs
+from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
+from wildsplat.pointmap.stereo import StereoConfig
+from wildsplat.reconstruction import Reconstruction
+from wildsplat.sfm.features import read_image
 from wildsplat.synthetic import SceneConfig, SyntheticScene, synthetic_pointmaps
 
+DATA = Path(os.environ.get("WILDSPLAT_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 
-def main() -> None:
+
+def align() -> None:
     torch.set_num_threads(1)
     scene = SyntheticScene(SceneConfig(num_views=10, width=128, height=96, focal=105.0))
     pairs, images = synthetic_pointmaps(scene, make_pairs(10, "complete"), noise=0.01)
@@ -36,6 +54,57 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     print(f"| {len(pairs)} | {m.ate_rmse_pct:.4f}% | {m.rot_error_mean_deg:.4f} | {focal_err:.3f}% | {seconds:.1f} | "
           f"{result.timings['init']:.2f} | {peak:.2f} |")  # fmt: skip
+
+
+def stereo_row(case: str, rgbs: list[np.ndarray], names: list[str], ref: Reconstruction, focal: float | None) -> None:
+    cfg = PointmapConfig(focal=focal, stereo=StereoConfig(threads=2))
+    t0 = time.perf_counter()
+    try:
+        result = run_pointmaps(rgbs, names, cfg, progress=False)
+    except WildsplatError as exc:
+        print(f"| {case} | {'given' if focal else 'estimated'} | - | - | - | - | - | {time.perf_counter() - t0:.1f} | {exc} |")
+        return
+    seconds = time.perf_counter() - t0
+    m = pose_metrics(result.reconstruction, ref)
+    c = result.counts
+    f = next(iter(result.reconstruction.cameras.values())).params[0]
+    print(f"| {case} | {'given' if focal else 'estimated'} ({f:.0f} px) | {c['images_registered']}/{len(rgbs)} | "
+          f"{c['pairs_used']}/{c['pairs_requested']} | {m.ate_rmse_pct:.3f}% | {m.rot_error_mean_deg:.2f} | "
+          f"{c['dense_points']:,} | {seconds:.1f} | |", flush=True)  # fmt: skip
+
+
+def stereo() -> None:
+    torch.set_num_threads(1)
+    print("| case | focal | posed | pairs used | ATE (% diam.) | rot. err. (deg) | dense points | time (s) | note |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    scene = SyntheticScene(SceneConfig(num_views=6, arc_degrees=100.0))
+    ids = sorted(scene.reconstruction.images)
+    rgbs = [scene.render(i)[0] for i in ids]
+    names = [scene.reconstruction.images[i].name for i in ids]
+    for focal in (scene.config.focal, None):
+        stereo_row("synthetic, 6 views over 100 deg", rgbs, names, scene.reconstruction, focal)
+    image_dir = DATA / "dtu24" / "image"
+    if not image_dir.is_dir():
+        print(f"dtu24 not found under {DATA}: skipped")
+        return
+    ref = read_reference(DATA / "dtu24" / "cameras.npz", image_dir, (200.0, 0.0), 0.32)
+    all_names = sorted(p.name for p in image_dir.iterdir())
+    true_focal = float(next(iter(ref.cameras.values())).params[0])
+    for n in (10, 5):
+        sel = [all_names[round(k)] for k in np.linspace(0, len(all_names) - 1, n)]
+        rgbs = [read_image(image_dir / name) for name in sel]
+        for focal in (true_focal, None):
+            stereo_row(f"dtu24, {n} views", rgbs, sel, ref, focal)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--only", default="align,stereo")
+    only = parser.parse_args().only.split(",")
+    if "align" in only:
+        align()
+    if "stereo" in only:
+        stereo()
 
 
 if __name__ == "__main__":

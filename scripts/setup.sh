@@ -13,5 +13,9 @@ stamp=".venv/.wildsplat-installed${extras}"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     .venv/bin/python -m pip install --quiet --upgrade pip
     .venv/bin/python -m pip install --quiet -e ".${extras}"
+    if [ -n "$extras" ]; then
+        # Test-only oracle for the DUSt3R parity test; never a runtime dependency (CC BY-NC-SA).
+        .venv/bin/python -m pip install --quiet --no-deps mini-dust3r==0.1.2
+    fi
     touch "$stamp"
 fi

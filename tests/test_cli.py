@@ -76,7 +76,7 @@ def _one_line_error(capsys, argv, match):
     assert not any("Traceback" in ln for ln in err)
 
 
-def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys):
+def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys, monkeypatch):
     out = tmp_path / "out"
     _one_line_error(capsys, ["run", str(tmp_path / "missing"), "-o", str(out), "--quiet"], "does not exist")
     assert not out.exists()
@@ -87,7 +87,9 @@ def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys):
     _one_line_error(capsys, ["run", str(tmp_path / "junk.txt"), "-o", str(out), "--quiet"], "neither a folder")
     assert not out.exists()
     _one_line_error(capsys, ["eval", str(tmp_path), "--reference", str(tmp_path / "r.json")], "no sparse/0")
-    _one_line_error(capsys, ["pointmap"], "not available")
+    _one_line_error(capsys, ["hybrid"], "not available")
+    monkeypatch.delenv("WILDSPLAT_DUST3R_CHECKPOINT", raising=False)
+    _one_line_error(capsys, ["pointmap", str(tmp_path), "-o", str(out), "--source", "dust3r", "--quiet"], "needs its weights")
     _one_line_error(capsys, ["train", str(tmp_path), "--model", "2dgs"], "not available")
 
 

@@ -9,6 +9,7 @@ import shutil
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -26,9 +27,12 @@ from wildsplat.pipeline import (
     evaluate,
     load_run_model,
     run_pipeline,
+    run_pointmap_pipeline,
     stage_clean,
     write_run_report,
 )
+from wildsplat.pointmap.align import AlignConfig
+from wildsplat.pointmap.pipeline import PointmapConfig, Source
 from wildsplat.report import summary_tables
 from wildsplat.runfolder import RunFolder
 from wildsplat.sfm.colmap import ColmapConfig
@@ -189,6 +193,74 @@ def sfm(
     _print_summary(summary, out)
 
 
+def pointmap(
+    input: Input,
+    out: Out,
+    source: Source = "stereo",
+    checkpoint: str | None = None,
+    graph: str = "complete",
+    focal: float | None = None,
+    align_size: int = 128,
+    iterations: int = 300,
+    min_confidence: float | None = None,
+    device: str = "auto",
+    precision: Literal["auto", "float32", "bfloat16"] = "auto",
+    max_size: int = 512,
+    fps: float = 2.0,
+    no_clean: bool = False,
+    masks: Path | None = None,
+    reference: Path | None = None,
+    reference_images: Path | None = None,
+    reference_crop: tuple[float, float] = (0.0, 0.0),
+    reference_scale: float = 1.0,
+    threads: int = -1,
+    quiet: bool = False,
+) -> None:
+    """Cameras and a dense cloud without SfM: pairwise pointmaps + global alignment (DUSt3R-style).
+
+    Args:
+        input: A folder of images (one size) or a video file.
+        out: Run folder to write (reruns reuse finished stages).
+        source: stereo (offline dense stereo) or dust3r (the network; needs --checkpoint).
+        checkpoint: DUSt3R weights: a .pth file, a Hugging Face folder, or (online) a hub id (default:
+            $WILDSPLAT_DUST3R_CHECKPOINT).
+        graph: Pair graph: complete, swin-K, logwin-K, oneref[-R].
+        focal: Known focal length in pixels of the working images (fixed); default: EXIF, else estimated.
+        align_size: Long side of the grid the global alignment runs on.
+        iterations: Global alignment iterations (cosine schedule).
+        min_confidence: Confidence a pixel needs to enter the dense cloud (default: 0 stereo, 3 dust3r).
+        device: DUSt3R device: auto, cpu, cuda.
+        precision: DUSt3R arithmetic (auto: bfloat16 where the hardware has it).
+        max_size: Long side of the working images.
+        fps: Frames per second sampled from a video.
+        no_clean: Skip statistical outlier removal (and mask filtering) of the dense cloud.
+        masks: Folder of object masks named <image name>.png (used by the cleaning).
+        reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
+        reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
+        reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
+        reference_scale: For cameras.npz: scale from original to reference_images.
+        threads: Threads for stereo matching and PyTorch (-1: all cores).
+        quiet: No progress bars.
+    """
+    if source == "dust3r":  # before any work: the weights are the one thing we cannot make
+        from wildsplat.pointmap.dust3r import resolve_checkpoint
+
+        checkpoint = str(resolve_checkpoint(checkpoint))
+    if align_size < 16:
+        raise WildsplatError(f"--align-size must be at least 16, not {align_size}")
+    if focal is not None and focal <= 0:
+        raise WildsplatError(f"--focal must be positive, not {focal}")
+    cores = threads if threads > 0 else (os.cpu_count() or 1)
+    cfg = PointmapConfig(source=source, graph=graph, align=AlignConfig(iterations=iterations, focal=None, threads=threads),
+                         align_size=align_size, min_confidence=min_confidence, checkpoint=checkpoint, device=device,
+                         precision=precision, stereo=replace(PointmapConfig().stereo, threads=cores), focal=focal)  # fmt: skip
+    ref = _reference(reference, reference_images, reference_crop, reference_scale)
+    with _fresh_output(out):
+        summary = run_pointmap_pipeline(input, out, cfg, IngestConfig(max_size=max_size, fps=fps), ref, masks,
+                                        None if no_clean else CleanConfig(), progress=not quiet)  # fmt: skip
+    _print_summary(summary, out)
+
+
 def eval(
     run_dir: Input,
     reference: Path,
@@ -333,11 +405,11 @@ def train(
     print(f"splats: {run_dir / 'splats' / 'point_cloud.ply'}")
 
 
-def _later(issue: int, what: str) -> Callable[[], None]:
+def _later(what: str) -> Callable[[], None]:
     def command() -> None:
-        raise WildsplatError(f"'{what}' is not available in this version yet (tracked as issue {issue})")
+        raise WildsplatError(f"'{what}' is not available in this version yet")
 
-    command.__doc__ = f"Not available yet: {what} (issue {issue})."
+    command.__doc__ = f"Not available yet: {what}."
     return command
 
 
@@ -345,8 +417,8 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "run": run,
     "demo": demo,
     "sfm": sfm,
-    "pointmap": _later(4, "pointmap"),
-    "hybrid": _later(4, "hybrid"),
+    "pointmap": pointmap,
+    "hybrid": _later("hybrid"),
     "clean": clean,
     "train": train,
     "eval": eval,

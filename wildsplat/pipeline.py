@@ -21,13 +21,15 @@ from wildsplat.export import ExportConfig, export, write_init_cloud
 from wildsplat.ingest import VIDEO_SUFFIXES, IngestConfig, IngestResult, ingest, load_ingest
 from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import read_model, write_model
-from wildsplat.io.ply import read_cloud
+from wildsplat.io.ply import read_cloud, write_cloud
 from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics, reprojection_stats
+from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
 from wildsplat.reconstruction import Reconstruction
 from wildsplat.report import write_report
 from wildsplat.runfolder import RunFolder
 from wildsplat.sfm.colmap import ColmapConfig, SolverResult, run_colmap
+from wildsplat.sfm.features import read_image
 from wildsplat.sfm.incremental import OwnSfmConfig, run_own
 
 log = logging.getLogger(__name__)
@@ -130,6 +132,65 @@ def stage_cameras(run: RunFolder, ingested: IngestResult, cfg: RunConfig, progre
     if result.unregistered:
         log.warning("%d image(s) not registered: %s", len(result.unregistered), ", ".join(result.unregistered))
     return rec
+
+
+def stage_pointmaps(run: RunFolder, ingested: IngestResult, cfg: PointmapConfig, progress: bool = True) -> Reconstruction:
+    """Cameras and the dense cloud by pointmaps + global alignment, in ``cameras/`` (the cloud as
+    ``cameras/dense.ply``)."""
+    names = [i.name for i in ingested.images]
+    params = {"engine": "pointmap", "config": cfg, "images": names}
+    dense_path = run.cameras / "dense.ply"
+    if run.is_done("cameras", params, [run.cameras / "images.bin", dense_path]):
+        log.info("pointmaps: reusing the finished stage")
+        rec = read_model(run.cameras)
+        rec.dense = read_cloud(dense_path)
+        return rec
+    images = [read_image(run.input / n) for n in names]
+    result = run_pointmaps(images, names, cfg, ingested.focal_prior(), progress)
+    rec = result.reconstruction
+    assert rec.dense is not None
+    with atomic_dir(run.cameras) as tmp:
+        write_model(rec, tmp)
+        write_cloud(tmp / "dense.ply", rec.dense)
+    run.mark_done("cameras", params)
+    run.update_summary(
+        timings={f"cameras.{k}": v for k, v in result.timings.items()},
+        parameters={"cameras": {"engine": "pointmap", "config": cfg}},
+        unregistered=result.unconnected,
+        cameras={**result.details, "dropped_pairs": result.dropped},
+        counts=result.counts,
+    )
+    return rec
+
+
+def run_pointmap_pipeline(
+    input_path: Path,
+    out: Path,
+    cfg: PointmapConfig | None = None,
+    ingest_cfg: IngestConfig | None = None,
+    reference: ReferenceSpec | None = None,
+    masks: Path | None = None,
+    clean: CleanConfig | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Method 2: ingest -> pointmaps + global alignment -> export -> clean (when ``clean`` is
+    given) -> evaluate -> report. ``cfg`` and ``ingest_cfg`` default to their defaults."""
+    cfg = cfg or PointmapConfig()
+    run = RunFolder(out)
+    run.root.mkdir(parents=True, exist_ok=True)
+    run.update_summary(input=str(input_path), command="pointmap")
+    ingested = stage_ingest(run, input_path, ingest_cfg or IngestConfig(), progress)
+    rec = stage_pointmaps(run, ingested, cfg, progress)
+    if masks is not None:
+        stage_masks(run, masks, rec)
+    ideal = stage_export(run, rec, ExportConfig(), progress)
+    if clean is not None:
+        result = stage_clean(run, ideal, clean)
+        run.update_summary(counts={"points_cleaned": len(result.cloud)})
+    if reference is not None:
+        evaluate(run, ideal, reference)
+    write_run_report(run, ideal)
+    return run.summary()
 
 
 def stage_masks(run: RunFolder, masks: Path, rec: Reconstruction) -> None:

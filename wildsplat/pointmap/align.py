@@ -103,6 +103,12 @@ def _procrustes(
         raise WildsplatError("a pair has fewer than 3 confident points: its pointmaps cannot be aligned")
     keep = finite & (weight >= np.quantile(weight[finite], 0.5))  # the more confident half
     sim = umeyama(src[keep], dst[keep], with_scale=True)
+    for _ in range(3):  # trimmed refits: gross depth outliers would tilt a least-squares rotation
+        res = np.linalg.norm(sim.scale * src @ sim.R.T + sim.t - dst, axis=1)
+        inliers = keep & (res <= 3.0 * np.median(res[keep]))
+        if inliers.sum() < 3:
+            break
+        sim = umeyama(src[inliers], dst[inliers], with_scale=True)
     return float(sim.scale), sim.R, sim.t
 
 
@@ -189,30 +195,51 @@ def global_align(
         if k not in own:
             raise WildsplatError(f"image {k} is never the first image of a pair: use a symmetric pair graph")
     order = _mst_order(num_images, scores)
+    # World points of each image as the tree reaches it, and which of them are known: a pixel
+    # that the chaining pair did not see must not weigh in the next fit.
     world: dict[int, NDArray[np.float64]] = {}
+    seen: dict[int, NDArray[np.bool_]] = {}
     root = order[0][0]
-    world[root] = pts[own[root], 0].numpy()
+    world[root], seen[root] = pts[own[root], 0].numpy(), conf[own[root], 0].numpy() > 0
     for a, b in order[1:]:
         e = best_edge[(min(a, b), max(a, b))]
         va, vb = (0, 1) if pairs[e].i == a else (1, 0)
-        s, R, t = _procrustes(pts[e, va].numpy(), world[a], conf[e, va].numpy())
-        world[b] = s * pts[e, vb].numpy() @ R.T + t
-    cam_q, cam_c, log_depth, log_f = [], [], [], []
+        s, R, t = _procrustes(pts[e, va].numpy(), world[a], conf[e, va].numpy() * seen[a])
+        world[b], seen[b] = s * pts[e, vb].numpy() @ R.T + t, conf[e, vb].numpy() > 0
+    cam_q, cam_c, cam_R, log_f = [], [], [], []
     for k in range(num_images):
         e = own[k]
         mine = pts[e, 0].numpy()
-        s, R, t = _procrustes(mine, world[k], conf[e, 0].numpy())
+        _, R, t = _procrustes(mine, world[k], conf[e, 0].numpy() * seen[k])
         cam_q.append(rotmat_to_qvec(R))
         cam_c.append(t)
-        log_depth.append(np.log(np.clip(s * mine[:, 2], 1e-6, None)))
+        cam_R.append(R)
         f = cfg.focal if cfg.focal is not None else focal_from_pointmap(mine, conf[e, 0].numpy(), h, w)
         log_f.append(math.log(max(f, 1e-3)))
     edge_q, edge_t, edge_s = [], [], []
+    # Each pixel's depth starts from the most confident pair that sees it, in its camera's frame:
+    # a pixel its own pair missed would otherwise start at the camera centre, far out of reach.
+    depth = np.full((num_images, h * w), np.nan)
+    best = np.zeros((num_images, h * w))
     for e, p in enumerate(pairs):
-        s, R, t = _procrustes(pts[e, 0].numpy(), world[p.i], conf[e, 0].numpy())
+        s, R, t = _procrustes(pts[e, 0].numpy(), world[p.i], conf[e, 0].numpy() * seen[p.i])
         edge_q.append(rotmat_to_qvec(R))
         edge_t.append(t)
         edge_s.append(math.log(s))
+        for v, k in ((0, p.i), (1, p.j)):
+            z = ((s * pts[e, v].numpy() @ R.T + t - cam_c[k]) @ cam_R[k])[:, 2]
+            better = (conf[e, v].numpy() > best[k]) & (z > 0)
+            depth[k, better], best[k, better] = z[better], conf[e, v].numpy()[better]
+    for k in range(num_images):
+        known = np.isfinite(depth[k])
+        depth[k, ~known] = np.median(depth[k, known]) if known.any() else 1.0
+    # The loss normalises pair scales to a geometric mean of 1; rescale the world to match, so
+    # that the start is a solution of the objective and not a tug of war with it.
+    g = math.exp(float(np.mean(edge_s)))
+    edge_s = [x - math.log(g) for x in edge_s]
+    edge_t = [x / g for x in edge_t]
+    cam_c = [x / g for x in cam_c]
+    log_depth = np.log(np.clip(depth / g, 1e-6, None))
     params = {
         "cam_q": torch.tensor(np.array(cam_q), dtype=ft), "cam_c": torch.tensor(np.array(cam_c), dtype=ft),
         "log_depth": torch.tensor(np.array(log_depth), dtype=ft), "log_f": torch.tensor(log_f, dtype=ft),

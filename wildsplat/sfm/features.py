@@ -10,6 +10,7 @@ and an exact brute-force search through one BLAS matrix product, which is faster
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -111,16 +112,26 @@ def _detect(rgb: NDArray[np.uint8], kind: str, cfg: FeatureConfig) -> Features:
 def extract_features(
     image_dir: Path, names: list[str], cfg: FeatureConfig = FeatureConfig(), threads: int = 1, progress: bool = True
 ) -> list[Features]:
+    """Features of the images ``image_dir / name``, each read in the worker that detects on it."""
+    return _detect_all(lambda k: read_image(image_dir / names[k]), len(names), cfg, threads, progress)
+
+
+def detect_features(
+    images: list[NDArray[np.uint8]], cfg: FeatureConfig = FeatureConfig(), threads: int = 1, progress: bool = True
+) -> list[Features]:
+    """Features of RGB images already in memory."""
+    return _detect_all(lambda k: images[k], len(images), cfg, threads, progress)
+
+
+def _detect_all(
+    load: Callable[[int], NDArray[np.uint8]], n: int, cfg: FeatureConfig, threads: int, progress: bool
+) -> list[Features]:
     kind = cfg.kind
     if kind == "auto":
-        kind = "asift" if len(names) <= cfg.asift_max_images else "sift"
-
-    def one(name: str) -> Features:
-        return _detect(read_image(image_dir / name), kind, cfg)
-
+        kind = "asift" if n <= cfg.asift_max_images else "sift"
     with ThreadPoolExecutor(max(threads, 1)) as pool:
-        it = pool.map(one, names)
-        return list(tqdm(it, total=len(names), desc="features", disable=not progress, leave=False))
+        it = pool.map(lambda k: _detect(load(k), kind, cfg), range(n))
+        return list(tqdm(it, total=n, desc="features", disable=not progress, leave=False))
 
 
 def _ratio_mutual_brute(d1: NDArray[np.float32], d2: NDArray[np.float32], cfg: MatchConfig) -> NDArray[np.int64]:

@@ -1,0 +1,221 @@
+"""Method 2: images -> pairs -> pointmaps -> global alignment -> dense cloud, no SfM.
+
+The source (classical stereo, or the DUSt3R network) predicts pointmaps at its own resolution;
+the alignment runs on a coarse grid (long side ``align_size``) for speed; the dense cloud comes
+from the full-resolution pointmaps, each image's from its most confident pair, carried into
+the world by that pair's aligned similarity.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from wildsplat.errors import WildsplatError
+from wildsplat.pointmap import PairPointmaps
+from wildsplat.pointmap.align import AlignConfig, global_align
+from wildsplat.pointmap.graph import GraphKind, make_pairs
+from wildsplat.pointmap.stereo import StereoConfig, StereoSource
+from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
+
+log = logging.getLogger(__name__)
+
+Source = Literal["stereo", "dust3r"]
+
+
+@dataclass(frozen=True)
+class PointmapConfig:
+    source: Source = "stereo"
+    """``stereo``: offline dense stereo; ``dust3r``: the network, from a user-supplied checkpoint."""
+    graph: str = "complete"
+    """complete, swin-K, logwin-K or oneref (-R for reference image R)."""
+    align: AlignConfig = field(default_factory=AlignConfig)
+    align_size: int = 128
+    """Long side of the grid the alignment runs on (the pointmaps are subsampled to it)."""
+    focal: float | None = None
+    """Known focal length in pixels of the input images, kept fixed; None: the stereo source
+    uses the EXIF prior or estimates one from the fundamental matrices, the alignment of DUSt3R's
+    pointmaps estimates one per image."""
+    min_confidence: float | None = None
+    """Pixels of the dense cloud need more than this confidence; None: 0 for stereo (every
+    consistent pixel), 3 for DUSt3R (its demo's default)."""
+    min_pair_coverage: float = 0.02
+    """A pair whose pixels above ``min_confidence`` cover less of either image is dropped."""
+    max_memory_gb: float = 8.0
+    """Refuse graphs whose pointmaps and alignment would need more than this."""
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+    checkpoint: str | None = None
+    """DUSt3R weights (.pth, Hugging Face folder or hub id); None reads WILDSPLAT_DUST3R_CHECKPOINT."""
+    device: str = "auto"
+    precision: Literal["auto", "float32", "bfloat16"] = "auto"
+    """DUSt3R's arithmetic; auto: bfloat16 on CUDA and on CPUs with AMX or AVX-512 BF16, else float32."""
+
+
+@dataclass
+class PointmapResult:
+    reconstruction: Reconstruction
+    counts: dict[str, int]
+    timings: dict[str, float]
+    dropped: dict[str, str]
+    """Pairs left out (``"a|b"`` by image name) and why."""
+    unconnected: list[str]
+    details: dict[str, Any]
+
+
+def parse_graph(spec: str, n: int) -> list[tuple[int, int]]:
+    """``complete``, ``swin-K``, ``logwin-K``, ``oneref`` or ``oneref-R`` to ordered pairs."""
+    m = re.fullmatch(r"(complete|swin|logwin|oneref)(?:-(\d+))?", spec)
+    if m is None:
+        raise WildsplatError(f"unknown scene graph {spec!r}: use complete, swin-K, logwin-K or oneref[-R]")
+    kind: GraphKind = m.group(1)  # type: ignore[assignment]
+    arg = int(m.group(2)) if m.group(2) else None
+    if kind == "oneref":
+        return make_pairs(n, kind, ref=arg or 0)
+    return make_pairs(n, kind, k=arg or 3)
+
+
+def estimate_memory(num_pairs: int, source_hw: tuple[int, int], align_hw: tuple[int, int]) -> float:
+    """Bytes: the full-resolution pointmaps and confidences of every pair (float32, both images)
+    plus the alignment's tensors (about 12 float32 values per pair pixel: points, weights, the
+    gathered world points, the mapped points and their gradients)."""
+    full = num_pairs * 2 * source_hw[0] * source_hw[1] * 4 * 4
+    align = num_pairs * 2 * align_hw[0] * align_hw[1] * 4 * 12
+    return float(full + align)
+
+
+def _subsample(p: PairPointmaps, f: int) -> PairPointmaps:
+    s = slice(f // 2, None, f)
+    return PairPointmaps(p.i, p.j, np.ascontiguousarray(p.pts_i[s, s]), np.ascontiguousarray(p.pts_j[s, s]),
+                         np.ascontiguousarray(p.conf_i[s, s]), np.ascontiguousarray(p.conf_j[s, s]))  # fmt: skip
+
+
+def _largest_component(n: int, pairs: list[PairPointmaps]) -> NDArray[np.bool_]:
+    if not pairs:
+        return np.zeros(n, bool)
+    rows = [p.i for p in pairs]
+    cols = [p.j for p in pairs]
+    _, labels = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)), directed=False)
+    touched = np.zeros(n, bool)
+    touched[rows + cols] = True
+    sizes = np.bincount(labels[touched], minlength=labels.max() + 1)
+    return touched & (labels == int(np.argmax(sizes)))
+
+
+def run_pointmaps(
+    images: list[NDArray[np.uint8]], names: list[str], cfg: PointmapConfig = PointmapConfig(),
+    focal_prior: float | None = None, progress: bool = True,
+) -> PointmapResult:  # fmt: skip
+    """Cameras (PINHOLE, at the images' size) and a dense coloured cloud from ``images``."""
+    n = len(images)
+    if n < 2:
+        raise WildsplatError(f"the pointmap pipeline needs at least 2 images, got {n}")
+    if len({im.shape for im in images}) > 1:
+        raise WildsplatError("the pointmap pipeline needs images of one size; resize them or use 'wildsplat sfm'")
+    h, w = images[0].shape[:2]
+    pairs = parse_graph(cfg.graph, n)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    source: Any
+    if cfg.source == "dust3r":
+        from wildsplat.pointmap.dust3r import Dust3rConfig, Dust3rSource  # torch-heavy and optional
+
+        source = Dust3rSource(Dust3rConfig(checkpoint=cfg.checkpoint, device=cfg.device, precision=cfg.precision))
+        frame = source.frame((h, w))
+    else:
+        source = StereoSource(cfg.stereo, cfg.focal or focal_prior)
+        frame = (1.0, (0, 0), (h, w))
+    scale, (x0, y0), (sh, sw) = frame
+    factor = max(1, math.ceil(max(sh, sw) / cfg.align_size))
+    ah, aw = len(range(factor // 2, sh, factor)), len(range(factor // 2, sw, factor))
+    need = estimate_memory(len(pairs), (sh, sw), (ah, aw))
+    if need > cfg.max_memory_gb * 2**30:
+        raise WildsplatError(
+            f"{len(pairs)} pairs would need about {need / 2**30:.1f} GB (limit {cfg.max_memory_gb:g} GB): "
+            "use a window graph (--graph swin-3 or logwin-3) or a smaller --align-size"
+        )
+    timings["load"] = time.perf_counter() - t0
+    predicted = source.predict(images, pairs, progress)
+    timings.update({f"pointmaps.{k}": v for k, v in source.timings.items()})
+    min_conf = cfg.min_confidence if cfg.min_confidence is not None else (3.0 if cfg.source == "dust3r" else 0.0)
+    dropped = {f"{names[a]}|{names[b]}": why for (a, b), why in getattr(source, "dropped", {}).items()}
+    kept = []
+    for p in predicted:
+        cover = min(float((p.conf_i > min_conf).mean()), float((p.conf_j > min_conf).mean()))
+        if cover < cfg.min_pair_coverage:
+            dropped[f"{names[p.i]}|{names[p.j]}"] = f"confident on {100 * cover:.1f}% of an image (no overlap?)"
+        else:
+            kept.append(p)
+    firsts = {p.i for p in kept}
+    kept = [p for p in kept if p.j in firsts]  # global alignment needs every image first in some pair
+    if dropped:
+        log.warning(
+            "%d pair(s) dropped from the graph: %s", len(dropped), "; ".join(f"{k}: {v}" for k, v in sorted(dropped.items()))
+        )
+    member = _largest_component(n, kept)
+    unconnected = [names[k] for k in range(n) if not member[k]]
+    if member.sum() < 2:
+        raise WildsplatError("no two images share a usable pair of pointmaps: the views do not overlap enough")
+    if unconnected:
+        log.warning("%d image(s) connected to no other by a usable pair: %s", len(unconnected), ", ".join(unconnected))
+    index = {int(k): m for m, k in enumerate(np.flatnonzero(member))}
+    local = [
+        PairPointmaps(index[p.i], index[p.j], p.pts_i, p.pts_j, p.conf_i, p.conf_j) for p in kept if member[p.i] and member[p.j]
+    ]
+    align_cfg = cfg.align
+    # The stereo source triangulated with its focal length: the alignment keeps it.
+    known = source.focal if cfg.source == "stereo" else cfg.focal
+    if known is not None:
+        align_cfg = replace(align_cfg, focal=known * scale / factor)
+    al = global_align([_subsample(p, factor) for p in local], len(index), align_cfg, progress)
+    timings.update({f"align.{k}": v for k, v in al.timings.items()})
+    t0 = time.perf_counter()
+    rec = Reconstruction()
+    cams = sorted(index, key=index.__getitem__)
+    xyz, rgb, conf = [], [], []
+    for m, k in enumerate(cams):
+        f = float(al.focals[m]) * factor / scale
+        cx, cy = (x0 + sw / 2) / scale, (y0 + sh / 2) / scale
+        rec.cameras[m + 1] = Camera(m + 1, "PINHOLE", w, h, np.array([f, f, cx, cy]))
+        rec.images[m + 1] = Image.from_Rt(m + 1, names[k], m + 1, al.R[m], al.t[m])
+        own = max((e for e, p in enumerate(local) if p.i == m), key=lambda e: float(local[e].conf_i.mean()))
+        s, R, t = al.edges[own]
+        keep = (local[own].conf_i > min_conf) & np.isfinite(local[own].pts_i).all(-1)
+        xyz.append((s * local[own].pts_i[keep].astype(np.float64) @ R.T + t).astype(np.float32))
+        rgb.append(source_colors(images[k], frame)[keep])
+        conf.append(local[own].conf_i[keep])
+    rec.dense = DenseCloud(np.concatenate(xyz), np.concatenate(rgb), np.concatenate(conf).astype(np.float32))
+    timings["dense"] = time.perf_counter() - t0
+    counts = {
+        "pairs_requested": len(pairs), "pairs_used": len(local), "pairs_dropped": len(pairs) - len(local),
+        "images_registered": len(cams), "pointmap_pixels": int(sum(p.conf_i.size + p.conf_j.size for p in predicted)),
+        "dense_points": len(rec.dense),
+    }  # fmt: skip
+    details = {
+        "source": cfg.source,
+        "align_grid": [aw, ah],
+        "source_grid": [sw, sh],
+        "final_loss": al.losses[-1] if al.losses else None,
+    }
+    if cfg.source == "stereo":
+        details["focal_px"] = source.focal
+    return PointmapResult(rec, counts, timings, dropped, unconnected, details)
+
+
+def source_colors(image: NDArray[np.uint8], frame: tuple[float, tuple[int, int], tuple[int, int]]) -> NDArray[np.uint8]:
+    """The image as the source saw it (resized and cropped), for colouring its pointmap."""
+    scale, (x0, y0), (sh, sw) = frame
+    if scale != 1.0:
+        from PIL import Image as PILImage
+
+        h, w = image.shape[:2]
+        image = np.asarray(PILImage.fromarray(image).resize((round(w * scale), round(h * scale)), PILImage.Resampling.LANCZOS))
+    return image[y0 : y0 + sh, x0 : x0 + sw]

@@ -1,0 +1,283 @@
+"""An offline pointmap source by classical two-view dense stereo: no network weights needed.
+
+Per pair: SIFT/ASIFT matches verified by the SfM code, one focal length for the set from the
+fundamental matrices (or the EXIF prior), the relative pose from the essential matrix (unit
+baseline: every pair has its own scale, as DUSt3R's have), calibrated rectification, OpenCV
+semi-global matching in both directions with a left-right consistency check, and
+triangulation back onto the original pixel grids. Both pointmaps come out in the first
+camera's frame, like DUSt3R's, with a confidence from the consistency and the local texture.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from wildsplat.ingest import default_focal
+from wildsplat.pointmap import PairPointmaps
+from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL
+from wildsplat.sfm.features import FeatureConfig, MatchConfig, detect_features, match_pairs
+from wildsplat.sfm.verify import TwoView, VerifyConfig, estimate_focal, relative_pose, verify_pairs
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class StereoConfig:
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    matching: MatchConfig = field(default_factory=MatchConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    min_inliers: int = 30
+    """Verified matches a pair needs before it is rectified."""
+    max_angle: float = 45.0
+    """Pairs whose viewing directions differ by more (degrees) are not matched densely: beyond it
+    the foreshortening defeats block matching."""
+    min_parallax: float = 1.0
+    """Median triangulation angle (degrees) a pair needs; below it depth is noise."""
+    block_size: int = 5
+    uniqueness: int = 10
+    """SGBM's uniqueness margin in percent."""
+    lr_tolerance: float = 1.0
+    """Largest left-right disparity disagreement in pixels."""
+    min_valid: float = 0.01
+    """Pairs with fewer consistent pixels than this fraction of the image are dropped."""
+    threads: int = 1
+
+
+@dataclass
+class _Rectified:
+    """One pair's rectification: both cameras turned to a common orientation whose x axis runs
+    along the baseline from the first to the second camera, so that every point in front has a
+    positive disparity ``u1 - u2 = f / depth`` (unit baseline)."""
+
+    H1: Array
+    H2: Array
+    R1: Array
+    """Rotation from the first camera's frame into the rectified frame; ``R2`` the same for the second."""
+    R2: Array
+    f: float
+    size: tuple[int, int]
+
+
+def _apply(H: Array, x: Array) -> Array:
+    y = np.c_[x, np.ones(len(x))] @ H.T
+    return y[:, :2] / y[:, 2:]
+
+
+def _rays(h: int, w: int, K: Array) -> Array:
+    """Unit-depth rays ``(H*W, 3)`` of every OpenCV pixel."""
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    return np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)], 1) @ np.linalg.inv(K).T
+
+
+class StereoSource:
+    """Pairwise pointmaps by semi-global matching over calibrated rectifications."""
+
+    def __init__(self, cfg: StereoConfig = StereoConfig(), focal_prior: float | None = None) -> None:
+        self.cfg = cfg
+        self.focal_prior = focal_prior
+        self.focal: float | None = None
+        self.timings: dict[str, float] = {}
+        self.dropped: dict[tuple[int, int], str] = {}
+
+    def predict(
+        self, images: list[NDArray[np.uint8]], pairs: list[tuple[int, int]], progress: bool = True
+    ) -> list[PairPointmaps]:
+        """Pointmaps at the images' resolution for the pairs in ``pairs`` that stereo can match;
+        the others are recorded in ``self.dropped`` with the reason."""
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        h, w = images[0].shape[:2]
+        feats = detect_features(images, cfg.features, cfg.threads, progress)
+        unordered = sorted({(min(p), max(p)) for p in pairs})
+        matches = match_pairs(feats, unordered, cfg.matching, cfg.threads, progress)
+        geometries = verify_pairs(feats, matches, cfg.verify, cfg.threads)
+        self.timings["matching"] = time.perf_counter() - t0
+        focal = self.focal_prior or estimate_focal(list(geometries.values()), (w / 2, h / 2), default_focal(w, h))
+        self.focal = float(focal if focal is not None else default_focal(w, h))
+        K = np.array(
+            [[self.focal, 0, w / 2 - OPENCV_TO_COLMAP_PIXEL], [0, self.focal, h / 2 - OPENCV_TO_COLMAP_PIXEL], [0, 0, 1]]
+        )
+        t0 = time.perf_counter()
+        grays = [np.asarray(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), np.uint8) for im in images]
+
+        def one(p: tuple[int, int]) -> tuple[PairPointmaps, PairPointmaps] | str:
+            g = geometries.get(p)
+            if g is None:
+                return "too few verified matches"
+            return self._pair(p, g, feats[p[0]].keypoints, feats[p[1]].keypoints, grays, K)
+
+        wanted = set(pairs)
+        out: dict[tuple[int, int], PairPointmaps] = {}
+        with ThreadPoolExecutor(max(cfg.threads, 1)) as pool:
+            results = list(
+                tqdm(pool.map(one, unordered), total=len(unordered), desc="dense stereo", disable=not progress, leave=False)
+            )
+        for p, res in zip(unordered, results, strict=True):
+            if isinstance(res, str):
+                self.dropped[p] = res
+                continue
+            for pm in res:
+                if (pm.i, pm.j) in wanted:
+                    out[(pm.i, pm.j)] = pm
+        self.timings["stereo"] = time.perf_counter() - t0
+        return [out[p] for p in pairs if p in out]
+
+    def _pair(
+        self, p: tuple[int, int], g: TwoView, kp1: Array, kp2: Array, grays: list[NDArray[np.uint8]], K: Array
+    ) -> tuple[PairPointmaps, PairPointmaps] | str:
+        cfg = self.cfg
+        i, j = p
+        if g.rotation_only or g.num_inliers < cfg.min_inliers:
+            return "no parallax (a pure rotation) or too few verified matches"
+        x1 = kp1[g.matches[:, 0]] - OPENCV_TO_COLMAP_PIXEL
+        x2 = kp2[g.matches[:, 1]] - OPENCV_TO_COLMAP_PIXEL
+        Kinv = np.linalg.inv(K)
+        r1 = np.c_[x1, np.ones(len(x1))] @ Kinv.T
+        r2 = np.c_[x2, np.ones(len(x2))] @ Kinv.T
+        pose = relative_pose(r1, r2, self.cfg.verify.max_error / K[0, 0])
+        if pose is None or pose[2].sum() < cfg.min_inliers:
+            return "no relative pose"
+        R, t, inl = pose
+        if math.degrees(math.acos(np.clip(R[2, 2], -1, 1))) > cfg.max_angle:
+            return f"viewing directions more than {cfg.max_angle:g} degrees apart"
+        a = r1[inl] / np.linalg.norm(r1[inl], axis=1, keepdims=True)
+        b = r2[inl] @ R / np.linalg.norm(r2[inl], axis=1, keepdims=True)
+        if np.degrees(np.median(np.arccos(np.clip((a * b).sum(1), -1, 1)))) < cfg.min_parallax:
+            return "too little parallax"
+        h, w = grays[i].shape
+        rect, d_sparse = self._rectify(K, R, t, (w, h), x1[inl], x2[inl])
+        if rect is None:
+            return "the rectification does not align the matches"
+        left = np.asarray(cv2.warpPerspective(grays[i], rect.H1, rect.size, flags=cv2.INTER_LINEAR), np.uint8)
+        right = np.asarray(cv2.warpPerspective(grays[j], rect.H2, rect.size, flags=cv2.INTER_LINEAR), np.uint8)
+        lo, hi = np.percentile(d_sparse, [1, 99])
+        margin = 0.25 * (hi - lo) + 2
+        dmin = math.floor(max(lo - margin, 0.0))
+        num = max(16, math.ceil((hi + margin - dmin) / 16) * 16)
+        dl, dr = self._sgbm(left, right, dmin, num)
+        z_left, z_right = self._depths(dl, dr, rect.f, dmin, (rect.f / hi / 2, rect.f / max(lo, 0.5) * 2))
+        if (z_left > 0).mean() < cfg.min_valid:
+            return "dense matching found too few consistent pixels"
+        rays = _rays(h, w, K)
+        X1 = self._points(z_left, rect.H1, rect.R1, rays, K)
+        X2 = self._points(z_right, rect.H2, rect.R2, rays, K)
+        ok1, ok2 = np.isfinite(X1[:, 2]), np.isfinite(X2[:, 2])
+        conf1, conf2 = self._confidence(grays[i], ok1), self._confidence(grays[j], ok2)
+        X2_in_1 = (X2 - t) @ R
+        X1_in_2 = X1 @ R.T + t
+
+        def pm(a: int, b: int, pa: Array, pb: Array, ca: NDArray[np.float32], cb: NDArray[np.float32]) -> PairPointmaps:
+            return PairPointmaps(a, b, pa.reshape(h, w, 3).astype(np.float32), pb.reshape(h, w, 3).astype(np.float32),
+                                 ca.reshape(h, w), cb.reshape(h, w))  # fmt: skip
+
+        return pm(i, j, X1, X2_in_1, conf1, conf2), pm(j, i, X2, X1_in_2, conf2, conf1)
+
+    @staticmethod
+    def _rectify(K: Array, R: Array, t: Array, size: tuple[int, int], x1: Array, x2: Array) -> tuple[_Rectified | None, Array]:
+        """Calibrated rectification (Fusiello, Trucco & Verri 2000) and the matches' disparities.
+
+        OpenCV's stereoRectify keeps the image plane of both cameras near their own and breaks
+        down on converging pairs beyond about 30 degrees (a negative focal, rows misaligned);
+        this one turns both to the mean viewing direction and sizes the output to hold both
+        warped images (at most twice the input on each side)."""
+        c2 = -R.T @ t
+        ex = c2 / np.linalg.norm(c2)
+        z_mean = np.array([0.0, 0.0, 1.0]) + R.T @ np.array([0.0, 0.0, 1.0])
+        ey = np.cross(z_mean, ex)
+        ey /= np.linalg.norm(ey)
+        R1 = np.stack([ex, ey, np.cross(ex, ey)])
+        R2 = R1 @ R.T
+        w, h = size
+        f = float(K[0, 0])
+        corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], np.float64)
+        Kinv = np.linalg.inv(K)
+        warped = []
+        for Rr in (R1, R2):
+            r = np.c_[corners, np.ones(4)] @ Kinv.T @ Rr.T
+            if (r[:, 2] <= 0.05).any():
+                return None, np.zeros(0)  # an image edge would land behind the rectified camera
+            warped.append(f * r[:, :2] / r[:, 2:])
+        both = np.concatenate(warped)
+        lo, hi = both.min(0), both.max(0)
+        scale = min(1.0, 2 * w / (hi[0] - lo[0]), 2 * h / (hi[1] - lo[1]))
+        f_new = f * scale
+        Kn = np.array([[f_new, 0, -lo[0] * scale], [0, f_new, -lo[1] * scale], [0, 0, 1]])
+        out = (math.ceil((hi[0] - lo[0]) * scale) + 1, math.ceil((hi[1] - lo[1]) * scale) + 1)
+        rect = _Rectified(Kn @ R1 @ Kinv, Kn @ R2 @ Kinv, R1, R2, f_new, out)
+        q1, q2 = _apply(rect.H1, x1), _apply(rect.H2, x2)
+        if np.median(np.abs(q1[:, 1] - q2[:, 1])) > 1.0:
+            return None, np.zeros(0)
+        d = q1[:, 0] - q2[:, 0]
+        return rect, d[d > 0]
+
+    def _sgbm(self, left: NDArray[np.uint8], right: NDArray[np.uint8], dmin: int, num: int) -> tuple[Array, Array]:
+        """Disparities of the left and of the right image (NaN where SGBM found none)."""
+        bs = self.cfg.block_size
+        sgbm = cv2.StereoSGBM.create(minDisparity=dmin, numDisparities=num, blockSize=bs, P1=8 * bs * bs, P2=32 * bs * bs,
+                                     uniquenessRatio=self.cfg.uniqueness, speckleWindowSize=100, speckleRange=2,
+                                     mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)  # fmt: skip
+        raw_l = sgbm.compute(left, right).astype(np.float64)
+        # The right image's disparities: the same matcher on the mirrored pair (right becomes left).
+        raw_r = sgbm.compute(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]))[:, ::-1].astype(
+            np.float64
+        )
+        dl = np.where(raw_l >= dmin * 16, raw_l / 16, np.nan)
+        dr = np.where(raw_r >= dmin * 16, raw_r / 16, np.nan)
+        return dl, dr
+
+    def _depths(self, dl: Array, dr: Array, f: float, dmin: int, zrange: tuple[float, float]) -> tuple[Array, Array]:
+        """Rectified depths (unit baseline) of the left-right consistent pixels, 0 elsewhere."""
+        tol = self.cfg.lr_tolerance
+        h, w = dl.shape
+        cols = np.arange(w)[None, :]
+        rows = np.arange(h)[:, None].repeat(w, 1)
+
+        def consistent(d: Array, other: Array, sign: int) -> Array:
+            target = np.round(cols + sign * np.nan_to_num(d, nan=-1e6)).astype(np.int64)
+            inside = np.isfinite(d) & (target >= 0) & (target < w)
+            back = np.full_like(d, np.nan)
+            back[inside] = other[rows[inside], target[inside]]
+            return inside & (np.abs(np.nan_to_num(back, nan=1e9) - d) <= tol) & (d > 0)
+
+        out = []
+        for d, other, sign in ((dl, dr, -1), (dr, dl, +1)):
+            ok = consistent(d, other, sign)
+            z = np.zeros_like(d)
+            z[ok] = f / d[ok]
+            z[(z < zrange[0]) | (z > zrange[1])] = 0.0
+            out.append(z)
+        return out[0], out[1]
+
+    @staticmethod
+    def _points(z_rect: Array, H: Array, R_rect: Array, rays: Array, K: Array) -> Array:
+        """Camera-frame points ``(H*W, 3)`` of the original pixels from the rectified depth map
+        (nearest sample; NaN where there is none)."""
+        q = np.round(_apply(H, (rays @ K.T)[:, :2])).astype(np.int64)
+        rh, rw = z_rect.shape
+        inside = (q[:, 0] >= 0) & (q[:, 0] < rw) & (q[:, 1] >= 0) & (q[:, 1] < rh)
+        z = np.zeros(len(rays))
+        z[inside] = z_rect[q[inside, 1], q[inside, 0]]
+        depth_rect = (rays @ R_rect.T)[:, 2]  # a ray's depth in the rectified frame per unit of its own
+        X = rays * (z / depth_rect)[:, None]
+        X[z <= 0] = np.nan
+        return X
+
+    @staticmethod
+    def _confidence(gray: NDArray[np.uint8], ok: NDArray[np.bool_]) -> NDArray[np.float32]:
+        """1 to 5 on consistent pixels, growing with the local gradient (texture makes matches
+        reliable), 0 elsewhere."""
+        g = gray.astype(np.float32)
+        mag = cv2.GaussianBlur(np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)), (0, 0), 2.0)
+        conf = 1.0 + 4.0 * np.tanh(mag / 64.0)
+        return np.where(ok, conf.ravel(), 0.0).astype(np.float32)
