@@ -75,7 +75,7 @@ def main() -> None:
                     f"| {per:.2f} | {2 * per:.2f} | {generic / per:.1f}x |")  # fmt: skip
         print(rows[-1], flush=True)
     print(
-        "| precision | images | ordered pairs | encoder s | decoder + heads s | s per ordered pair | s per pair (both directions) | vs generic |"
+        "| precision | images | ordered pairs | encoder s | dec.+heads s | s per ordered pair | s per pair (both ways) | vs generic |"
     )
     print("\n".join(rows))
     assert math.isfinite(generic)
