@@ -74,9 +74,7 @@ def main() -> None:
         rows.append(f"| {precision} | {args.images} | {len(pairs)} | {src.timings['encode']:.1f} | {src.timings['pairs']:.1f} "
                     f"| {per:.2f} | {2 * per:.2f} | {generic / per:.1f}x |")  # fmt: skip
         print(rows[-1], flush=True)
-    print(
-        "| precision | images | ordered pairs | encoder s | dec.+heads s | s per ordered pair | s per pair (both ways) | vs generic |"
-    )
+    print("| precision | images | ordered pairs | encoder s | dec.+heads s | s per ordered pair | s per pair | vs generic |")
     print("\n".join(rows))
     assert math.isfinite(generic)
 
