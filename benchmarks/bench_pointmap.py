@@ -28,7 +28,8 @@ import torch
 from wildsplat.errors import WildsplatError
 from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics
-from wildsplat.pointmap.align import AlignConfig, global_align
+from wildsplat.pointmap import AlignConfig
+from wildsplat.pointmap.align import global_align
 from wildsplat.pointmap.graph import make_pairs
 from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
 from wildsplat.pointmap.stereo import StereoConfig

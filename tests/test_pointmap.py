@@ -8,7 +8,8 @@ import pytest
 
 from wildsplat.errors import WildsplatError
 from wildsplat.metrics import pose_metrics
-from wildsplat.pointmap.align import AlignConfig, global_align
+from wildsplat.pointmap import AlignConfig
+from wildsplat.pointmap.align import global_align
 from wildsplat.pointmap.graph import make_pairs
 from wildsplat.pointmap.pipeline import PointmapConfig, parse_graph, run_pointmaps
 from wildsplat.pointmap.stereo import StereoConfig, StereoSource

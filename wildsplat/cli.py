@@ -31,7 +31,7 @@ from wildsplat.pipeline import (
     stage_clean,
     write_run_report,
 )
-from wildsplat.pointmap.align import AlignConfig
+from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.pipeline import PointmapConfig, Source
 from wildsplat.report import summary_tables
 from wildsplat.runfolder import RunFolder

@@ -17,7 +17,6 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 import torch
@@ -28,21 +27,11 @@ from tqdm import tqdm
 
 from wildsplat.errors import WildsplatError
 from wildsplat.geometry import rotmat_to_qvec, umeyama
-from wildsplat.pointmap import PairPointmaps
+from wildsplat.pointmap import AlignConfig, PairPointmaps
 from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
 from wildsplat.splat.render import quat_to_rotmat
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class AlignConfig:
-    iterations: int = 300
-    lr: float = 0.01
-    schedule: Literal["cosine", "linear"] = "cosine"
-    focal: float | None = None
-    """Known focal length in pixels (fixed); None estimates one per image."""
-    threads: int = -1
 
 
 @dataclass
@@ -160,10 +149,10 @@ class _WeightedDistance(torch.autograd.Function):
         return g, -g, None
 
 
-def global_align(
-    pairs: list[PairPointmaps], num_images: int, cfg: AlignConfig = AlignConfig(), progress: bool = True
-) -> Alignment:
-    """Poses, focals and depth maps of ``num_images`` images from their pairwise pointmaps."""
+def global_align(pairs: list[PairPointmaps], num_images: int, cfg: AlignConfig | None = None, progress: bool = True) -> Alignment:
+    """Poses, focals and depth maps of ``num_images`` images from their pairwise pointmaps
+    (``cfg`` None: the defaults of ``AlignConfig``)."""
+    cfg = cfg or AlignConfig()
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     if not pairs:

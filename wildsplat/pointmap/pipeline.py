@@ -21,8 +21,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from wildsplat.errors import WildsplatError
-from wildsplat.pointmap import PairPointmaps
-from wildsplat.pointmap.align import AlignConfig, global_align
+from wildsplat.pointmap import AlignConfig, PairPointmaps
 from wildsplat.pointmap.graph import GraphKind, make_pairs
 from wildsplat.pointmap.stereo import StereoConfig, StereoSource
 from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
@@ -175,6 +174,8 @@ def run_pointmaps(
     known = source.focal if cfg.source == "stereo" else cfg.focal
     if known is not None:
         align_cfg = replace(align_cfg, focal=known * scale / factor)
+    from wildsplat.pointmap.align import global_align  # PyTorch loads here, not when the CLI starts
+
     al = global_align([_subsample(p, factor) for p in local], len(index), align_cfg, progress)
     timings.update({f"align.{k}": v for k, v in al.timings.items()})
     t0 = time.perf_counter()
