@@ -74,10 +74,19 @@ def _apply(H: Array, x: Array) -> Array:
     return y[:, :2] / y[:, 2:]
 
 
-def _rays(h: int, w: int, K: Array) -> Array:
-    """Unit-depth rays ``(H*W, 3)`` of every OpenCV pixel."""
+def _pixel_rays(h: int, w: int, K: Array) -> tuple[Array, Array]:
+    """Every OpenCV pixel ``(H*W, 2)`` and its unit-depth ray ``(H*W, 3)``."""
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    return np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)], 1) @ np.linalg.inv(K).T
+    pix = np.stack([xs.ravel(), ys.ravel()], 1)
+    return pix, np.c_[pix, np.ones(h * w)] @ np.linalg.inv(K).T
+
+
+def _texture(gray: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """Per-pixel confidence 1 to 5, growing with the local gradient (texture makes matches
+    reliable); pairs zero it where their depths are not consistent."""
+    g = gray.astype(np.float32)
+    mag = cv2.GaussianBlur(np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)), (0, 0), 2.0)
+    return (1.0 + 4.0 * np.tanh(mag / 64.0)).ravel().astype(np.float32)
 
 
 class StereoSource:
@@ -110,12 +119,15 @@ class StereoSource:
         )
         t0 = time.perf_counter()
         grays = [np.asarray(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), np.uint8) for im in images]
+        # Per image, not per pair: each image is in up to n - 1 pairs.
+        textures = [_texture(g) for g in grays]
+        pix, rays = _pixel_rays(h, w, K)
 
         def one(p: tuple[int, int]) -> tuple[PairPointmaps, PairPointmaps] | str:
             g = geometries.get(p)
             if g is None:
                 return "too few verified matches"
-            return self._pair(p, g, feats[p[0]].keypoints, feats[p[1]].keypoints, grays, K)
+            return self._pair(p, g, feats[p[0]].keypoints, feats[p[1]].keypoints, grays, textures, K, pix, rays)
 
         wanted = set(pairs)
         out: dict[tuple[int, int], PairPointmaps] = {}
@@ -134,8 +146,9 @@ class StereoSource:
         return [out[p] for p in pairs if p in out]
 
     def _pair(
-        self, p: tuple[int, int], g: TwoView, kp1: Array, kp2: Array, grays: list[NDArray[np.uint8]], K: Array
-    ) -> tuple[PairPointmaps, PairPointmaps] | str:
+        self, p: tuple[int, int], g: TwoView, kp1: Array, kp2: Array, grays: list[NDArray[np.uint8]],
+        textures: list[NDArray[np.float32]], K: Array, pix: Array, rays: Array,
+    ) -> tuple[PairPointmaps, PairPointmaps] | str:  # fmt: skip
         cfg = self.cfg
         i, j = p
         if g.rotation_only or g.num_inliers < cfg.min_inliers:
@@ -166,14 +179,13 @@ class StereoSource:
         dmin = math.floor(max(lo - margin, 0.0))
         num = max(16, math.ceil((hi + margin - dmin) / 16) * 16)
         dl, dr = self._sgbm(left, right, dmin, num)
-        z_left, z_right = self._depths(dl, dr, rect.f, dmin, (rect.f / hi / 2, rect.f / max(lo, 0.5) * 2))
+        z_left, z_right = self._depths(dl, dr, rect.f, (rect.f / hi / 2, rect.f / max(lo, 0.5) * 2))
         if (z_left > 0).mean() < cfg.min_valid:
             return "dense matching found too few consistent pixels"
-        rays = _rays(h, w, K)
-        X1 = self._points(z_left, rect.H1, rect.R1, rays, K)
-        X2 = self._points(z_right, rect.H2, rect.R2, rays, K)
-        ok1, ok2 = np.isfinite(X1[:, 2]), np.isfinite(X2[:, 2])
-        conf1, conf2 = self._confidence(grays[i], ok1), self._confidence(grays[j], ok2)
+        X1 = self._points(z_left, rect.H1, rect.R1, pix, rays)
+        X2 = self._points(z_right, rect.H2, rect.R2, pix, rays)
+        conf1 = np.where(np.isfinite(X1[:, 2]), textures[i], np.float32(0))
+        conf2 = np.where(np.isfinite(X2[:, 2]), textures[j], np.float32(0))
         X2_in_1 = (X2 - t) @ R
         X1_in_2 = X1 @ R.T + t
 
@@ -236,7 +248,7 @@ class StereoSource:
         dr = np.where(raw_r >= dmin * 16, raw_r / 16, np.nan)
         return dl, dr
 
-    def _depths(self, dl: Array, dr: Array, f: float, dmin: int, zrange: tuple[float, float]) -> tuple[Array, Array]:
+    def _depths(self, dl: Array, dr: Array, f: float, zrange: tuple[float, float]) -> tuple[Array, Array]:
         """Rectified depths (unit baseline) of the left-right consistent pixels, 0 elsewhere."""
         tol = self.cfg.lr_tolerance
         h, w = dl.shape
@@ -260,10 +272,10 @@ class StereoSource:
         return out[0], out[1]
 
     @staticmethod
-    def _points(z_rect: Array, H: Array, R_rect: Array, rays: Array, K: Array) -> Array:
-        """Camera-frame points ``(H*W, 3)`` of the original pixels from the rectified depth map
-        (nearest sample; NaN where there is none)."""
-        q = np.round(_apply(H, (rays @ K.T)[:, :2])).astype(np.int64)
+    def _points(z_rect: Array, H: Array, R_rect: Array, pix: Array, rays: Array) -> Array:
+        """Camera-frame points ``(H*W, 3)`` of the original pixels ``pix`` (rays ``rays``) from
+        the rectified depth map (nearest sample; NaN where there is none)."""
+        q = np.round(_apply(H, pix)).astype(np.int64)
         rh, rw = z_rect.shape
         inside = (q[:, 0] >= 0) & (q[:, 0] < rw) & (q[:, 1] >= 0) & (q[:, 1] < rh)
         z = np.zeros(len(rays))
@@ -272,12 +284,3 @@ class StereoSource:
         X = rays * (z / depth_rect)[:, None]
         X[z <= 0] = np.nan
         return X
-
-    @staticmethod
-    def _confidence(gray: NDArray[np.uint8], ok: NDArray[np.bool_]) -> NDArray[np.float32]:
-        """1 to 5 on consistent pixels, growing with the local gradient (texture makes matches
-        reliable), 0 elsewhere."""
-        g = gray.astype(np.float32)
-        mag = cv2.GaussianBlur(np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)), (0, 0), 2.0)
-        conf = 1.0 + 4.0 * np.tanh(mag / 64.0)
-        return np.where(ok, conf.ravel(), 0.0).astype(np.float32)
