@@ -96,12 +96,12 @@ def test_model_strings_are_parsed_never_evaluated(monkeypatch):
 
 
 def test_preprocessing_sizes_and_portrait_images():
-    t, scale, corner = prepare_image(np.zeros((300, 400, 3), np.uint8))
-    assert t.shape == (3, 384, 512) and scale == pytest.approx(512 / 400) and corner == (0, 0)
-    t, _, _ = prepare_image(np.zeros((500, 333, 3), np.uint8))
+    t, frame = prepare_image(np.zeros((300, 400, 3), np.uint8))
+    assert t.shape == (3, 384, 512) and frame.scale == pytest.approx(512 / 400) and frame.corner == (0, 0)
+    t, _ = prepare_image(np.zeros((500, 333, 3), np.uint8))
     assert t.shape[1] == 512 and t.shape[2] % 16 == 0 and t.shape[2] <= 512 * 333 / 500
-    t, _, corner = prepare_image(np.full((600, 600, 3), 255, np.uint8))
-    assert t.shape == (3, 384, 512) and corner == (0, 64) and float(t.max()) == 1.0
+    t, frame = prepare_image(np.full((600, 600, 3), 255, np.uint8))
+    assert t.shape == (3, 384, 512) and frame.corner == (0, 64) and float(t.max()) == 1.0
     with pytest.raises(WildsplatError, match="too small"):
         prepare_image(np.zeros((20, 24, 3), np.uint8))
 

@@ -11,6 +11,7 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from PIL import Image as PILImage
 
 
 @dataclass
@@ -24,6 +25,24 @@ class PairPointmaps:
     pts_j: NDArray[np.float32]
     conf_i: NDArray[np.float32]
     conf_j: NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class SourceFrame:
+    """How a pointmap source sees an input image: resized by ``scale`` to ``resized`` (W, H), then
+    cropped from ``corner`` (x, y) to ``size`` (H, W). Its pointmaps live on that crop's pixels."""
+
+    scale: float
+    resized: tuple[int, int]
+    corner: tuple[int, int]
+    size: tuple[int, int]
+
+    def view(self, rgb: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """The input image as the source sees it (Lanczos resize, then the crop)."""
+        if (rgb.shape[1], rgb.shape[0]) != self.resized:
+            rgb = np.asarray(PILImage.fromarray(rgb).resize(self.resized, PILImage.Resampling.LANCZOS))
+        (x0, y0), (h, w) = self.corner, self.size
+        return rgb[y0 : y0 + h, x0 : x0 + w]
 
 
 @dataclass(frozen=True)

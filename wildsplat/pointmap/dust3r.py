@@ -28,12 +28,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
-from PIL import Image as PILImage
 from torch import nn
 from tqdm import tqdm
 
 from wildsplat.errors import WildsplatError
-from wildsplat.pointmap import PairPointmaps
+from wildsplat.pointmap import PairPointmaps, SourceFrame
 
 log = logging.getLogger(__name__)
 
@@ -570,23 +569,25 @@ def _bf16_ok(device: torch.device) -> bool:
     return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
-def prepare_image(rgb: NDArray[np.uint8], long_side: int = 512, patch: int = 16) -> tuple[torch.Tensor, float, tuple[int, int]]:
-    """The network input (3, H, W) in [-1, 1]: long side to ``long_side`` (Lanczos), centre crop to
-    multiples of ``patch`` (square images to 4:3, as the 512 models were trained). Returns the
-    tensor, the resize factor and the crop's top-left corner in resized pixels."""
-    h, w = rgb.shape[:2]
+def input_frame(shape: tuple[int, int], long_side: int = 512, patch: int = 16) -> SourceFrame:
+    """How the network sees an image of ``shape`` (H, W): long side to ``long_side``, centre crop
+    to multiples of ``patch`` (square images to 4:3, as the 512 models were trained)."""
+    h, w = shape
     if max(h, w) < 2 * patch:
         raise WildsplatError(f"an image of {w}x{h} pixels is too small for the network (at least {2 * patch} on the long side)")
     scale = long_side / max(h, w)
     nw, nh = max(round(w * scale), patch), max(round(h * scale), patch)
-    img = np.asarray(PILImage.fromarray(rgb).resize((nw, nh), PILImage.Resampling.LANCZOS)) if (nw, nh) != (w, h) else rgb
     cw, ch = nw // patch * patch, nh // patch * patch
     if cw == ch and long_side >= 512:
         ch = cw * 3 // 4 // patch * patch
-    x0, y0 = (nw - cw) // 2, (nh - ch) // 2
-    crop = img[y0 : y0 + ch, x0 : x0 + cw]
-    tensor = torch.from_numpy(np.ascontiguousarray(crop)).permute(2, 0, 1).float() / 127.5 - 1.0
-    return tensor, scale, (x0, y0)
+    return SourceFrame(scale, (nw, nh), ((nw - cw) // 2, (nh - ch) // 2), (ch, cw))
+
+
+def prepare_image(rgb: NDArray[np.uint8], long_side: int = 512, patch: int = 16) -> tuple[torch.Tensor, SourceFrame]:
+    """The network input (3, H, W) in [-1, 1] (Lanczos resize and crop of ``input_frame``), and the frame."""
+    frame = input_frame((rgb.shape[0], rgb.shape[1]), long_side, patch)
+    crop = np.ascontiguousarray(frame.view(rgb))
+    return torch.from_numpy(crop).permute(2, 0, 1).float() / 127.5 - 1.0, frame
 
 
 class Dust3rSource:
@@ -602,10 +603,8 @@ class Dust3rSource:
         self.dtype = torch.bfloat16 if bf16 else torch.float32
         self.timings: dict[str, float] = {}
 
-    def frame(self, shape: tuple[int, int]) -> tuple[float, tuple[int, int], tuple[int, int]]:
-        """How the network sees an image of ``shape`` (H, W): resize factor, crop corner, (H, W)."""
-        t, scale, corner = prepare_image(np.zeros((*shape, 3), np.uint8), self.cfg.long_side, self.net.arch.patch_size)
-        return scale, corner, (int(t.shape[1]), int(t.shape[2]))
+    def frame(self, shape: tuple[int, int]) -> SourceFrame:
+        return input_frame(shape, self.cfg.long_side, self.net.arch.patch_size)
 
     @torch.inference_mode()
     def predict(

@@ -128,11 +128,10 @@ def run_pointmaps(
         from wildsplat.pointmap.dust3r import Dust3rConfig, Dust3rSource  # torch-heavy and optional
 
         source = Dust3rSource(Dust3rConfig(checkpoint=cfg.checkpoint, device=cfg.device, precision=cfg.precision))
-        frame = source.frame((h, w))
     else:
         source = StereoSource(cfg.stereo, cfg.focal or focal_prior)
-        frame = (1.0, (0, 0), (h, w))
-    scale, (x0, y0), (sh, sw) = frame
+    frame = source.frame((h, w))
+    scale, (x0, y0), (sh, sw) = frame.scale, frame.corner, frame.size
     factor = max(1, math.ceil(max(sh, sw) / cfg.align_size))
     ah, aw = len(range(factor // 2, sh, factor)), len(range(factor // 2, sw, factor))
     need = estimate_memory(len(pairs), (sh, sw), (ah, aw))
@@ -191,7 +190,7 @@ def run_pointmaps(
         s, R, t = al.edges[own]
         keep = (local[own].conf_i > min_conf) & np.isfinite(local[own].pts_i).all(-1)
         xyz.append((s * local[own].pts_i[keep].astype(np.float64) @ R.T + t).astype(np.float32))
-        rgb.append(source_colors(images[k], frame)[keep])
+        rgb.append(frame.view(images[k])[keep])
         conf.append(local[own].conf_i[keep])
     rec.dense = DenseCloud(np.concatenate(xyz), np.concatenate(rgb), np.concatenate(conf).astype(np.float32))
     timings["dense"] = time.perf_counter() - t0
@@ -209,14 +208,3 @@ def run_pointmaps(
     if cfg.source == "stereo":
         details["focal_px"] = source.focal
     return PointmapResult(rec, counts, timings, dropped, unconnected, details)
-
-
-def source_colors(image: NDArray[np.uint8], frame: tuple[float, tuple[int, int], tuple[int, int]]) -> NDArray[np.uint8]:
-    """The image as the source saw it (resized and cropped), for colouring its pointmap."""
-    scale, (x0, y0), (sh, sw) = frame
-    if scale != 1.0:
-        from PIL import Image as PILImage
-
-        h, w = image.shape[:2]
-        image = np.asarray(PILImage.fromarray(image).resize((round(w * scale), round(h * scale)), PILImage.Resampling.LANCZOS))
-    return image[y0 : y0 + sh, x0 : x0 + sw]

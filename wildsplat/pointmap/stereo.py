@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from wildsplat.ingest import default_focal
-from wildsplat.pointmap import PairPointmaps
+from wildsplat.pointmap import PairPointmaps, SourceFrame
 from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL
 from wildsplat.sfm.features import FeatureConfig, MatchConfig, detect_features, match_pairs
 from wildsplat.sfm.verify import TwoView, VerifyConfig, estimate_focal, relative_pose, verify_pairs
@@ -98,6 +98,12 @@ class StereoSource:
         self.focal: float | None = None
         self.timings: dict[str, float] = {}
         self.dropped: dict[tuple[int, int], str] = {}
+
+    @staticmethod
+    def frame(shape: tuple[int, int]) -> SourceFrame:
+        """Stereo pointmaps lie on the input images' own pixels."""
+        h, w = shape
+        return SourceFrame(1.0, (w, h), (0, 0), (h, w))
 
     def predict(
         self, images: list[NDArray[np.uint8]], pairs: list[tuple[int, int]], progress: bool = True
