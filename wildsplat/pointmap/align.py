@@ -50,6 +50,8 @@ class Alignment:
     """Per pair, the similarity ``(s, R, t)`` that carries its pointmaps into the world."""
     losses: list[float] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    own: list[int] = field(default_factory=list)
+    """Per image, its own-frame pair: of the pairs that have it first, the most confident."""
 
     def reconstruction(
         self, names: list[str], colors: NDArray[np.uint8] | None = None, min_confidence: float = 0.0
@@ -293,4 +295,5 @@ def global_align(pairs: list[PairPointmaps], num_images: int, cfg: AlignConfig |
         te = params["edge_t"].numpy().astype(np.float64)
         edges = [(float(scales[e]), Re[e].astype(np.float64), te[e]) for e in range(len(pairs))]
     return Alignment(R, t, focals, depths.astype(np.float32), X.astype(np.float32),
-                     best_conf.reshape(num_images, h, w).astype(np.float32), edges, losses, timings)  # fmt: skip
+                     best_conf.reshape(num_images, h, w).astype(np.float32), edges, losses, timings,
+                     [own[k] for k in range(num_images)])  # fmt: skip

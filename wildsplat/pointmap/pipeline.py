@@ -186,7 +186,7 @@ def run_pointmaps(
         cx, cy = (x0 + sw / 2) / scale, (y0 + sh / 2) / scale
         rec.cameras[m + 1] = Camera(m + 1, "PINHOLE", w, h, np.array([f, f, cx, cy]))
         rec.images[m + 1] = Image.from_Rt(m + 1, names[k], m + 1, al.R[m], al.t[m])
-        own = max((e for e, p in enumerate(local) if p.i == m), key=lambda e: float(local[e].conf_i.mean()))
+        own = al.own[m]
         s, R, t = al.edges[own]
         keep = (local[own].conf_i > min_conf) & np.isfinite(local[own].pts_i).all(-1)
         xyz.append((s * local[own].pts_i[keep].astype(np.float64) @ R.T + t).astype(np.float32))
