@@ -251,6 +251,10 @@ class _ResidualConv(nn.Module):
         return x + self.conv2(F.relu(self.conv1(F.relu(x))))
 
 
+def _upsample2(x: torch.Tensor) -> torch.Tensor:
+    return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=True)
+
+
 class _Fusion(nn.Module):
     def __init__(self, c: int) -> None:
         super().__init__()
@@ -261,13 +265,12 @@ class _Fusion(nn.Module):
     def forward(self, x: torch.Tensor, skip: torch.Tensor | None = None) -> torch.Tensor:
         if skip is not None:
             x = x + self.resConfUnit1(skip)
-        x = F.interpolate(self.resConfUnit2(x), scale_factor=2, mode="bilinear", align_corners=True)
-        return self.out_conv(x)
+        return self.out_conv(_upsample2(self.resConfUnit2(x)))
 
 
 class _Upsample(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=True)
+        return _upsample2(x)
 
 
 class _Scratch(nn.Module):
@@ -489,7 +492,7 @@ def load_dust3r(checkpoint: str | Path, device: str | torch.device = "cpu") -> D
         kw, state = _read_pth(path)
     elif path.is_dir():
         kw, state = _read_hf(path)
-    elif "/" in str(checkpoint) and not str(checkpoint).startswith((".", "/", "~")) and str(checkpoint).count("/") == 1:
+    elif str(checkpoint).count("/") == 1 and not str(checkpoint).startswith((".", "/", "~")):  # owner/name
         kw, state = _read_hf(_hub_folder(str(checkpoint)))
     else:
         raise WildsplatError(f"checkpoint {checkpoint} does not exist; {GET_WEIGHTS}")
