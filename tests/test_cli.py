@@ -121,3 +121,6 @@ def test_clean_keeps_the_raw_cloud_and_counts_stages(demo_run, capsys):
     assert main(["clean", str(demo_run), "--sor-k", "8", "--masks", "none"]) == 0
     assert json.loads((demo_run / "summary.json").read_text())["clean"]["counts"]["raw"] == raw
     _one_line_error(capsys, ["clean", str(demo_run), "--masks", str(demo_run / "nope")], "does not exist")
+    # A new export replaces the raw copy: the next clean starts from the new cloud, not the old one.
+    assert main(["export", str(demo_run), "--quiet"]) == 0
+    assert not (demo_run / "points3D.raw.ply").exists() and len(read_cloud(demo_run / "points3D.ply")) == raw

@@ -22,6 +22,7 @@ from wildsplat.io.colmap import write_model
 from wildsplat.io.ply import write_cloud
 from wildsplat.io.transforms import write_transforms
 from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
+from wildsplat.runfolder import RunFolder
 
 
 @dataclass(frozen=True)
@@ -125,6 +126,8 @@ def export(
     cloud = splat_init_cloud(ideal)
     write_model(ideal, out / "sparse" / "0", "both" if cfg.colmap_text else "bin")
     write_init_cloud(out, cloud)
+    # A copy that an earlier 'clean' kept of the previous export would be cleaned instead of this cloud.
+    RunFolder(out).raw_ply.unlink(missing_ok=True)
     has_masks = masks_dir is not None and masks_dir.is_dir()
     write_transforms(ideal, out / "transforms.json", mask_dir="masks" if has_masks else None)
     return ideal

@@ -219,7 +219,7 @@ def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: st
     ``masks``: a folder of ``<image name>.png``, ``auto`` (GrabCut, written to ``masks_auto/``),
     ``none``, or None for the run's own ``masks/`` when it has one.
     """
-    raw_path = run.root / "points3D.raw.ply"
+    raw_path = run.raw_ply
     if not raw_path.exists():
         if not run.ply.exists():
             raise WildsplatError(f"{run.root} has no points3D.ply: run 'wildsplat run' or 'wildsplat sfm' first")

@@ -10,6 +10,7 @@ Layout (see docs/ARCHITECTURE.md)::
       masks/           optional object masks, <image name>.png
       sparse/0/        PINHOLE model for 3DGS / 2DGS / gsplat, and its points3D.ply
       points3D.ply     the cloud that initialises the splats
+      points3D.raw.ply after `clean`: the exported cloud before cleaning (removed by a new export)
       transforms.json  the same cameras for nerfstudio
       summary.json     parameters, versions, timings, counts, metrics
       report.md, report.html, report/
@@ -71,6 +72,7 @@ class RunFolder:
     masks = property(lambda self: self.root / "masks")
     sparse = property(lambda self: self.root / "sparse" / "0")
     ply = property(lambda self: self.root / "points3D.ply")
+    raw_ply = property(lambda self: self.root / "points3D.raw.ply")
     transforms = property(lambda self: self.root / "transforms.json")
     summary_path = property(lambda self: self.root / "summary.json")
 
