@@ -9,7 +9,6 @@ import shutil
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -33,6 +32,7 @@ from wildsplat.pipeline import (
 )
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.pipeline import PointmapConfig, Source
+from wildsplat.pointmap.stereo import StereoConfig
 from wildsplat.report import summary_tables
 from wildsplat.runfolder import RunFolder
 from wildsplat.sfm.colmap import ColmapConfig
@@ -251,9 +251,9 @@ def pointmap(
     if focal is not None and focal <= 0:
         raise WildsplatError(f"--focal must be positive, not {focal}")
     cores = threads if threads > 0 else (os.cpu_count() or 1)
-    cfg = PointmapConfig(source=source, graph=graph, align=AlignConfig(iterations=iterations, focal=None, threads=threads),
+    cfg = PointmapConfig(source=source, graph=graph, align=AlignConfig(iterations=iterations, threads=threads),
                          align_size=align_size, min_confidence=min_confidence, checkpoint=checkpoint, device=device,
-                         precision=precision, stereo=replace(PointmapConfig().stereo, threads=cores), focal=focal)  # fmt: skip
+                         precision=precision, stereo=StereoConfig(threads=cores), focal=focal)  # fmt: skip
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
     with _fresh_output(out):
         summary = run_pointmap_pipeline(input, out, cfg, IngestConfig(max_size=max_size, fps=fps), ref, masks,
