@@ -83,6 +83,63 @@ def _rotation(q, R):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, inline="always")
+def _rotation_backward(G, qn, w, x, y, z, d_quats, g):  # type: ignore[no-untyped-def]
+    """``d_quats[g]`` from ``G = d L / d R`` (3x3) of ``R = _rotation(q)`` (unit ``w x y z``, ``|q| = qn``)."""
+    dw = 2 * (-z * G[0, 1] + y * G[0, 2] + z * G[1, 0] - x * G[1, 2] - y * G[2, 0] + x * G[2, 1])
+    dx = 2 * (y * G[0, 1] + z * G[0, 2] + y * G[1, 0] - 2 * x * G[1, 1] - w * G[1, 2] + z * G[2, 0] + w * G[2, 1]
+              - 2 * x * G[2, 2])  # fmt: skip
+    dy = 2 * (-2 * y * G[0, 0] + x * G[0, 1] + w * G[0, 2] + x * G[1, 0] + z * G[1, 2] - w * G[2, 0] + z * G[2, 1]
+              - 2 * y * G[2, 2])  # fmt: skip
+    dz = 2 * (-2 * z * G[0, 0] - w * G[0, 1] + x * G[0, 2] + w * G[1, 0] - 2 * z * G[1, 1] + y * G[1, 2] + x * G[2, 0]
+              + y * G[2, 1])  # fmt: skip
+    qdot = dw * w + dx * x + dy * y + dz * z
+    d_quats[g, 0] = (dw - w * qdot) / qn
+    d_quats[g, 1] = (dx - x * qdot) / qn
+    d_quats[g, 2] = (dy - y * qdot) / qn
+    d_quats[g, 3] = (dz - z * qdot) / qn
+
+
+@numba.njit(cache=True, inline="always")
+def _sh_color(g, means, sh, center, degree, basis, colors):  # type: ignore[no-untyped-def]
+    """``colors[g]``: the SH colour towards ``means[g]`` from the camera ``center``, + 0.5, clamped at 0."""
+    vx, vy, vz = means[g, 0] - center[0], means[g, 1] - center[1], means[g, 2] - center[2]
+    dn = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-12)
+    _basis(vx / dn, vy / dn, vz / dn, degree, basis[g])
+    K = (degree + 1) ** 2
+    for c in range(3):
+        v = 0.0
+        for k in range(K):
+            v += basis[g, k] * sh[g, k, c]
+        colors[g, c] = max(v + 0.5, 0.0)
+
+
+@numba.njit(cache=True, inline="always")
+def _sh_color_backward(g, means, sh, center, degree, colors, g_colors, basis, gx, gy, gz, d_sh, d_means):  # type: ignore[no-untyped-def]
+    """``d_sh[g]`` and the view direction's part of ``d_means[g]``; clamped channels pass nothing."""
+    vx, vy, vz = means[g, 0] - center[0], means[g, 1] - center[1], means[g, 2] - center[2]
+    dn = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-12)
+    ex, ey, ez = vx / dn, vy / dn, vz / dn
+    _basis(ex, ey, ez, degree, basis[g])
+    _basis_grad(ex, ey, ez, degree, gx[g], gy[g], gz[g])
+    K = (degree + 1) ** 2
+    ddx = ddy = ddz = 0.0
+    for c in range(3):
+        if colors[g, c] <= 0.0:
+            continue
+        gc = g_colors[g, c]
+        for k in range(K):
+            d_sh[g, k, c] = basis[g, k] * gc
+            s = sh[g, k, c] * gc
+            ddx += gx[g, k] * s
+            ddy += gy[g, k] * s
+            ddz += gz[g, k] * s
+    dot = ddx * ex + ddy * ey + ddz * ez
+    d_means[g, 0] += (ddx - ex * dot) / dn
+    d_means[g, 1] += (ddy - ey * dot) / dn
+    d_means[g, 2] += (ddz - ez * dot) / dn
+
+
+@numba.njit(cache=True, inline="always")
 def _clamp_limits(fx, fy, cx, cy, width, height):  # type: ignore[no-untyped-def]
     mid_x, mid_y = (0.5 * width - cx) / fx, (0.5 * height - cy) / fy
     lim_x, lim_y = 1.3 * 0.5 * width / fx, 1.3 * 0.5 * height / fy
@@ -127,21 +184,13 @@ def project_forward(means, log_scales, quats, logits, sh, degree, Rc, tc, fx, fy
     S, T, TM = np.empty((n, 3)), np.empty((n, 2, 3)), np.empty((n, 2, 3))
     center = -(Rc.T @ tc)
     lo_x, hi_x, lo_y, hi_y = _clamp_limits(fx, fy, cx, cy, width, height)
-    K = (degree + 1) ** 2
     for g in numba.prange(n):
         x = Rc[0, 0] * means[g, 0] + Rc[0, 1] * means[g, 1] + Rc[0, 2] * means[g, 2] + tc[0]
         y = Rc[1, 0] * means[g, 0] + Rc[1, 1] * means[g, 1] + Rc[1, 2] * means[g, 2] + tc[1]
         z = Rc[2, 0] * means[g, 0] + Rc[2, 1] * means[g, 1] + Rc[2, 2] * means[g, 2] + tc[2]
         depths[g] = z
         opacities[g] = 1.0 / (1.0 + np.exp(-logits[g]))
-        vx, vy, vz = means[g, 0] - center[0], means[g, 1] - center[1], means[g, 2] - center[2]
-        dn = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-12)
-        _basis(vx / dn, vy / dn, vz / dn, degree, basis[g])
-        for c in range(3):
-            v = 0.0
-            for k in range(K):
-                v += basis[g, k] * sh[g, k, c]
-            colors[g, c] = max(v + 0.5, 0.0)
+        _sh_color(g, means, sh, center, degree, basis, colors)
         if z <= NEAR:
             continue
         ux = min(max(x / z, lo_x), hi_x)
@@ -171,34 +220,13 @@ def project_backward(means, log_scales, quats, logits, sh, degree, Rc, tc, fx, f
     basis, gx, gy, gz = np.empty((n, 16)), np.empty((n, 16)), np.empty((n, 16)), np.empty((n, 16))
     Rg, M = np.empty((n, 3, 3)), np.empty((n, 3, 3))
     S, T, TM = np.empty((n, 3)), np.empty((n, 2, 3)), np.empty((n, 2, 3))
-    dTM, dM = np.empty((n, 2, 3)), np.empty((n, 3, 3))
+    dTM, dM, G = np.empty((n, 2, 3)), np.empty((n, 3, 3)), np.empty((n, 3, 3))
     center = -(Rc.T @ tc)
     lo_x, hi_x, lo_y, hi_y = _clamp_limits(fx, fy, cx, cy, width, height)
-    K = (degree + 1) ** 2
     for g in numba.prange(n):
         op = 1.0 / (1.0 + np.exp(-logits[g]))
         d_logits[g] = g_opac[g] * op * (1.0 - op)
-        # Colour through the view direction; clamped channels pass no gradient.
-        vx, vy, vz = means[g, 0] - center[0], means[g, 1] - center[1], means[g, 2] - center[2]
-        dn = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-12)
-        ex, ey, ez = vx / dn, vy / dn, vz / dn
-        _basis(ex, ey, ez, degree, basis[g])
-        _basis_grad(ex, ey, ez, degree, gx[g], gy[g], gz[g])
-        ddx = ddy = ddz = 0.0
-        for c in range(3):
-            if colors[g, c] <= 0.0:
-                continue
-            gc = g_colors[g, c]
-            for k in range(K):
-                d_sh[g, k, c] = basis[g, k] * gc
-                s = sh[g, k, c] * gc
-                ddx += gx[g, k] * s
-                ddy += gy[g, k] * s
-                ddz += gz[g, k] * s
-        dot = ddx * ex + ddy * ey + ddz * ez
-        d_means[g, 0] += (ddx - ex * dot) / dn
-        d_means[g, 1] += (ddy - ey * dot) / dn
-        d_means[g, 2] += (ddz - ez * dot) / dn
+        _sh_color_backward(g, means, sh, center, degree, colors, g_colors, basis, gx, gy, gz, d_sh, d_means)
         if radii[g] <= 0:
             continue
         x = Rc[0, 0] * means[g, 0] + Rc[0, 1] * means[g, 1] + Rc[0, 2] * means[g, 2] + tc[0]
@@ -237,18 +265,10 @@ def project_backward(means, log_scales, quats, logits, sh, degree, Rc, tc, fx, f
         for j in range(3):
             d_scales[g, j] = S[g, j] * (dM[g, 0, j] * Rg[g, 0, j] + dM[g, 1, j] * Rg[g, 1, j] + dM[g, 2, j] * Rg[g, 2, j])
         # d L / d Rg = dM diag(S), then through the quaternion's rotation matrix.
-        G00, G01, G02 = dM[g, 0, 0] * S[g, 0], dM[g, 0, 1] * S[g, 1], dM[g, 0, 2] * S[g, 2]
-        G10, G11, G12 = dM[g, 1, 0] * S[g, 0], dM[g, 1, 1] * S[g, 1], dM[g, 1, 2] * S[g, 2]
-        G20, G21, G22 = dM[g, 2, 0] * S[g, 0], dM[g, 2, 1] * S[g, 1], dM[g, 2, 2] * S[g, 2]
-        dw = 2 * (-qz * G01 + qy * G02 + qz * G10 - qx * G12 - qy * G20 + qx * G21)
-        dx = 2 * (qy * G01 + qz * G02 + qy * G10 - 2 * qx * G11 - w * G12 + qz * G20 + w * G21 - 2 * qx * G22)
-        dy = 2 * (-2 * qy * G00 + qx * G01 + w * G02 + qx * G10 + qz * G12 - w * G20 + qz * G21 - 2 * qy * G22)
-        dz = 2 * (-2 * qz * G00 - w * G01 + qx * G02 + w * G10 - 2 * qz * G11 + qy * G12 + qx * G20 + qy * G21)
-        qdot = dw * w + dx * qx + dy * qy + dz * qz
-        d_quats[g, 0] = (dw - w * qdot) / qn
-        d_quats[g, 1] = (dx - qx * qdot) / qn
-        d_quats[g, 2] = (dy - qy * qdot) / qn
-        d_quats[g, 3] = (dz - qz * qdot) / qn
+        for i in range(3):
+            for j in range(3):
+                G[g, i, j] = dM[g, i, j] * S[g, j]
+        _rotation_backward(G[g], qn, w, qx, qy, qz, d_quats, g)
         # J = [[fx/z, 0, -fx u/z], [0, fy/z, -fy v/z]] with u, v the clamped x/z, y/z.
         free_x = 1.0 if lo_x < ux_raw < hi_x else 0.0
         free_y = 1.0 if lo_y < uy_raw < hi_y else 0.0

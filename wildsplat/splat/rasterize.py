@@ -41,26 +41,32 @@ class Binning:
 
 
 @numba.njit(cache=True)
-def _bin(means2d, radii, order, tiles_x, tiles_y):  # type: ignore[no-untyped-def]
+def _tile_rects(means2d, radii, tiles_x, tiles_y):  # type: ignore[no-untyped-def]
+    """Tiles ``[x0, x1) x [y0, y1)`` of each Gaussian's square of half-side ``radius``; empty when culled."""
     n = means2d.shape[0]
     rect = np.zeros((n, 4), np.int64)
-    counts = np.zeros(tiles_x * tiles_y + 1, np.int64)
     for g in range(n):
         r = radii[g]
         if r <= 0:
             continue
-        x0 = max(0, min(tiles_x, int(np.floor((means2d[g, 0] - r) / TILE))))
-        x1 = max(0, min(tiles_x, int(np.floor((means2d[g, 0] + r) / TILE)) + 1))
-        y0 = max(0, min(tiles_y, int(np.floor((means2d[g, 1] - r) / TILE))))
-        y1 = max(0, min(tiles_y, int(np.floor((means2d[g, 1] + r) / TILE)) + 1))
-        rect[g, 0], rect[g, 1], rect[g, 2], rect[g, 3] = x0, x1, y0, y1
-        for ty in range(y0, y1):
-            for tx in range(x0, x1):
+        rect[g, 0] = max(0, min(tiles_x, int(np.floor((means2d[g, 0] - r) / TILE))))
+        rect[g, 1] = max(0, min(tiles_x, int(np.floor((means2d[g, 0] + r) / TILE)) + 1))
+        rect[g, 2] = max(0, min(tiles_y, int(np.floor((means2d[g, 1] - r) / TILE))))
+        rect[g, 3] = max(0, min(tiles_y, int(np.floor((means2d[g, 1] + r) / TILE)) + 1))
+    return rect
+
+
+@numba.njit(cache=True)
+def _bin(rect, order, tiles_x, tiles_y):  # type: ignore[no-untyped-def]
+    counts = np.zeros(tiles_x * tiles_y + 1, np.int64)
+    for g in range(rect.shape[0]):
+        for ty in range(rect[g, 2], rect[g, 3]):
+            for tx in range(rect[g, 0], rect[g, 1]):
                 counts[ty * tiles_x + tx + 1] += 1
     starts = np.cumsum(counts)
     fill = starts[:-1].copy()
     ids = np.empty(starts[-1], np.int32)
-    for k in range(n):  # in depth order, so each tile's list comes out sorted (counting sort)
+    for k in range(len(order)):  # in depth order, so each tile's list comes out sorted (counting sort)
         g = order[k]
         for ty in range(rect[g, 2], rect[g, 3]):
             for tx in range(rect[g, 0], rect[g, 1]):
@@ -73,11 +79,17 @@ def _bin(means2d, radii, order, tiles_x, tiles_y):  # type: ignore[no-untyped-de
     return ids, ranges
 
 
-def bin_gaussians(means2d: F32, radii: NDArray[np.int32], depths: F32, width: int, height: int) -> Binning:
+def bin_tiles(tile_rects: NDArray[np.int64], depths: F32, width: int, height: int) -> Binning:
+    """Entries of each Gaussian in its tiles ``[x0, x1) x [y0, y1)``, sorted by tile, then depth."""
     tiles_x, tiles_y = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
     order = np.argsort(depths, kind="stable").astype(np.int64)
-    ids, ranges = _bin(means2d, radii, order, tiles_x, tiles_y)
+    ids, ranges = _bin(tile_rects, order, tiles_x, tiles_y)
     return Binning(ids, ranges, tiles_x, tiles_y)
+
+
+def bin_gaussians(means2d: F32, radii: NDArray[np.int32], depths: F32, width: int, height: int) -> Binning:
+    tiles_x, tiles_y = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
+    return bin_tiles(_tile_rects(means2d, radii, tiles_x, tiles_y), depths, width, height)
 
 
 @numba.njit(cache=True, inline="always", fastmath=True)
