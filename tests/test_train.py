@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import shutil
+from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -14,8 +17,11 @@ from wildsplat.errors import WildsplatError
 from wildsplat.io.colmap import read_model, write_model
 from wildsplat.io.ply import read_vertices
 from wildsplat.reconstruction import DenseCloud
+from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import Gaussians
-from wildsplat.splat.train import TrainConfig, Trainer, budget_cloud, load_views, schedule, train
+from wildsplat.splat.render import Camera
+from wildsplat.splat.surfel import render_surfels
+from wildsplat.splat.train import TrainConfig, Trainer, budget_cloud, load_views, resolve_device, schedule, train
 from wildsplat.synthetic import SceneConfig, write_training_run
 
 SMALL = SceneConfig(num_views=9, width=128, height=96, focal=105.0)
@@ -112,3 +118,90 @@ def test_initial_cloud_meets_the_budget() -> None:
     small = budget_cloud(cloud, 10_000)
     assert abs(len(small) - 10_000) <= 500
     assert budget_cloud(cloud, 200_000) is cloud
+
+
+def copy_run(run: Path, dest: Path) -> Path:
+    shutil.copytree(run, dest, ignore=shutil.ignore_patterns("splats"))
+    return dest
+
+
+def open3d_or_skip() -> None:
+    try:
+        open3d()
+    except WildsplatError as exc:
+        pytest.skip(str(exc))
+
+
+def test_2dgs_training_raises_held_out_psnr_and_writes_the_2dgs_layout(small_run: Path, tmp_path: Path) -> None:
+    run = copy_run(small_run, tmp_path / "run")
+    cfg = TrainConfig(model="2dgs", iterations=300, init_gaussians=8_000, max_gaussians=30_000, sh_degree=1, evaluations=0,
+                      threads=1)  # fmt: skip
+    views = load_views(run, 0)
+    xyz = np.random.default_rng(0).uniform(-1, 1, (8_000, 3))
+    blank = Gaussians.from_points(xyz, np.full((8_000, 3), 128, np.uint8), 1, surfels=True)
+    untrained = Trainer(views, blank, cfg, 4.0).evaluate()
+    result = train(run, cfg, progress=False)
+    test = result.metrics["test"]
+    # Measured: 10.2 dB untrained, 17.6 dB / SSIM 0.48 after 300 iterations at 128x96 (3DGS: 18.9 dB).
+    assert test["held_out"] and test["psnr"] > untrained["psnr"] + 6 and test["psnr"] > 16.5
+    names = list(read_vertices(run / "splats" / "point_cloud.ply"))
+    assert [n for n in names if n.startswith("scale_")] == ["scale_0", "scale_1"]
+    back = Gaussians.read_ply(run / "splats" / "point_cloud.ply")
+    assert back.surfels and torch.equal(back.log_scales, result.gaussians.log_scales)
+    # The held-out renders show the normals beside the reference and the render.
+    render = cv2.imread(str(next((run / "splats" / "renders").glob("*.png"))))
+    assert render.shape == (96, 3 * 128, 3)
+    with pytest.raises(WildsplatError, match="holds a 2dgs model"):
+        train(run, replace(cfg, model="3dgs", iterations=310), resume=True, progress=False)
+
+
+def test_tsdf_mesh_of_a_rendered_plane_lies_on_the_plane() -> None:
+    """Surfels tiling the plane z = 4 + 0.25 x, fused from three cameras: every mesh vertex lies
+    on the plane to within a voxel (a half-pixel slip in the intrinsics would show up here)."""
+    open3d_or_skip()
+    u = np.linspace(-3, 3, 90)
+    xx, yy = (a.ravel() for a in np.meshgrid(u, u))
+    means = torch.tensor(np.stack([xx, yy, 4 + 0.25 * xx], 1), dtype=torch.float32)
+    angle = np.arccos(1 / np.hypot(1, 0.25))
+    n = len(means)
+    quats = torch.tensor(np.tile([np.cos(-angle / 2), 0, np.sin(-angle / 2), 0], (n, 1)), dtype=torch.float32)
+    params = (means, torch.full((n, 2), float(np.log(0.12))), quats, torch.full((n, 1), 4.0), torch.zeros(n, 1, 3))
+
+    def rgbd(cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+        out = render_surfels(cam, *params, 0, torch.zeros(3))
+        return np.full((cam.height, cam.width, 3), 128, np.uint8), out.median_depth.numpy()
+
+    cams = []
+    for shift in (-0.3, 0.0, 0.3):
+        cams.append(Camera(torch.eye(3), torch.tensor([shift, 0.0, 0.0]), 60.0, 60.0, 40.0, 30.0, 80, 60))
+    mesh = extract_mesh(rgbd, cams, extent=5.0, cfg=MeshConfig(voxels=1000), progress=False)
+    assert len(mesh.faces) > 1000
+    v = mesh.vertices.astype(np.float64)
+    off_plane = np.abs(v[:, 2] - 4 - 0.25 * v[:, 0]) / np.hypot(1, 0.25)
+    assert np.percentile(off_plane, 99) < 10 / 1000  # a voxel is 10 / 1000
+    assert v[:, 0].max() - v[:, 0].min() > 4  # the mesh covers the view, not a sliver
+
+
+def test_cli_trains_2dgs_with_a_mesh_and_refuses_a_3dgs_mesh(small_run: Path, tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    open3d_or_skip()
+    run = copy_run(small_run, tmp_path / "run")
+    args = ["train", str(run), "--iterations", "30", "--init-gaussians", "3000", "--sh-degree", "0", "--quiet"]
+    assert main([*args, "--mesh"]) == 2
+    assert "needs --model 2dgs" in capsys.readouterr().err
+    assert not (run / "splats").exists()
+    assert main([*args, "--model", "2dgs", "--mesh", "--mesh-voxels", "128"]) == 0
+    assert "mesh:" in capsys.readouterr().out
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["train"]["model"] == "2dgs" and summary["train"]["mesh"]["faces"] > 100
+    o3d = open3d()
+    assert len(o3d.io.read_triangle_mesh(str(run / "splats" / "mesh.ply")).triangles) == summary["train"]["mesh"]["faces"]
+
+
+def test_device_choice_without_cuda(small_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Here (the CPU build of PyTorch): auto trains on the CPU kernels, --device cuda is one line."""
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA; the refusal is for machines without")
+    assert resolve_device("auto") == torch.device("cpu")
+    assert main(["train", str(small_run), "--iterations", "1", "--device", "cuda", "--quiet"]) == 2
+    assert "sees no CUDA device" in capsys.readouterr().err

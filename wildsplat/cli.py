@@ -359,18 +359,22 @@ def train(
     max_gaussians: int = 1_000_000,
     sh_degree: int = 3,
     test_every: int = 8,
+    mesh: bool = False,
+    mesh_voxels: int = 512,
     resume: bool = False,
+    device: Literal["auto", "cpu", "cuda"] = "auto",
     threads: int = -1,
     quiet: bool = False,
 ) -> None:
     """Train Gaussian splats on a run folder (its undistorted cameras, images and points3D.ply).
 
-    Writes splats/point_cloud.ply (3DGS layout: SuperSplat, nerfstudio, the 3DGS viewers),
-    splats/renders/ (held-out views beside their renders), splats/orbit.gif, splats/checkpoint.pt.
+    Writes splats/point_cloud.ply (3DGS layout: SuperSplat, nerfstudio, the 3DGS viewers; 2DGS: the
+    2DGS layout, two scales), splats/renders/ (held-out views beside their renders, and for 2DGS
+    their normals), splats/orbit.gif, splats/checkpoint.pt, and with --mesh splats/mesh.ply.
 
     Args:
         run_dir: Run folder written by 'wildsplat run' or 'wildsplat sfm' (then optionally 'clean').
-        model: 3dgs (2dgs is not available yet).
+        model: 3dgs (Gaussians) or 2dgs (surfels, with 2DGS's normal and depth-distortion losses).
         preset: cpu: 3,000 iterations at long side 256 with at most 200k Gaussians (about 15 min here); it overrides
             --iterations, --resolution and the Gaussian budgets.
         iterations: Training iterations; the 3DGS schedule is scaled to this.
@@ -379,22 +383,27 @@ def train(
         max_gaussians: Densification stops growing the model here.
         sh_degree: Spherical-harmonics degree of the colours (0-3).
         test_every: Every n-th image is held out for evaluation (0: none).
+        mesh: 2dgs: fuse the rendered depths of the training views into a mesh (TSDF, needs wildsplat[mesh]).
+        mesh_voxels: TSDF voxels across the fused depth range (twice the scene extent).
         resume: Continue from splats/checkpoint.pt.
+        device: auto: CUDA through gsplat when PyTorch sees a GPU and gsplat is installed, else the CPU kernels.
         threads: Threads for the rasterizer and PyTorch (-1: all cores).
         quiet: No progress bar.
     """
+    from wildsplat.splat.mesh import MeshConfig
     from wildsplat.splat.train import TrainConfig, resolve_config  # PyTorch and numba load only for training
     from wildsplat.splat.train import train as train_splats
 
-    if model == "2dgs":
-        raise WildsplatError("--model 2dgs is not available in this version yet (tracked as issue 6); use --model 3dgs")
     if not 0 <= sh_degree <= 3:
         raise WildsplatError(f"--sh-degree must be 0 to 3, not {sh_degree}")
-    cfg = TrainConfig(iterations=iterations, resolution=resolution, init_gaussians=init_gaussians, max_gaussians=max_gaussians,
-                      sh_degree=sh_degree, test_every=test_every, threads=threads)  # fmt: skip
+    if mesh_voxels < 16:
+        raise WildsplatError(f"--mesh-voxels must be at least 16, not {mesh_voxels}")
+    cfg = TrainConfig(model=model, iterations=iterations, resolution=resolution, init_gaussians=init_gaussians,
+                      max_gaussians=max_gaussians, sh_degree=sh_degree, test_every=test_every, threads=threads,
+                      device=device)  # fmt: skip
     cfg = resolve_config(cfg, None if preset == "none" else preset)
     run = RunFolder(run_dir)
-    result = train_splats(run_dir, cfg, resume=resume, progress=not quiet)
+    result = train_splats(run_dir, cfg, resume=resume, progress=not quiet, mesh=MeshConfig(voxels=mesh_voxels) if mesh else None)
     run.update_summary(train=result.metrics, timings={f"train.{k}": v for k, v in result.timings.items()},
                        parameters={"train": cfg})  # fmt: skip
     if (run_dir / "sparse" / "0").is_dir():
@@ -403,6 +412,9 @@ def train(
     split = "held-out" if test["held_out"] else "training"
     print(f"{result.metrics['gaussians']} Gaussians, {split} PSNR {test['psnr']:.2f} dB, SSIM {test['ssim']:.4f}")
     print(f"splats: {run_dir / 'splats' / 'point_cloud.ply'}")
+    if "mesh" in result.metrics:
+        m = result.metrics["mesh"]
+        print(f"mesh: {run_dir / 'splats' / 'mesh.ply'} ({m['vertices']} vertices, {m['faces']} triangles)")
 
 
 def _later(what: str) -> Callable[[], None]:

@@ -33,8 +33,9 @@ _NUMPY_TO_PLY = {
 }
 
 
-def write_vertices(path: str | Path, table: dict[str, NDArray[np.generic]]) -> None:
-    """Write columns of equal length as a binary little-endian PLY vertex element, atomically."""
+def write_vertices(path: str | Path, table: dict[str, NDArray[np.generic]], faces: NDArray[np.integer] | None = None) -> None:
+    """Write columns of equal length as a binary little-endian PLY vertex element, atomically;
+    ``faces`` ``(F, 3)`` vertex indices add a triangle ``face`` element (a mesh)."""
     names = list(table)
     n = len(next(iter(table.values()))) if table else 0
     if any(len(v) != n for v in table.values()):
@@ -45,10 +46,17 @@ def write_vertices(path: str | Path, table: dict[str, NDArray[np.generic]]) -> N
         rows[k] = table[k]
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
     header += [f"property {_NUMPY_TO_PLY[dtype[k].str[1:]]} {k}" for k in names]
+    tris = b""
+    if faces is not None:
+        header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+        packed = np.empty(len(faces), np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
+        packed["n"], packed["v"] = 3, faces
+        tris = packed.tobytes()
     header.append("end_header\n")
     with atomic_file(path) as tmp, open(tmp, "wb") as f:
         f.write("\n".join(header).encode("ascii"))
         f.write(rows.tobytes())
+        f.write(tris)
 
 
 def read_vertices(path: str | Path) -> dict[str, NDArray[np.generic]]:

@@ -1,5 +1,6 @@
 """The Gaussians being trained: parameters (before activation, as 3DGS stores them), their
-initialisation from a point cloud, and the 3DGS PLY layout that SuperSplat and nerfstudio read.
+initialisation from a point cloud, and the 3DGS PLY layout that SuperSplat and nerfstudio read
+(2DGS surfels: the same with two scales).
 """
 
 from __future__ import annotations
@@ -55,29 +56,41 @@ class Gaussians:
         return cls(**{k: t[k] for k in PARAMS})
 
     @classmethod
-    def from_points(cls, xyz: NDArray[np.floating], rgb: NDArray[np.uint8], degree: int = 3, opacity: float = 0.1) -> Gaussians:
+    def from_points(cls, xyz: NDArray[np.floating], rgb: NDArray[np.uint8], degree: int = 3, opacity: float = 0.1,
+                    surfels: bool = False, seed: int = 0) -> Gaussians:  # fmt: skip
         """One Gaussian per point: colour from the point, isotropic scale from the mean distance to
-        the three nearest neighbours (3DGS's rule), opacity ``opacity``."""
+        the three nearest neighbours (3DGS's rule), opacity ``opacity``. ``surfels`` (2DGS): two
+        scales and uniformly random orientations, so the normals start unbiased."""
         if len(xyz) < 4:
             raise WildsplatError(f"{len(xyz)} points are too few to initialise Gaussians")
         xyz = np.asarray(xyz, np.float64)
         d, _ = cKDTree(xyz).query(xyz, k=4)
         dist2 = np.maximum(np.mean(d[:, 1:] ** 2, axis=1), 1e-10)
         n = len(xyz)
-        quats = np.zeros((n, 4))
-        quats[:, 0] = 1
+        if surfels:
+            quats = np.random.default_rng(seed).normal(size=(n, 4))
+            quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+        else:
+            quats = np.zeros((n, 4))
+            quats[:, 0] = 1
         f32 = torch.float32
         return cls(
             torch.tensor(xyz, dtype=f32),
-            torch.tensor(np.repeat(np.log(np.sqrt(dist2))[:, None], 3, 1), dtype=f32),
+            torch.tensor(np.repeat(np.log(np.sqrt(dist2))[:, None], 2 if surfels else 3, 1), dtype=f32),
             torch.tensor(quats, dtype=f32),
             torch.full((n, 1), float(np.log(opacity / (1 - opacity))), dtype=f32),
             torch.tensor((rgb.astype(np.float64) / 255.0 - 0.5) / SH_C0, dtype=f32)[:, None, :],
             torch.zeros((n, num_sh(degree) - 1, 3), dtype=f32),
         )
 
+    @property
+    def surfels(self) -> bool:
+        """2DGS surfels (two scales) rather than 3DGS Gaussians."""
+        return self.log_scales.shape[1] == 2
+
     def write_ply(self, path: str | Path) -> None:
-        """The 3DGS layout: values before activation, ``f_rest`` channel-major."""
+        """The 3DGS layout: values before activation, ``f_rest`` channel-major; surfels have
+        ``scale_0..1`` only (the 2DGS layout)."""
         n = len(self)
         cols: dict[str, NDArray[np.generic]] = {}
         means = self.means.detach().numpy().astype(np.float32)

@@ -4,7 +4,7 @@
 numba kernels with hand-written backward passes. ``project`` is the same projection in PyTorch
 ops, differentiated by autograd; with ``rasterize`` (the compiled rasterizer over its output) or
 ``torch_raster.rasterize_torch`` it is the reference the kernels are tested against. The split
-into a per-Gaussian and a per-pixel stage follows gsplat. CPU only for now.
+into a per-Gaussian and a per-pixel stage follows gsplat, which ``render`` calls on CUDA tensors.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from wildsplat.splat.gsplat_backend import render_gsplat
 from wildsplat.splat.project import LOW_PASS, NEAR, SH_C1, SH_C2, SH_C3, project_backward, project_forward
 from wildsplat.splat.project import SH_C0 as SH_C0
 from wildsplat.splat.rasterize import Binning, rasterize_backward, rasterize_forward
@@ -163,6 +164,16 @@ class RenderInfo:
 
     radii: np.ndarray | None = None
     means2d_grad: np.ndarray | None = None
+    means2d: torch.Tensor | None = None
+    """gsplat: the screen positions, whose gradient backward leaves in ``.grad``."""
+
+    def screen_grad(self) -> np.ndarray:
+        """``(N, 2)`` gradient w.r.t. the projected positions (pixels), after backward."""
+        if self.means2d_grad is not None:
+            return self.means2d_grad
+        if self.means2d is None or self.means2d.grad is None:
+            raise RuntimeError("no screen-space gradient: render with an info and call backward first")
+        return self.means2d.grad[0].cpu().numpy()
 
 
 class _Render(torch.autograd.Function):
@@ -200,5 +211,7 @@ def render(
     sh: torch.Tensor, sh_degree: int, background: torch.Tensor, info: RenderInfo | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """Image ``(H, W, 3)`` and alpha of float32 Gaussians, projection and compositing both in the
-    compiled kernels (``project.py``, ``rasterize.py``)."""
+    compiled kernels (``project.py``, ``rasterize.py``); CUDA tensors go to gsplat."""
+    if means.is_cuda:
+        return render_gsplat(cam, means, log_scales, quats, logit_opacities, sh, sh_degree, background, info or RenderInfo())
     return _Render.apply(means, log_scales, quats, logit_opacities, sh, cam, sh_degree, background, info or RenderInfo())

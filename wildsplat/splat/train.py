@@ -1,5 +1,6 @@
-"""3DGS training on the CPU (or gsplat-free CUDA tensors): L1 + D-SSIM, Adam with 3DGS's
-per-parameter learning rates, adaptive density control, held-out evaluation, checkpoints.
+"""3DGS and 2DGS training on the CPU: L1 + D-SSIM (2DGS adds its normal-consistency and
+depth-distortion losses), Adam with 3DGS's per-parameter learning rates, adaptive density
+control, held-out evaluation, checkpoints.
 
 The schedule follows Kerbl et al. 2023 for 30,000 iterations (densify every 100 from 500 to
 15,000, opacity reset every 3,000, one more SH degree every 1,000) and is scaled to the
@@ -30,15 +31,20 @@ from wildsplat.io.colmap import read_model
 from wildsplat.io.ply import read_cloud
 from wildsplat.metrics import psnr, ssim
 from wildsplat.reconstruction import DenseCloud, Reconstruction
+from wildsplat.splat.gsplat_backend import available as gsplat_available
+from wildsplat.splat.gsplat_backend import gsplat
+from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import PARAMS, Gaussians
 from wildsplat.splat.render import Camera, RenderInfo, quat_to_rotmat, render
+from wildsplat.splat.surfel import LAMBDA_DISTORTION, LAMBDA_NORMAL, SurfelRender, normal_consistency, render_surfels
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    model: Literal["3dgs"] = "3dgs"
+    model: Literal["3dgs", "2dgs"] = "3dgs"
+    """3dgs: Gaussians (Kerbl et al. 2023); 2dgs: surfels (Huang et al. 2024)."""
     iterations: int = 30_000
     resolution: int = 0
     """Long side of the training images in pixels; 0 keeps the run's images."""
@@ -48,6 +54,12 @@ class TrainConfig:
     max_gaussians: int = 1_000_000
     """Densification never grows the model beyond this (memory)."""
     lambda_dssim: float = 0.2
+    lambda_normal: float = LAMBDA_NORMAL
+    """2DGS normal consistency, from ``normal_from``."""
+    lambda_distortion: float = LAMBDA_DISTORTION
+    """2DGS depth distortion, from ``distortion_from``."""
+    normal_from: int = 7_000
+    distortion_from: int = 3_000
     lr_means: float = 1.6e-4
     """Times the scene extent; decays exponentially to ``lr_means_final``."""
     lr_means_final: float = 1.6e-6
@@ -63,8 +75,8 @@ class TrainConfig:
     opacity_reset_every: int = 3_000
     """0: never reset opacities (short runs: a reset costs more than it can win back)."""
     sh_up_every: int = 1_000
-    """Schedule steps for a 30,000-iteration run (all but ``densify_every``); scaled by
-    ``iterations / 30000``, the opacity reset to no less than every 1,000 iterations (the model
+    """Schedule steps for a 30,000-iteration run (all but ``densify_every``; the 2DGS loss starts
+    above too); scaled by ``iterations / 30000``, the opacity reset to no less than every 1,000 iterations (the model
     needs that long to recover from one)."""
     densify_grad_threshold: float = 0.0002
     """Mean view-space positional gradient (NDC units, as 3DGS) above which a Gaussian densifies."""
@@ -78,6 +90,8 @@ class TrainConfig:
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seed: int = 0
     threads: int = -1
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """auto: CUDA through gsplat when both are there, else the CPU kernels."""
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -138,7 +152,7 @@ def ssim_torch(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     """Differentiable SSIM (11x11 Gaussian window, sigma 1.5, zero padding as 3DGS's loss)."""
     x = img.permute(2, 0, 1)[None]
     y = ref.permute(2, 0, 1)[None]
-    g = torch.exp(-((torch.arange(11, dtype=x.dtype) - 5) ** 2) / (2 * 1.5**2))
+    g = torch.exp(-((torch.arange(11, dtype=x.dtype, device=x.device) - 5) ** 2) / (2 * 1.5**2))
     g = g / g.sum()
     # Five maps blurred at once, the separable window as two 1-D passes.
     stack = torch.cat([x, y, x * x, y * y, x * y], 1)
@@ -179,7 +193,7 @@ class Adam:
     def extend(self, count: int) -> None:
         for d in (self.m, self.v):
             for k in d:
-                d[k] = torch.cat([d[k], torch.zeros((count, *d[k].shape[1:]), dtype=d[k].dtype)])
+                d[k] = torch.cat([d[k], d[k].new_zeros((count, *d[k].shape[1:]))])
 
 
 def budget_cloud(cloud: DenseCloud, budget: int) -> DenseCloud:
@@ -224,37 +238,53 @@ def schedule(cfg: TrainConfig, iteration: int) -> tuple[bool, bool, bool]:
 class Trainer:
     def __init__(self, views: list[View], gaussians: Gaussians, cfg: TrainConfig, extent: float) -> None:
         self.cfg = cfg
+        self.device = resolve_device(cfg.device)
+        views = [replace(v, image=v.image.to(self.device)) for v in views]  # the same tensors on the CPU
         held_out = [cfg.test_every > 0 and k % cfg.test_every == 0 for k in range(len(views))]
         self.test = [v for v, h in zip(views, held_out, strict=True) if h]
         self.train = [v for v, h in zip(views, held_out, strict=True) if not h]
         if not self.train:
             raise WildsplatError("no training views left after holding out every n-th image; lower --test-every")
-        self.params = {k: v.detach().clone().requires_grad_(True) for k, v in gaussians.tensors().items()}
+        self.params = {k: v.detach().to(self.device).clone().requires_grad_(True) for k, v in gaussians.tensors().items()}
         self.adam = Adam(self.params)
         self.extent = extent
         self.iteration = 0
         self.sh_active = 0
-        self.background = torch.tensor(cfg.background, dtype=torch.float32)
+        self.background = torch.tensor(cfg.background, dtype=torch.float32, device=self.device)
         self._reset_stats()
         self.rng = np.random.default_rng(cfg.seed)
         self.history: list[dict[str, float]] = []
 
     def _reset_stats(self) -> None:
         n = len(self.params["means"])
-        self.grad_accum = torch.zeros(n)
-        self.denom = torch.zeros(n)
-        self.max_radii = torch.zeros(n)
+        self.grad_accum = torch.zeros(n, device=self.device)
+        self.denom = torch.zeros(n, device=self.device)
+        self.max_radii = torch.zeros(n, device=self.device)
 
     def gaussians(self) -> Gaussians:
-        return Gaussians.from_tensors({k: v.detach() for k, v in self.params.items()})
+        return Gaussians.from_tensors({k: v.detach().cpu() for k, v in self.params.items()})
 
-    def render(self, cam: Camera, sh_degree: int | None = None) -> tuple[torch.Tensor, RenderInfo]:
+    def render(self, cam: Camera, sh_degree: int | None = None) -> tuple[torch.Tensor, RenderInfo, SurfelRender | None]:
+        """Image, what densification needs, and for 2DGS the depth, normal and distortion maps."""
         p = self.params
         degree = self.sh_active if sh_degree is None else sh_degree
         sh = torch.cat([p["sh_dc"], p["sh_rest"]], 1)
         info = RenderInfo()
-        image, _ = render(cam, p["means"], p["log_scales"], p["quats"], p["logit_opacities"], sh, degree, self.background, info)
-        return image, info
+        args = (cam, p["means"], p["log_scales"], p["quats"], p["logit_opacities"], sh, degree, self.background, info)
+        if self.cfg.model == "2dgs":
+            surf = render_surfels(*args)
+            return surf.image, info, surf
+        image, _ = render(*args)
+        return image, info, None
+
+    @torch.no_grad()
+    def render_rgbd(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+        """Colour (uint8) and median depth (2DGS's choice for meshing bounded scenes; 0 where the
+        transmittance never falls below 1/2) of a surfel model."""
+        image, _, surf = self.render(cam, self.sh_active)
+        assert surf is not None, "depth maps need surfels"
+        rgb = (image.clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
+        return rgb, surf.median_depth.cpu().numpy().astype(np.float32)
 
     def lrs(self) -> dict[str, float]:
         c = self.cfg
@@ -269,16 +299,21 @@ class Trainer:
         if self.iteration % scaled(cfg, cfg.sh_up_every) == 0:
             self.sh_active = min(self.sh_active + 1, cfg.sh_degree)
         view = self.train[int(self.rng.integers(len(self.train)))]
-        image, info = self.render(view.camera)
+        image, info, surf = self.render(view.camera)
         l1 = (image - view.image).abs().mean()
         loss = (1 - cfg.lambda_dssim) * l1 + cfg.lambda_dssim * (1 - ssim_torch(image, view.image))
+        if surf is not None:
+            if self.iteration > scaled(cfg, cfg.normal_from):
+                loss = loss + cfg.lambda_normal * normal_consistency(view.camera, surf)
+            if self.iteration > scaled(cfg, cfg.distortion_from):
+                loss = loss + cfg.lambda_distortion * surf.distortion.mean()
         for v in self.params.values():
             v.grad = None
         loss.backward()
         with torch.no_grad():
-            radii = torch.from_numpy(info.radii)
+            radii = torch.from_numpy(info.radii).to(self.device)
             visible = radii > 0
-            g = torch.from_numpy(info.means2d_grad)
+            g = torch.from_numpy(info.screen_grad()).to(self.device)
             ndc = torch.stack([g[:, 0] * view.camera.width / 2, g[:, 1] * view.camera.height / 2], 1).norm(dim=1)
             self.grad_accum[visible] += ndc[visible]
             self.denom[visible] += 1
@@ -289,7 +324,7 @@ class Trainer:
             self.densify(prune_big)
         if reset:
             self.reset_opacity()
-        return {"loss": float(loss.detach()), "psnr": psnr(image.detach().numpy(), view.image.numpy())}
+        return {"loss": float(loss.detach()), "psnr": psnr(image.detach().cpu().numpy(), view.image.cpu().numpy())}
 
     @torch.no_grad()
     def densify(self, prune_big: bool) -> None:
@@ -308,10 +343,12 @@ class Trainer:
         clone, split = hot & small, hot & ~small
         new: dict[str, torch.Tensor] = {k: v[clone] for k, v in p.items()}
         if split.any():
-            # Two samples from each large Gaussian, 1.6 times smaller (3DGS's split).
+            # Two samples from each large Gaussian, 1.6 times smaller (3DGS's split); a surfel's
+            # stay in its plane.
             s = torch.exp(p["log_scales"][split]).repeat(2, 1)
             R = quat_to_rotmat(p["quats"][split]).repeat(2, 1, 1)
-            offset = (R @ (torch.randn_like(s) * s)[:, :, None])[:, :, 0]
+            s3 = torch.nn.functional.pad(s, (0, 3 - s.shape[1]))
+            offset = (R @ (torch.randn_like(s3) * s3)[:, :, None])[:, :, 0]
             part = {k: v[split].repeat(2, *([1] * (v.dim() - 1))) for k, v in p.items()}
             part["means"] = part["means"] + offset
             part["log_scales"] = torch.log(s / 1.6)
@@ -324,7 +361,7 @@ class Trainer:
         prune = opacity < cfg.prune_opacity
         prune[:n_old] |= split
         if prune_big:
-            max_radii = torch.cat([self.max_radii, torch.zeros(n_new)])
+            max_radii = torch.cat([self.max_radii, self.max_radii.new_zeros(n_new)])
             prune |= (max_radii > 20) | (torch.exp(p["log_scales"]).max(dim=1).values > 0.1 * self.extent)
         keep = ~prune
         for k in PARAMS:
@@ -345,13 +382,17 @@ class Trainer:
         views = self.test or self.train
         ps, ss = [], []
         for v in views:
-            image, _ = self.render(v.camera, self.sh_active)
-            img = image.clamp(0, 1).numpy()
-            ref = v.image.numpy()
+            image, _, surf = self.render(v.camera, self.sh_active)
+            img = image.clamp(0, 1).cpu().numpy()
+            ref = v.image.cpu().numpy()
             ps.append(psnr(img, ref))
             ss.append(ssim(img, ref))
             if out_dir is not None:
-                side = (np.concatenate([ref, img], 1) * 255).round().astype(np.uint8)
+                panels = [ref, img]
+                if surf is not None:  # the camera-frame normals, mapped to colours as 2DGS shows them
+                    normal, alpha = surf.normal.clamp(-1, 1).cpu().numpy(), surf.alpha.cpu().numpy()
+                    panels.append((normal * -0.5 + 0.5) * alpha[..., None])
+                side = (np.concatenate(panels, 1) * 255).round().astype(np.uint8)
                 out_dir.mkdir(parents=True, exist_ok=True)
                 cv2.imwrite(str(out_dir / f"{Path(v.name).stem}.png"), side[:, :, ::-1])
         return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "views": len(views),
@@ -363,8 +404,10 @@ class Trainer:
                 "rng": self.rng.bit_generator.state, "history": self.history, "config": asdict(self.cfg)}  # fmt: skip
 
     def load_state(self, state: dict[str, Any]) -> None:
-        self.params = {k: v.clone().requires_grad_(True) for k, v in state["params"].items()}
-        self.adam.m, self.adam.v, self.adam.step_count = state["m"], state["v"], state["adam_step"]
+        self.params = {k: v.to(self.device).clone().requires_grad_(True) for k, v in state["params"].items()}
+        self.adam.m = {k: v.to(self.device) for k, v in state["m"].items()}
+        self.adam.v = {k: v.to(self.device) for k, v in state["v"].items()}
+        self.adam.step_count = state["adam_step"]
         self.iteration, self.sh_active = state["iteration"], state["sh_active"]
         self.rng.bit_generator.state = state["rng"]
         self.history = state["history"]
@@ -392,19 +435,36 @@ def render_orbit(trainer: Trainer, views: list[View], path: Path, frames: int = 
         center = (1 - f) * loop[k] + f * loop[k + 1]
         cam = Camera(torch.tensor(R, dtype=torch.float32), torch.tensor(-R @ center, dtype=torch.float32), ref.fx, ref.fy,
                      ref.cx, ref.cy, ref.width, ref.height)  # fmt: skip
-        image, _ = trainer.render(cam)
-        images.append(PILImage.fromarray((image.clamp(0, 1).numpy() * 255).round().astype(np.uint8)))
+        image, _, _ = trainer.render(cam)
+        images.append(PILImage.fromarray((image.clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)))
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_file(path) as tmp:
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=80, loop=0)
 
 
-def estimate_memory(num_gaussians: int, width: int, height: int, sh_degree: int) -> int:
+def estimate_memory(num_gaussians: int, width: int, height: int, sh_degree: int, model: str = "3dgs") -> int:
     """Bytes a training step needs at most, roughly: parameters with gradients and both Adam
-    moments, the projection kernels' per-Gaussian scratch, and the rasterizer's per-entry buffers
-    (about 8 tiles per Gaussian)."""
+    moments, the projection's per-Gaussian scratch, and the rasterizer's per-entry buffers (about
+    8 tiles per Gaussian); 2DGS has twice the per-entry gradients and three times the channels."""
     per = 4 * (3 + 3 + 4 + 1 + 3 * (sh_degree + 1) ** 2)
+    if model == "2dgs":
+        return int(num_gaussians * (per * 4 + 4 * 200 + 8 * 80) + width * height * 9 * 4 * 40)
     return int(num_gaussians * (per * 4 + 4 * 120 + 8 * 44) + width * height * 3 * 4 * 40)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "cpu" or (name == "auto" and not gsplat_available()):
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise WildsplatError("--device cuda: PyTorch sees no CUDA device here (it is the CPU build, or no GPU)")
+    gsplat()  # one-line error when it is missing
+    return torch.device("cuda")
+
+
+def scene_extent(views: list[View]) -> float:
+    """The scene scale 3DGS uses: 1.1 times the largest camera distance from the cameras' mean."""
+    centers = torch.stack([v.camera.center for v in views])
+    return max(1.1 * float((centers - centers.mean(0)).norm(dim=1).max()), 1e-6)
 
 
 def resolve_config(cfg: TrainConfig, preset: str | None) -> TrainConfig:
@@ -415,8 +475,14 @@ def resolve_config(cfg: TrainConfig, preset: str | None) -> TrainConfig:
     return replace(cfg, **PRESETS[preset])
 
 
-def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False, progress: bool = True) -> TrainResult:
-    """Train Gaussians on an exported run folder; writes ``splats/`` and returns the metrics."""
+def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False, progress: bool = True,
+          mesh: MeshConfig | None = None) -> TrainResult:  # fmt: skip
+    """Train Gaussians on an exported run folder; writes ``splats/`` and returns the metrics.
+    ``mesh`` (2DGS only): also fuse the rendered depths into ``splats/mesh.ply``."""
+    if mesh is not None:
+        if cfg.model != "2dgs":
+            raise WildsplatError("mesh extraction fuses surfel depths: it needs --model 2dgs")
+        open3d()  # fail before training, not after
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
         numba.set_num_threads(min(cfg.threads, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
@@ -429,7 +495,7 @@ def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False,
     views = load_views(run_dir, cfg.resolution)
     cloud = read_cloud(cloud_path)
     w, h = views[0].camera.width, views[0].camera.height
-    need = estimate_memory(cfg.max_gaussians, w, h, cfg.sh_degree)
+    need = estimate_memory(cfg.max_gaussians, w, h, cfg.sh_degree, cfg.model)
     available = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     if need > 0.8 * available:
         raise WildsplatError(
@@ -437,14 +503,18 @@ def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False,
             f"machine's {available / 2**30:.1f} GiB: lower --max-gaussians or --resolution"
         )
     init = budget_cloud(cloud, cfg.init_gaussians)
-    centers = torch.stack([v.camera.center for v in views])
-    extent = 1.1 * float((centers - centers.mean(0)).norm(dim=1).max())
-    trainer = Trainer(views, Gaussians.from_points(init.xyz, init.rgb, cfg.sh_degree), cfg, max(extent, 1e-6))
+    extent = scene_extent(views)
+    gaussians = Gaussians.from_points(init.xyz, init.rgb, cfg.sh_degree, surfels=cfg.model == "2dgs", seed=cfg.seed)
+    trainer = Trainer(views, gaussians, cfg, extent)
     checkpoint = out / "checkpoint.pt"
     if resume:
         if not checkpoint.exists():
             raise WildsplatError(f"nothing to resume: {checkpoint} does not exist")
-        trainer.load_state(torch.load(checkpoint, weights_only=False))
+        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        if state["config"]["model"] != cfg.model:
+            raise WildsplatError(f"{checkpoint} holds a {state['config']['model']} model, not {cfg.model}: "
+                                 f"train with --model {state['config']['model']}, or without --resume")  # fmt: skip
+        trainer.load_state(state)
         log.info("resuming at iteration %d", trainer.iteration)
     timings = {"load": time.perf_counter() - t0}
     eval_at = {round(cfg.iterations * (k + 1) / (cfg.evaluations + 1)) for k in range(cfg.evaluations)}
@@ -474,6 +544,12 @@ def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False,
     metrics = {"model": cfg.model, "test": final, "history": trainer.history, "gaussians": len(gaussians),
                "iterations": trainer.iteration, "resolution": [w, h], "train_views": len(trainer.train),
                "test_views": len(trainer.test)}  # fmt: skip
+    if mesh is not None:
+        t0 = time.perf_counter()
+        surface = extract_mesh(trainer.render_rgbd, [v.camera for v in trainer.train], trainer.extent, mesh, progress)
+        surface.write_ply(out / "mesh.ply")
+        timings["mesh"] = time.perf_counter() - t0
+        metrics["mesh"] = {"vertices": len(surface.vertices), "faces": len(surface.faces)}
     return TrainResult(gaussians, metrics, timings)
 
 
