@@ -19,7 +19,7 @@ from wildsplat.reconstruction import Image
 from wildsplat.sfm.features import Features, MatchConfig, Matcher, select_pairs
 from wildsplat.sfm.incremental import OwnSfmConfig, run_own
 from wildsplat.sfm.tracks import build_tracks
-from wildsplat.sfm.verify import TwoView, estimate_focal
+from wildsplat.sfm.verify import TwoView, estimate_focal, refine_relative_pose, relative_pose
 from wildsplat.synthetic import SceneConfig, SyntheticScene, write_scene
 
 
@@ -149,3 +149,27 @@ def test_video_frames_pair_with_a_window_and_loop_candidates() -> None:
     assert all(((i, i + d) in pairs) for i in range(55) for d in range(1, 6))
     assert (3, 53) in pairs or (2, 53) in pairs or (4, 53) in pairs
     assert len(pairs) < 60 * 59 / 2 / 3
+
+
+def test_refined_relative_pose_beats_the_ransac_one() -> None:
+    """300 matches, 1 px noise, 30% gross outliers, f = 900 (a narrow lens, as DTU's), 30 draws:
+    the Sampson refinement of the RANSAC pose lowers the median rotation error (measured: 1.12 to
+    0.85 degrees; on dtu24's 10-view pairs 5.6 to 3.4)."""
+    raw, refined = [], []
+    for seed in range(30):
+        rng = np.random.default_rng(seed)
+        X = rng.uniform([-1.0, -1.0, 4.0], [1.0, 1.0, 6.0], (300, 3))
+        R = rotation_about_axis(np.array([0.1, 1.0, 0.05]), np.radians(20))
+        f = 900.0
+        X2 = X @ R.T + np.array([-1.7, 0.05, 0.3])
+        x1 = X[:, :2] / X[:, 2:] + rng.normal(0, 1 / f, (300, 2))
+        x2 = X2[:, :2] / X2[:, 2:] + rng.normal(0, 1 / f, (300, 2))
+        x2[:90] += rng.normal(0, 30 / f, (90, 2))
+        r1, r2 = np.c_[x1, np.ones(300)], np.c_[x2, np.ones(300)]
+        pose = relative_pose(r1, r2, 1.0 / f)
+        assert pose is not None
+        R0, t0, inl = pose
+        R1, _ = refine_relative_pose(R0, t0, r1[inl], r2[inl], 1.0 / f)
+        for out, est in ((raw, R0), (refined, R1)):
+            out.append(np.degrees(np.arccos(np.clip((np.trace(est.T @ R) - 1) / 2, -1, 1))))
+    assert np.median(refined) < 0.85 * np.median(raw), (np.median(raw), np.median(refined))

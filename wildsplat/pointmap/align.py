@@ -6,8 +6,9 @@ translation, log scale) that carries the pair's pointmaps into the world. The lo
 confidence-weighted distance between every image's world points and each pair's transformed
 pointmaps of it. Pair scales are normalised to a geometric mean of 1, so the scene cannot
 shrink to a point. The start comes from a maximum spanning tree over pair confidences: the
-pairs of the tree chain the images together by weighted Procrustes, which is most of the
-answer; Adam with a cosine schedule then makes every pair agree.
+pairs of the tree chain the cameras together by their poses within each pair (PnP of a pair's
+pointmap of its second image; the scale from comparing depths), which is most of the answer;
+Adam with a cosine schedule then makes every pair agree.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import torch
 from numpy.typing import NDArray
@@ -103,6 +105,39 @@ def _procrustes(
     return float(sim.scale), sim.R, sim.t
 
 
+def _pnp(
+    points: NDArray[np.float64], weight: NDArray[np.float64], focal: float, h: int, w: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """Camera-to-frame rotation and centre of the camera whose pixels see ``points`` (a pointmap
+    in some frame), by RANSAC PnP and Levenberg-Marquardt on its more confident half; None when
+    too few points agree."""
+    ok = np.isfinite(points).all(1) & (weight > 0)
+    if ok.sum() < 12:
+        return None
+    ok &= weight >= np.quantile(weight[ok], 0.5)
+    idx = np.flatnonzero(ok)
+    idx = idx[np.linspace(0, len(idx) - 1, min(len(idx), 4000)).astype(np.int64)]
+    obj, img = points[idx], _rays(h, w).numpy()[idx]
+    K = np.array([[focal, 0.0, 0.0], [0.0, focal, 0.0], [0.0, 0.0, 1.0]])
+    threshold = max(1.0, 0.005 * max(h, w))
+    found, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=300, reprojectionError=threshold,
+                                                    flags=cv2.SOLVEPNP_EPNP)  # fmt: skip
+    if not found or inliers is None or len(inliers) < 12:
+        return None
+    rvec, tvec = cv2.solvePnPRefineLM(obj[inliers[:, 0]], img[inliers[:, 0]], K, None, rvec, tvec)
+    R = np.asarray(cv2.Rodrigues(rvec)[0], np.float64)
+    return R.T, -R.T @ np.asarray(tvec, np.float64).ravel()
+
+
+def _depth_ratio(world: NDArray[np.float64], local: NDArray[np.float64], mask: NDArray[np.bool_]) -> float:
+    """Median ratio of distances from the camera (world over pair frame) of the pixels in ``mask``."""
+    a, b = np.linalg.norm(world, axis=1), np.linalg.norm(local, axis=1)
+    ok = mask & np.isfinite(a) & np.isfinite(b) & (b > 1e-12)
+    if ok.sum() < 3:
+        raise WildsplatError("a pair has fewer than 3 confident points: its pointmaps cannot be aligned")
+    return float(np.median(a[ok] / b[ok]))
+
+
 def _mst_order(n: int, scores: dict[tuple[int, int], float]) -> list[tuple[int, int]]:
     """Tree edges (parent, child) of a maximum spanning tree, in breadth-first order from the best-connected image."""
     rows, cols, vals = [], [], []
@@ -186,34 +221,51 @@ def global_align(pairs: list[PairPointmaps], num_images: int, cfg: AlignConfig |
         if k not in own:
             raise WildsplatError(f"image {k} is never the first image of a pair: use a symmetric pair graph")
     order = _mst_order(num_images, scores)
-    # World points of each image as the tree reaches it, and which of them are known: a pixel
-    # that the chaining pair did not see must not weigh in the next fit.
+    focals = [cfg.focal if cfg.focal is not None else focal_from_pointmap(pts[own[k], 0].numpy(), conf[own[k], 0].numpy(), h, w)
+              for k in range(num_images)]  # fmt: skip
+    log_f = [math.log(max(f, 1e-3)) for f in focals]
+
+    def pose_in_pair(e: int, v: int, k: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Camera ``k``'s camera-to-pair rotation and centre: the pair's frame is its first camera's."""
+        if v == 0:
+            return np.eye(3), np.zeros(3)
+        found = _pnp(pts[e, v].numpy(), conf[e, v].numpy(), focals[k], h, w)
+        if found is not None:
+            return found
+        _, R, t = _procrustes(pts[own[k], 0].numpy(), pts[e, v].numpy(), conf[e, v].numpy() * conf[own[k], 0].numpy())
+        return R, t
+
+    # The tree chains the cameras by their poses within each pair (PnP of a pair's pointmap of
+    # its second image); only the scale between two pairs comes from comparing depths. 3D
+    # Procrustes of two depth maps of one image instead turns their depth errors into rotation
+    # on narrow lenses (dtu24, 10 views: 20% ATE in one run of four). ``world`` holds each
+    # image's world points as the tree reaches it, ``seen`` which of them are known.
     world: dict[int, NDArray[np.float64]] = {}
     seen: dict[int, NDArray[np.bool_]] = {}
+    pose: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
     root = order[0][0]
     world[root], seen[root] = pts[own[root], 0].numpy(), conf[own[root], 0].numpy() > 0
+    pose[root] = (np.eye(3), np.zeros(3))
     for a, b in order[1:]:
         e = best_edge[(min(a, b), max(a, b))]
         va, vb = (0, 1) if pairs[e].i == a else (1, 0)
-        s, R, t = _procrustes(pts[e, va].numpy(), world[a], conf[e, va].numpy() * seen[a])
-        world[b], seen[b] = s * pts[e, vb].numpy() @ R.T + t, conf[e, vb].numpy() > 0
-    cam_q, cam_c, cam_R, log_f = [], [], [], []
-    for k in range(num_images):
-        e = own[k]
-        mine = pts[e, 0].numpy()
-        _, R, t = _procrustes(mine, world[k], conf[e, 0].numpy() * seen[k])
-        cam_q.append(rotmat_to_qvec(R))
-        cam_c.append(t)
-        cam_R.append(R)
-        f = cfg.focal if cfg.focal is not None else focal_from_pointmap(mine, conf[e, 0].numpy(), h, w)
-        log_f.append(math.log(max(f, 1e-3)))
+        (Ra, Ca), (Rpa, Cpa), (Rpb, Cpb) = pose[a], pose_in_pair(e, va, a), pose_in_pair(e, vb, b)
+        s = _depth_ratio(world[a] - Ca, pts[e, va].numpy() - Cpa, seen[a] & (conf[e, va].numpy() > 0))
+        R_pair, t_pair = Ra @ Rpa.T, Ca - s * Ra @ Rpa.T @ Cpa  # pair frame -> world
+        world[b], seen[b] = s * pts[e, vb].numpy() @ R_pair.T + t_pair, conf[e, vb].numpy() > 0
+        pose[b] = (R_pair @ Rpb, s * R_pair @ Cpb + t_pair)
+    cam_R = [pose[k][0] for k in range(num_images)]
+    cam_c = [pose[k][1] for k in range(num_images)]
+    cam_q = [rotmat_to_qvec(R) for R in cam_R]
     edge_q, edge_t, edge_s = [], [], []
     # Each pixel's depth starts from the most confident pair that sees it, in its camera's frame:
     # a pixel its own pair missed would otherwise start at the camera centre, far out of reach.
     depth = np.full((num_images, h * w), np.nan)
     best = np.zeros((num_images, h * w))
     for e, p in enumerate(pairs):
-        s, R, t = _procrustes(pts[e, 0].numpy(), world[p.i], conf[e, 0].numpy() * seen[p.i])
+        # A pair's frame is its first camera's: its similarity is that camera's pose, scaled.
+        R, t = cam_R[p.i], cam_c[p.i]
+        s = _depth_ratio(world[p.i] - t, pts[e, 0].numpy(), seen[p.i] & (conf[e, 0].numpy() > 0))
         edge_q.append(rotmat_to_qvec(R))
         edge_t.append(t)
         edge_s.append(math.log(s))

@@ -24,8 +24,8 @@ from tqdm import tqdm
 from wildsplat.ingest import default_focal
 from wildsplat.pointmap import PairPointmaps, SourceFrame
 from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL
-from wildsplat.sfm.features import FeatureConfig, MatchConfig, detect_features, match_pairs
-from wildsplat.sfm.verify import TwoView, VerifyConfig, estimate_focal, relative_pose, verify_pairs
+from wildsplat.sfm.features import FeatureConfig, MatchConfig, detect_features, match_pairs, seed_opencv
+from wildsplat.sfm.verify import TwoView, VerifyConfig, estimate_focal, refine_relative_pose, relative_pose, verify_pairs
 
 log = logging.getLogger(__name__)
 
@@ -130,6 +130,7 @@ class StereoSource:
         pix, rays = _pixel_rays(h, w, K)
 
         def one(p: tuple[int, int]) -> tuple[PairPointmaps, PairPointmaps] | str:
+            seed_opencv(*p)
             g = geometries.get(p)
             if g is None:
                 return "too few verified matches"
@@ -168,6 +169,7 @@ class StereoSource:
         if pose is None or pose[2].sum() < cfg.min_inliers:
             return "no relative pose"
         R, t, inl = pose
+        R, t = refine_relative_pose(R, t, r1[inl], r2[inl], self.cfg.verify.max_error / K[0, 0])
         if math.degrees(math.acos(np.clip(R[2, 2], -1, 1))) > cfg.max_angle:
             return f"viewing directions more than {cfg.max_angle:g} degrees apart"
         a = r1[inl] / np.linalg.norm(r1[inl], axis=1, keepdims=True)
@@ -176,7 +178,7 @@ class StereoSource:
             return "too little parallax"
         h, w = grays[i].shape
         rect, d_sparse = self._rectify(K, R, t, (w, h), x1[inl], x2[inl])
-        if rect is None:
+        if rect is None or len(d_sparse) < cfg.min_inliers // 2:
             return "the rectification does not align the matches"
         left = np.asarray(cv2.warpPerspective(grays[i], rect.H1, rect.size, flags=cv2.INTER_LINEAR), np.uint8)
         right = np.asarray(cv2.warpPerspective(grays[j], rect.H2, rect.size, flags=cv2.INTER_LINEAR), np.uint8)

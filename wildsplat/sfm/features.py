@@ -238,17 +238,37 @@ def select_pairs(features: list[Features], cfg: MatchConfig, video: bool = False
     return sorted(pairs)
 
 
+def seed_opencv(*key: int) -> None:
+    """Seed OpenCV's random generator from ``key`` (an image or a pair). It is per thread and
+    drives FLANN's randomised trees and USAC's samples: seeding each job makes the results
+    independent of the thread count and of what ran before in the process."""
+    seed = 0
+    for k in key:
+        seed = seed * 1_000_003 + k + 1
+    cv2.setRNGSeed(seed % 2**31)
+
+
+def _match(matcher: Matcher, p: Pair) -> NDArray[np.int64]:
+    seed_opencv(*p)
+    return matcher.match(*p)
+
+
 def match_pairs(
     features: list[Features], pairs: list[Pair], cfg: MatchConfig = MatchConfig(), threads: int = 1, progress: bool = True
 ) -> dict[Pair, NDArray[np.int64]]:
     """Putative matches of every pair with at least ``cfg.min_matches``."""
     matcher = Matcher(features, cfg)
     for i in sorted({k for p in pairs if matcher.uses_flann(*p) for k in p}):
+        seed_opencv(i)
         matcher.flann(i)  # built up front: building indices from several threads is not safe
     with ThreadPoolExecutor(max(threads, 1)) as pool:
         results = list(
             tqdm(
-                pool.map(lambda p: matcher.match(*p), pairs), total=len(pairs), desc="matching", disable=not progress, leave=False
+                pool.map(lambda p: _match(matcher, p), pairs),
+                total=len(pairs),
+                desc="matching",
+                disable=not progress,
+                leave=False,
             )
         )
     return {p: m for p, m in zip(pairs, results, strict=True) if len(m) >= cfg.min_matches}

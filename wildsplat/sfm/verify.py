@@ -17,8 +17,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
-from wildsplat.sfm.features import Features, Pair
+from wildsplat.sfm.features import Features, Pair, seed_opencv
 
 log = logging.getLogger(__name__)
 
@@ -83,8 +85,13 @@ def verify_pairs(
     features: list[Features], matches: dict[Pair, NDArray[np.int64]], cfg: VerifyConfig = VerifyConfig(), threads: int = 1
 ) -> dict[Pair, TwoView]:
     pairs = list(matches)
+
+    def one(p: Pair) -> TwoView | None:
+        seed_opencv(*p)
+        return verify_pair(features[p[0]], features[p[1]], matches[p], cfg)
+
     with ThreadPoolExecutor(max(threads, 1)) as pool:
-        out = list(pool.map(lambda p: verify_pair(features[p[0]], features[p[1]], matches[p], cfg), pairs))
+        out = list(pool.map(one, pairs))
     return {p: tv for p, tv in zip(pairs, out, strict=True) if tv is not None}
 
 
@@ -140,3 +147,35 @@ def relative_pose(
     _, R, t, pose_mask = cv2.recoverPose(E, x1, x2, np.eye(3), mask=mask.copy())
     inl = pose_mask.ravel() > 0
     return np.asarray(R, np.float64), np.asarray(t, np.float64).ravel(), inl
+
+
+def _sampson(params: NDArray[np.float64], r1: NDArray[np.float64], r2: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Signed Sampson distances (normalised image units) of ray pairs to ``E = [t]x R``."""
+    E = _essential(Rotation.from_rotvec(params[:3]).as_matrix(), params[3:] / np.linalg.norm(params[3:]))
+    e1, e2 = r1 @ E.T, r2 @ E
+    den = e1[:, 0] ** 2 + e1[:, 1] ** 2 + e2[:, 0] ** 2 + e2[:, 1] ** 2
+    return (r2 * e1).sum(1) / np.sqrt(den + 1e-30)
+
+
+def refine_relative_pose(
+    R: NDArray[np.float64], t: NDArray[np.float64], rays1: NDArray[np.float64], rays2: NDArray[np.float64], scale: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``R``, unit ``t`` refined by Levenberg-Marquardt on the Sampson error of the (inlier) rays,
+    Cauchy loss at ``scale``: RANSAC's minimal-sample E is only as good as its five points, which
+    on a pair with few matches leaves degrees of error (dtu24, docs/BENCHMARKS.md)."""
+    x0 = np.r_[Rotation.from_matrix(R).as_rotvec(), t / np.linalg.norm(t)]
+    res = least_squares(_sampson, x0, args=(rays1, rays2), loss="cauchy", f_scale=scale, method="trf")
+    R1, t1 = Rotation.from_rotvec(res.x[:3]).as_matrix(), res.x[3:] / np.linalg.norm(res.x[3:])
+    # The Sampson error cannot tell E's four decompositions apart: keep the one that puts the
+    # points in front of both cameras, and the RANSAC pose if that loses points.
+    E = _essential(R1, t1)
+    x1, x2 = rays1[:, :2] / rays1[:, 2:], rays2[:, :2] / rays2[:, 2:]
+    before, _, _, _ = cv2.recoverPose(_essential(R, t), x1, x2, np.eye(3))
+    after, R2, t2, _ = cv2.recoverPose(E, x1, x2, np.eye(3))
+    if after < before:
+        return R, t
+    return np.asarray(R2, np.float64), np.asarray(t2, np.float64).ravel()
+
+
+def _essential(R: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]) @ R
