@@ -92,6 +92,14 @@ def bin_gaussians(means2d: F32, radii: NDArray[np.int32], depths: F32, width: in
     return bin_tiles(_tile_rects(means2d, radii, tiles_x, tiles_y), depths, width, height)
 
 
+@numba.njit(cache=True, inline="always")
+def tile_box(t, tiles_x, width, height):  # type: ignore[no-untyped-def]
+    """Inclusive pixel bounds ``X0, Y0, X1, Y1`` of tile ``t`` (the last row and column of tiles
+    may be cut by the image border)."""
+    X0, Y0 = (t % tiles_x) * TILE, (t // tiles_x) * TILE
+    return X0, Y0, min(X0 + TILE, width) - 1, min(Y0 + TILE, height) - 1
+
+
 @numba.njit(cache=True, inline="always", fastmath=True)
 def _footprint(means2d, conics, opacity, g, x_lo, x_hi, y_lo, y_hi):  # type: ignore[no-untyped-def]
     """Pixel box (inclusive) of the tile where splat ``g`` can reach alpha >= 1/255; empty when
@@ -118,9 +126,7 @@ def _forward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opaci
     last = np.zeros((height, width), np.int64)
     for t in numba.prange(ranges.shape[0]):
         start, end = ranges[t, 0], ranges[t, 1]
-        ty, tx = t // tiles_x, t % tiles_x
-        X0, Y0 = tx * TILE, ty * TILE
-        X1, Y1 = min(X0 + TILE, width) - 1, min(Y0 + TILE, height) - 1
+        X0, Y0, X1, Y1 = tile_box(t, tiles_x, width, height)
         npix = (X1 - X0 + 1) * (Y1 - Y0 + 1)
         # Splat-major: each splat visits only its footprint; per-pixel state lives in these.
         T = np.ones(TILE * TILE)
@@ -173,9 +179,7 @@ def _backward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opac
     grads = np.zeros((ids.shape[0], 9), np.float32)
     for t in numba.prange(ranges.shape[0]):
         start = ranges[t, 0]
-        ty, tx = t // tiles_x, t % tiles_x
-        X0, Y0 = tx * TILE, ty * TILE
-        X1, Y1 = min(X0 + TILE, width) - 1, min(Y0 + TILE, height) - 1
+        X0, Y0, X1, Y1 = tile_box(t, tiles_x, width, height)
         T = np.ones(TILE * TILE)
         t_final = np.ones(TILE * TILE)
         stop = np.zeros(TILE * TILE, np.int64)
@@ -242,11 +246,12 @@ def _backward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opac
 
 
 @numba.njit(cache=True)
-def _reduce(ids, grads, n):  # type: ignore[no-untyped-def]
-    out = np.zeros((n, 9), np.float32)
+def reduce_entries(ids, grads, n):  # type: ignore[no-untyped-def]
+    """Per-Gaussian sums ``(n, C)`` of the per-entry gradient slots ``grads`` ``(entries, C)``."""
+    out = np.zeros((n, grads.shape[1]), np.float32)
     for k in range(ids.shape[0]):
         g = ids[k]
-        for c in range(9):
+        for c in range(grads.shape[1]):
             out[g, c] += grads[k, c]
     return out
 
@@ -270,5 +275,5 @@ def rasterize_backward(
     h, w = final_t.shape
     grads = _backward(binning.ids, binning.ranges, binning.tiles_x, w, h, means2d, conics, colors, opacities, background,
                       final_t, last, grad_image)  # fmt: skip
-    total = _reduce(binning.ids, grads, len(means2d))
+    total = reduce_entries(binning.ids, grads, len(means2d))
     return total[:, 0:2], total[:, 2:5], total[:, 5:8], total[:, 8]

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wildsplat.splat.project import NEAR
-from wildsplat.splat.rasterize import ALPHA_MAX, ALPHA_MIN, T_MIN, TILE, Binning, bin_tiles
+from wildsplat.splat.rasterize import ALPHA_MAX, ALPHA_MIN, T_MIN, TILE, Binning, bin_tiles, reduce_entries, tile_box
 
 FAR = 100.0
 """Far plane of the NDC depth mapping ``m = FAR / (FAR - NEAR) (1 - NEAR / z)`` (2DGS's values)."""
@@ -67,9 +67,7 @@ def _forward(ids, ranges, tiles_x, width, height, tmat, center, rects, opacities
     median = np.zeros((height, width), np.float32)
     for t in numba.prange(ranges.shape[0]):
         start, end = ranges[t, 0], ranges[t, 1]
-        ty, tx = t // tiles_x, t % tiles_x
-        X0, Y0 = tx * TILE, ty * TILE
-        X1, Y1 = min(X0 + TILE, width) - 1, min(Y0 + TILE, height) - 1
+        X0, Y0, X1, Y1 = tile_box(t, tiles_x, width, height)
         npix = (X1 - X0 + 1) * (Y1 - Y0 + 1)
         T = np.ones(TILE * TILE)
         acc = np.zeros((TILE * TILE, CHANNELS))
@@ -129,9 +127,7 @@ def _backward(ids, ranges, tiles_x, width, height, tmat, center, rects, opacitie
     grads = np.zeros((ids.shape[0], 18), np.float32)
     for t in numba.prange(ranges.shape[0]):
         start = ranges[t, 0]
-        ty, tx = t // tiles_x, t % tiles_x
-        X0, Y0 = tx * TILE, ty * TILE
-        X1, Y1 = min(X0 + TILE, width) - 1, min(Y0 + TILE, height) - 1
+        X0, Y0, X1, Y1 = tile_box(t, tiles_x, width, height)
         T = np.ones(TILE * TILE)
         t_final = np.ones(TILE * TILE)
         stop = np.zeros(TILE * TILE, np.int64)
@@ -225,16 +221,6 @@ def _backward(ids, ranges, tiles_x, width, height, tmat, center, rects, opacitie
     return grads
 
 
-@numba.njit(cache=True)
-def _reduce(ids, grads, n):  # type: ignore[no-untyped-def]
-    out = np.zeros((n, grads.shape[1]), np.float32)
-    for k in range(ids.shape[0]):
-        g = ids[k]
-        for c in range(grads.shape[1]):
-            out[g, c] += grads[k, c]
-    return out
-
-
 @dataclass
 class SurfelRaster:
     """The forward pass's results, and what its backward pass needs."""
@@ -275,5 +261,5 @@ def rasterize_surfels_backward(
     b = r.binning
     grads = _backward(b.ids, b.ranges, b.tiles_x, w, h, tmat, center, rects, opacities, feats, background, r.final_t,
                       r.last, grad_maps, grad_alpha)  # fmt: skip
-    total = _reduce(b.ids, grads, len(tmat))
+    total = reduce_entries(b.ids, grads, len(tmat))
     return total[:, 0:9], total[:, 9:11], total[:, 11], total[:, 12:18]
