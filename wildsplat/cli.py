@@ -375,8 +375,8 @@ def train(
     Args:
         run_dir: Run folder written by 'wildsplat run' or 'wildsplat sfm' (then optionally 'clean').
         model: 3dgs (Gaussians) or 2dgs (surfels, with 2DGS's normal and depth-distortion losses).
-        preset: cpu: 3,000 iterations at long side 256 with at most 200k Gaussians (about 15 min here); it overrides
-            --iterations, --resolution and the Gaussian budgets.
+        preset: cpu: 3,000 iterations at long side 256 with at most 200k Gaussians (3dgs 11-14 min here, 2dgs
+            about 20); it overrides --iterations, --resolution and the Gaussian budgets.
         iterations: Training iterations; the 3DGS schedule is scaled to this.
         resolution: Long side of the training images (0: the run's images).
         init_gaussians: The initial cloud is voxel-downsampled to about this many points.

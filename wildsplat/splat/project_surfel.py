@@ -97,7 +97,7 @@ def project_surfels_forward(means, log_scales, quats, logits, sh, degree, Rc, tc
         _sh_color(g, means, sh, cam_center, degree, basis, colors)
         for c in range(3):
             feats[g, c] = colors[g, c]
-        _pixel_box(tm[g], tm[g, 2] / zs, tm[g, 5] / zs, op, width, height, rects[g])
+        _pixel_box(tm[g], center2d[g, 0], center2d[g, 1], op, width, height, rects[g])
     return tmat, center2d, rects, opacities, feats, depths
 
 

@@ -44,7 +44,8 @@ F32 = NDArray[np.float32]
 
 @numba.njit(cache=True, inline="always", fastmath=True)
 def _intersect(tmat, center, g, x, y):  # type: ignore[no-untyped-def]
-    """``rho``, depth, whether the 3D term won, ``u``, ``v``, the two plane vectors and ``p2``."""
+    """``rho``, depth, whether the 3D term won, ``u``, ``v``, and ``p2`` (the homogeneous scale of
+    the intersection, which the backward pass divides by) of surfel ``g`` at pixel ``(x, y)``."""
     kx0, kx1, kx2 = x * tmat[g, 6] - tmat[g, 0], x * tmat[g, 7] - tmat[g, 1], x * tmat[g, 8] - tmat[g, 2]
     ky0, ky1, ky2 = y * tmat[g, 6] - tmat[g, 3], y * tmat[g, 7] - tmat[g, 4], y * tmat[g, 8] - tmat[g, 5]
     p0, p1, p2 = kx1 * ky2 - kx2 * ky1, kx2 * ky0 - kx0 * ky2, kx0 * ky1 - kx1 * ky0
