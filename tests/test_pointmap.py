@@ -5,14 +5,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import dataset
+from scipy.spatial.transform import Rotation
 
 from wildsplat.errors import WildsplatError
+from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.align import global_align
 from wildsplat.pointmap.graph import make_pairs
 from wildsplat.pointmap.pipeline import PointmapConfig, parse_graph, run_pointmaps
+from wildsplat.pointmap.refine import refine_poses
 from wildsplat.pointmap.stereo import StereoConfig, StereoSource
+from wildsplat.reconstruction import Image, Reconstruction
+from wildsplat.sfm.features import read_image
 from wildsplat.synthetic import SceneConfig, SyntheticScene, synthetic_pointmaps
 
 
@@ -110,3 +116,61 @@ def test_graph_specs_and_memory_refusal():
     rgbs = [np.zeros((384, 512, 3), np.uint8)] * 40
     with pytest.raises(WildsplatError, match="window graph"):
         run_pointmaps(rgbs, [f"{k}.png" for k in range(40)], PointmapConfig(max_memory_gb=1.0), progress=False)
+
+
+def _true_poses(scene: SyntheticScene) -> tuple[np.ndarray, np.ndarray]:
+    ims = [scene.reconstruction.images[i] for i in sorted(scene.reconstruction.images)]
+    return np.stack([im.R for im in ims]), np.stack([im.tvec for im in ims])
+
+
+def test_stereo_along_given_poses_and_refined_poses(arc_views):
+    """Stereo along given poses gives true depths; the bundle adjustment pulls a camera started
+    20 degrees and a fifth of the trajectory off back onto the truth (plain adjustment from that
+    start settles 20 degrees off: its re-registration by PnP is what gets it out)."""
+    scene, rgbs = arc_views
+    rec = scene.reconstruction
+    ids = sorted(rec.images)
+    R, t = _true_poses(scene)
+    src = StereoSource(StereoConfig(), focal_prior=scene.config.focal)
+    src.match(rgbs, make_pairs(6, "complete"), progress=False)
+    out = src.predict(rgbs, [(1, 2), (2, 1), (3, 4)], progress=False, poses={k: (R[k], t[k]) for k in (1, 2, 3)})
+    assert [(p.i, p.j) for p in out] == [(1, 2), (2, 1)] and "no refined pose" in src.dropped[(3, 4)]
+    _, depth, _ = scene.render(ids[1])
+    ok = (out[0].conf_i > 0) & (depth > 0)
+    scale = np.median(depth[ok] / out[0].pts_i[..., 2][ok])
+    assert np.median(np.abs(scale * out[0].pts_i[..., 2][ok] - depth[ok]) / depth[ok]) < 0.01
+    centers = -np.einsum("nji,nj->ni", R, t)
+    diameter = np.max(np.linalg.norm(centers[:, None] - centers[None], axis=-1))
+    R0, t0 = R.copy(), t.copy()
+    R0[2] = Rotation.from_rotvec(np.radians(20.0) * np.array([0.6, 0.8, 0.0])).as_matrix() @ R[2]
+    t0[2] = -R0[2] @ (centers[2] + 0.2 * diameter * np.array([1.0, 0.0, 0.0]))
+    refined = refine_poses(src.features, src.geometries, list(range(6)), R0, t0, scene.config.focal, False)
+    est = Reconstruction(cameras=dict(rec.cameras))
+    for k, i in enumerate(ids):
+        est.images[i] = Image.from_Rt(i, rec.images[i].name, rec.images[i].camera_id, refined.R[k], refined.t[k])
+    m = pose_metrics(est, rec)
+    assert m.rot_error_max_deg < 0.5 and m.ate_max_pct < 0.5, (m.rot_error_max_deg, m.ate_max_pct)  # measured 0.16, 0.05%
+    assert refined.stats["reprojection_px_median"] < 0.5
+
+
+def test_stereo_focal_search_calibrates_the_camera(arc_views):
+    scene, rgbs = arc_views
+    src = StereoSource(StereoConfig(threads=2))
+    src.match(rgbs, make_pairs(6, "complete"), progress=False)
+    assert src.focal_source == "focal search"
+    assert src.focal == pytest.approx(scene.config.focal, rel=0.02)
+
+
+def test_stereo_pipeline_poses_ten_sparse_dtu_views():
+    """The issue's target: 10 evenly spaced dtu24 views, every one posed, ATE < 3% of the
+    trajectory diameter, at least 200k dense points (measured 10/10, 0.52%, 690k points)."""
+    image_dir = dataset("dtu24") / "image"
+    names = sorted(p.name for p in image_dir.iterdir())
+    sel = [names[round(k)] for k in np.linspace(0, len(names) - 1, 10)]
+    ref = read_reference(image_dir.parent / "cameras.npz", image_dir, (200.0, 0.0), 0.32)
+    focal = float(next(iter(ref.cameras.values())).params[0])
+    cfg = PointmapConfig(focal=focal, stereo=StereoConfig(threads=2))
+    result = run_pointmaps([read_image(image_dir / n) for n in sel], sel, cfg, progress=False)
+    m = pose_metrics(result.reconstruction, ref)
+    assert m.num_matched == 10 and m.ate_rmse_pct < 3.0, m.ate_rmse_pct
+    assert result.counts["dense_points"] >= 200_000

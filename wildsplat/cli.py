@@ -32,6 +32,7 @@ from wildsplat.pipeline import (
 )
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.pipeline import PointmapConfig, Source
+from wildsplat.pointmap.refine import RefineConfig
 from wildsplat.pointmap.stereo import StereoConfig
 from wildsplat.report import summary_tables
 from wildsplat.runfolder import RunFolder
@@ -207,6 +208,7 @@ def pointmap(
     precision: Literal["auto", "float32", "bfloat16"] = "auto",
     max_size: int = 512,
     fps: float = 2.0,
+    no_refine: bool = False,
     no_clean: bool = False,
     masks: Path | None = None,
     reference: Path | None = None,
@@ -233,6 +235,7 @@ def pointmap(
         precision: DUSt3R arithmetic (auto: bfloat16 where the hardware has it).
         max_size: Long side of the working images.
         fps: Frames per second sampled from a video.
+        no_refine: Stereo: keep the aligned poses (no bundle adjustment on the matches, no second stereo pass).
         no_clean: Skip statistical outlier removal (and mask filtering) of the dense cloud.
         masks: Folder of object masks named <image name>.png (used by the cleaning).
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
@@ -253,7 +256,8 @@ def pointmap(
     cores = threads if threads > 0 else (os.cpu_count() or 1)
     cfg = PointmapConfig(source=source, graph=graph, align=AlignConfig(iterations=iterations, threads=threads),
                          align_size=align_size, min_confidence=min_confidence, checkpoint=checkpoint, device=device,
-                         precision=precision, stereo=StereoConfig(threads=cores), focal=focal)  # fmt: skip
+                         precision=precision, stereo=StereoConfig(threads=cores), focal=focal,
+                         refine=RefineConfig(enabled=not no_refine))  # fmt: skip
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
     with _fresh_output(out):
         summary = run_pointmap_pipeline(input, out, cfg, IngestConfig(max_size=max_size, fps=fps), ref, masks,

@@ -13,7 +13,7 @@ import math
 import re
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,8 +23,12 @@ from scipy.sparse.csgraph import connected_components
 from wildsplat.errors import WildsplatError
 from wildsplat.pointmap import AlignConfig, PairPointmaps
 from wildsplat.pointmap.graph import GraphKind, make_pairs
+from wildsplat.pointmap.refine import RefineConfig
 from wildsplat.pointmap.stereo import StereoConfig, StereoSource
 from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
+
+if TYPE_CHECKING:
+    from wildsplat.pointmap.align import Alignment
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +56,9 @@ class PointmapConfig:
     max_memory_gb: float = 8.0
     """Refuse graphs whose pointmaps and alignment would need more than this."""
     stereo: StereoConfig = field(default_factory=StereoConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    """Stereo only: bundle adjustment of the aligned poses on the verified matches, then stereo
+    and alignment again along the refined poses."""
     checkpoint: str | None = None
     """DUSt3R weights (.pth, Hugging Face folder or hub id); None reads WILDSPLAT_DUST3R_CHECKPOINT."""
     device: str = "auto"
@@ -109,6 +116,62 @@ def _largest_component(n: int, pairs: list[PairPointmaps]) -> NDArray[np.bool_]:
     return touched & (labels == int(np.argmax(sizes)))
 
 
+@dataclass
+class _Graph:
+    """The pairs that go into the alignment, their images renumbered ``0..len(images)-1``."""
+
+    pairs: list[PairPointmaps]
+    images: list[int]
+    """The images of the largest connected part, by input index."""
+    dropped: dict[str, str]
+    unconnected: list[str]
+
+
+def _usable_graph(
+    predicted: list[PairPointmaps], source_dropped: dict[tuple[int, int], str], names: list[str], min_conf: float,
+    min_coverage: float, warn: bool,
+) -> _Graph:  # fmt: skip
+    """Drop pairs confident on too little of an image, keep the largest connected part; warn of
+    both when ``warn``."""
+    n = len(names)
+    dropped = {f"{names[a]}|{names[b]}": why for (a, b), why in source_dropped.items()}
+    kept = []
+    for p in predicted:
+        cover = min(float((p.conf_i > min_conf).mean()), float((p.conf_j > min_conf).mean()))
+        if cover < min_coverage:
+            dropped[f"{names[p.i]}|{names[p.j]}"] = f"confident on {100 * cover:.1f}% of an image (no overlap?)"
+        else:
+            kept.append(p)
+    firsts = {p.i for p in kept}
+    kept = [p for p in kept if p.j in firsts]  # global alignment needs every image first in some pair
+    if dropped and warn:
+        log.warning(
+            "%d pair(s) dropped from the graph: %s", len(dropped), "; ".join(f"{k}: {v}" for k, v in sorted(dropped.items()))
+        )
+    member = _largest_component(n, kept)
+    unconnected = [names[k] for k in range(n) if not member[k]]
+    if member.sum() < 2:
+        raise WildsplatError("no two images share a usable pair of pointmaps: the views do not overlap enough")
+    if unconnected and warn:
+        log.warning("%d image(s) connected to no other by a usable pair: %s", len(unconnected), ", ".join(unconnected))
+    images = [int(k) for k in np.flatnonzero(member)]
+    index = {k: m for m, k in enumerate(images)}
+    local = [
+        PairPointmaps(index[p.i], index[p.j], p.pts_i, p.pts_j, p.conf_i, p.conf_j) for p in kept if member[p.i] and member[p.j]
+    ]
+    return _Graph(local, images, dropped, unconnected)
+
+
+def _align(graph: _Graph, focal: float | None, to_grid: float, factor: int, cfg: AlignConfig, progress: bool) -> Alignment:
+    """Global alignment of the graph's pairs on the coarse grid (every ``factor``-th pixel);
+    ``focal`` (input pixels, ``to_grid`` converts) is kept fixed when given."""
+    from wildsplat.pointmap.align import global_align  # PyTorch loads here, not when the CLI starts
+
+    if focal is not None:
+        cfg = replace(cfg, focal=focal * to_grid)
+    return global_align([_subsample(p, factor) for p in graph.pairs], len(graph.images), cfg, progress)
+
+
 def run_pointmaps(
     images: list[NDArray[np.uint8]], names: list[str], cfg: PointmapConfig = PointmapConfig(),
     focal_prior: float | None = None, progress: bool = True,
@@ -142,44 +205,38 @@ def run_pointmaps(
         )
     timings["load"] = time.perf_counter() - t0
     predicted = source.predict(images, pairs, progress)
-    timings.update({f"pointmaps.{k}": v for k, v in source.timings.items()})
     min_conf = cfg.min_confidence if cfg.min_confidence is not None else (3.0 if cfg.source == "dust3r" else 0.0)
-    dropped = {f"{names[a]}|{names[b]}": why for (a, b), why in getattr(source, "dropped", {}).items()}
-    kept = []
-    for p in predicted:
-        cover = min(float((p.conf_i > min_conf).mean()), float((p.conf_j > min_conf).mean()))
-        if cover < cfg.min_pair_coverage:
-            dropped[f"{names[p.i]}|{names[p.j]}"] = f"confident on {100 * cover:.1f}% of an image (no overlap?)"
-        else:
-            kept.append(p)
-    firsts = {p.i for p in kept}
-    kept = [p for p in kept if p.j in firsts]  # global alignment needs every image first in some pair
-    if dropped:
-        log.warning(
-            "%d pair(s) dropped from the graph: %s", len(dropped), "; ".join(f"{k}: {v}" for k, v in sorted(dropped.items()))
-        )
-    member = _largest_component(n, kept)
-    unconnected = [names[k] for k in range(n) if not member[k]]
-    if member.sum() < 2:
-        raise WildsplatError("no two images share a usable pair of pointmaps: the views do not overlap enough")
-    if unconnected:
-        log.warning("%d image(s) connected to no other by a usable pair: %s", len(unconnected), ", ".join(unconnected))
-    index = {int(k): m for m, k in enumerate(np.flatnonzero(member))}
-    local = [
-        PairPointmaps(index[p.i], index[p.j], p.pts_i, p.pts_j, p.conf_i, p.conf_j) for p in kept if member[p.i] and member[p.j]
-    ]
-    align_cfg = cfg.align
     # The stereo source triangulated with its focal length: the alignment keeps it.
     known = source.focal if cfg.source == "stereo" else cfg.focal
-    if known is not None:
-        align_cfg = replace(align_cfg, focal=known * scale / factor)
-    from wildsplat.pointmap.align import global_align  # PyTorch loads here, not when the CLI starts
+    refine = cfg.source == "stereo" and cfg.refine.enabled
+    graph = _usable_graph(predicted, getattr(source, "dropped", {}), names, min_conf, cfg.min_pair_coverage, not refine)
+    al = _align(graph, known, scale / factor, factor, cfg.align, progress)
+    details: dict[str, Any] = {}
+    if refine:
+        from wildsplat.pointmap.refine import refine_poses
 
-    al = global_align([_subsample(p, factor) for p in local], len(index), align_cfg, progress)
+        fixed = cfg.focal is not None or focal_prior is not None
+        try:
+            refined = refine_poses(source.features, source.geometries, graph.images, al.R, al.t, source.focal, not fixed,
+                                   cfg.refine)  # fmt: skip
+        except WildsplatError as exc:
+            log.warning("pose refinement skipped, the aligned poses stand: %s", exc)
+            graph = _usable_graph(predicted, source.dropped, names, min_conf, cfg.min_pair_coverage, True)
+        else:
+            details["refine"] = refined.stats
+            timings["refine"] = refined.stats["seconds"]
+            source.focal = refined.focal
+            poses = {k: (refined.R[m], refined.t[m]) for m, k in enumerate(graph.images)}
+            first = al.timings
+            predicted = source.predict(images, pairs, progress, poses)
+            graph = _usable_graph(predicted, source.dropped, names, min_conf, cfg.min_pair_coverage, True)
+            al = _align(graph, source.focal, scale / factor, factor, cfg.align, progress)
+            al.timings = {k: first[k] + al.timings[k] for k in al.timings}
+    timings.update({f"pointmaps.{k}": v for k, v in source.timings.items()})
     timings.update({f"align.{k}": v for k, v in al.timings.items()})
+    local, cams = graph.pairs, graph.images
     t0 = time.perf_counter()
     rec = Reconstruction()
-    cams = sorted(index, key=index.__getitem__)
     xyz, rgb, conf = [], [], []
     for m, k in enumerate(cams):
         f = float(al.focals[m]) * factor / scale
@@ -199,12 +256,9 @@ def run_pointmaps(
         "images_registered": len(cams), "pointmap_pixels": int(sum(p.conf_i.size + p.conf_j.size for p in predicted)),
         "dense_points": len(rec.dense),
     }  # fmt: skip
-    details = {
-        "source": cfg.source,
-        "align_grid": [aw, ah],
-        "source_grid": [sw, sh],
-        "final_loss": al.losses[-1] if al.losses else None,
-    }
+    details.update(source=cfg.source, align_grid=[aw, ah], source_grid=[sw, sh],
+                   final_loss=al.losses[-1] if al.losses else None)  # fmt: skip
     if cfg.source == "stereo":
         details["focal_px"] = source.focal
-    return PointmapResult(rec, counts, timings, dropped, unconnected, details)
+        details["focal_source"] = source.focal_source
+    return PointmapResult(rec, counts, timings, graph.dropped, graph.unconnected, details)

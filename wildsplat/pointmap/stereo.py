@@ -24,8 +24,18 @@ from tqdm import tqdm
 from wildsplat.ingest import default_focal
 from wildsplat.pointmap import PairPointmaps, SourceFrame
 from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL
-from wildsplat.sfm.features import FeatureConfig, MatchConfig, detect_features, match_pairs, seed_opencv
-from wildsplat.sfm.verify import TwoView, VerifyConfig, estimate_focal, refine_relative_pose, relative_pose, verify_pairs
+from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, detect_features, match_pairs, seed_opencv
+from wildsplat.sfm.incremental import MapperConfig, focal_hypotheses, map_hypotheses
+from wildsplat.sfm.tracks import build_tracks
+from wildsplat.sfm.verify import (
+    TwoView,
+    VerifyConfig,
+    estimate_focal,
+    refine_relative_pose,
+    relative_pose,
+    sampson_distances,
+    verify_pairs,
+)
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +61,11 @@ class StereoConfig:
     """Largest left-right disparity disagreement in pixels."""
     min_valid: float = 0.01
     """Pairs with fewer consistent pixels than this fraction of the image are dropped."""
+    focal_search_max_images: int = 20
+    """Without a known focal, sets up to this size take the focal of our SfM's focal search (its
+    mapper once per hypothesis over the verified matches, the model with the most images and
+    points wins): the fundamental matrices alone fail on narrow lenses (dtu24: about 200 px for
+    926)."""
     threads: int = 1
 
 
@@ -96,6 +111,10 @@ class StereoSource:
         self.cfg = cfg
         self.focal_prior = focal_prior
         self.focal: float | None = None
+        self.focal_source = ""
+        self.features: list[Features] = []
+        self.geometries: dict[tuple[int, int], TwoView] = {}
+        self.matched: set[tuple[int, int]] = set()
         self.timings: dict[str, float] = {}
         self.dropped: dict[tuple[int, int], str] = {}
 
@@ -105,21 +124,52 @@ class StereoSource:
         h, w = shape
         return SourceFrame(1.0, (w, h), (0, 0), (h, w))
 
-    def predict(
-        self, images: list[NDArray[np.uint8]], pairs: list[tuple[int, int]], progress: bool = True
-    ) -> list[PairPointmaps]:
-        """Pointmaps at the images' resolution for the pairs in ``pairs`` that stereo can match;
-        the others are recorded in ``self.dropped`` with the reason."""
+    def match(self, images: list[NDArray[np.uint8]], pairs: list[tuple[int, int]], progress: bool = True) -> None:
+        """Features of ``images`` and verified matches of the ``pairs`` not matched yet (a second
+        pass along refined poses, ``predict(..., poses=...)``, reuses them); the focal length
+        from the first call's pairs."""
         cfg = self.cfg
         t0 = time.perf_counter()
         h, w = images[0].shape[:2]
-        feats = detect_features(images, cfg.features, cfg.threads, progress)
-        unordered = sorted({(min(p), max(p)) for p in pairs})
-        matches = match_pairs(feats, unordered, cfg.matching, cfg.threads, progress)
-        geometries = verify_pairs(feats, matches, cfg.verify, cfg.threads)
-        self.timings["matching"] = time.perf_counter() - t0
-        focal = self.focal_prior or estimate_focal(list(geometries.values()), (w / 2, h / 2), default_focal(w, h))
-        self.focal = float(focal if focal is not None else default_focal(w, h))
+        if not self.features:
+            self.features = detect_features(images, cfg.features, cfg.threads, progress)
+        todo = sorted({(min(p), max(p)) for p in pairs} - self.matched)
+        if todo:
+            matches = match_pairs(self.features, todo, cfg.matching, cfg.threads, progress)
+            self.geometries.update(verify_pairs(self.features, matches, cfg.verify, cfg.threads))
+            self.matched.update(todo)
+        self.timings["matching"] = self.timings.get("matching", 0.0) + time.perf_counter() - t0
+        if self.focal is not None:
+            return
+        if self.focal_prior is not None:
+            self.focal, self.focal_source = float(self.focal_prior), "given"
+            return
+        focal = estimate_focal(list(self.geometries.values()), (w / 2, h / 2), default_focal(w, h))
+        self.focal, self.focal_source = (float(focal), "fundamental matrices") if focal else (default_focal(w, h), "default")
+        if len(images) <= cfg.focal_search_max_images and self.geometries:
+            t0 = time.perf_counter()
+            tracks = build_tracks([len(f.keypoints) for f in self.features], self.geometries)
+            camera_of = np.zeros(len(images), np.int64)
+            start = np.array([[self.focal, w / 2, h / 2, 0.0]])
+            mapper = MapperConfig(camera_model="SIMPLE_PINHOLE")
+            hypotheses = [start, *focal_hypotheses(self.features, camera_of, start)]
+            models = map_hypotheses(self.features, tracks, self.geometries, camera_of, hypotheses, mapper, progress)
+            if models:
+                self.focal, self.focal_source = float(models[0].intrinsics[0, 0]), "focal search"
+            self.timings["focal_search"] = time.perf_counter() - t0
+
+    def predict(
+        self, images: list[NDArray[np.uint8]], pairs: list[tuple[int, int]], progress: bool = True,
+        poses: dict[int, tuple[Array, Array]] | None = None,
+    ) -> list[PairPointmaps]:  # fmt: skip
+        """Pointmaps at the images' resolution for the pairs in ``pairs`` that stereo can match;
+        the others are recorded in ``self.dropped`` with the reason. ``poses`` (world-to-camera
+        ``R``, ``t`` by image) replace each pair's relative pose from its essential matrix; pairs
+        with an image not in it are dropped."""
+        cfg = self.cfg
+        self.match(images, pairs, progress)
+        assert self.focal is not None
+        h, w = images[0].shape[:2]
         K = np.array(
             [[self.focal, 0, w / 2 - OPENCV_TO_COLMAP_PIXEL], [0, self.focal, h / 2 - OPENCV_TO_COLMAP_PIXEL], [0, 0, 1]]
         )
@@ -128,16 +178,25 @@ class StereoSource:
         # Per image, not per pair: each image is in up to n - 1 pairs.
         textures = [_texture(g) for g in grays]
         pix, rays = _pixel_rays(h, w, K)
+        feats = self.features
 
         def one(p: tuple[int, int]) -> tuple[PairPointmaps, PairPointmaps] | str:
             seed_opencv(*p)
-            g = geometries.get(p)
+            g = self.geometries.get(p)
             if g is None:
                 return "too few verified matches"
-            return self._pair(p, g, feats[p[0]].keypoints, feats[p[1]].keypoints, grays, textures, K, pix, rays)
+            given = None
+            if poses is not None:
+                if p[0] not in poses or p[1] not in poses:
+                    return "an image of the pair has no refined pose"
+                (R1, t1), (R2, t2) = poses[p[0]], poses[p[1]]
+                given = (R2 @ R1.T, t2 - R2 @ R1.T @ t1)
+            return self._pair(p, g, feats[p[0]].keypoints, feats[p[1]].keypoints, grays, textures, K, pix, rays, given)
 
         wanted = set(pairs)
+        unordered = sorted({(min(p), max(p)) for p in pairs})
         out: dict[tuple[int, int], PairPointmaps] = {}
+        self.dropped = {}
         with ThreadPoolExecutor(max(cfg.threads, 1)) as pool:
             results = list(
                 tqdm(pool.map(one, unordered), total=len(unordered), desc="dense stereo", disable=not progress, leave=False)
@@ -149,27 +208,37 @@ class StereoSource:
             for pm in res:
                 if (pm.i, pm.j) in wanted:
                     out[(pm.i, pm.j)] = pm
-        self.timings["stereo"] = time.perf_counter() - t0
+        self.timings["stereo"] = self.timings.get("stereo", 0.0) + time.perf_counter() - t0
         return [out[p] for p in pairs if p in out]
 
     def _pair(
         self, p: tuple[int, int], g: TwoView, kp1: Array, kp2: Array, grays: list[NDArray[np.uint8]],
-        textures: list[NDArray[np.float32]], K: Array, pix: Array, rays: Array,
+        textures: list[NDArray[np.float32]], K: Array, pix: Array, rays: Array, given: tuple[Array, Array] | None,
     ) -> tuple[PairPointmaps, PairPointmaps] | str:  # fmt: skip
         cfg = self.cfg
         i, j = p
-        if g.rotation_only or g.num_inliers < cfg.min_inliers:
-            return "no parallax (a pure rotation) or too few verified matches"
+        if g.rotation_only:
+            return "no parallax (a pure rotation)"
+        if g.num_inliers < cfg.min_inliers:
+            return f"{g.num_inliers} verified matches (at least {cfg.min_inliers} needed)"
         x1 = kp1[g.matches[:, 0]] - OPENCV_TO_COLMAP_PIXEL
         x2 = kp2[g.matches[:, 1]] - OPENCV_TO_COLMAP_PIXEL
         Kinv = np.linalg.inv(K)
         r1 = np.c_[x1, np.ones(len(x1))] @ Kinv.T
         r2 = np.c_[x2, np.ones(len(x2))] @ Kinv.T
-        pose = relative_pose(r1, r2, self.cfg.verify.max_error / K[0, 0])
-        if pose is None or pose[2].sum() < cfg.min_inliers:
-            return "no relative pose"
-        R, t, inl = pose
-        R, t = refine_relative_pose(R, t, r1[inl], r2[inl], self.cfg.verify.max_error / K[0, 0])
+        threshold = cfg.verify.max_error / K[0, 0]
+        if given is None:
+            pose = relative_pose(r1, r2, threshold)
+            if pose is None or pose[2].sum() < cfg.min_inliers:
+                return "no relative pose"
+            R, t, inl = pose
+            R, t = refine_relative_pose(R, t, r1[inl], r2[inl], threshold)
+        else:
+            R, t = given
+            t = t / np.linalg.norm(t)
+            inl = np.abs(sampson_distances(R, t, r1, r2)) <= threshold
+            if inl.sum() < cfg.min_inliers:
+                return "the matches do not fit the refined poses"
         if math.degrees(math.acos(np.clip(R[2, 2], -1, 1))) > cfg.max_angle:
             return f"viewing directions more than {cfg.max_angle:g} degrees apart"
         a = r1[inl] / np.linalg.norm(r1[inl], axis=1, keepdims=True)

@@ -328,17 +328,17 @@ class IncrementalMapper:
         obs = self.obs_by_image[i]
         return obs[self.valid[self.tracks.track[obs]] & ~self.bad[obs]]
 
-    def _register(self, i: int) -> bool:
+    def _pnp(
+        self, i: int, obs: NDArray[np.int64], focals: list[float] | None = None
+    ) -> tuple[Array, Array, int, NDArray[np.int64], float] | None:
+        """Pose ``R``, ``t`` of image ``i`` from its observations ``obs`` of triangulated tracks
+        by PnP RANSAC (the best of ``focals``, default its camera's) and LM on the inliers;
+        also the number of inliers, their positions in ``obs`` and the focal used."""
         cfg = self.cfg
-        obs = self._correspondences(i)
-        if len(obs) < cfg.pnp_min_inliers:
-            return False
         X = self.X[self.tracks.track[obs]]
         cam = self.camera_of[i]
-        camera_known = self.registered[self.camera_of == cam].any()
-        focals = [self.intr[cam, 0]] if camera_known else list(self.intr[cam, 0] * np.exp(np.linspace(-0.7, 0.7, 9)))
         best: tuple[int, Array, Array, NDArray[np.int64], float] | None = None
-        for f in focals:
+        for f in focals or [float(self.intr[cam, 0])]:
             intr = self.intr[cam].copy()
             intr[0] = f
             rays = undistort(self.obs_xy[obs], np.broadcast_to(intr, (len(obs), 4)))
@@ -351,16 +351,30 @@ class IncrementalMapper:
             if best is None or len(inliers) > best[0]:
                 best = (len(inliers), np.asarray(rvec), np.asarray(tvec), np.asarray(inliers, np.int64).ravel(), float(f))
         if best is None:
-            return False
+            return None
         n_inl, rvec, tvec, inliers, f = best
-        if n_inl < cfg.pnp_min_inliers or n_inl < cfg.pnp_min_inlier_ratio * len(obs):
-            return False
         intr = self.intr[cam].copy()
         intr[0] = f
         rays = undistort(self.obs_xy[obs[inliers]], np.broadcast_to(intr, (len(inliers), 4)))
         rvec, tvec = cv2.solvePnPRefineLM(X[inliers], rays[:, :2], np.eye(3), None, rvec, tvec)
+        return np.asarray(cv2.Rodrigues(rvec)[0], np.float64), np.asarray(tvec, np.float64).ravel(), n_inl, inliers, f
+
+    def _register(self, i: int) -> bool:
+        cfg = self.cfg
+        obs = self._correspondences(i)
+        if len(obs) < cfg.pnp_min_inliers:
+            return False
+        cam = self.camera_of[i]
+        camera_known = self.registered[self.camera_of == cam].any()
+        focals = None if camera_known else list(self.intr[cam, 0] * np.exp(np.linspace(-0.7, 0.7, 9)))
+        found = self._pnp(i, obs, focals)
+        if found is None:
+            return False
+        R, t, n_inl, inliers, f = found
+        if n_inl < cfg.pnp_min_inliers or n_inl < cfg.pnp_min_inlier_ratio * len(obs):
+            return False
         self.intr[cam, 0] = f
-        self.R[i], self.t[i] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        self.R[i], self.t[i] = R, t
         self.registered[i] = True
         self.order.append(i)
         outliers = np.setdiff1d(np.arange(len(obs)), inliers)
@@ -410,6 +424,66 @@ class IncrementalMapper:
                     last_global = len(self.order)
         self._global_adjust()
         self._global_adjust()  # the retriangulated points join the final adjustment
+        return self._model()
+
+    def adjust_given(self, R: Array, t: Array, max_errors: tuple[float, ...]) -> Model:
+        """Every image registered at the given poses (world to camera), then triangulation and
+        global adjustment once per outlier threshold in ``max_errors``: a start from elsewhere (a
+        global alignment) may be tens of pixels off, so the first threshold is loose and each
+        round tightens it, the last being the usual ``max_error``. Each round triangulates every
+        track afresh from the poses the last one left: observations an early, poor pose rejected
+        (a whole pair's matches, on dtu24) come back once the pose is better."""
+        self._reset()
+        self.registered[:] = True
+        self.order = list(range(len(self.features)))
+        self.R, self.t = R.copy(), t.copy()
+        cfg = self.cfg
+        try:
+            for err in max_errors:
+                self.bad[:] = False
+                self.valid[:] = False
+                # The robust loss scales with the threshold: at 1 px a start tens of pixels off
+                # would see every residual as an outlier and barely move.
+                bundle = replace(cfg.bundle, loss_scale=max(cfg.bundle.loss_scale, err / 4))
+                self.cfg = replace(cfg, max_error=err, bundle=bundle)
+                self._retriangulate()
+                self._global_adjust()
+                if self._reregister():
+                    self._global_adjust()
+        finally:
+            self.cfg = cfg
+        return self._model()
+
+    def _reregister(self) -> int:
+        """PnP of every image against the tracks the other images triangulate, kept where it
+        finds clearly more inliers than the image's current pose: a pose that starts far off
+        settles where its two-view tracks fit (with a narrow lens the epipolar constraints
+        barely resist), which adjustment cannot leave but PnP RANSAC jumps out of. Returns how
+        many images moved."""
+        cfg, tr = self.cfg, self.tracks
+        moved = 0
+        for i in range(len(self.features)):
+            saved = self.X.copy(), self.valid.copy(), self.bad.copy()
+            self.registered[i] = False
+            # A wrong pose also spoils its tracks' points, and with them the other images'
+            # observations of those tracks: all of them get a fresh chance.
+            tracks_i = np.unique(tr.track[self.obs_by_image[i]])
+            self.bad[np.isin(tr.track, tracks_i)] = False
+            self._triangulate(tracks_i)
+            self.bad[self.obs_by_image[i]] = False
+            obs = self._correspondences(i)
+            pose = self._pnp(i, obs) if len(obs) >= cfg.pnp_min_inliers else None
+            self.registered[i] = True
+            if pose is not None:
+                err, z = self._reproject(obs)
+                current = int(((err <= cfg.pnp_max_error) & (z > 0)).sum())
+                if pose[2] > max(1.2 * current, cfg.pnp_min_inliers):
+                    self.R[i], self.t[i] = pose[0], pose[1]
+                    moved += 1
+            self.X, self.valid, self.bad = saved
+        return moved
+
+    def _model(self) -> Model:
         return Model(list(self.order), self.R.copy(), self.t.copy(), self.intr.copy(), self.X.copy(), self.valid.copy(),
                      self._usable())  # fmt: skip
 
@@ -502,6 +576,32 @@ def _build_models(mapper: IncrementalMapper, num_images: int, cfg: MapperConfig,
     return sorted(models, key=_score, reverse=True)
 
 
+def focal_hypotheses(features: list[Features], camera_of: NDArray[np.int64], intrinsics: Array) -> list[Array]:
+    """``intrinsics`` with every focal set to 0.6 to 3.4 times its camera's long side."""
+    sizes = np.array([features[int(np.flatnonzero(camera_of == c)[0])].size for c in range(len(intrinsics))])
+    out = []
+    for ratio in (0.6, 0.85, 1.2, 1.7, 2.4, 3.4):
+        h = intrinsics.copy()
+        h[:, 0] = ratio * sizes.max(axis=1)
+        out.append(h)
+    return out
+
+
+def map_hypotheses(
+    features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
+    hypotheses: list[Array], cfg: MapperConfig, progress: bool,
+) -> list[Model]:  # fmt: skip
+    """The models (largest first) of the intrinsics hypothesis whose largest model has the most
+    images, then points; empty when no hypothesis starts a model."""
+    models: list[Model] = []
+    for intr in tqdm(hypotheses, desc="focal hypotheses", disable=not progress or len(hypotheses) == 1, leave=False):
+        mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg)
+        found = _build_models(mapper, len(features), cfg, progress and len(hypotheses) == 1)
+        if found and (not models or _score(found[0]) > _score(models[0])):
+            models = found
+    return models
+
+
 def run_own(
     image_dir: Path,
     names: list[str],
@@ -564,17 +664,8 @@ def _solve(
     intrinsics, focal_sources = initial_intrinsics(features, camera_of, geometries, focal_prior)
     hypotheses = [intrinsics]
     if focal_prior is None and len(names) <= cfg.mapper.focal_search_max_images:
-        sizes = np.array([features[int(np.flatnonzero(camera_of == c)[0])].size for c in range(len(intrinsics))])
-        for ratio in (0.6, 0.85, 1.2, 1.7, 2.4, 3.4):
-            h = intrinsics.copy()
-            h[:, 0] = ratio * sizes.max(axis=1)
-            hypotheses.append(h)
-    models: list[Model] = []
-    for intr in tqdm(hypotheses, desc="focal hypotheses", disable=not progress or len(hypotheses) == 1, leave=False):
-        mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg.mapper)
-        found = _build_models(mapper, len(names), cfg.mapper, progress and len(hypotheses) == 1)
-        if found and (not models or _score(found[0]) > _score(models[0])):
-            models = found
+        hypotheses += focal_hypotheses(features, camera_of, intrinsics)
+    models = map_hypotheses(features, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress)
     lap("mapping", t0)
     degenerate = sum(g.degenerate for g in geometries.values())
     rotations = sum(g.rotation_only for g in geometries.values())

@@ -149,12 +149,18 @@ def relative_pose(
     return np.asarray(R, np.float64), np.asarray(t, np.float64).ravel(), inl
 
 
-def _sampson(params: NDArray[np.float64], r1: NDArray[np.float64], r2: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Signed Sampson distances (normalised image units) of ray pairs to ``E = [t]x R``."""
-    E = _essential(Rotation.from_rotvec(params[:3]).as_matrix(), params[3:] / np.linalg.norm(params[3:]))
+def sampson_distances(
+    R: NDArray[np.float64], t: NDArray[np.float64], r1: NDArray[np.float64], r2: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Signed Sampson distances (normalised image units) of ray pairs (z = 1) to ``E = [t]x R``."""
+    E = _essential(R, t / np.linalg.norm(t))
     e1, e2 = r1 @ E.T, r2 @ E
     den = e1[:, 0] ** 2 + e1[:, 1] ** 2 + e2[:, 0] ** 2 + e2[:, 1] ** 2
     return (r2 * e1).sum(1) / np.sqrt(den + 1e-30)
+
+
+def _sampson(params: NDArray[np.float64], r1: NDArray[np.float64], r2: NDArray[np.float64]) -> NDArray[np.float64]:
+    return sampson_distances(Rotation.from_rotvec(params[:3]).as_matrix(), params[3:], r1, r2)
 
 
 def refine_relative_pose(
