@@ -9,9 +9,11 @@ each pair's pointmaps scaled by a random factor (0.5 to 2) with Gaussian noise o
 point's distance; 300 iterations, lr 0.01, cosine schedule, one thread.
 
 stereo: the whole pointmap pipeline (``run_pointmaps``: stereo source, complete graph, alignment
-at long side 128) on 6 synthetic views over a 100 degree arc, and on 10 and 5 evenly spaced
-dtu24 views (ground-truth cameras), with the true focal length given and without (estimated
-from the fundamental matrices); one thread for PyTorch, two for matching.
+at long side 128, then the pose refinement and a second stereo + alignment pass) on 6 synthetic
+views over a 100 degree arc, and on 10 and 5 evenly spaced dtu24 views (ground-truth cameras),
+with the true focal length given and without (our SfM's focal search); one thread for PyTorch,
+two for matching. The ``refined`` column is the ATE of the bundle-adjusted poses (before the
+second pass); ``aligned`` that of the first alignment.
 """
 
 from __future__ import annotations
@@ -28,12 +30,12 @@ import torch
 from wildsplat.errors import WildsplatError
 from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics
-from wildsplat.pointmap import AlignConfig
+from wildsplat.pointmap import AlignConfig, refine
 from wildsplat.pointmap.align import global_align
 from wildsplat.pointmap.graph import make_pairs
 from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
 from wildsplat.pointmap.stereo import StereoConfig
-from wildsplat.reconstruction import Reconstruction
+from wildsplat.reconstruction import Image, Reconstruction
 from wildsplat.sfm.features import read_image
 from wildsplat.synthetic import SceneConfig, SyntheticScene, synthetic_pointmaps
 
@@ -57,27 +59,48 @@ def align() -> None:
           f"{result.timings['init']:.2f} | {peak:.2f} |")  # fmt: skip
 
 
+def _ate(names: list[str], images: list[int], R: np.ndarray, t: np.ndarray, ref: Reconstruction) -> float:
+    rec = Reconstruction()
+    for m, k in enumerate(images):
+        rec.images[m + 1] = Image.from_Rt(m + 1, names[k], 1, R[m], t[m])
+    return pose_metrics(rec, ref).ate_rmse_pct
+
+
 def stereo_row(case: str, rgbs: list[np.ndarray], names: list[str], ref: Reconstruction, focal: float | None) -> None:
     cfg = PointmapConfig(focal=focal, stereo=StereoConfig(threads=2))
+    stages: list[float] = []
+    real = refine.refine_poses
+
+    def traced(features, geometries, images, R, t, *args):  # type: ignore[no-untyped-def]
+        out = real(features, geometries, images, R, t, *args)
+        stages.extend([_ate(names, images, R, t, ref), _ate(names, images, out.R, out.t, ref)])
+        return out
+
+    refine.refine_poses = traced
     t0 = time.perf_counter()
     try:
         result = run_pointmaps(rgbs, names, cfg, progress=False)
     except WildsplatError as exc:
-        print(f"| {case} | {'given' if focal else 'estimated'} | - | - | - | - | - | {time.perf_counter() - t0:.1f} | {exc} |")
+        print(f"| {case} | {'given' if focal else 'estimated'} | - | - | - | - | - | - | - | {time.perf_counter() - t0:.1f} |"
+              f" {exc} |")  # fmt: skip
         return
+    finally:
+        refine.refine_poses = real
     seconds = time.perf_counter() - t0
     m = pose_metrics(result.reconstruction, ref)
     c = result.counts
     f = next(iter(result.reconstruction.cameras.values())).params[0]
+    aligned, refined = (f"{x:.3f}%" for x in stages) if stages else ("-", "-")
     print(f"| {case} | {'given' if focal else 'estimated'} ({f:.0f} px) | {c['images_registered']}/{len(rgbs)} | "
-          f"{c['pairs_used']}/{c['pairs_requested']} | {m.ate_rmse_pct:.3f}% | {m.rot_error_mean_deg:.2f} | "
-          f"{c['dense_points']:,} | {seconds:.1f} | |", flush=True)  # fmt: skip
+          f"{c['pairs_used']}/{c['pairs_requested']} | {aligned} | {refined} | {m.ate_rmse_pct:.3f}% | "
+          f"{m.rot_error_mean_deg:.2f} | {c['dense_points']:,} | {seconds:.1f} | |", flush=True)  # fmt: skip
 
 
 def stereo() -> None:
     torch.set_num_threads(1)
-    print("| case | focal | posed | pairs used | ATE (% diam.) | rot. err. (deg) | dense points | time (s) | note |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| case | focal | posed | pairs used | aligned | refined | ATE (% diam.) | rot. err. (deg) | dense points | time (s) "
+          "| note |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     scene = SyntheticScene(SceneConfig(num_views=6, arc_degrees=100.0))
     ids = sorted(scene.reconstruction.images)
     rgbs = [scene.render(i)[0] for i in ids]

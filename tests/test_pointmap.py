@@ -104,6 +104,7 @@ def test_pointmap_pipeline_with_stereo_recovers_the_cameras(arc_views):
     m = pose_metrics(result.reconstruction, rec)
     assert m.num_matched == 6 and m.ate_rmse_pct < 0.5 and m.rot_error_mean_deg < 0.5
     assert result.counts["dense_points"] > 100_000 and not result.unconnected
+    assert result.details["refine"]["reprojection_px_median"] < 0.5  # the bundle adjustment ran (measured 0.16 px)
     cam = next(iter(result.reconstruction.cameras.values()))
     assert (cam.width, cam.height) == (512, 384) and cam.params[0] == pytest.approx(scene.config.focal, rel=1e-3)
 
