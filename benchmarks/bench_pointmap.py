@@ -59,10 +59,10 @@ def align() -> None:
           f"{result.timings['init']:.2f} | {peak:.2f} |")  # fmt: skip
 
 
-def _ate(names: list[str], images: list[int], R: np.ndarray, t: np.ndarray, ref: Reconstruction) -> float:
+def _ate(names: list[str], poses: dict[int, tuple[np.ndarray, np.ndarray]], ref: Reconstruction) -> float:
     rec = Reconstruction()
-    for m, k in enumerate(images):
-        rec.images[m + 1] = Image.from_Rt(m + 1, names[k], 1, R[m], t[m])
+    for k, (R, t) in poses.items():
+        rec.images[k + 1] = Image.from_Rt(k + 1, names[k], 1, R, t)
     return pose_metrics(rec, ref).ate_rmse_pct
 
 
@@ -71,9 +71,9 @@ def stereo_row(case: str, rgbs: list[np.ndarray], names: list[str], ref: Reconst
     stages: list[float] = []
     real = refine.refine_poses
 
-    def traced(features, geometries, images, R, t, *args):  # type: ignore[no-untyped-def]
-        out = real(features, geometries, images, R, t, *args)
-        stages.extend([_ate(names, images, R, t, ref), _ate(names, images, out.R, out.t, ref)])
+    def traced(features, geometries, poses, *args):  # type: ignore[no-untyped-def]
+        out = real(features, geometries, poses, *args)
+        stages.extend([_ate(names, poses, ref), _ate(names, out.poses, ref)])
         return out
 
     refine.refine_poses = traced

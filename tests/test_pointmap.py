@@ -127,7 +127,8 @@ def _true_poses(scene: SyntheticScene) -> tuple[np.ndarray, np.ndarray]:
 def test_stereo_along_given_poses_and_refined_poses(arc_views):
     """Stereo along given poses gives true depths; the bundle adjustment pulls a camera started
     20 degrees and a fifth of the trajectory off back onto the truth (plain adjustment from that
-    start settles 20 degrees off: its re-registration by PnP is what gets it out)."""
+    start settles 20 degrees off: its re-registration by PnP is what gets it out) and registers
+    an image given without a pose."""
     scene, rgbs = arc_views
     rec = scene.reconstruction
     ids = sorted(rec.images)
@@ -145,10 +146,12 @@ def test_stereo_along_given_poses_and_refined_poses(arc_views):
     R0, t0 = R.copy(), t.copy()
     R0[2] = Rotation.from_rotvec(np.radians(20.0) * np.array([0.6, 0.8, 0.0])).as_matrix() @ R[2]
     t0[2] = -R0[2] @ (centers[2] + 0.2 * diameter * np.array([1.0, 0.0, 0.0]))
-    refined = refine_poses(src.features, src.geometries, list(range(6)), R0, t0, scene.config.focal, False)
+    given = {k: (R0[k], t0[k]) for k in range(5)}  # image 5 unposed: PnP registers it
+    refined = refine_poses(src.features, src.geometries, given, scene.config.focal, False)
+    assert sorted(refined.poses) == list(range(6)) and refined.stats["images_added"] == 1
     est = Reconstruction(cameras=dict(rec.cameras))
     for k, i in enumerate(ids):
-        est.images[i] = Image.from_Rt(i, rec.images[i].name, rec.images[i].camera_id, refined.R[k], refined.t[k])
+        est.images[i] = Image.from_Rt(i, rec.images[i].name, rec.images[i].camera_id, *refined.poses[k])
     m = pose_metrics(est, rec)
     assert m.rot_error_max_deg < 0.5 and m.ate_max_pct < 0.5, (m.rot_error_max_deg, m.ate_max_pct)  # measured 0.16, 0.05%
     assert refined.stats["reprojection_px_median"] < 0.5

@@ -217,8 +217,8 @@ def run_pointmaps(
 
         fixed = cfg.focal is not None or focal_prior is not None
         try:
-            refined = refine_poses(source.features, source.geometries, graph.images, al.R, al.t, source.focal, not fixed,
-                                   cfg.refine)  # fmt: skip
+            aligned = {k: (al.R[m], al.t[m]) for m, k in enumerate(graph.images)}
+            refined = refine_poses(source.features, source.geometries, aligned, source.focal, not fixed, cfg.refine)
         except WildsplatError as exc:
             log.warning("pose refinement skipped, the aligned poses stand: %s", exc)
             graph = _usable_graph(predicted, source.dropped, names, min_conf, cfg.min_pair_coverage, True)
@@ -226,9 +226,8 @@ def run_pointmaps(
             details["refine"] = refined.stats
             timings["refine"] = refined.stats["seconds"]
             source.focal = refined.focal
-            poses = {k: (refined.R[m], refined.t[m]) for m, k in enumerate(graph.images)}
             first = al.timings
-            predicted = source.predict(images, pairs, progress, poses)
+            predicted = source.predict(images, pairs, progress, refined.poses)
             graph = _usable_graph(predicted, source.dropped, names, min_conf, cfg.min_pair_coverage, True)
             al = _align(graph, source.focal, scale / factor, factor, cfg.align, progress)
             al.timings = {k: first[k] + al.timings[k] for k in al.timings}

@@ -43,44 +43,48 @@ class RefineConfig:
 
 @dataclass
 class RefinedPoses:
-    R: Array
-    """``(N, 3, 3)`` world-to-camera rotations, in the order of the images given."""
-    t: Array
+    poses: dict[int, tuple[Array, Array]]
+    """World-to-camera ``R``, ``t`` by image index: the posed images, and those the adjustment
+    registered by PnP."""
     focal: float
     stats: dict[str, float]
 
 
 def refine_poses(
-    features: list[Features], geometries: dict[tuple[int, int], TwoView], images: list[int], R: Array, t: Array,
+    features: list[Features], geometries: dict[tuple[int, int], TwoView], poses: dict[int, tuple[Array, Array]],
     focal: float, refine_focal: bool, cfg: RefineConfig = RefineConfig(),
 ) -> RefinedPoses:  # fmt: skip
-    """Bundle adjustment of the poses ``R``, ``t`` of ``images`` (indices into ``features``) over
-    the tracks of their verified matches; the focal length is shared and refined when
-    ``refine_focal``. Raises when too few tracks triangulate to trust the result."""
+    """Bundle adjustment of the ``poses`` (by index into ``features``) over the tracks of all
+    verified matches; images without a pose join when PnP registers them. The focal length is
+    shared and refined when ``refine_focal``. Raises when too few tracks triangulate to trust
+    the result."""
     t0 = time.perf_counter()
-    index = {k: m for m, k in enumerate(images)}
-    feats = [features[k] for k in images]
-    geoms = {(index[a], index[b]): g for (a, b), g in geometries.items() if a in index and b in index}
-    tracks = build_tracks([len(f.keypoints) for f in feats], geoms)
-    w, h = feats[0].size
+    n = len(features)
+    tracks = build_tracks([len(f.keypoints) for f in features], geometries)
+    w, h = features[0].size
+    posed = np.zeros(n, bool)
+    posed[list(poses)] = True
+    R, t = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3))
+    for k, (Rk, tk) in poses.items():
+        R[k], t[k] = Rk, tk
     mapper_cfg = MapperConfig(camera_model="SIMPLE_PINHOLE", min_angle=cfg.min_angle,
                               bundle=BundleConfig(refine=("f",) if refine_focal else ()))  # fmt: skip
-    mapper = IncrementalMapper(feats, tracks, geoms, np.zeros(len(images), np.int64),
+    mapper = IncrementalMapper(features, tracks, geometries, np.zeros(n, np.int64),
                                np.array([[focal, w / 2, h / 2, 0.0]]), mapper_cfg)  # fmt: skip
-    model = mapper.adjust_given(R, t, cfg.max_errors)
+    model = mapper.adjust_given(R, t, posed, cfg.max_errors)
     keep = model.usable & model.valid[tracks.track]
     points = int(model.valid.sum())
     if points < cfg.min_points:
         raise WildsplatError(f"only {points} tracks triangulate at the aligned poses (at least {cfg.min_points} needed)")
     obs = np.flatnonzero(keep)
     pts, obs_point = np.unique(tracks.track[obs], return_inverse=True)
-    problem = BundleProblem(model.R, model.t, np.zeros(len(images), np.int64), model.intrinsics, model.X[pts],
+    problem = BundleProblem(model.R, model.t, np.zeros(n, np.int64), model.intrinsics, model.X[pts],
                             tracks.image[obs], obs_point, mapper.obs_xy[obs])  # fmt: skip
     err = np.linalg.norm(residuals(problem), axis=1)
-    turned = [math.degrees(math.acos(np.clip((np.trace(a @ b.T) - 1) / 2, -1, 1))) for a, b in zip(model.R, R, strict=True)]
+    turned = [math.degrees(math.acos(np.clip((np.trace(model.R[k] @ Rk.T) - 1) / 2, -1, 1))) for k, (Rk, _) in poses.items()]
     stats = {
         "tracks": float(points), "observations": float(len(obs)), "reprojection_px_median": float(np.median(err)),
         "rotation_change_deg_median": float(np.median(turned)), "rotation_change_deg_max": float(np.max(turned)),
-        "seconds": time.perf_counter() - t0,
+        "images_added": float(len(model.registered) - len(poses)), "seconds": time.perf_counter() - t0,
     }  # fmt: skip
-    return RefinedPoses(model.R, model.t, float(model.intrinsics[0, 0]), stats)
+    return RefinedPoses({int(k): (model.R[k], model.t[k]) for k in model.registered}, float(model.intrinsics[0, 0]), stats)

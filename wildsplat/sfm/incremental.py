@@ -426,17 +426,18 @@ class IncrementalMapper:
         self._global_adjust()  # the retriangulated points join the final adjustment
         return self._model()
 
-    def adjust_given(self, R: Array, t: Array, max_errors: tuple[float, ...]) -> Model:
-        """Every image registered at the given poses (world to camera), then triangulation and
-        global adjustment once per outlier threshold in ``max_errors``: a start from elsewhere (a
-        global alignment) may be tens of pixels off, so the first threshold is loose and each
-        round tightens it, the last being the usual ``max_error``. Each round triangulates every
-        track afresh from the poses the last one left: observations an early, poor pose rejected
-        (a whole pair's matches, on dtu24) come back once the pose is better."""
+    def adjust_given(self, R: Array, t: Array, posed: NDArray[np.bool_], max_errors: tuple[float, ...]) -> Model:
+        """The ``posed`` images registered at the given poses (world to camera), then
+        triangulation and global adjustment once per outlier threshold in ``max_errors``: a start
+        from elsewhere (a global alignment) may be tens of pixels off, so the first threshold is
+        loose and each round tightens it, the last being the usual ``max_error``. Each round
+        triangulates every track afresh from the poses the last one left (observations an early,
+        poor pose rejected, a whole pair's matches on dtu24, come back once the pose is better),
+        re-registers every image (``_reregister``) and registers by PnP those not posed."""
         self._reset()
-        self.registered[:] = True
-        self.order = list(range(len(self.features)))
-        self.R, self.t = R.copy(), t.copy()
+        self.registered[:] = posed
+        self.order = [int(k) for k in np.flatnonzero(posed)]
+        self.R[posed], self.t[posed] = R[posed], t[posed]
         cfg = self.cfg
         try:
             for err in max_errors:
@@ -448,7 +449,9 @@ class IncrementalMapper:
                 self.cfg = replace(cfg, max_error=err, bundle=bundle)
                 self._retriangulate()
                 self._global_adjust()
-                if self._reregister():
+                added = [i for i in np.flatnonzero(~self.registered) if self._register(int(i))]
+                if self._reregister() or added:
+                    self._retriangulate()
                     self._global_adjust()
         finally:
             self.cfg = cfg
@@ -462,7 +465,7 @@ class IncrementalMapper:
         many images moved."""
         cfg, tr = self.cfg, self.tracks
         moved = 0
-        for i in range(len(self.features)):
+        for i in self.order:
             saved = self.X.copy(), self.valid.copy(), self.bad.copy()
             self.registered[i] = False
             # A wrong pose also spoils its tracks' points, and with them the other images'
