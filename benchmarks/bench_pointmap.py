@@ -30,7 +30,7 @@ import torch
 from wildsplat.errors import WildsplatError
 from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics
-from wildsplat.pointmap import AlignConfig, refine
+from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.align import global_align
 from wildsplat.pointmap.graph import make_pairs
 from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
@@ -59,24 +59,15 @@ def align() -> None:
           f"{result.timings['init']:.2f} | {peak:.2f} |")  # fmt: skip
 
 
-def _ate(names: list[str], poses: dict[int, tuple[np.ndarray, np.ndarray]], ref: Reconstruction) -> float:
+def _ate(poses: dict[str, tuple[np.ndarray, np.ndarray]], ref: Reconstruction) -> str:
     rec = Reconstruction()
-    for k, (R, t) in poses.items():
-        rec.images[k + 1] = Image.from_Rt(k + 1, names[k], 1, R, t)
-    return pose_metrics(rec, ref).ate_rmse_pct
+    for k, (name, (R, t)) in enumerate(poses.items()):
+        rec.images[k + 1] = Image.from_Rt(k + 1, name, 1, R, t)
+    return f"{pose_metrics(rec, ref).ate_rmse_pct:.3f}%"
 
 
 def stereo_row(case: str, rgbs: list[np.ndarray], names: list[str], ref: Reconstruction, focal: float | None) -> None:
     cfg = PointmapConfig(focal=focal, stereo=StereoConfig(threads=2))
-    stages: list[float] = []
-    real = refine.refine_poses
-
-    def traced(features, geometries, poses, *args):  # type: ignore[no-untyped-def]
-        out = real(features, geometries, poses, *args)
-        stages.extend([_ate(names, poses, ref), _ate(names, out.poses, ref)])
-        return out
-
-    refine.refine_poses = traced
     t0 = time.perf_counter()
     try:
         result = run_pointmaps(rgbs, names, cfg, progress=False)
@@ -84,13 +75,11 @@ def stereo_row(case: str, rgbs: list[np.ndarray], names: list[str], ref: Reconst
         print(f"| {case} | {'given' if focal else 'estimated'} | - | - | - | - | - | - | - | {time.perf_counter() - t0:.1f} |"
               f" {exc} |")  # fmt: skip
         return
-    finally:
-        refine.refine_poses = real
     seconds = time.perf_counter() - t0
     m = pose_metrics(result.reconstruction, ref)
     c = result.counts
     f = next(iter(result.reconstruction.cameras.values())).params[0]
-    aligned, refined = (f"{x:.3f}%" for x in stages) if stages else ("-", "-")
+    aligned, refined = (_ate(result.stages[k], ref) if k in result.stages else "-" for k in ("aligned", "refined"))
     print(f"| {case} | {'given' if focal else 'estimated'} ({f:.0f} px) | {c['images_registered']}/{len(rgbs)} | "
           f"{c['pairs_used']}/{c['pairs_requested']} | {aligned} | {refined} | {m.ate_rmse_pct:.3f}% | "
           f"{m.rot_error_mean_deg:.2f} | {c['dense_points']:,} | {seconds:.1f} | |", flush=True)  # fmt: skip

@@ -124,3 +124,27 @@ def test_clean_keeps_the_raw_cloud_and_counts_stages(demo_run, capsys):
     # A new export replaces the raw copy: the next clean starts from the new cloud, not the old one.
     assert main(["export", str(demo_run), "--quiet"]) == 0
     assert not (demo_run / "points3D.raw.ply").exists() and len(read_cloud(demo_run / "points3D.ply")) == raw
+
+
+def test_pointmap_cli_writes_a_run_and_reuses_it(scene_dir, tmp_path, caplog):
+    """``wildsplat pointmap`` (stereo source) on four neighbouring synthetic views: cameras, the
+    dense cloud cleaned, per-stage counts and times in summary.json, the stage reused on a rerun."""
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(4):
+        shutil.copy(scene_dir / "images" / f"view_{k:03d}.png", images)
+    out = tmp_path / "pm"
+    args = ["pointmap", str(images), "-o", str(out), "--focal", "420", "--iterations", "100", "--quiet",
+            "--reference", str(scene_dir / "transforms.json")]  # fmt: skip
+    assert main(args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    counts = summary["counts"]
+    assert counts["images_registered"] == 4 and counts["dense_points"] > 100_000
+    assert 0 < counts["points_cleaned"] < counts["points_exported"] <= counts["dense_points"]
+    assert summary["metrics"]["poses"]["ate_rmse_pct"] < 0.5
+    assert summary["cameras"]["refine"]["reprojection_px_median"] < 0.5
+    assert {"cameras.pointmaps.stereo", "cameras.refine", "cameras.align.optimise"} <= set(summary["timings"])
+    assert len(read_model(out / "sparse" / "0").images) == 4
+    with caplog.at_level(logging.INFO):
+        assert main(args) == 0
+    assert "pointmaps: reusing" in caplog.text

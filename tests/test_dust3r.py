@@ -146,3 +146,22 @@ def test_parity_with_the_reference_implementation(tmp_path, head):
     with torch.serialization.safe_globals([argparse.Namespace]):
         back = load_model(str(tmp_path / "ours.pth"), "cpu", verbose=False)
     assert set(back.state_dict()) - set(ours.state_dict()) == {"mask_token"}
+
+
+def test_pipeline_runs_the_network_source_end_to_end(tmp_path):
+    """The pipeline's DUSt3R branch on a tiny random network: cameras at the input size and a
+    dense cloud from every image (the poses mean nothing with random weights), no refinement."""
+    from wildsplat.pointmap import AlignConfig
+    from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
+
+    path = tmp_path / "tiny.pth"
+    save_pth(tiny_net(), path)
+    rng = np.random.default_rng(0)
+    rgbs = [rng.integers(0, 255, (300, 400, 3), dtype=np.uint8) for _ in range(3)]
+    cfg = PointmapConfig(source="dust3r", checkpoint=str(path), min_confidence=0.0, align=AlignConfig(iterations=10))
+    result = run_pointmaps(rgbs, ["a.png", "b.png", "c.png"], cfg, progress=False)
+    assert result.counts["images_registered"] == 3 and result.counts["pairs_used"] == 6
+    cams = list(result.reconstruction.cameras.values())
+    assert all((c.width, c.height) == (400, 300) for c in cams)
+    assert result.counts["dense_points"] == 3 * 384 * 512  # every pixel of each image's own pair
+    assert "refine" not in result.details and result.stages == {}

@@ -23,7 +23,7 @@ from scipy.sparse.csgraph import connected_components
 from wildsplat.errors import WildsplatError
 from wildsplat.pointmap import AlignConfig, PairPointmaps
 from wildsplat.pointmap.graph import GraphKind, make_pairs
-from wildsplat.pointmap.refine import RefineConfig
+from wildsplat.pointmap.refine import RefineConfig, refine_poses
 from wildsplat.pointmap.stereo import StereoConfig, StereoSource
 from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
 
@@ -75,6 +75,9 @@ class PointmapResult:
     """Pairs left out (``"a|b"`` by image name) and why."""
     unconnected: list[str]
     details: dict[str, Any]
+    stages: dict[str, dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]] = field(default_factory=dict)
+    """Stereo with refinement: the world-to-camera ``R``, ``t`` by image name that the first
+    alignment (``aligned``) and the bundle adjustment (``refined``) gave, before the second pass."""
 
 
 def parse_graph(spec: str, n: int) -> list[tuple[int, int]]:
@@ -212,9 +215,8 @@ def run_pointmaps(
     graph = _usable_graph(predicted, getattr(source, "dropped", {}), names, min_conf, cfg.min_pair_coverage, not refine)
     al = _align(graph, known, scale / factor, factor, cfg.align, progress)
     details: dict[str, Any] = {}
+    stages: dict[str, dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]] = {}
     if refine:
-        from wildsplat.pointmap.refine import refine_poses
-
         fixed = cfg.focal is not None or focal_prior is not None
         try:
             aligned = {k: (al.R[m], al.t[m]) for m, k in enumerate(graph.images)}
@@ -224,6 +226,8 @@ def run_pointmaps(
             graph = _usable_graph(predicted, source.dropped, names, min_conf, cfg.min_pair_coverage, True)
         else:
             details["refine"] = refined.stats
+            stages = {"aligned": {names[k]: p for k, p in aligned.items()},
+                      "refined": {names[k]: p for k, p in refined.poses.items()}}  # fmt: skip
             timings["refine"] = refined.stats["seconds"]
             source.focal = refined.focal
             first = al.timings
@@ -260,4 +264,4 @@ def run_pointmaps(
     if cfg.source == "stereo":
         details["focal_px"] = source.focal
         details["focal_source"] = source.focal_source
-    return PointmapResult(rec, counts, timings, graph.dropped, graph.unconnected, details)
+    return PointmapResult(rec, counts, timings, graph.dropped, graph.unconnected, details, stages)
