@@ -21,6 +21,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from wildsplat.errors import WildsplatError
+from wildsplat.geometry import umeyama
 from wildsplat.pointmap import AlignConfig, PairPointmaps
 from wildsplat.pointmap.graph import GraphKind, make_pairs
 from wildsplat.pointmap.refine import RefineConfig, refine_poses
@@ -175,6 +176,25 @@ def _align(graph: _Graph, focal: float | None, to_grid: float, factor: int, cfg:
     return global_align([_subsample(p, factor) for p in graph.pairs], len(graph.images), cfg, progress)
 
 
+def _carry_over(
+    refined: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]], aligned: list[str], al: Alignment
+) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    """Poses of the images the refinement posed but the final alignment could not use (no
+    usable pair), carried into the alignment's frame by the similarity that maps the refined
+    camera centres onto the aligned ones of the images both have."""
+    missing = [name for name in refined if name not in aligned]
+    common = [m for m, name in enumerate(aligned) if name in refined]
+    if not missing or len(common) < 3:
+        return {}
+    centre = {name: -R.T @ t for name, (R, t) in refined.items()}
+    sim = umeyama(np.stack([centre[aligned[m]] for m in common]), np.stack([-al.R[m].T @ al.t[m] for m in common]))
+    out = {}
+    for name in missing:
+        R = refined[name][0] @ sim.R.T  # a world turned by S turns a world-to-camera rotation by S^T
+        out[name] = (R, -R @ sim.apply(centre[name][None])[0])
+    return out
+
+
 def run_pointmaps(
     images: list[NDArray[np.uint8]], names: list[str], cfg: PointmapConfig = PointmapConfig(),
     focal_prior: float | None = None, progress: bool = True,
@@ -217,7 +237,7 @@ def run_pointmaps(
     details: dict[str, Any] = {}
     stages: dict[str, dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]] = {}
     if refine:
-        fixed = cfg.focal is not None or focal_prior is not None
+        fixed = cfg.focal is not None  # an EXIF prior is a start, refined like the rest
         try:
             aligned = {k: (al.R[m], al.t[m]) for m, k in enumerate(graph.images)}
             refined = refine_poses(source.features, source.geometries, aligned, source.focal, not fixed, cfg.refine)
@@ -241,9 +261,15 @@ def run_pointmaps(
     t0 = time.perf_counter()
     rec = Reconstruction()
     xyz, rgb, conf = [], [], []
+    cx, cy = (x0 + sw / 2) / scale, (y0 + sh / 2) / scale
+    extra = _carry_over(stages.get("refined", {}), [names[k] for k in cams], al)
+    for name, (R, t) in extra.items():  # posed by the refinement, in no usable pair: no points
+        cid = len(cams) + len(rec.cameras) + 1
+        assert source.focal is not None
+        rec.cameras[cid] = Camera(cid, "PINHOLE", w, h, np.array([source.focal, source.focal, cx, cy]))
+        rec.images[cid] = Image.from_Rt(cid, name, cid, R, t)
     for m, k in enumerate(cams):
         f = float(al.focals[m]) * factor / scale
-        cx, cy = (x0 + sw / 2) / scale, (y0 + sh / 2) / scale
         rec.cameras[m + 1] = Camera(m + 1, "PINHOLE", w, h, np.array([f, f, cx, cy]))
         rec.images[m + 1] = Image.from_Rt(m + 1, names[k], m + 1, al.R[m], al.t[m])
         own = al.own[m]
@@ -256,7 +282,7 @@ def run_pointmaps(
     timings["dense"] = time.perf_counter() - t0
     counts = {
         "pairs_requested": len(pairs), "pairs_used": len(local), "pairs_dropped": len(pairs) - len(local),
-        "images_registered": len(cams), "pointmap_pixels": int(sum(p.conf_i.size + p.conf_j.size for p in predicted)),
+        "images_registered": len(rec.images), "pointmap_pixels": int(sum(p.conf_i.size + p.conf_j.size for p in predicted)),
         "dense_points": len(rec.dense),
     }  # fmt: skip
     details.update(source=cfg.source, align_grid=[aw, ah], source_grid=[sw, sh],
@@ -264,4 +290,9 @@ def run_pointmaps(
     if cfg.source == "stereo":
         details["focal_px"] = source.focal
         details["focal_source"] = source.focal_source
-    return PointmapResult(rec, counts, timings, graph.dropped, graph.unconnected, details, stages)
+    if extra:
+        details["posed_without_pointmaps"] = sorted(extra)
+        log.warning("%d image(s) posed by the refinement but in no usable pair (no dense points from them): %s",
+                    len(extra), ", ".join(sorted(extra)))  # fmt: skip
+    unconnected = [name for name in graph.unconnected if name not in extra]
+    return PointmapResult(rec, counts, timings, graph.dropped, unconnected, details, stages)

@@ -142,7 +142,7 @@ class StereoSource:
         if self.focal is not None:
             return
         if self.focal_prior is not None:
-            self.focal, self.focal_source = float(self.focal_prior), "given"
+            self.focal, self.focal_source = float(self.focal_prior), "prior"
             return
         focal = estimate_focal(list(self.geometries.values()), (w / 2, h / 2), default_focal(w, h))
         self.focal, self.focal_source = (float(focal), "fundamental matrices") if focal else (default_focal(w, h), "default")
@@ -217,7 +217,7 @@ class StereoSource:
     ) -> tuple[PairPointmaps, PairPointmaps] | str:  # fmt: skip
         cfg = self.cfg
         i, j = p
-        if g.rotation_only:
+        if g.rotation_only and given is None:  # a plane also fits one homography; given poses say which it is
             return "no parallax (a pure rotation)"
         if g.num_inliers < cfg.min_inliers:
             return f"{g.num_inliers} verified matches (at least {cfg.min_inliers} needed)"
