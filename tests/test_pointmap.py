@@ -178,3 +178,25 @@ def test_stereo_pipeline_poses_ten_sparse_dtu_views():
     m = pose_metrics(result.reconstruction, ref)
     assert m.num_matched == 10 and m.ate_rmse_pct < 3.0, m.ate_rmse_pct
     assert result.counts["dense_points"] >= 200_000
+
+
+def test_images_posed_only_by_the_refinement_are_carried_into_the_aligned_frame(small_scene: SyntheticScene):
+    from wildsplat.geometry import Sim3
+    from wildsplat.pointmap.align import Alignment
+    from wildsplat.pointmap.pipeline import _carry_over
+
+    R, t = _true_poses(small_scene)
+    names = [f"{k}.png" for k in range(len(R))]
+    S = Sim3(2.5, Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix(), np.array([1.0, -2.0, 0.5]))
+    refined = {}
+    for k in range(len(R)):  # the refinement's frame: the true world mapped by S^-1
+        C = S.inverse().apply((-R[k].T @ t[k])[None])[0]
+        Rk = R[k] @ S.R
+        refined[names[k]] = (Rk, -Rk @ C)
+    aligned = names[:-1]
+    zeros = np.zeros((len(aligned), 1, 1), np.float32)
+    al = Alignment(R[:-1], t[:-1], np.ones(len(aligned)), zeros, zeros[..., None].repeat(3, -1), zeros)
+    out = _carry_over(refined, aligned, al)
+    assert list(out) == [names[-1]]
+    Rc, tc = out[names[-1]]
+    assert np.allclose(Rc, R[-1], atol=1e-9) and np.allclose(tc, t[-1], atol=1e-9)
