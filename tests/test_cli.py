@@ -136,7 +136,10 @@ def test_pointmap_cli_writes_a_run_and_reuses_it(scene_dir, tmp_path, caplog):
     out = tmp_path / "pm"
     args = ["pointmap", str(images), "-o", str(out), "--focal", "420", "--iterations", "100", "--quiet",
             "--reference", str(scene_dir / "transforms.json")]  # fmt: skip
-    assert main(args) == 0
+    with caplog.at_level(logging.WARNING):
+        assert main(args) == 0
+    assert "chain without loops" in caplog.text  # views 0-2 and 1-3 are too far apart for stereo
+    caplog.clear()
     summary = json.loads((out / "summary.json").read_text())
     counts = summary["counts"]
     assert counts["images_registered"] == 4 and counts["dense_points"] > 100_000

@@ -163,6 +163,9 @@ def _usable_graph(
     local = [
         PairPointmaps(index[p.i], index[p.j], p.pts_i, p.pts_j, p.conf_i, p.conf_j) for p in kept if member[p.i] and member[p.j]
     ]
+    if warn and len(images) > 2 and len({(min(p.i, p.j), max(p.i, p.j)) for p in local}) == len(images) - 1:
+        log.warning("the usable pairs form a chain without loops: no pair's relative pose is checked by another, "
+                    "so an error in one goes unnoticed (more overlapping views help)")  # fmt: skip
     return _Graph(local, images, dropped, unconnected)
 
 
