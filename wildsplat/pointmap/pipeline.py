@@ -157,7 +157,8 @@ def _usable_graph(
     if member.sum() < 2:
         raise WildsplatError("no two images share a usable pair of pointmaps: the views do not overlap enough")
     if unconnected and warn:
-        log.warning("%d image(s) connected to no other by a usable pair: %s", len(unconnected), ", ".join(unconnected))
+        log.warning("%d image(s) left out, no chain of usable pairs joins them to the largest group (%d images): %s",
+                    len(unconnected), int(member.sum()), ", ".join(unconnected))  # fmt: skip
     images = [int(k) for k in np.flatnonzero(member)]
     index = {k: m for m, k in enumerate(images)}
     local = [
