@@ -255,6 +255,7 @@ def run_pointmaps(
             timings["refine"] = refined.stats["seconds"]
             source.focal = refined.focal
             first = al.timings
+            del predicted, graph  # the first pass's full-resolution pointmaps: half the peak memory otherwise
             predicted = source.predict(images, pairs, progress, refined.poses)
             graph = _usable_graph(predicted, source.dropped, names, min_conf, cfg.min_pair_coverage, True)
             al = _align(graph, source.focal, scale / factor, factor, cfg.align, progress)
