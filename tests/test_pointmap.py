@@ -13,7 +13,7 @@ from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.align import global_align
-from wildsplat.pointmap.graph import make_pairs
+from wildsplat.pointmap.graph import make_pairs, pairs_by_matches
 from wildsplat.pointmap.pipeline import PointmapConfig, parse_graph, run_pointmaps
 from wildsplat.pointmap.refine import refine_poses
 from wildsplat.pointmap.stereo import StereoConfig, StereoSource
@@ -115,7 +115,7 @@ def test_graph_specs_and_memory_refusal():
     with pytest.raises(WildsplatError, match="unknown scene graph"):
         parse_graph("ring", 5)
     rgbs = [np.zeros((384, 512, 3), np.uint8)] * 40
-    with pytest.raises(WildsplatError, match="window graph"):
+    with pytest.raises(WildsplatError, match="sparser graph"):
         run_pointmaps(rgbs, [f"{k}.png" for k in range(40)], PointmapConfig(max_memory_gb=1.0), progress=False)
 
 
@@ -200,3 +200,19 @@ def test_images_posed_only_by_the_refinement_are_carried_into_the_aligned_frame(
     assert list(out) == [names[-1]]
     Rc, tc = out[names[-1]]
     assert np.allclose(Rc, R[-1], atol=1e-9) and np.allclose(tc, t[-1], atol=1e-9)
+
+
+def test_graph_by_matches_picks_the_overlapping_views(arc_views):
+    """Shuffled views of an arc: each image's best-matched partners are its arc neighbours, and
+    the spanning tree joins a weakly matched image that no one ranks first."""
+    counts = {(0, 1): 500, (1, 2): 400, (0, 2): 300, (2, 3): 20, (1, 3): 10}
+    assert pairs_by_matches(4, counts, 1) == sorted({(0, 1), (1, 0), (1, 2), (2, 1), (2, 3), (3, 2)})
+    scene, rgbs = arc_views
+    order = [3, 0, 5, 1, 4, 2]  # file order says nothing about which views overlap
+    src = StereoSource(StereoConfig(threads=2), focal_prior=scene.config.focal)
+    src.match([rgbs[k] for k in order], make_pairs(6, "complete"), progress=False)
+    pairs = pairs_by_matches(6, {p: g.num_inliers for p, g in src.geometries.items()}, 2)
+    steps = {abs(order[i] - order[j]) for i, j in pairs}
+    assert steps <= {1, 2} and len(pairs) >= 2 * 5  # measured: 7 pairs, all 5 neighbours and 2 next-but-one
+    with pytest.raises(WildsplatError, match="needs --source stereo"):
+        run_pointmaps(rgbs, [f"{k}.png" for k in range(6)], PointmapConfig(source="dust3r", graph="matches-3"), progress=False)

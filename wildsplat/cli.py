@@ -226,7 +226,8 @@ def pointmap(
         source: stereo (offline dense stereo) or dust3r (the network; needs --checkpoint).
         checkpoint: DUSt3R weights: a .pth file, a Hugging Face folder, or (online) a hub id (default:
             $WILDSPLAT_DUST3R_CHECKPOINT).
-        graph: Pair graph: complete, swin-K, logwin-K, oneref[-R].
+        graph: Pair graph: complete, swin-K, logwin-K, oneref[-R], or matches-K (stereo: each image with the K it
+            shares the most verified matches with; for videos and larger sets).
         focal: Known focal length in pixels of the working images (fixed); default: EXIF, else estimated.
         align_size: Long side of the grid the global alignment runs on.
         iterations: Global alignment iterations (cosine schedule).

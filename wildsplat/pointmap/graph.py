@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from typing import Literal
 
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import minimum_spanning_tree
+
 from wildsplat.errors import WildsplatError
 
 GraphKind = Literal["complete", "swin", "logwin", "oneref"]
@@ -32,4 +35,23 @@ def make_pairs(n: int, kind: GraphKind = "complete", k: int = 3, ref: int = 0) -
         edges = {(min(ref, j), max(ref, j)) for j in range(n) if j != ref}
     else:
         raise WildsplatError(f"unknown scene graph {kind!r}")
+    return sorted(edges | {(j, i) for i, j in edges})
+
+
+def pairs_by_matches(n: int, matches: dict[tuple[int, int], int], k: int) -> list[tuple[int, int]]:
+    """Symmetric ordered pairs: each image with the ``k`` images it shares the most verified
+    matches with (``matches`` by unordered pair), plus a maximum spanning tree over those counts
+    so that every image the matches reach stays joined. For photo sets in no useful order and
+    for videos that come back to a view, where a window over the file order misses the pairs."""
+    if n < 2:
+        raise WildsplatError(f"a scene graph needs at least 2 images, got {n}")
+    edges: set[tuple[int, int]] = set()
+    for i in range(n):
+        mine = sorted(((c, p) for p, c in matches.items() if i in p and c > 0), reverse=True)
+        edges |= {p for _, p in mine[:k]}
+    if matches:
+        rows, cols = zip(*matches, strict=True)
+        weight = [-float(c) for c in matches.values()]  # scipy finds minimum trees
+        tree = minimum_spanning_tree(coo_matrix((weight, (rows, cols)), shape=(n, n))).tocoo()
+        edges |= {(int(min(a, b)), int(max(a, b))) for a, b in zip(tree.row, tree.col, strict=True)}
     return sorted(edges | {(j, i) for i, j in edges})

@@ -12,6 +12,7 @@ import logging
 import math
 import re
 import time
+from collections import Counter
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -23,7 +24,7 @@ from scipy.sparse.csgraph import connected_components
 from wildsplat.errors import WildsplatError
 from wildsplat.geometry import umeyama
 from wildsplat.pointmap import AlignConfig, PairPointmaps
-from wildsplat.pointmap.graph import GraphKind, make_pairs
+from wildsplat.pointmap.graph import GraphKind, make_pairs, pairs_by_matches
 from wildsplat.pointmap.refine import RefineConfig, refine_poses
 from wildsplat.pointmap.stereo import StereoConfig, StereoSource
 from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
@@ -41,7 +42,8 @@ class PointmapConfig:
     source: Source = "stereo"
     """``stereo``: offline dense stereo; ``dust3r``: the network, from a user-supplied checkpoint."""
     graph: str = "complete"
-    """complete, swin-K, logwin-K or oneref (-R for reference image R)."""
+    """complete, swin-K, logwin-K, oneref (-R for reference image R), or (stereo) matches-K: each
+    image with the K it shares the most verified matches with, after matching every pair."""
     align: AlignConfig = field(default_factory=AlignConfig)
     align_size: int = 128
     """Long side of the grid the alignment runs on (the pointmaps are subsampled to it)."""
@@ -85,7 +87,7 @@ def parse_graph(spec: str, n: int) -> list[tuple[int, int]]:
     """``complete``, ``swin-K``, ``logwin-K``, ``oneref`` or ``oneref-R`` to ordered pairs."""
     m = re.fullmatch(r"(complete|swin|logwin|oneref)(?:-(\d+))?", spec)
     if m is None:
-        raise WildsplatError(f"unknown scene graph {spec!r}: use complete, swin-K, logwin-K or oneref[-R]")
+        raise WildsplatError(f"unknown scene graph {spec!r}: use complete, swin-K, logwin-K, oneref[-R] or matches-K")
     kind: GraphKind = m.group(1)  # type: ignore[assignment]
     arg = int(m.group(2)) if m.group(2) else None
     if kind == "oneref":
@@ -143,15 +145,18 @@ def _usable_graph(
     for p in predicted:
         cover = min(float((p.conf_i > min_conf).mean()), float((p.conf_j > min_conf).mean()))
         if cover < min_coverage:
-            dropped[f"{names[p.i]}|{names[p.j]}"] = f"confident on {100 * cover:.1f}% of an image (no overlap?)"
+            dropped[f"{names[p.i]}|{names[p.j]}"] = f"too little confident overlap ({100 * cover:.1f}% of an image)"
         else:
             kept.append(p)
     firsts = {p.i for p in kept}
     kept = [p for p in kept if p.j in firsts]  # global alignment needs every image first in some pair
     if dropped and warn:
-        log.warning(
-            "%d pair(s) dropped from the graph: %s", len(dropped), "; ".join(f"{k}: {v}" for k, v in sorted(dropped.items()))
-        )
+        if len(dropped) <= 10:
+            listed = "; ".join(f"{k}: {v}" for k, v in sorted(dropped.items()))
+        else:  # by reason, without the details in brackets: the pairs themselves are in summary.json
+            reasons = Counter(v.split(" (")[0] for v in dropped.values())
+            listed = "; ".join(f"{c} x {r}" for r, c in reasons.most_common()) + " (the pairs: summary.json)"
+        log.warning("%d pair(s) dropped from the graph: %s", len(dropped), listed)
     member = _largest_component(n, kept)
     unconnected = [names[k] for k in range(n) if not member[k]]
     if member.sum() < 2:
@@ -210,7 +215,10 @@ def run_pointmaps(
     if len({im.shape for im in images}) > 1:
         raise WildsplatError("the pointmap pipeline needs images of one size; resize them or use 'wildsplat sfm'")
     h, w = images[0].shape[:2]
-    pairs = parse_graph(cfg.graph, n)
+    by_matches = re.fullmatch(r"matches(?:-(\d+))?", cfg.graph)
+    if by_matches and cfg.source != "stereo":
+        raise WildsplatError("--graph matches-K picks pairs by verified feature matches: it needs --source stereo")
+    pairs = [] if by_matches else parse_graph(cfg.graph, n)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     source: Any
@@ -220,6 +228,12 @@ def run_pointmaps(
         source = Dust3rSource(Dust3rConfig(checkpoint=cfg.checkpoint, device=cfg.device, precision=cfg.precision))
     else:
         source = StereoSource(cfg.stereo, cfg.focal or focal_prior)
+    if by_matches:
+        source.match(images, make_pairs(n, "complete"), progress)
+        counts = {p: g.num_inliers for p, g in source.geometries.items()}
+        pairs = pairs_by_matches(n, counts, int(by_matches.group(1) or 5))
+        if not pairs:
+            raise WildsplatError(f"no two of the {n} images share verified matches: the views do not overlap")
     frame = source.frame((h, w))
     scale, (x0, y0), (sh, sw) = frame.scale, frame.corner, frame.size
     factor = max(1, math.ceil(max(sh, sw) / cfg.align_size))
@@ -228,7 +242,7 @@ def run_pointmaps(
     if need > cfg.max_memory_gb * 2**30:
         raise WildsplatError(
             f"{len(pairs)} pairs would need about {need / 2**30:.1f} GB (limit {cfg.max_memory_gb:g} GB): "
-            "use a window graph (--graph swin-3 or logwin-3) or a smaller --align-size"
+            "use a sparser graph (--graph matches-5, swin-3 or logwin-3) or a smaller --align-size"
         )
     timings["load"] = time.perf_counter() - t0
     predicted = source.predict(images, pairs, progress)

@@ -220,7 +220,7 @@ class StereoSource:
         if g.rotation_only and given is None:  # a plane also fits one homography; given poses say which it is
             return "no parallax (a pure rotation)"
         if g.num_inliers < cfg.min_inliers:
-            return f"{g.num_inliers} verified matches (at least {cfg.min_inliers} needed)"
+            return f"too few verified matches for stereo ({g.num_inliers}, at least {cfg.min_inliers})"
         x1 = kp1[g.matches[:, 0]] - OPENCV_TO_COLMAP_PIXEL
         x2 = kp2[g.matches[:, 1]] - OPENCV_TO_COLMAP_PIXEL
         Kinv = np.linalg.inv(K)
