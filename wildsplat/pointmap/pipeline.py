@@ -269,7 +269,7 @@ def run_pointmaps(
             timings["refine"] = refined.stats["seconds"]
             source.focal = refined.focal
             first = al.timings
-            del predicted, graph  # the first pass's full-resolution pointmaps: half the peak memory otherwise
+            del predicted, graph  # the first pass's pointmaps (fox, 50 images: peak 6.8 GB with them, 5.8 without)
             predicted = source.predict(images, pairs, progress, refined.poses)
             graph = _usable_graph(predicted, source.dropped, names, min_conf, cfg.min_pair_coverage, True)
             al = _align(graph, source.focal, scale / factor, factor, cfg.align, progress)
