@@ -228,7 +228,8 @@ def run_pointmaps(
         source = Dust3rSource(Dust3rConfig(checkpoint=cfg.checkpoint, device=cfg.device, precision=cfg.precision))
     else:
         source = StereoSource(cfg.stereo, cfg.focal or focal_prior)
-    if by_matches:
+    timings["load"] = time.perf_counter() - t0
+    if by_matches:  # timed as the source's matching
         source.match(images, make_pairs(n, "complete"), progress)
         counts = {p: g.num_inliers for p, g in source.geometries.items()}
         pairs = pairs_by_matches(n, counts, int(by_matches.group(1) or 5))
@@ -244,7 +245,6 @@ def run_pointmaps(
             f"{len(pairs)} pairs would need about {need / 2**30:.1f} GB (limit {cfg.max_memory_gb:g} GB): "
             "use a sparser graph (--graph matches-5, swin-3 or logwin-3) or a smaller --align-size"
         )
-    timings["load"] = time.perf_counter() - t0
     predicted = source.predict(images, pairs, progress)
     min_conf = cfg.min_confidence if cfg.min_confidence is not None else (3.0 if cfg.source == "dust3r" else 0.0)
     # The stereo source triangulated with its focal length: the alignment keeps it.
