@@ -16,7 +16,7 @@ from wildsplat.pointmap.align import global_align
 from wildsplat.pointmap.graph import make_pairs, pairs_by_matches
 from wildsplat.pointmap.pipeline import PointmapConfig, parse_graph, run_pointmaps
 from wildsplat.pointmap.refine import refine_poses
-from wildsplat.pointmap.stereo import StereoConfig, StereoSource
+from wildsplat.pointmap.stereo import NOT_POSED, StereoConfig, StereoSource
 from wildsplat.reconstruction import Image, Reconstruction
 from wildsplat.sfm.features import read_image
 from wildsplat.synthetic import SceneConfig, SyntheticScene, synthetic_pointmaps
@@ -136,7 +136,7 @@ def test_stereo_along_given_poses_and_refined_poses(arc_views):
     src = StereoSource(StereoConfig(), focal_prior=scene.config.focal)
     src.match(rgbs, make_pairs(6, "complete"), progress=False)
     out = src.predict(rgbs, [(1, 2), (2, 1), (3, 4)], progress=False, poses={k: (R[k], t[k]) for k in (1, 2, 3)})
-    assert [(p.i, p.j) for p in out] == [(1, 2), (2, 1)] and "no refined pose" in src.dropped[(3, 4)]
+    assert [(p.i, p.j) for p in out] == [(1, 2), (2, 1)] and src.dropped[(3, 4)] == NOT_POSED
     _, depth, _ = scene.render(ids[1])
     ok = (out[0].conf_i > 0) & (depth > 0)
     scale = np.median(depth[ok] / out[0].pts_i[..., 2][ok])

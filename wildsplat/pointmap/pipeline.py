@@ -26,7 +26,7 @@ from wildsplat.geometry import umeyama
 from wildsplat.pointmap import AlignConfig, PairPointmaps
 from wildsplat.pointmap.graph import GraphKind, make_pairs, pairs_by_matches
 from wildsplat.pointmap.refine import RefineConfig, refine_poses
-from wildsplat.pointmap.stereo import StereoConfig, StereoSource
+from wildsplat.pointmap.stereo import NOT_POSED, StereoConfig, StereoSource
 from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
 
 if TYPE_CHECKING:
@@ -270,7 +270,11 @@ def run_pointmaps(
             source.focal = refined.focal
             first = al.timings
             del predicted, graph  # the first pass's pointmaps (fox, 50 images: peak 6.8 GB with them, 5.8 without)
+            first_dropped = source.dropped
             predicted = source.predict(images, pairs, progress, refined.poses)
+            for p, why in source.dropped.items():  # the first pass knows why those images have no pose
+                if why == NOT_POSED and p in first_dropped:
+                    source.dropped[p] = first_dropped[p]
             graph = _usable_graph(predicted, source.dropped, names, min_conf, cfg.min_pair_coverage, True)
             al = _align(graph, source.focal, scale / factor, factor, cfg.align, progress)
             al.timings = {k: first[k] + al.timings[k] for k in al.timings}

@@ -41,6 +41,8 @@ log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
+NOT_POSED = "an image of the pair has no refined pose"
+
 
 @dataclass(frozen=True)
 class StereoConfig:
@@ -188,7 +190,7 @@ class StereoSource:
             given = None
             if poses is not None:
                 if p[0] not in poses or p[1] not in poses:
-                    return "an image of the pair has no refined pose"
+                    return NOT_POSED
                 (R1, t1), (R2, t2) = poses[p[0]], poses[p[1]]
                 given = (R2 @ R1.T, t2 - R2 @ R1.T @ t1)
             return self._pair(p, g, feats[p[0]].keypoints, feats[p[1]].keypoints, grays, textures, K, pix, rays, given)
@@ -235,6 +237,8 @@ class StereoSource:
             R, t = refine_relative_pose(R, t, r1[inl], r2[inl], threshold)
         else:
             R, t = given
+            if np.linalg.norm(t) < 1e-12:
+                return "no baseline between the refined poses"
             t = t / np.linalg.norm(t)
             inl = np.abs(sampson_distances(R, t, r1, r2)) <= threshold
             if inl.sum() < cfg.min_inliers:
