@@ -11,7 +11,6 @@ every pair again along the refined poses.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -19,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wildsplat.errors import WildsplatError
+from wildsplat.geometry import rotation_angle_deg
 from wildsplat.sfm.bundle import BundleConfig, BundleProblem, residuals
 from wildsplat.sfm.features import Features
 from wildsplat.sfm.incremental import IncrementalMapper, MapperConfig
@@ -81,7 +81,7 @@ def refine_poses(
     problem = BundleProblem(model.R, model.t, np.zeros(n, np.int64), model.intrinsics, model.X[pts],
                             tracks.image[obs], obs_point, mapper.obs_xy[obs])  # fmt: skip
     err = np.linalg.norm(residuals(problem), axis=1)
-    turned = [math.degrees(math.acos(np.clip((np.trace(model.R[k] @ Rk.T) - 1) / 2, -1, 1))) for k, (Rk, _) in poses.items()]
+    turned = [rotation_angle_deg(model.R[k] @ Rk.T) for k, (Rk, _) in poses.items()]
     stats = {
         "tracks": float(points), "observations": float(len(obs)), "reprojection_px_median": float(np.median(err)),
         "rotation_change_deg_median": float(np.median(turned)), "rotation_change_deg_max": float(np.max(turned)),
