@@ -39,6 +39,7 @@ from wildsplat.io.ply import write_cloud
 from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import align_reconstruction, chamfer
 from wildsplat.reconstruction import DenseCloud
+from wildsplat.runfolder import open_run
 from wildsplat.splat.mesh import MeshConfig, extract_mesh
 from wildsplat.splat.model import Gaussians
 from wildsplat.splat.render import project
@@ -202,11 +203,12 @@ def dtu_run(out: Path) -> Path:
     est = run_own(image_dir, sorted_image_names(image_dir), OwnSfmConfig(num_threads=1), progress=False).reconstruction
     sim3, _ = align_reconstruction(est, ref)
     xyz = sim3.apply(est.points_xyz()).astype(np.float32)
-    (out / "images").mkdir(parents=True)
-    for im in ref.images.values():
-        shutil.copy(image_dir / im.name, out / "images" / im.name)
-    write_model(ref, out / "sparse" / "0")
-    write_cloud(out / "points3D.ply", DenseCloud(xyz, est.points_rgb()))
+    with open_run(out) as run, run.writing(run.images, run.sparse, run.ply):
+        run.images.mkdir()
+        for im in ref.images.values():
+            shutil.copy(image_dir / im.name, run.images / im.name)
+        write_model(ref, run.sparse)
+        write_cloud(run.ply, DenseCloud(xyz, est.points_rgb()))
     return out
 
 

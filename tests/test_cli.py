@@ -90,7 +90,7 @@ def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys, monkeypatch):
     _one_line_error(capsys, ["hybrid"], "not available")
     monkeypatch.delenv("WILDSPLAT_DUST3R_CHECKPOINT", raising=False)
     _one_line_error(capsys, ["pointmap", str(tmp_path), "-o", str(out), "--source", "dust3r", "--quiet"], "needs its weights")
-    _one_line_error(capsys, ["train", str(tmp_path), "--model", "2dgs"], "no points3D.ply")
+    _one_line_error(capsys, ["train", str(tmp_path), "--model", "2dgs"], "is not a wildsplat run folder")
 
 
 @pytest.mark.parametrize(("engine", "message"), [("colmap", "registered none"), ("own", "no two of the 3 images overlap")])

@@ -82,7 +82,7 @@ def test_wrong_architecture_and_corrupt_files_are_one_line_errors(tmp_path):
         load_dust3r(tmp_path / "absent.pth")
 
 
-def test_model_strings_are_parsed_never_evaluated(monkeypatch):
+def test_model_strings_are_parsed_never_evaluated(monkeypatch, tmp_path):
     kw = parse_model_string("AsymmetricCroCo3DStereo(pos_embed='RoPE100', img_size=(512, 512), depth_mode=('exp', -inf, inf))")
     assert kw["depth_mode"] == ["exp", -math.inf, math.inf] and kw["img_size"] == [512, 512]
     for bad in ("__import__('os').system('true')", "AsymmetricCroCo3DStereo(x=open('f'))", "CroCoNet(enc_depth=1)"):
@@ -91,8 +91,15 @@ def test_model_strings_are_parsed_never_evaluated(monkeypatch):
     monkeypatch.delenv("WILDSPLAT_DUST3R_CHECKPOINT", raising=False)
     with pytest.raises(WildsplatError, match="WILDSPLAT_DUST3R_CHECKPOINT"):
         resolve_checkpoint(None)
-    monkeypatch.setenv("WILDSPLAT_DUST3R_CHECKPOINT", "/x.pth")
-    assert resolve_checkpoint(None) == "/x.pth"
+    weights = tmp_path / "x.pth"
+    weights.write_bytes(b"")
+    monkeypatch.setenv("WILDSPLAT_DUST3R_CHECKPOINT", str(weights))
+    assert resolve_checkpoint(None) == str(weights)
+    # A mistyped local path is not taken for a hub id (owner/name), which is.
+    assert resolve_checkpoint("naver/DUSt3R_ViT_Large_BaseDecoder_512_dpt") == "naver/DUSt3R_ViT_Large_BaseDecoder_512_dpt"
+    for typo in ("weights/dust3r.pth", "./weights/dust3r", str(tmp_path / "missing.pth"), f"{tmp_path.parent}/x"):
+        with pytest.raises(WildsplatError, match=f"checkpoint {typo} does not exist"):
+            resolve_checkpoint(typo)
 
 
 def test_preprocessing_sizes_and_portrait_images():

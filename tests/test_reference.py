@@ -54,7 +54,7 @@ def test_read_reference_dispatch_and_errors(tmp_path, scene_dir):
     (tmp_path / "poses_bounds.npy").write_bytes(b"junk")
     with pytest.raises(WildsplatError, match="image folder"):
         read_reference(tmp_path / "poses_bounds.npy")
-    with pytest.raises(WildsplatError, match="not a readable"):
+    with pytest.raises(WildsplatError, match=r"is not a NumPy \.npy array"):
         read_reference(tmp_path / "poses_bounds.npy", scene_dir / "images")
     (tmp_path / "x.yaml").write_text("")
     with pytest.raises(WildsplatError, match="unknown reference format"):

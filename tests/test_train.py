@@ -17,6 +17,7 @@ from wildsplat.errors import WildsplatError
 from wildsplat.io.colmap import read_model, write_model
 from wildsplat.io.ply import read_vertices
 from wildsplat.reconstruction import DenseCloud
+from wildsplat.runfolder import open_run
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import Gaussians
 from wildsplat.splat.render import Camera
@@ -64,31 +65,31 @@ def test_ply_has_the_3dgs_layout_and_round_trips(tmp_path: Path) -> None:
     assert np.allclose(read_vertices(tmp_path / "p.ply")["f_rest_1"], g.sh_rest[:, 1, 0].numpy())
 
 
-def test_resume_continues_from_the_checkpoint(small_run: Path, tmp_path: Path) -> None:
+def test_resume_continues_the_checkpoint_with_its_own_settings(small_run: Path, tmp_path: Path) -> None:
     cfg = TrainConfig(iterations=20, init_gaussians=3_000, sh_degree=0, evaluations=0, threads=1)
     train(small_run, cfg, progress=False)
     first = Gaussians.read_ply(small_run / "splats" / "point_cloud.ply")
-    again = train(small_run, cfg, resume=True, progress=False)  # nothing left to do
+    # The default config aims at 30,000 iterations; the checkpoint's own 20 are done: nothing left to do.
+    again = train(small_run, TrainConfig(threads=1), resume=True, progress=False)
     assert torch.equal(again.gaussians.means, first.means)
-    longer = train(small_run, TrainConfig(iterations=30, init_gaussians=3_000, sh_degree=0, evaluations=0, threads=1),
-                   resume=True, progress=False)  # fmt: skip
-    assert longer.metrics["iterations"] == 30 and [h["iteration"] for h in longer.metrics["history"]] == [20, 30]
+    assert again.metrics["iterations"] == 20 and again.config is not None and again.config.init_gaussians == 3_000
+    assert [h["iteration"] for h in again.metrics["history"]] == [20]
 
 
 def test_bad_run_folders_are_refused(small_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     empty = tmp_path / "empty"
     empty.mkdir()
     assert main(["train", str(empty), "--quiet"]) == 2
-    assert "run 'wildsplat run' or 'wildsplat sfm' first" in capsys.readouterr().err
+    assert "make one with 'wildsplat run' or 'wildsplat sfm' first" in capsys.readouterr().err
     with pytest.raises(WildsplatError, match="needs about"):
         train(small_run, TrainConfig(iterations=1, max_gaussians=10**10), progress=False)
     distorted = tmp_path / "distorted"
-    (distorted / "sparse").mkdir(parents=True)
     rec = read_model(small_run / "sparse" / "0")
     for cam in rec.cameras.values():
         cam.model, cam.params = "OPENCV", np.array([*cam.params, 0.1, 0.0, 0.0, 0.0])
-    write_model(rec, distorted / "sparse" / "0")
-    (distorted / "points3D.ply").write_bytes((small_run / "points3D.ply").read_bytes())
+    with open_run(distorted) as run, run.writing(run.sparse, run.ply):
+        write_model(rec, run.sparse)
+        run.ply.write_bytes((small_run / "points3D.ply").read_bytes())
     with pytest.raises(WildsplatError, match="undistorted cameras"):
         train(distorted, TrainConfig(iterations=1), progress=False)
 

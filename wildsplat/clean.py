@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from wildsplat.errors import WildsplatError
+from wildsplat.errors import WildsplatError, check_range
 from wildsplat.reconstruction import DenseCloud, Reconstruction
 
 log = logging.getLogger(__name__)
@@ -49,6 +49,16 @@ class CleanConfig:
     radius_min_points: int = 4
     voxel: float = 0.0
     """Voxel size for downsampling after cleaning (points averaged per voxel); 0 keeps all."""
+
+    def __post_init__(self) -> None:
+        check_range("dilate", self.dilate, 0)
+        check_range("min_outside_fraction", self.min_outside_fraction, 0, 1)
+        check_range("sor_k", self.sor_k, 0)
+        check_range("sor_std", self.sor_std, 0, low_open=True)
+        check_range("adaptive_mads", self.adaptive_mads, 0, low_open=True)
+        check_range("radius", self.radius, 0)
+        check_range("radius_min_points", self.radius_min_points, 1)
+        check_range("voxel", self.voxel, 0)
 
 
 @dataclass

@@ -2,28 +2,32 @@
 
 from __future__ import annotations
 
+import errno
+import functools
+import io
 import json
 import logging
 import os
-import shutil
+import re
 import sys
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
+from contextlib import redirect_stderr
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import tyro
 
+from wildsplat import interrupt
 from wildsplat.clean import CleanConfig, removal_table
-from wildsplat.errors import WildsplatError
-from wildsplat.export import ExportConfig, export
+from wildsplat.errors import WildsplatError, check_range
+from wildsplat.export import ExportConfig
 from wildsplat.ingest import IngestConfig
-from wildsplat.io.colmap import read_model
 from wildsplat.pipeline import (
     Engine,
     ReferenceSpec,
     RunConfig,
     evaluate,
+    export_run,
     load_run_model,
     run_pipeline,
     run_pointmap_pipeline,
@@ -35,7 +39,7 @@ from wildsplat.pointmap.pipeline import PointmapConfig, Source
 from wildsplat.pointmap.refine import RefineConfig
 from wildsplat.pointmap.stereo import StereoConfig
 from wildsplat.report import summary_tables
-from wildsplat.runfolder import RunFolder
+from wildsplat.runfolder import RunFolder, library_versions, open_run
 from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.features import FeatureConfig
 from wildsplat.sfm.incremental import MapperConfig, OwnSfmConfig
@@ -47,20 +51,13 @@ Out = Annotated[Path, tyro.conf.arg(aliases=("-o",))]
 Input = tyro.conf.Positional[Path]
 
 
-@contextmanager
-def _fresh_output(out: Path) -> Iterator[None]:
-    """Remove ``out`` again when this command created it and then failed."""
-    existed = out.exists()
-    try:
-        yield
-    except BaseException:
-        if not existed:
-            shutil.rmtree(out, ignore_errors=True)
-        raise
-
-
 def _reference(path: Path | None, images: Path | None, crop: tuple[float, float], scale: float) -> ReferenceSpec | None:
     return None if path is None else ReferenceSpec(path, images, crop, scale)
+
+
+def _check_threads(threads: int) -> None:
+    if threads == 0 or threads < -1:
+        raise WildsplatError(f"--threads must be -1 (all cores) or a positive count, not {threads}")
 
 
 CameraMode = Literal["single", "per-image"]
@@ -71,6 +68,7 @@ def _run_config(
     engine: Engine, max_size: int, fps: float, camera_model: str, camera_mode: CameraMode, threads: int, features: Features,
     colmap_text: bool = False,
 ) -> RunConfig:  # fmt: skip
+    _check_threads(threads)
     if engine == "own" and camera_model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
         raise WildsplatError(f"--engine own estimates SIMPLE_RADIAL or SIMPLE_PINHOLE cameras, not {camera_model}")
     own_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE"] = "SIMPLE_RADIAL"
@@ -91,6 +89,8 @@ def _print_summary(summary: dict[str, object], out: Path) -> None:
         print(f"\n{name}")
         for row in rows:
             print(f"  {row[0]:<45} {row[1]}")
+    for hint in summary.get("hints", []):  # type: ignore[attr-defined]
+        print(f"\nhint: {hint}")
     print(f"\nrun folder: {out}\nreport: {out / 'report.html'}")
 
 
@@ -102,17 +102,19 @@ def demo(out: Out = Path("demo_run"), views: int = 16, quiet: bool = False) -> N
         views: Number of synthetic views on the orbit.
         quiet: No progress bars.
     """
-    with _fresh_output(out):
+    check_range("views", views, 3)
+    with open_run(out) as run:
         scene_dir = out / "scene"
         cfg = SceneConfig(num_views=views)
         if (
             not (scene_dir / "scene.json").exists()
             or json.loads((scene_dir / "scene.json").read_text()).get("num_views") != views
         ):
-            write_scene(scene_dir, cfg, progress=not quiet)
+            with run.writing(scene_dir):
+                write_scene(scene_dir, cfg, progress=not quiet)
         reference = ReferenceSpec(scene_dir / "transforms.json")
-        summary = run_pipeline(scene_dir / "images", out, RunConfig(), reference, scene_dir / "masks", progress=not quiet)
-        RunFolder(out).update_summary(command="demo")
+        summary = run_pipeline(scene_dir / "images", out, RunConfig(), reference, scene_dir / "masks", progress=not quiet,
+                               command="demo")  # fmt: skip
     _print_summary(summary, out)
 
 
@@ -132,6 +134,7 @@ def run(
     reference_crop: tuple[float, float] = (0.0, 0.0),
     reference_scale: float = 1.0,
     colmap_text: bool = False,
+    force: bool = False,
     quiet: bool = False,
 ) -> None:
     """Images or a video in, a splat-ready run folder with a report out.
@@ -152,12 +155,12 @@ def run(
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
         reference_scale: For cameras.npz: scale from original to reference_images.
         colmap_text: Also write sparse/0 as text.
+        force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
     cfg = _run_config(engine, max_size, fps, camera_model, camera_mode, threads, features, colmap_text)
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
-    with _fresh_output(out):
-        summary = run_pipeline(input, out, cfg, ref, masks, progress=not quiet)
+    summary = run_pipeline(input, out, cfg, ref, masks, progress=not quiet, force=force)
     _print_summary(summary, out)
 
 
@@ -171,6 +174,7 @@ def sfm(
     camera_mode: CameraMode = "single",
     threads: int = -1,
     features: Features = "auto",
+    force: bool = False,
     quiet: bool = False,
 ) -> None:
     """Cameras and a sparse cloud from images or a video, exported as a run folder.
@@ -185,12 +189,11 @@ def sfm(
         camera_mode: One camera for all images (one per image size), or one per image.
         threads: Threads for the camera solver (-1: all cores).
         features: Local features of --engine own (auto: ASIFT up to 12 images, else SIFT).
+        force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
     cfg = _run_config(engine, max_size, fps, camera_model, camera_mode, threads, features)
-    with _fresh_output(out):
-        summary = run_pipeline(input, out, cfg, progress=not quiet)
-        RunFolder(out).update_summary(command="sfm")
+    summary = run_pipeline(input, out, cfg, progress=not quiet, force=force, command="sfm")
     _print_summary(summary, out)
 
 
@@ -216,6 +219,7 @@ def pointmap(
     reference_crop: tuple[float, float] = (0.0, 0.0),
     reference_scale: float = 1.0,
     threads: int = -1,
+    force: bool = False,
     quiet: bool = False,
 ) -> None:
     """Cameras and a dense cloud without SfM: pairwise pointmaps + global alignment (DUSt3R-style).
@@ -244,25 +248,26 @@ def pointmap(
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
         reference_scale: For cameras.npz: scale from original to reference_images.
         threads: Threads for stereo matching and PyTorch (-1: all cores).
+        force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
     if source == "dust3r":  # before any work: the weights are the one thing we cannot make
         from wildsplat.pointmap.dust3r import resolve_checkpoint
 
         checkpoint = str(resolve_checkpoint(checkpoint))
-    if align_size < 16:
-        raise WildsplatError(f"--align-size must be at least 16, not {align_size}")
-    if focal is not None and focal <= 0:
-        raise WildsplatError(f"--focal must be positive, not {focal}")
+    _check_threads(threads)
+    check_range("align_size", align_size, 16)
+    check_range("focal", focal, 0, low_open=True)
+    check_range("iterations", iterations, 1)
+    check_range("min_confidence", min_confidence, 0)
     cores = threads if threads > 0 else (os.cpu_count() or 1)
     cfg = PointmapConfig(source=source, graph=graph, align=AlignConfig(iterations=iterations, threads=threads),
                          align_size=align_size, min_confidence=min_confidence, checkpoint=checkpoint, device=device,
                          precision=precision, stereo=StereoConfig(threads=cores), focal=focal,
                          refine=RefineConfig(enabled=not no_refine))  # fmt: skip
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
-    with _fresh_output(out):
-        summary = run_pointmap_pipeline(input, out, cfg, IngestConfig(max_size=max_size, fps=fps), ref, masks,
-                                        None if no_clean else CleanConfig(), progress=not quiet)  # fmt: skip
+    summary = run_pointmap_pipeline(input, out, cfg, IngestConfig(max_size=max_size, fps=fps), ref, masks,
+                                    None if no_clean else CleanConfig(), progress=not quiet, force=force)  # fmt: skip
     _print_summary(summary, out)
 
 
@@ -284,10 +289,13 @@ def eval(
         reference_scale: For cameras.npz: scale from original to reference_images.
         json_output: Print the metrics as JSON.
     """
-    est = load_run_model(run_dir)
     spec = ReferenceSpec(reference, reference_images, reference_crop, reference_scale)
-    target = RunFolder(run_dir if (run_dir / "sparse").is_dir() else run_dir.parent)
-    metrics = evaluate(target, est, spec)
+    est = load_run_model(run_dir)
+    if RunFolder(run_dir).is_run_folder:  # the metrics join its summary; a plain COLMAP folder is only read
+        with open_run(run_dir, spec.paths(), existing=True) as run:
+            metrics = evaluate(run, est, spec)
+    else:
+        metrics = evaluate(None, est, spec)
     if json_output:
         print(json.dumps(metrics, indent=2))
         return
@@ -311,16 +319,8 @@ def export_cmd(
         colmap_text: Also write sparse/0 as text.
         quiet: No progress bars.
     """
-    run = RunFolder(run_dir)
-    source = run.cameras if run.cameras.is_dir() else run.sparse
-    rec = read_model(source)
-    image_dir = run.input if run.input.is_dir() else run.images
-    target = out or run_dir
-    with _fresh_output(target):
-        export(
-            rec, image_dir, target, ExportConfig(colmap_text=colmap_text), run.masks if run.masks.is_dir() else None, not quiet
-        )
-    print(f"exported {len(rec.images)} cameras to {target}")
+    rec = export_run(run_dir, out, ExportConfig(colmap_text=colmap_text), not quiet)
+    print(f"exported {len(rec.images)} cameras to {out or run_dir}")
 
 
 def clean(
@@ -346,12 +346,15 @@ def clean(
         voxel: Voxel size for downsampling in scene units (0: off).
     """
     cfg = CleanConfig(dilate=dilate, sor_k=sor_k, sor_std=sor_std, adaptive=adaptive, radius=radius, voxel=voxel)
-    run = RunFolder(run_dir)
-    rec = load_run_model(run_dir)
-    result = stage_clean(run, rec, cfg, masks)
+    mask_folder = None if masks in (None, "auto", "none") else Path(masks)
+    if mask_folder is not None and mask_folder.resolve() == RunFolder(run_dir).masks.resolve():
+        mask_folder = None  # the run's own masks/: cleaning reads it and writes elsewhere
+    with open_run(run_dir, [mask_folder], existing=True) as run:
+        rec = load_run_model(run_dir)
+        result = stage_clean(run, rec, cfg, masks)
+        write_run_report(run, rec)
     for stage, points, removed in removal_table(result.counts):
         print(f"  {stage:<14} {points:>10}  {removed:6.2f}% removed")
-    write_run_report(run, rec)
 
 
 def train(
@@ -390,7 +393,8 @@ def train(
         test_every: Every n-th image is held out for evaluation (0: none).
         mesh: 2dgs: fuse the rendered depths of the training views into a mesh (TSDF, needs wildsplat[mesh]).
         mesh_voxels: TSDF voxels across the fused depth range (twice the scene extent).
-        resume: Continue from splats/checkpoint.pt.
+        resume: Continue the run in splats/checkpoint.pt with its own settings (iterations, schedule, resolution,
+            budgets); only --threads and --device apply.
         device: auto: CUDA through gsplat when PyTorch sees a GPU and gsplat is installed, else the CPU kernels.
         threads: Threads for the rasterizer and PyTorch (-1: all cores).
         quiet: No progress bar.
@@ -399,20 +403,20 @@ def train(
     from wildsplat.splat.train import TrainConfig, resolve_config  # PyTorch and numba load only for training
     from wildsplat.splat.train import train as train_splats
 
-    if not 0 <= sh_degree <= 3:
-        raise WildsplatError(f"--sh-degree must be 0 to 3, not {sh_degree}")
-    if mesh_voxels < 16:
-        raise WildsplatError(f"--mesh-voxels must be at least 16, not {mesh_voxels}")
+    _check_threads(threads)
+    check_range("mesh_voxels", mesh_voxels, 16)
     cfg = TrainConfig(model=model, iterations=iterations, resolution=resolution, init_gaussians=init_gaussians,
                       max_gaussians=max_gaussians, sh_degree=sh_degree, test_every=test_every, threads=threads,
                       device=device)  # fmt: skip
     cfg = resolve_config(cfg, None if preset == "none" else preset)
-    run = RunFolder(run_dir)
-    result = train_splats(run_dir, cfg, resume=resume, progress=not quiet, mesh=MeshConfig(voxels=mesh_voxels) if mesh else None)
-    run.update_summary(train=result.metrics, timings={f"train.{k}": v for k, v in result.timings.items()},
-                       parameters={"train": cfg})  # fmt: skip
-    if (run_dir / "sparse" / "0").is_dir():
-        write_run_report(run, load_run_model(run_dir))
+    with open_run(run_dir, existing=True) as run:
+        result = train_splats(
+            run_dir, cfg, resume=resume, progress=not quiet, mesh=MeshConfig(voxels=mesh_voxels) if mesh else None
+        )
+        run.update_summary(train=result.metrics, timings={f"train.{k}": v for k, v in result.timings.items()},
+                           parameters={"train": result.config})  # fmt: skip
+        if run.sparse.is_dir():
+            write_run_report(run, load_run_model(run_dir))
     test = result.metrics["test"]
     split = "held-out" if test["held_out"] else "training"
     print(f"{result.metrics['gaussians']} Gaussians, {split} PSNR {test['psnr']:.2f} dB, SSIM {test['ssim']:.4f}")
@@ -443,7 +447,42 @@ COMMANDS: dict[str, Callable[..., None]] = {
 }
 
 
+def _deferred(command: Callable[..., None]) -> Callable[..., Callable[[], None]]:
+    """``command`` with its call put off: tyro parses the arguments, ``main`` runs it after."""
+
+    @functools.wraps(command)
+    def parse_only(*args: Any, **kwargs: Any) -> Callable[[], None]:
+        return functools.partial(command, *args, **kwargs)
+
+    return parse_only
+
+
+def usage_error(text: str) -> str:
+    """One line from tyro's boxed usage message (UTF-8 or ASCII boxes): its first sentence, the
+    options it lists and where the help is."""
+    sections: list[list[str]] = [[]]
+    for raw in text.splitlines()[1:]:  # the first line is the box's title
+        stripped = raw.strip()
+        inner = raw.rstrip()[raw.index("│") + 1 : -1] if stripped.startswith("│") else raw.rstrip()
+        if stripped and set(stripped) <= set("│╭╮╰╯─- "):  # a rule: the next section starts
+            sections.append([])
+        elif inner.strip():
+            sections[-1].append(inner)
+    body = next((section for section in sections if section), [])
+    help_hint = next((m.group(1) for ln in text.splitlines() if (m := re.search(r"(wildsplat[\w -]*--help)", ln))),
+                     "wildsplat --help")  # fmt: skip
+    if not body:
+        return f"invalid arguments (see {help_hint})"
+    indents = [len(b) - len(b.lstrip()) for b in body]
+    listed = [b.strip() for b, indent in zip(body[1:], indents[1:], strict=True) if indent == min(indents[1:])]
+    return f"{' '.join([body[0].strip(), ', '.join(listed)]).strip()} (see {help_hint})"
+
+
 def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if args in (["--version"], ["-V"]):
+        print(f"wildsplat {library_versions().get('wildsplat', '?')}")
+        return 0
     logging.basicConfig(level=logging.INFO, format="wildsplat: %(message)s", stream=sys.stderr)
     logging.getLogger("matplotlib").setLevel(logging.WARNING)
     logging.getLogger("PIL").setLevel(logging.WARNING)
@@ -453,22 +492,60 @@ def main(argv: list[str] | None = None) -> int:
         pycolmap.logging.minloglevel = 2 if not os.environ.get("WILDSPLAT_VERBOSE") else 0
     except ImportError:
         pass
+    interrupt.install()
+    captured = io.StringIO()
+    columns = os.environ.get("COLUMNS")
     try:
-        tyro.extras.subcommand_cli_from_dict(COMMANDS, prog="wildsplat", args=argv)
+        if not {"-h", "--help"} & set(args):  # an error is one line: tyro wraps its boxes at the terminal's width
+            os.environ["COLUMNS"] = "1000"
+        with redirect_stderr(captured):
+            command = tyro.extras.subcommand_cli_from_dict(
+                {name: _deferred(f) for name, f in COMMANDS.items()}, prog="wildsplat", args=args
+            )
+    except SystemExit as exc:
+        if exc.code in (0, None):
+            sys.stderr.write(captured.getvalue())
+            return 0
+        print(f"wildsplat: error: {usage_error(captured.getvalue())}", file=sys.stderr)
+        return 2
+    finally:
+        if columns is None:
+            os.environ.pop("COLUMNS", None)
+        else:
+            os.environ["COLUMNS"] = columns
+    try:
+        command()
     except WildsplatError as exc:
         print(f"wildsplat: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("wildsplat: interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:  # a bug, not bad input: one line, and the traceback on request
-        if os.environ.get("WILDSPLAT_DEBUG"):
-            raise
-        print(
-            f"wildsplat: internal error: {type(exc).__name__}: {exc} (set WILDSPLAT_DEBUG=1 for the traceback)", file=sys.stderr
-        )
-        return 1
+    except OSError as exc:
+        if exc.errno not in _ENVIRONMENT_ERRNOS:
+            return _internal_error(exc)
+        where = "" if exc.filename is None else f": {exc.filename}"
+        print(f"wildsplat: error: {exc.strerror}{where}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        if interrupt.is_interrupt(exc):
+            print("wildsplat: interrupted", file=sys.stderr)
+            return 130
+        return _internal_error(exc)
     return 0
+
+
+_ENVIRONMENT_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ENOTDIR, errno.EISDIR,
+                       errno.EEXIST, errno.ENAMETOOLONG, errno.EMFILE}  # fmt: skip
+"""Errors of the machine or the paths given (full disk, read-only, permissions), not of wildsplat."""
+
+
+def _internal_error(exc: BaseException) -> int:
+    """A bug, not bad input: one line, and the traceback on request."""
+    if os.environ.get("WILDSPLAT_DEBUG"):
+        raise exc
+    print(f"wildsplat: internal error: {type(exc).__name__}: {exc} (set WILDSPLAT_DEBUG=1 for the traceback)", file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":

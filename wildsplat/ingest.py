@@ -1,10 +1,13 @@
 """Input: an image folder or a video, turned into working-resolution images and focal priors.
 
-Images are read with EXIF orientation applied, resized so the long side is ``max_size``
-(Lanczos, never enlarged), and written to ``OUT/input/`` with ``ingest.json`` that maps every
-working image back to its source file and original resolution. Video frames are sampled at
-``fps`` per second, keeping the sharpest frame (variance of the Laplacian) of each window and
-dropping windows whose best frame is still blurry.
+Images are read with EXIF orientation applied, converted to 8-bit RGB from any mode Pillow
+reads (16-bit and float greyscale scaled to their range, alpha composited over black, palette
+and CMYK through Pillow), resized so the long side is ``max_size`` (Lanczos, never enlarged), and
+written to ``OUT/input/`` with ``ingest.json`` that maps every working image back to its source
+file and original resolution. A JPEG or PNG keeps its name; other formats become
+``<stem>.png`` (``<name>.png`` when that is taken). Video frames are sampled at ``fps`` per
+second, turned upright by the stream's display matrix, keeping the sharpest frame (variance of
+the Laplacian) of each window and dropping windows whose best frame is still blurry.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +27,7 @@ from PIL import ExifTags, ImageOps, UnidentifiedImageError
 from PIL import Image as PILImage
 from tqdm import tqdm
 
-from wildsplat.errors import WildsplatError
+from wildsplat.errors import WildsplatError, check_range
 from wildsplat.io.atomic import atomic_dir
 
 log = logging.getLogger(__name__)
@@ -42,6 +46,16 @@ class IngestConfig:
     median sharpness of all windows."""
     max_frames: int = 300
     """Upper bound on frames taken from one video."""
+    max_pixels: int = 150_000_000
+    """Images with more pixels are skipped, with the reason (decoding one takes 3 bytes a pixel).
+    A JPEG counts at the reduced scale its decoder can read it at for ``max_size``."""
+
+    def __post_init__(self) -> None:
+        check_range("max_size", self.max_size, 0)
+        check_range("fps", self.fps, 0, low_open=True)
+        check_range("blur_ratio", self.blur_ratio, 0, 1)
+        check_range("max_frames", self.max_frames, 1)
+        check_range("max_pixels", self.max_pixels, 1)
 
 
 @dataclass
@@ -85,11 +99,9 @@ class IngestResult:
         return cls(imgs, list(data["skipped"]), duplicates, str(data["source"]))
 
     def focal_prior(self) -> float | None:
-        """Median EXIF focal over images, when every image has one."""
-        priors = [i.focal_prior for i in self.images]
-        if not priors or any(p is None for p in priors):
-            return None
-        return float(np.median([p for p in priors if p is not None]))
+        """Median EXIF focal over the images that have one (None when none has)."""
+        priors = [i.focal_prior for i in self.images if i.focal_prior is not None]
+        return float(np.median(priors)) if priors else None
 
 
 def default_focal(width: int, height: int) -> float:
@@ -97,13 +109,14 @@ def default_focal(width: int, height: int) -> float:
     return 1.2 * max(width, height)
 
 
-def exif_focal_px(img: PILImage.Image) -> float | None:
-    """Focal length in pixels from the 35 mm equivalent focal length in EXIF.
+def exif_focal_px(img: PILImage.Image, size: tuple[int, int] | None = None) -> float | None:
+    """Focal length in pixels of ``size`` (default: the image's) from the 35 mm equivalent focal
+    length in EXIF.
 
     The 35 mm equivalent is defined on the diagonal of the 36 x 24 mm frame, so
     ``f_px = f35 / 43.27 * diagonal_px``; the diagonal does not change with EXIF orientation.
     """
-    width, height = img.size
+    width, height = size or img.size
     exif = img.getexif()
     sub = exif.get_ifd(ExifTags.IFD.Exif)
     f35 = sub.get(ExifTags.Base.FocalLengthIn35mmFilm)
@@ -113,7 +126,7 @@ def exif_focal_px(img: PILImage.Image) -> float | None:
     return float(f35) / float(np.hypot(36.0, 24.0)) * diag_px
 
 
-def sharpness(gray: NDArray[np.uint8]) -> float:
+def sharpness(gray: NDArray[Any]) -> float:
     """Variance of the Laplacian: higher is sharper."""
     return float(cv2.Laplacian(gray, cv2.CV_64F).var())
 
@@ -126,11 +139,33 @@ def _resize(img: PILImage.Image, max_size: int) -> PILImage.Image:
     return img.resize((max(1, round(w * s)), max(1, round(h * s))), PILImage.Resampling.LANCZOS)
 
 
+def to_rgb(img: PILImage.Image) -> PILImage.Image:
+    """8-bit RGB from any mode Pillow reads. ``convert("RGB")`` clips 16-bit and float greyscale
+    (a 16-bit photo turns white), so those are scaled from their range first: 16-bit by 1/257,
+    32-bit integers by their bit depth's range, floats from [0, 1] when they lie there. Alpha is
+    composited over black, the background the splat trainers render on."""
+    if img.mode in ("I", "I;16", "I;16B", "I;16L", "I;16N", "F"):
+        a = np.asarray(img, dtype=np.float64)
+        if img.mode == "F":
+            top = 1.0 if np.nanmax(a, initial=0.0) <= 1.0 else 255.0
+        else:
+            top = 65535.0 if img.mode.startswith("I;16") or np.max(a, initial=0) > 255 else 255.0
+        grey = np.clip(np.nan_to_num(a) / top * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return PILImage.fromarray(grey, "L").convert("RGB")
+    if img.mode in ("RGBA", "LA", "PA", "RGBa", "La") or (img.mode == "P" and "transparency" in img.info):
+        rgba = img.convert("RGBA")
+        black = PILImage.new("RGBA", rgba.size, (0, 0, 0, 255))
+        return PILImage.alpha_composite(black, rgba).convert("RGB")
+    return img.convert("RGB")
+
+
 def _working_image(
-    img: PILImage.Image, f_exif: float | None, source: str, name: str, cfg: IngestConfig, out: Path
-) -> IngestedImage:
-    ow, oh = img.size
-    small = _resize(img.convert("RGB"), cfg.max_size)
+    img: PILImage.Image, f_exif: float | None, source: str, name: str, cfg: IngestConfig, out: Path,
+    original_size: tuple[int, int] | None = None,
+) -> IngestedImage:  # fmt: skip
+    """``original_size``: the size before a reduced decode (JPEG draft), when there was one."""
+    ow, oh = original_size or img.size
+    small = _resize(to_rgb(img), cfg.max_size)
     w, h = small.size
     sx, sy = w / ow, h / oh
     small.save(out / name, quality=95) if name.lower().endswith((".jpg", ".jpeg")) else small.save(out / name)
@@ -145,6 +180,39 @@ def _working_image(
     )
 
 
+def working_names(files: list[Path]) -> dict[Path, str]:
+    """A unique working name per file: JPEG and PNG files keep theirs; others become
+    ``<stem>.png``, or ``<name>.png`` when that is taken (``view.png``, ``view.tif``,
+    ``view.webp`` -> ``view.png``, ``view.tif.png``, ``view.webp.png``). Names are compared
+    without case, so the folder also works on case-insensitive file systems."""
+    kept = {p: p.name for p in files if p.suffix.lower() in (".jpg", ".jpeg", ".png")}
+    taken = {n.lower() for n in kept.values()}
+    names = dict(kept)
+    for p in files:
+        if p in names:
+            continue
+        for candidate in (f"{p.stem}.png", f"{p.name}.png", *(f"{p.name}.{k}.png" for k in range(2, 10_000))):
+            if candidate.lower() not in taken:
+                break
+        taken.add(candidate.lower())
+        names[p] = candidate
+    return names
+
+
+def _open_reduced(raw: PILImage.Image, cfg: IngestConfig) -> tuple[int, int]:
+    """Returns the full size. A JPEG over ``max_pixels`` is decoded at the smallest scale its
+    decoder offers that still gives ``max_size`` (Pillow's draft mode); any other image over
+    ``max_pixels`` raises ``WildsplatError``, before anything is decoded."""
+    full = raw.size
+    if full[0] * full[1] > cfg.max_pixels and raw.format == "JPEG" and cfg.max_size > 0:
+        scale = cfg.max_size / max(full)
+        raw.draft("RGB", (max(1, math.ceil(full[0] * scale)), max(1, math.ceil(full[1] * scale))))
+    w, h = raw.size
+    if w * h > cfg.max_pixels:
+        raise WildsplatError(f"{w}x{h} = {w * h / 1e6:.0f} MP, over the limit of {cfg.max_pixels / 1e6:.0f} MP")
+    return full
+
+
 def ingest_folder(folder: Path, out: Path, cfg: IngestConfig, progress: bool = True) -> IngestResult:
     if not folder.is_dir():
         raise WildsplatError(f"input folder {folder} does not exist")
@@ -152,22 +220,38 @@ def ingest_folder(folder: Path, out: Path, cfg: IngestConfig, progress: bool = T
     if not files:
         raise WildsplatError(f"input folder {folder} is empty")
     result = IngestResult([], source=str(folder.resolve()))
+    names = working_names(files)
     seen: dict[str, str] = {}
-    for p in tqdm(files, desc="read images", disable=not progress):
-        digest = hashlib.sha1(p.read_bytes()).hexdigest()
-        try:
-            with PILImage.open(p) as raw:
-                raw.load()
-                if digest in seen:
-                    result.duplicates.append((p.name, seen[digest]))
-                    continue
-                seen[digest] = p.name
-                name = p.name if p.suffix.lower() in (".jpg", ".jpeg", ".png") else p.stem + ".png"
-                img = ImageOps.exif_transpose(raw)
-                result.images.append(_working_image(img, exif_focal_px(raw), str(p.resolve()), name, cfg, out))
-        except (UnidentifiedImageError, OSError, SyntaxError):
-            result.skipped.append(f"{p.name} (not a readable image)")
+    # Our own limit (max_pixels, checked before decoding) replaces Pillow's, which refuses a
+    # 200 MP JPEG before draft mode could read it at a small scale.
+    bomb_limit, PILImage.MAX_IMAGE_PIXELS = PILImage.MAX_IMAGE_PIXELS, None
+    try:
+        for p in tqdm(files, desc="read images", disable=not progress):
+            _read_one(p, names[p], seen, result, cfg, out)
+    finally:
+        PILImage.MAX_IMAGE_PIXELS = bomb_limit
     return result
+
+
+def _read_one(p: Path, name: str, seen: dict[str, str], result: IngestResult, cfg: IngestConfig, out: Path) -> None:
+    """Read one image file into ``result``: used, a duplicate, or skipped with the reason."""
+    digest = hashlib.sha1(p.read_bytes()).hexdigest()
+    if digest in seen:
+        result.duplicates.append((p.name, seen[digest]))
+        return
+    try:
+        with PILImage.open(p) as raw:
+            full = _open_reduced(raw, cfg)
+            raw.load()
+            seen[digest] = p.name
+            img = ImageOps.exif_transpose(raw)
+            size = full if img.size == raw.size else (full[1], full[0])  # EXIF orientation may swap the sides
+            focal = exif_focal_px(raw, full)
+            result.images.append(_working_image(img, focal, str(p.resolve()), name, cfg, out, size))
+    except WildsplatError as exc:
+        result.skipped.append(f"{p.name} ({exc})")
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+        result.skipped.append(f"{p.name} (not a readable image)")
 
 
 def ingest_video(path: Path, out: Path, cfg: IngestConfig, progress: bool = True) -> IngestResult:
@@ -179,6 +263,7 @@ def ingest_video(path: Path, out: Path, cfg: IngestConfig, progress: bool = True
         raise WildsplatError(f"cannot open video {path}: {exc}") from None
     # Per window of 1/fps seconds keep the sharpest frame.
     best: dict[int, tuple[float, NDArray[np.uint8], float]] = {}
+    decoded = 0
     try:
         with container:
             stream = container.streams.video[0]
@@ -188,7 +273,11 @@ def ingest_video(path: Path, out: Path, cfg: IngestConfig, progress: bool = True
                 window = int(frame.time * cfg.fps)
                 if window >= cfg.max_frames:
                     break
-                rgb = frame.to_ndarray(format="rgb24")
+                # The display matrix turns the stored frame counterclockwise (a portrait phone video
+                # stores landscape pixels with -90 or 90 degrees).
+                stored: NDArray[np.uint8] = frame.to_ndarray(format="rgb24")
+                rgb: NDArray[np.uint8] = np.ascontiguousarray(np.rot90(stored, k=round(frame.rotation / 90) % 4))
+                decoded += 1
                 gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
                 score = sharpness(cv2.resize(gray, (0, 0), fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA))
                 if window not in best or score > best[window][0]:
@@ -208,6 +297,8 @@ def ingest_video(path: Path, out: Path, cfg: IngestConfig, progress: bool = True
         item = _working_image(PILImage.fromarray(rgb), None, f"{path.resolve()}@{time:.3f}s", name, cfg, out)
         item.sharpness = score
         result.images.append(item)
+    log.info("video: %d frames decoded, %d windows of 1/%g s, kept %d sharp frames (%d blurry dropped)", decoded, len(best),
+             cfg.fps, len(result.images), len(result.skipped))  # fmt: skip
     return result
 
 

@@ -1,9 +1,10 @@
-"""The run folder: its layout, ``summary.json`` and the bookkeeping that lets reruns skip
-finished stages.
+"""The run folder: its layout, ownership, lock, ``summary.json`` and the bookkeeping that lets
+reruns skip finished stages.
 
 Layout (see docs/ARCHITECTURE.md)::
 
     OUT/
+      .wildsplat-run.json  the marker: version, input, finished stages, every file wildsplat wrote
       input/           working-resolution images and ingest.json (the ingest stage)
       cameras/         the camera solver's own model, distortion included (COLMAP binary)
       images/          undistorted images that sparse/0 describes
@@ -14,22 +15,43 @@ Layout (see docs/ARCHITECTURE.md)::
       transforms.json  the same cameras for nerfstudio
       summary.json     parameters, versions, timings, counts, metrics
       report.md, report.html, report/
+
+Ownership: wildsplat writes, replaces and deletes only files it made. A folder without the marker
+is a run folder only while it is empty; every stage declares the paths it writes
+(``RunFolder.writing``), which are checked before and recorded after. Inputs (photos, masks,
+references) are never written: an output that would land on one is refused before any work.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import functools
 import hashlib
 import json
+import logging
+import os
 import platform
+import shutil
+import sys
+import time
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, is_dataclass
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from wildsplat.io.atomic import write_text
+from wildsplat.errors import WildsplatError
+from wildsplat.io.atomic import file_mode, is_temporary, write_text
 
-_STATE = ".wildsplat-stages.json"
+log = logging.getLogger(__name__)
+
+MARKER = ".wildsplat-run.json"
+LOCK = ".wildsplat.lock"
+OUTPUTS = ("input", "cameras", "images", "masks", "masks_auto", "sparse", "splats", "points3D.ply", "points3D.raw.ply",
+           "transforms.json", "summary.json", "report.md", "report.html", "report")  # fmt: skip
+"""Top-level names of a run folder's outputs: an input found there would be overwritten."""
 
 
 @functools.cache
@@ -62,6 +84,16 @@ def params_key(params: Any) -> str:
     return hashlib.sha1(json.dumps(_jsonable(params), sort_keys=True).encode()).hexdigest()
 
 
+def _files_under(path: Path) -> Iterator[Path]:
+    """``path`` itself when it is a file (or a link), else every file below it."""
+    if path.is_symlink() or path.is_file():
+        yield path
+    elif path.is_dir():
+        for p in sorted(path.rglob("*")):
+            if p.is_symlink() or not p.is_dir():
+                yield p
+
+
 class RunFolder:
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
@@ -70,33 +102,125 @@ class RunFolder:
     cameras = property(lambda self: self.root / "cameras")
     images = property(lambda self: self.root / "images")
     masks = property(lambda self: self.root / "masks")
+    masks_auto = property(lambda self: self.root / "masks_auto")
     sparse = property(lambda self: self.root / "sparse" / "0")
+    splats = property(lambda self: self.root / "splats")
     ply = property(lambda self: self.root / "points3D.ply")
     raw_ply = property(lambda self: self.root / "points3D.raw.ply")
     transforms = property(lambda self: self.root / "transforms.json")
     summary_path = property(lambda self: self.root / "summary.json")
+    marker = property(lambda self: self.root / MARKER)
+
+    @property
+    def is_run_folder(self) -> bool:
+        return self.marker.is_file()
+
+    # ------------------------------------------------------------------ the marker
+
+    def _state(self) -> dict[str, Any]:
+        if not self.marker.exists():
+            return {"wildsplat": library_versions().get("wildsplat", "?"), "input": None, "stages": {}, "files": []}
+        try:
+            state: dict[str, Any] = json.loads(self.marker.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            damaged = f"{self.marker} is damaged: remove it only if the folder holds wildsplat's outputs alone"
+            raise WildsplatError(damaged) from None
+        return state
+
+    def _save_state(self, state: dict[str, Any]) -> None:
+        state["wildsplat"] = library_versions().get("wildsplat", "?")
+        write_text(self.marker, json.dumps(state, indent=1))
+
+    def claim(self, source: Path | None = None, force: bool = False) -> None:
+        """Write the marker (the folder must be this process's, see ``open_run``); refuse a run
+        folder of another input unless ``force``."""
+        state = self._state()
+        if source is not None:
+            new = str(source.resolve())
+            if state["input"] not in (None, new) and not force:
+                raise WildsplatError(f"{self.root} is the run folder of {state['input']}: pass --force to replace its outputs "
+                                     f"with a run of {new}, or choose another output folder")  # fmt: skip
+            state["input"] = new
+        self._save_state(state)
+
+    # ------------------------------------------------------------------ ownership
+
+    def owned(self) -> set[str]:
+        return set(self._state()["files"])
+
+    def _rel(self, path: Path) -> str:
+        return path.relative_to(self.root).as_posix()
+
+    def check_writable(self, *paths: Path) -> None:
+        """Refuse, naming the file, when any of ``paths`` holds a file wildsplat did not write."""
+        owned = self.owned()
+        for path in paths:
+            for f in _files_under(path):
+                rel = self._rel(f)
+                if rel not in owned and not any(is_temporary(part) for part in Path(rel).parts):
+                    raise WildsplatError(f"{f} is in the way: wildsplat did not write it and never replaces a file it did "
+                                         f"not make; move it out of {self.root}, or choose another output folder")  # fmt: skip
+
+    def record(self, *paths: Path) -> None:
+        """Record the files now under ``paths`` as wildsplat's (and forget those that are gone)."""
+        state = self._state()
+        files = set(state["files"])
+        for path in paths:
+            rel = self._rel(path)
+            files = {f for f in files if f != rel and not f.startswith(rel + "/")}
+            files.update(self._rel(f) for f in _files_under(path))
+        state["files"] = sorted(files)
+        self._save_state(state)
+
+    @contextlib.contextmanager
+    def writing(self, *paths: Path) -> Iterator[None]:
+        """The block writes ``paths`` (files or folders): checked before, recorded after, also
+        when the block fails (its atomic writes leave only whole files)."""
+        self.check_writable(*paths)
+        try:
+            yield
+        finally:
+            self.record(*paths)
+
+    def remove_own(self) -> None:
+        """Delete every file wildsplat wrote here, the folders that leaves empty, and the marker."""
+        owned = self.owned()
+        folders: set[Path] = set()
+        for rel in owned:
+            path = self.root / rel
+            path.unlink(missing_ok=True)
+            folders.update(p for p in path.parents if p != self.root and self.root in p.parents)
+        for entry in self.root.iterdir():
+            if is_temporary(entry.name):
+                shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
+        for folder in sorted(folders, key=lambda p: len(p.parts), reverse=True):
+            with contextlib.suppress(OSError):  # not empty: it holds something that is not ours
+                folder.rmdir()
+        self.marker.unlink(missing_ok=True)
 
     # ------------------------------------------------------------------ stage bookkeeping
 
-    def _state(self) -> dict[str, Any]:
-        path = self.root / _STATE
-        return json.loads(path.read_text()) if path.exists() else {}
+    @staticmethod
+    def _key(state: dict[str, Any], params: Any, after: Sequence[str]) -> str | None:
+        """A stage's key covers its parameters and the keys of the stages it reads from, so a
+        changed early parameter can never leave a later stage marked finished."""
+        deps = [state["stages"].get(d) for d in after]
+        return None if None in deps else params_key({"params": params, "after": deps})
 
-    def is_done(self, stage: str, params: Any, outputs: list[Path]) -> bool:
-        """True when ``stage`` finished before with the same parameters and its outputs exist."""
-        entry = self._state().get(stage)
-        if entry is None:
-            return False
-        return bool(entry["params"] == params_key(params)) and all(p.exists() for p in outputs)
-
-    def mark_done(self, stage: str, params: Any) -> None:
+    def is_done(self, stage: str, params: Any, outputs: list[Path], after: Sequence[str] = ()) -> bool:
+        """True when ``stage`` finished before with the same parameters and inputs (the stages
+        ``after`` names) and its outputs exist."""
         state = self._state()
-        state[stage] = {"params": params_key(params)}
-        # Later stages depend on this one's output: their cached results no longer hold.
-        order = list(state)
-        for later in order[order.index(stage) + 1 :]:
-            del state[later]
-        write_text(self.root / _STATE, json.dumps(state, indent=2))
+        key = self._key(state, params, after)
+        return key is not None and state["stages"].get(stage) == key and all(p.exists() for p in outputs)
+
+    def mark_done(self, stage: str, params: Any, after: Sequence[str] = ()) -> None:
+        state = self._state()
+        key = self._key(state, params, after)
+        if key is None:
+            raise RuntimeError(f"stage {stage} finished before the stages it reads from: {', '.join(after)}")
+        state["stages"][stage] = key
+        self._save_state(state)
 
     # ------------------------------------------------------------------ summary.json
 
@@ -112,5 +236,140 @@ class RunFolder:
                 summary[key].update(value)
             else:
                 summary[key] = value
-        write_text(self.summary_path, json.dumps(summary, indent=2))
+        with self.writing(self.summary_path):
+            write_text(self.summary_path, json.dumps(summary, indent=2))
         return summary
+
+
+# ---------------------------------------------------------------------- opening a run folder
+
+_HELD: dict[str, int] = {}
+"""Run folders this process holds the lock of (resolved path -> lock file descriptor)."""
+
+
+def guard_inputs(root: Path, inputs: Iterable[Path]) -> None:
+    """Refuse an output folder that would write on an input: the input itself, a folder inside
+    it, or a run folder whose outputs would land on it (``-o scene`` for ``scene/images``)."""
+    out = root.resolve()
+    for given in inputs:
+        path = given.resolve()
+        if out == path or path in out.parents:
+            where = "is" if out == path else "is inside"
+            raise WildsplatError(f"the output folder {root} {where} the input {given}: choose an output folder outside it")
+        if out in path.parents:
+            top = path.relative_to(out).parts[0]
+            if top in OUTPUTS:
+                raise WildsplatError(
+                    f"the input {given} is where the run folder {root} writes its {top}: wildsplat never "
+                    f"writes on its inputs; choose another output folder such as {root / 'wildsplat'}"
+                )
+
+
+def _check_claimable(root: Path) -> None:
+    if root.exists() and not root.is_dir():
+        raise WildsplatError(f"the output {root} is a file, not a folder: choose a folder")
+    if root.is_dir() and not (root / MARKER).exists():
+        if (root / ".wildsplat-stages.json").exists():
+            raise WildsplatError(f"{root} was made by a wildsplat before 0.2, which kept no list of the files it wrote: "
+                                 f"move out what you want to keep and delete it, or choose another output folder")  # fmt: skip
+        entries = sorted(p.name for p in root.iterdir() if p.name != LOCK)
+        if entries:
+            more = f" and {len(entries) - 1} more" if len(entries) > 1 else ""
+            raise WildsplatError(f"{root} is not a wildsplat run folder and holds {entries[0]}{more}: wildsplat writes only "
+                                 f"into a new or empty folder or one it made; choose another output folder")  # fmt: skip
+
+
+def _lock_holder(path: Path) -> str:
+    try:
+        info = json.loads(path.read_text())
+        started = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(info["started"]))
+        return f"process {info['pid']} on {info['host']} ({info['command']}, since {started})"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "another process"
+
+
+@contextlib.contextmanager
+def _locked(root: Path) -> Iterator[None]:
+    """An exclusive lock on ``root`` for this process (flock on ``.wildsplat.lock``: the kernel
+    drops it when a process dies, so a lock file left behind is stale by definition)."""
+    path = root / LOCK
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, file_mode())
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            if exc.errno not in (errno.EAGAIN, errno.EACCES):
+                raise
+            raise WildsplatError(f"{root} is in use by wildsplat {_lock_holder(path)}: wait for it to finish, "
+                                 f"or stop it") from None  # fmt: skip
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)  # the holder released and removed the file between our open and our lock
+    left = os.read(fd, 4096)
+    if left.strip():
+        log.warning("taking over the lock of %s: it ended without releasing it", _lock_holder(path))
+    info = {"pid": os.getpid(), "host": platform.node(), "started": time.time(), "command": " ".join(sys.argv[:3])}
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, json.dumps(info).encode(), 0)
+    key = str(root.resolve())
+    _HELD[key] = fd
+    try:
+        yield
+    finally:
+        del _HELD[key]
+        path.unlink(missing_ok=True)  # before unlocking: a waiter then sees the file is gone
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def open_run(
+    root: str | Path, inputs: Iterable[Path | None] = (), source: Path | None = None, force: bool = False,
+    existing: bool = False,
+) -> Iterator[RunFolder]:  # fmt: skip
+    """Open ``root`` for writing: check that no output lands on ``inputs``, that the folder is new,
+    empty or a run folder (``existing``: must already be one), take its lock, write the marker.
+
+    ``source`` is the input of the run: a run folder of another input is refused unless
+    ``force``. When the block fails (not when it is interrupted) in a folder this call created,
+    everything written there is removed again; an interrupted run keeps its finished stages.
+    Reentrant: a block inside another for the same folder shares its lock.
+    """
+    root = Path(root)
+    guard_inputs(root, [p for p in inputs if p is not None])
+    run = RunFolder(root)
+    if str(root.resolve()) in _HELD:
+        run.claim(source, force)
+        yield run
+        return
+    if existing and not run.is_run_folder:
+        what = "does not exist" if not root.exists() else "is not a wildsplat run folder"
+        raise WildsplatError(f"{root} {what}: make one with 'wildsplat run' or 'wildsplat sfm' first")
+    _check_claimable(root)
+    created = not root.exists()
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise WildsplatError(f"cannot create the output folder {root}: {exc.strerror}") from None
+    failed = False
+    try:
+        with _locked(root):
+            _check_claimable(root)  # again, now that no other wildsplat can write here
+            run.claim(source, force)
+            try:
+                yield run
+            except KeyboardInterrupt:
+                raise
+            except BaseException:
+                failed = True
+                if created:
+                    run.remove_own()
+                raise
+    finally:
+        if created and failed:
+            with contextlib.suppress(OSError):
+                root.rmdir()

@@ -25,6 +25,7 @@ from wildsplat.io.ply import write_cloud
 from wildsplat.io.transforms import write_transforms
 from wildsplat.pointmap import PairPointmaps
 from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
+from wildsplat.runfolder import open_run
 
 Array = NDArray[np.float64]
 
@@ -315,22 +316,20 @@ def write_training_run(
     scene = SyntheticScene(config)
     rec = scene.reconstruction
     rng = np.random.default_rng(seed)
-    out = Path(out)
-    with atomic_dir(out) as tmp:
-        (tmp / "images").mkdir()
+    with open_run(out) as run, run.writing(run.images, run.sparse, run.ply), atomic_dir(run.images) as images:
         xyz, rgb = [], []
         per_view = num_points // len(rec.images) + 1
         for iid, im in rec.images.items():
             cam = rec.cameras[im.camera_id]
             image, depth, _ = scene.render(iid)
-            cv2.imwrite(str(tmp / "images" / im.name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(images / im.name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
             rows, cols = np.nonzero(depth > 0)
             pick = rng.choice(len(rows), size=min(per_view, len(rows)), replace=False)
             px = np.stack([cols[pick] + 0.5, rows[pick] + 0.5], 1)
             xyz.append(im.backproject(cam, px, depth[rows[pick], cols[pick]]))
             rgb.append(image[rows[pick], cols[pick]])
-        write_model(rec, tmp / "sparse" / "0")
-        write_cloud(tmp / "points3D.ply", DenseCloud(np.concatenate(xyz).astype(np.float32), np.concatenate(rgb)))
+        write_model(rec, run.sparse)
+        write_cloud(run.ply, DenseCloud(np.concatenate(xyz).astype(np.float32), np.concatenate(rgb)))
     return scene
 
 

@@ -6,6 +6,7 @@ two objects of the same type. ``read_reference`` picks the reader from the path.
 
 from __future__ import annotations
 
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -52,9 +53,9 @@ def read_idr_cameras(
     path = Path(path)
     image_dir = Path(image_dir)
     try:
-        data = dict(np.load(path))
-    except (OSError, ValueError) as exc:
-        raise WildsplatError(f"{path}: not a readable .npz ({exc})") from None
+        data = dict(np.load(path, allow_pickle=False))
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # NumPy's own message speaks of allow_pickle
+        raise WildsplatError(f"{path} is not a NumPy .npz archive (expected world_mat_i / scale_mat_i arrays)") from None
     names = sorted_image_names(image_dir)
     n = sum(1 for k in data if k.startswith("world_mat_") and not k.startswith("world_mat_inv"))
     if n == 0:
@@ -88,9 +89,9 @@ def read_llff_poses(path: str | Path, image_dir: str | Path) -> Reconstruction:
     path = Path(path)
     image_dir = Path(image_dir)
     try:
-        arr = np.load(path)
-    except (OSError, ValueError) as exc:
-        raise WildsplatError(f"{path}: not a readable .npy ({exc})") from None
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError):
+        raise WildsplatError(f"{path} is not a NumPy .npy array (expected the (N, 17) poses_bounds array)") from None
     if arr.ndim != 2 or arr.shape[1] != 17:
         raise WildsplatError(f"{path}: expected an (N, 17) array, got {arr.shape}")
     names = sorted_image_names(image_dir)

@@ -480,7 +480,18 @@ def resolve_checkpoint(checkpoint: str | Path | None) -> str | Path:
     value = checkpoint if checkpoint is not None else os.environ.get(CHECKPOINT_ENV)
     if not value:
         raise WildsplatError(f"the DUSt3R source needs its weights: {GET_WEIGHTS}")
+    if not Path(value).exists() and not is_hub_id(str(value)):
+        raise WildsplatError(f"checkpoint {value} does not exist; {GET_WEIGHTS}")
     return value
+
+
+def is_hub_id(value: str) -> bool:
+    """``owner/name`` as the Hugging Face hub spells it; a path with a file suffix, or whose first
+    part is a local folder, is a mistyped local path instead."""
+    owner, _, name = value.partition("/")
+    return (value.count("/") == 1 and bool(owner) and bool(name) and not value.startswith((".", "~"))
+            and Path(name).suffix.lower() not in (".pth", ".pt", ".bin", ".safetensors", ".ckpt")
+            and not Path(owner).is_dir())  # fmt: skip
 
 
 def load_dust3r(checkpoint: str | Path, device: str | torch.device = "cpu") -> Dust3rNet:
@@ -492,7 +503,7 @@ def load_dust3r(checkpoint: str | Path, device: str | torch.device = "cpu") -> D
         kw, state = _read_pth(path)
     elif path.is_dir():
         kw, state = _read_hf(path)
-    elif str(checkpoint).count("/") == 1 and not str(checkpoint).startswith((".", "/", "~")):  # owner/name
+    elif is_hub_id(str(checkpoint)):
         kw, state = _read_hf(_hub_folder(str(checkpoint)))
     else:
         raise WildsplatError(f"checkpoint {checkpoint} does not exist; {GET_WEIGHTS}")

@@ -13,15 +13,14 @@ from __future__ import annotations
 import logging
 import math
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from tqdm import tqdm
 
 from wildsplat.ingest import default_focal
+from wildsplat.interrupt import thread_map
 from wildsplat.pointmap import PairPointmaps, SourceFrame
 from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL
 from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, detect_features, match_pairs, seed_opencv
@@ -199,10 +198,7 @@ class StereoSource:
         unordered = sorted({(min(p), max(p)) for p in pairs})
         out: dict[tuple[int, int], PairPointmaps] = {}
         self.dropped = {}
-        with ThreadPoolExecutor(max(cfg.threads, 1)) as pool:
-            results = list(
-                tqdm(pool.map(one, unordered), total=len(unordered), desc="dense stereo", disable=not progress, leave=False)
-            )
+        results = thread_map(one, unordered, cfg.threads, "dense stereo", progress)
         for p, res in zip(unordered, results, strict=True):
             if isinstance(res, str):
                 self.dropped[p] = res

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -19,9 +18,9 @@ from typing import Literal
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from tqdm import tqdm
 
 from wildsplat.errors import WildsplatError
+from wildsplat.interrupt import thread_map
 from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL
 
 log = logging.getLogger(__name__)
@@ -129,9 +128,7 @@ def _detect_all(
     kind = cfg.kind
     if kind == "auto":
         kind = "asift" if n <= cfg.asift_max_images else "sift"
-    with ThreadPoolExecutor(max(threads, 1)) as pool:
-        it = pool.map(lambda k: _detect(load(k), kind, cfg), range(n))
-        return list(tqdm(it, total=n, desc="features", disable=not progress, leave=False))
+    return thread_map(lambda k: _detect(load(k), kind, cfg), range(n), threads, "features", progress)
 
 
 def _ratio_mutual_brute(d1: NDArray[np.float32], d2: NDArray[np.float32], cfg: MatchConfig) -> NDArray[np.int64]:
@@ -261,14 +258,5 @@ def match_pairs(
     for i in sorted({k for p in pairs if matcher.uses_flann(*p) for k in p}):
         seed_opencv(i)
         matcher.flann(i)  # built up front: building indices from several threads is not safe
-    with ThreadPoolExecutor(max(threads, 1)) as pool:
-        results = list(
-            tqdm(
-                pool.map(lambda p: _match(matcher, p), pairs),
-                total=len(pairs),
-                desc="matching",
-                disable=not progress,
-                leave=False,
-            )
-        )
+    results = thread_map(lambda p: _match(matcher, p), pairs, threads, "matching", progress)
     return {p: m for p, m in zip(pairs, results, strict=True) if len(m) >= cfg.min_matches}

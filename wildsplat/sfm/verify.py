@@ -11,7 +11,6 @@ initial-pair choice checks.
 from __future__ import annotations
 
 import logging
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -20,6 +19,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from wildsplat.interrupt import thread_map
 from wildsplat.sfm.features import Features, Pair, seed_opencv
 
 log = logging.getLogger(__name__)
@@ -90,8 +90,7 @@ def verify_pairs(
         seed_opencv(*p)
         return verify_pair(features[p[0]], features[p[1]], matches[p], cfg)
 
-    with ThreadPoolExecutor(max(threads, 1)) as pool:
-        out = list(pool.map(one, pairs))
+    out = thread_map(one, pairs, threads)
     return {p: tv for p, tv in zip(pairs, out, strict=True) if tv is not None}
 
 

@@ -25,12 +25,14 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from wildsplat.clean import voxel_downsample
-from wildsplat.errors import WildsplatError
-from wildsplat.io.atomic import atomic_file
+from wildsplat.errors import WildsplatError, check_range
+from wildsplat.interrupt import deferred
+from wildsplat.io.atomic import atomic_dir, atomic_file
 from wildsplat.io.colmap import read_model
 from wildsplat.io.ply import read_cloud
 from wildsplat.metrics import psnr, ssim
 from wildsplat.reconstruction import DenseCloud, Reconstruction
+from wildsplat.runfolder import open_run
 from wildsplat.splat.gsplat_backend import available as gsplat_available
 from wildsplat.splat.gsplat_backend import gsplat
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
@@ -92,6 +94,18 @@ class TrainConfig:
     threads: int = -1
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """auto: CUDA through gsplat when both are there, else the CPU kernels."""
+    checkpoint_every_s: float = 300.0
+    """Seconds of training between two checkpoints (besides those at the evaluations, at the end
+    and on an interruption)."""
+
+    def __post_init__(self) -> None:
+        check_range("iterations", self.iterations, 1)
+        check_range("resolution", self.resolution, 0)
+        check_range("sh_degree", self.sh_degree, 0, 3)
+        check_range("init_gaussians", self.init_gaussians, 1)
+        check_range("max_gaussians", self.max_gaussians, 1)
+        check_range("test_every", self.test_every, 0)
+        check_range("checkpoint_every_s", self.checkpoint_every_s, 0, low_open=True)
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -220,6 +234,8 @@ class TrainResult:
     gaussians: Gaussians
     metrics: dict[str, Any]
     timings: dict[str, float] = field(default_factory=dict)
+    config: TrainConfig | None = None
+    """The settings it trained with: a resumed run's are its checkpoint's."""
 
 
 def scaled(cfg: TrainConfig, step: int) -> int:
@@ -401,7 +417,9 @@ class Trainer:
     def state(self) -> dict[str, Any]:
         return {"params": {k: v.detach() for k, v in self.params.items()}, "m": self.adam.m, "v": self.adam.v,
                 "adam_step": self.adam.step_count, "iteration": self.iteration, "sh_active": self.sh_active,
-                "rng": self.rng.bit_generator.state, "history": self.history, "config": asdict(self.cfg)}  # fmt: skip
+                "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "history": self.history,
+                "densify_stats": {"grad_accum": self.grad_accum, "denom": self.denom, "max_radii": self.max_radii},
+                "config": asdict(self.cfg)}  # fmt: skip
 
     def load_state(self, state: dict[str, Any]) -> None:
         self.params = {k: v.to(self.device).clone().requires_grad_(True) for k, v in state["params"].items()}
@@ -410,8 +428,11 @@ class Trainer:
         self.adam.step_count = state["adam_step"]
         self.iteration, self.sh_active = state["iteration"], state["sh_active"]
         self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
         self.history = state["history"]
-        self._reset_stats()
+        # Mid-interval statistics too: a resumed run densifies exactly as an uninterrupted one.
+        for name, value in state["densify_stats"].items():
+            setattr(self, name, value.to(self.device))
 
 
 @torch.no_grad()
@@ -478,7 +499,36 @@ def resolve_config(cfg: TrainConfig, preset: str | None) -> TrainConfig:
 def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False, progress: bool = True,
           mesh: MeshConfig | None = None) -> TrainResult:  # fmt: skip
     """Train Gaussians on an exported run folder; writes ``splats/`` and returns the metrics.
-    ``mesh`` (2DGS only): also fuse the rendered depths into ``splats/mesh.ply``."""
+    ``resume``: continue the run in ``splats/checkpoint.pt`` with its own settings (only
+    ``threads`` and ``device`` come from ``cfg``). ``mesh`` (2DGS only): also fuse the rendered
+    depths into ``splats/mesh.ply``. A checkpoint is written every ``cfg.checkpoint_every_s``
+    seconds and when the training is interrupted."""
+    with open_run(run_dir, existing=True) as run, run.writing(run.splats):
+        checkpoint = run.splats / "checkpoint.pt"
+        state = _load_checkpoint(checkpoint, cfg) if resume else None
+        if state is not None:
+            cfg = replace(_config_of(state), threads=cfg.threads, device=cfg.device)
+        return _train(run_dir, cfg, state, progress, mesh)
+
+
+def _load_checkpoint(path: Path, cfg: TrainConfig) -> dict[str, Any]:
+    if not path.exists():
+        raise WildsplatError(f"nothing to resume: {path} does not exist")
+    state: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=False)
+    if state["config"]["model"] != cfg.model:
+        raise WildsplatError(f"{path} holds a {state['config']['model']} model, not {cfg.model}: "
+                             f"train with --model {state['config']['model']}, or without --resume")  # fmt: skip
+    return state
+
+
+def _config_of(state: dict[str, Any]) -> TrainConfig:
+    saved = dict(state["config"])
+    saved["background"] = tuple(saved["background"])
+    return TrainConfig(**saved)
+
+
+def _train(run_dir: Path, cfg: TrainConfig, state: dict[str, Any] | None, progress: bool,
+           mesh: MeshConfig | None) -> TrainResult:  # fmt: skip
     if mesh is not None:
         if cfg.model != "2dgs":
             raise WildsplatError("mesh extraction fuses surfel depths: it needs --model 2dgs")
@@ -507,50 +557,55 @@ def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False,
     gaussians = Gaussians.from_points(init.xyz, init.rgb, cfg.sh_degree, surfels=cfg.model == "2dgs", seed=cfg.seed)
     trainer = Trainer(views, gaussians, cfg, extent)
     checkpoint = out / "checkpoint.pt"
-    if resume:
-        if not checkpoint.exists():
-            raise WildsplatError(f"nothing to resume: {checkpoint} does not exist")
-        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        if state["config"]["model"] != cfg.model:
-            raise WildsplatError(f"{checkpoint} holds a {state['config']['model']} model, not {cfg.model}: "
-                                 f"train with --model {state['config']['model']}, or without --resume")  # fmt: skip
+    if state is not None:
         trainer.load_state(state)
-        log.info("resuming at iteration %d", trainer.iteration)
+        log.info("resuming at iteration %d of %d", trainer.iteration, cfg.iterations)
     timings = {"load": time.perf_counter() - t0}
     eval_at = {round(cfg.iterations * (k + 1) / (cfg.evaluations + 1)) for k in range(cfg.evaluations)}
-    t0 = time.perf_counter()
+    t0 = saved_at = time.perf_counter()
     with tqdm(total=cfg.iterations, initial=trainer.iteration, desc="train", disable=not progress) as bar:
-        while trainer.iteration < cfg.iterations:
-            t_step = time.perf_counter()
-            stats = trainer.step()
-            if trainer.iteration % 10 == 0 or trainer.iteration == cfg.iterations:
-                bar.set_postfix(loss=f"{stats['loss']:.4f}", psnr=f"{stats['psnr']:.2f}", n=len(trainer.params["means"]),
-                                s_it=f"{time.perf_counter() - t_step:.2f}")  # fmt: skip
-            bar.update(1)
-            if trainer.iteration in eval_at:
-                trainer.history.append({"iteration": trainer.iteration, **trainer.evaluate()})
-                _save(checkpoint, trainer.state())
+        try:
+            while trainer.iteration < cfg.iterations:
+                t_step = time.perf_counter()
+                with deferred():  # an interrupt waits for the step to finish: the checkpoint is then whole
+                    stats = trainer.step()
+                    if trainer.iteration in eval_at:
+                        trainer.history.append({"iteration": trainer.iteration, **trainer.evaluate()})
+                if trainer.iteration % 10 == 0 or trainer.iteration == cfg.iterations:
+                    bar.set_postfix(loss=f"{stats['loss']:.4f}", psnr=f"{stats['psnr']:.2f}", n=len(trainer.params["means"]),
+                                    s_it=f"{time.perf_counter() - t_step:.2f}")  # fmt: skip
+                bar.update(1)
+                if trainer.iteration in eval_at or time.perf_counter() - saved_at > cfg.checkpoint_every_s:
+                    _save(checkpoint, trainer.state())
+                    saved_at = time.perf_counter()
+        except KeyboardInterrupt:
+            _save(checkpoint, trainer.state())
+            log.info("interrupted at iteration %d: saved %s; continue with --resume", trainer.iteration, checkpoint)
+            raise
     timings["train"] = time.perf_counter() - t0
-    final = trainer.evaluate(out / "renders")
-    # A resumed run that had nothing left to do evaluates again; keep one entry per iteration.
-    trainer.history = [h for h in trainer.history if h["iteration"] != trainer.iteration]
-    trainer.history.append({"iteration": trainer.iteration, **final})
-    gaussians = trainer.gaussians()
-    gaussians.write_ply(out / "point_cloud.ply")
-    _save(checkpoint, trainer.state())
-    t0 = time.perf_counter()
-    render_orbit(trainer, trainer.train, out / "orbit.gif")
-    timings["orbit"] = time.perf_counter() - t0
+    with deferred():
+        with atomic_dir(out / "renders") as renders:
+            final = trainer.evaluate(renders)
+        # A resumed run that had nothing left to do evaluates again; keep one entry per iteration.
+        trainer.history = [h for h in trainer.history if h["iteration"] != trainer.iteration]
+        trainer.history.append({"iteration": trainer.iteration, **final})
+        gaussians = trainer.gaussians()
+        gaussians.write_ply(out / "point_cloud.ply")
+        _save(checkpoint, trainer.state())
+        t0 = time.perf_counter()
+        render_orbit(trainer, trainer.train, out / "orbit.gif")
+        timings["orbit"] = time.perf_counter() - t0
     metrics = {"model": cfg.model, "test": final, "history": trainer.history, "gaussians": len(gaussians),
                "iterations": trainer.iteration, "resolution": [w, h], "train_views": len(trainer.train),
                "test_views": len(trainer.test)}  # fmt: skip
     if mesh is not None:
         t0 = time.perf_counter()
-        surface = extract_mesh(trainer.render_rgbd, [v.camera for v in trainer.train], trainer.extent, mesh, progress)
-        surface.write_ply(out / "mesh.ply")
+        with deferred():
+            surface = extract_mesh(trainer.render_rgbd, [v.camera for v in trainer.train], trainer.extent, mesh, progress)
+            surface.write_ply(out / "mesh.ply")
         timings["mesh"] = time.perf_counter() - t0
         metrics["mesh"] = {"vertices": len(surface.vertices), "faces": len(surface.faces)}
-    return TrainResult(gaussians, metrics, timings)
+    return TrainResult(gaussians, metrics, timings, cfg)
 
 
 def _save(path: Path, state: dict[str, Any]) -> None:
