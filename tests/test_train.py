@@ -22,7 +22,16 @@ from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import Gaussians
 from wildsplat.splat.render import Camera
 from wildsplat.splat.surfel import render_surfels
-from wildsplat.splat.train import TrainConfig, Trainer, budget_cloud, load_views, resolve_device, schedule, train
+from wildsplat.splat.train import (
+    TrainConfig,
+    Trainer,
+    budget_cloud,
+    load_views,
+    resolve_config,
+    resolve_device,
+    schedule,
+    train,
+)
 from wildsplat.synthetic import SceneConfig, write_training_run
 
 SMALL = SceneConfig(num_views=9, width=128, height=96, focal=105.0)
@@ -92,6 +101,21 @@ def test_bad_run_folders_are_refused(small_run: Path, tmp_path: Path, capsys: py
         run.ply.write_bytes((small_run / "points3D.ply").read_bytes())
     with pytest.raises(WildsplatError, match="undistorted cameras"):
         train(distorted, TrainConfig(iterations=1), progress=False)
+
+
+def test_a_preset_sets_defaults_that_options_override(small_run: Path) -> None:
+    """``--preset cpu --iterations 500`` trained the preset's 3,000 iterations."""
+    cfg = resolve_config(TrainConfig(), "cpu", iterations=500)
+    assert (cfg.iterations, cfg.resolution, cfg.max_gaussians) == (500, 256, 200_000)
+    assert resolve_config(TrainConfig(), None) == TrainConfig()
+    argv = ["train", str(small_run), "--preset", "cpu", "--iterations", "4", "--resolution", "0", "--init-gaussians", "2000",
+            "--sh-degree", "0", "--quiet"]  # fmt: skip
+    assert main(argv) == 0
+    summary = json.loads((small_run / "summary.json").read_text())
+    assert summary["train"]["iterations"] == 4 and summary["train"]["resolution"] == [128, 96]
+    assert (
+        summary["parameters"]["train"]["max_gaussians"] == 200_000 and summary["parameters"]["train"]["opacity_reset_every"] == 0
+    )
 
 
 def test_cli_trains_and_reports(small_run: Path) -> None:

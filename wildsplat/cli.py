@@ -361,10 +361,10 @@ def train(
     run_dir: Input,
     model: Literal["3dgs", "2dgs"] = "3dgs",
     preset: Literal["none", "cpu"] = "none",
-    iterations: int = 30_000,
-    resolution: int = 0,
-    init_gaussians: int = 100_000,
-    max_gaussians: int = 1_000_000,
+    iterations: int | None = None,
+    resolution: int | None = None,
+    init_gaussians: int | None = None,
+    max_gaussians: int | None = None,
     sh_degree: int = 3,
     test_every: int = 8,
     mesh: bool = False,
@@ -384,11 +384,13 @@ def train(
         run_dir: Run folder written by 'wildsplat run' or 'wildsplat sfm' (then optionally 'clean').
         model: 3dgs (Gaussians) or 2dgs (surfels, with 2DGS's normal and depth-distortion losses).
         preset: cpu: 3,000 iterations at long side 256 with at most 200k Gaussians (3dgs 11-14 min here, 2dgs
-            about 20); it overrides --iterations, --resolution and the Gaussian budgets.
-        iterations: Training iterations; the 3DGS schedule is scaled to this.
-        resolution: Long side of the training images (0: the run's images).
-        init_gaussians: The initial cloud is voxel-downsampled to about this many points.
-        max_gaussians: Densification stops growing the model here.
+            about 20). A preset sets defaults: --iterations, --resolution and the Gaussian budgets given
+            with it override them.
+        iterations: Training iterations; the 3DGS schedule is scaled to this (default: 30,000, or the preset's).
+        resolution: Long side of the training images (default: 0, the run's images, or the preset's).
+        init_gaussians: The initial cloud is voxel-downsampled to about this many points (default: 100,000, or
+            the preset's).
+        max_gaussians: Densification stops growing the model here (default: 1,000,000, or the preset's).
         sh_degree: Spherical-harmonics degree of the colours (0-3).
         test_every: Every n-th image is held out for evaluation (0: none).
         mesh: 2dgs: fuse the rendered depths of the training views into a mesh (TSDF, needs wildsplat[mesh]).
@@ -405,10 +407,10 @@ def train(
 
     _check_threads(threads)
     check_range("mesh_voxels", mesh_voxels, 16)
-    cfg = TrainConfig(model=model, iterations=iterations, resolution=resolution, init_gaussians=init_gaussians,
-                      max_gaussians=max_gaussians, sh_degree=sh_degree, test_every=test_every, threads=threads,
-                      device=device)  # fmt: skip
-    cfg = resolve_config(cfg, None if preset == "none" else preset)
+    given = {"iterations": iterations, "resolution": resolution, "init_gaussians": init_gaussians,
+             "max_gaussians": max_gaussians}  # fmt: skip
+    cfg = TrainConfig(model=model, sh_degree=sh_degree, test_every=test_every, threads=threads, device=device)
+    cfg = resolve_config(cfg, None if preset == "none" else preset, **{k: v for k, v in given.items() if v is not None})
     with open_run(run_dir, existing=True) as run:
         result = train_splats(
             run_dir, cfg, resume=resume, progress=not quiet, mesh=MeshConfig(voxels=mesh_voxels) if mesh else None

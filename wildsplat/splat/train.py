@@ -488,12 +488,12 @@ def scene_extent(views: list[View]) -> float:
     return max(1.1 * float((centers - centers.mean(0)).norm(dim=1).max()), 1e-6)
 
 
-def resolve_config(cfg: TrainConfig, preset: str | None) -> TrainConfig:
-    if preset is None:
-        return cfg
-    if preset not in PRESETS:
+def resolve_config(cfg: TrainConfig, preset: str | None, **explicit: Any) -> TrainConfig:
+    """``cfg`` with a preset's values, then the ``explicit`` ones: a preset sets defaults that
+    options given with it override (``--preset cpu --iterations 500`` trains 500 iterations)."""
+    if preset is not None and preset not in PRESETS:
         raise WildsplatError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
-    return replace(cfg, **PRESETS[preset])
+    return replace(cfg, **{**(PRESETS[preset] if preset else {}), **explicit})
 
 
 def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False, progress: bool = True,
