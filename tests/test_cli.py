@@ -44,7 +44,7 @@ def test_rerun_reuses_finished_stages(demo_run, caplog):
     before = (demo_run / "cameras" / "images.bin").stat().st_mtime_ns
     with caplog.at_level(logging.INFO):
         assert main(["demo", "-o", str(demo_run), "--quiet"]) == 0
-    assert "ingest: reusing" in caplog.text and "cameras: reusing" in caplog.text
+    assert all(f"{stage}: reusing" in caplog.text for stage in ("ingest", "cameras", "masks", "export"))
     assert (demo_run / "cameras" / "images.bin").stat().st_mtime_ns == before
 
 
@@ -150,4 +150,5 @@ def test_pointmap_cli_writes_a_run_and_reuses_it(scene_dir, tmp_path, caplog):
     assert len(read_model(out / "sparse" / "0").images) == 4
     with caplog.at_level(logging.INFO):
         assert main(args) == 0
-    assert "pointmaps: reusing" in caplog.text
+    assert all(f"{stage}: reusing" in caplog.text for stage in ("ingest", "pointmaps", "export", "clean"))
+    assert json.loads((out / "summary.json").read_text())["counts"]["points_cleaned"] == counts["points_cleaned"]

@@ -99,12 +99,14 @@ def test_existing_folders_with_user_files_are_refused(photos: Path, run_dir: Pat
     one_line_error(capsys, ["run", str(photos), "-o", str(mine / "images" / "holiday.jpg"), "--quiet"], "is a file")
     assert (mine / "images" / "holiday.jpg").read_bytes() == b"my photo" and not (mine / MARKER).exists()
     # A run folder whose subfolders received files of the user's: a stage that rewrites one stops
-    # and names the file (images/, sparse/0: the export); one that is reused leaves it alone.
+    # and names the file (images/, sparse/0: an export with another setting); one that is reused
+    # leaves it alone.
     out = run_dir
+    export_again = ["run", str(photos), "-o", str(out), *SFM, "--engine", "own", "--colmap-text"]
     for sub, rewritten in [("images", True), ("sparse/0", True), ("input", False), ("cameras", False)]:
         (out / sub / "holiday.jpg").write_bytes(b"my photo")
         if rewritten:
-            one_line_error(capsys, ["sfm", str(photos), "-o", str(out), *SFM], f"{sub}/holiday.jpg is in the way")
+            one_line_error(capsys, export_again, f"{sub}/holiday.jpg is in the way")
         else:
             assert main(["sfm", str(photos), "-o", str(out), *SFM]) == 0
         assert (out / sub / "holiday.jpg").read_bytes() == b"my photo"
@@ -188,6 +190,18 @@ def test_a_changed_ingest_parameter_redoes_every_later_stage(
 
     cams = read_model(out / "sparse" / "0").cameras.values()
     assert {(c.width, c.height) for c in cams} == {(320, 240)}
+    # The same command again reuses every stage; a late parameter redoes only the stage it belongs to.
+    caplog.clear()
+    exported = (out / "sparse" / "0" / "images.bin").stat().st_mtime_ns
+    with caplog.at_level(logging.INFO):
+        assert main(["sfm", str(photos), "-o", str(out), "--quiet", "--max-size", "320"]) == 0
+    assert all(f"{stage}: reusing" in caplog.text for stage in ("ingest", "cameras", "export"))
+    assert (out / "sparse" / "0" / "images.bin").stat().st_mtime_ns == exported
+    caplog.clear()
+    with caplog.at_level(logging.INFO):
+        assert main(["run", str(photos), "-o", str(out), "--quiet", "--max-size", "320", "--engine", "own", "--colmap-text"]) == 0
+    assert "ingest: reusing" in caplog.text and "cameras: reusing" in caplog.text and "export: reusing" not in caplog.text
+    assert (out / "sparse" / "0" / "images.txt").exists()
     # The bookkeeping itself: a stage reads the key of the stage before it.
     run = RunFolder(out)
     assert run.is_done("cameras", {"x": 1}, [], after=[]) is False
@@ -197,6 +211,9 @@ def test_a_changed_ingest_parameter_redoes_every_later_stage(
         assert held.is_done("b", {"q": 1}, [], after=["a"])
         held.mark_done("a", {"p": 2})
         assert not held.is_done("b", {"q": 1}, [], after=["a"])
+        held.mark_done("b", {"q": 1}, after=["a"])
+        held.mark_done("a", {"p": 2})  # the same parameters, run again: its output may differ
+        assert held.is_done("a", {"p": 2}, []) and not held.is_done("b", {"q": 1}, [], after=["a"])
 
 
 def test_failure_in_a_new_folder_removes_only_its_own_files(photos: Path, tmp_path: Path) -> None:

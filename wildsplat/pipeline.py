@@ -248,9 +248,14 @@ def _open_pipeline(
 
 def stage_masks(run: RunFolder, masks: Path, rec: Reconstruction) -> None:
     """Copy ``masks/<image name>.png`` as 0/255 at working resolution (nearest neighbour)."""
+    params = {"masks": str(masks.resolve()), "files": _fingerprint(masks)}
+    if run.is_done("masks", params, [run.masks], after=["cameras"]):
+        log.info("masks: reusing the finished stage")
+        return
     loaded, missing = load_masks(rec, masks)
     with run.writing(run.masks), atomic_dir(run.masks) as tmp:
         write_masks(loaded, rec, tmp)
+    run.mark_done("masks", params, after=["cameras"])
     if missing:
         log.warning("no mask for %d image(s): %s", len(missing), ", ".join(missing))
 
@@ -260,10 +265,23 @@ def export_outputs(run: RunFolder) -> list[Path]:
     return [run.images, run.sparse, run.ply, run.raw_ply, run.transforms]
 
 
-def stage_export(run: RunFolder, rec: Reconstruction, cfg: ExportConfig, progress: bool = True) -> Reconstruction:
+def stage_export(
+    run: RunFolder, rec: Reconstruction, cfg: ExportConfig, progress: bool = True, reuse: bool = True
+) -> Reconstruction:
+    """The splat-ready model and folders (``images/``, ``sparse/0``, ``points3D.ply``,
+    ``transforms.json``); reused when the cameras and the parameters are unchanged, unless not
+    ``reuse`` (``wildsplat export`` always writes)."""
+    params = {"config": cfg, "masks": run.masks.is_dir()}
+    after = ["cameras", *(["masks"] if run.masks.is_dir() else [])]
+    if reuse and run.is_done("export", params, [run.sparse / "images.bin", run.ply, run.transforms, run.images], after):
+        log.info("export: reusing the finished stage")
+        ideal = read_model(run.sparse)
+        ideal.dense = rec.dense
+        return ideal
     t0 = time.perf_counter()
     with run.writing(*export_outputs(run)):
         ideal = export(rec, run.input, run.root, cfg, run.masks if run.masks.is_dir() else None, progress)
+    run.mark_done("export", params, after)
     run.update_summary(
         timings={"export": time.perf_counter() - t0},
         counts={"points_exported": len(ideal.points_xyz()) if ideal.dense is None else len(ideal.dense)},
@@ -281,7 +299,7 @@ def export_run(run_dir: Path, out: Path | None = None, cfg: ExportConfig | None 
         image_dir = run.input if run.input.is_dir() else run.images
         masks = run.masks if run.masks.is_dir() else None
         if out is None or out.resolve() == run.root.resolve():
-            return stage_export(run, rec, cfg, progress)
+            return stage_export(run, rec, cfg, progress, reuse=False)
         with open_run(out, [image_dir, masks, source]) as target, target.writing(*export_outputs(target)):
             return export(rec, image_dir, target.root, cfg, masks, progress)
 
@@ -291,8 +309,16 @@ def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: st
     stays as ``points3D.raw.ply``.
 
     ``masks``: a folder of ``<image name>.png``, ``auto`` (GrabCut, written to ``masks_auto/``),
-    ``none``, or None for the run's own ``masks/`` when it has one.
+    ``none``, or None for the run's own ``masks/`` when it has one. Reused when the export, the
+    masks and the parameters are unchanged.
     """
+    own_masks = masks is None and run.masks.is_dir()
+    folder_masks = masks not in (None, "auto", "none") and Path(str(masks)).is_dir()
+    params = {"config": cfg, "masks": masks, "files": _fingerprint(Path(str(masks))) if folder_masks else None}
+    after = ["export", *(["masks"] if own_masks else [])]
+    if run.is_done("clean", params, [run.ply, run.raw_ply], after):
+        log.info("clean: reusing the finished stage")
+        return CleanResult(read_cloud(run.ply), run.summary().get("clean", {}).get("counts", {}))
     raw_path = run.raw_ply
     if not raw_path.exists():
         if not run.ply.exists():
@@ -317,6 +343,7 @@ def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: st
     result = clean_cloud(cloud, rec, mask_dict, cfg)
     with run.writing(run.ply, run.sparse / "points3D.ply"):
         write_init_cloud(run.root, result.cloud)
+    run.mark_done("clean", params, after)
     run.update_summary(
         parameters={"clean": {**cfg.__dict__, "masks": masks or "run masks/"}},
         clean={"counts": result.counts, "images_without_mask": missing},

@@ -201,25 +201,25 @@ class RunFolder:
     # ------------------------------------------------------------------ stage bookkeeping
 
     @staticmethod
-    def _key(state: dict[str, Any], params: Any, after: Sequence[str]) -> str | None:
-        """A stage's key covers its parameters and the keys of the stages it reads from, so a
-        changed early parameter can never leave a later stage marked finished."""
-        deps = [state["stages"].get(d) for d in after]
-        return None if None in deps else params_key({"params": params, "after": deps})
+    def _key(state: dict[str, Any], params: Any, after: Sequence[str]) -> str:
+        """A stage's key covers its parameters and the stamps of the stages it reads from, so a
+        changed early parameter, or an early stage run again, can never leave a later stage
+        marked finished. (A stage this folder has no stamp of, such as cameras written by a
+        benchmark, counts as unchanged.)"""
+        return params_key({"params": params, "after": [state["stages"].get(d, "") for d in after]})
 
     def is_done(self, stage: str, params: Any, outputs: list[Path], after: Sequence[str] = ()) -> bool:
         """True when ``stage`` finished before with the same parameters and inputs (the stages
-        ``after`` names) and its outputs exist."""
+        ``after`` names, as they last ran) and its outputs exist."""
         state = self._state()
-        key = self._key(state, params, after)
-        return key is not None and state["stages"].get(stage) == key and all(p.exists() for p in outputs)
+        stamp = state["stages"].get(stage, "")
+        return bool(stamp.split(".")[0] == self._key(state, params, after) and all(p.exists() for p in outputs))
 
     def mark_done(self, stage: str, params: Any, after: Sequence[str] = ()) -> None:
+        """Record ``stage`` as finished: its stamp is its key and when it ran, which the stages
+        after it read."""
         state = self._state()
-        key = self._key(state, params, after)
-        if key is None:
-            raise RuntimeError(f"stage {stage} finished before the stages it reads from: {', '.join(after)}")
-        state["stages"][stage] = key
+        state["stages"][stage] = f"{self._key(state, params, after)}.{time.time_ns()}"
         self._save_state(state)
 
     # ------------------------------------------------------------------ summary.json
