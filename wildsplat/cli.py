@@ -26,6 +26,7 @@ from wildsplat.pipeline import (
     Engine,
     ReferenceSpec,
     RunConfig,
+    clean_mask_folder,
     evaluate,
     export_run,
     load_run_model,
@@ -346,7 +347,7 @@ def clean(
         voxel: Voxel size for downsampling in scene units (0: off).
     """
     cfg = CleanConfig(dilate=dilate, sor_k=sor_k, sor_std=sor_std, adaptive=adaptive, radius=radius, voxel=voxel)
-    mask_folder = None if masks in (None, "auto", "none") else Path(masks)
+    mask_folder = clean_mask_folder(RunFolder(run_dir), masks)
     if mask_folder is not None and mask_folder.resolve() == RunFolder(run_dir).masks.resolve():
         mask_folder = None  # the run's own masks/: cleaning reads it and writes elsewhere
     with open_run(run_dir, [mask_folder], existing=True) as run:

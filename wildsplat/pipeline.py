@@ -304,6 +304,14 @@ def export_run(run_dir: Path, out: Path | None = None, cfg: ExportConfig | None 
             return export(rec, image_dir, target.root, cfg, masks, progress)
 
 
+def clean_mask_folder(run: RunFolder, masks: str | None) -> Path | None:
+    """The folder ``stage_clean`` reads masks from for its ``masks`` argument: the given folder,
+    the run's own ``masks/`` for None, no folder for ``auto`` and ``none``."""
+    if masks in ("auto", "none"):
+        return None
+    return run.masks if masks is None else Path(masks)
+
+
 def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: str | None = None) -> CleanResult:
     """Clean the cloud of the run whose exported model is ``rec``, in place; the unfiltered cloud
     stays as ``points3D.raw.ply``.
@@ -312,10 +320,9 @@ def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: st
     ``none``, or None for the run's own ``masks/`` when it has one. Reused when the export, the
     masks and the parameters are unchanged.
     """
-    own_masks = masks is None and run.masks.is_dir()
-    folder_masks = masks not in (None, "auto", "none") and Path(str(masks)).is_dir()
-    params = {"config": cfg, "masks": masks, "files": _fingerprint(Path(str(masks))) if folder_masks else None}
-    after = ["export", *(["masks"] if own_masks else [])]
+    folder = clean_mask_folder(run, masks)
+    params = {"config": cfg, "masks": masks, "files": _fingerprint(folder) if folder is not None and folder.is_dir() else None}
+    after = ["export", *(["masks"] if masks is None and run.masks.is_dir() else [])]
     if run.is_done("clean", params, [run.ply, run.raw_ply], after):
         log.info("clean: reusing the finished stage")
         return CleanResult(read_cloud(run.ply), run.summary().get("clean", {}).get("counts", {}))
@@ -332,12 +339,10 @@ def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: st
         mask_dict = auto_masks(rec, run.images)
         with run.writing(run.masks_auto), atomic_dir(run.masks_auto) as tmp:
             write_masks(mask_dict, rec, tmp)
-    elif masks != "none":
-        folder = run.masks if masks is None else Path(masks)
-        if masks is not None or folder.is_dir():  # the run's own masks/ are optional
-            mask_dict, missing = load_masks(rec, folder)
-            if not mask_dict:
-                raise WildsplatError(f"{folder} has no mask named <image name>.png for any image of the model")
+    elif folder is not None and (masks is not None or folder.is_dir()):  # the run's own masks/ are optional
+        mask_dict, missing = load_masks(rec, folder)
+        if not mask_dict:
+            raise WildsplatError(f"{folder} has no mask named <image name>.png for any image of the model")
     if missing:
         log.warning("no mask for %d image(s), they do not vote: %s", len(missing), ", ".join(missing))
     result = clean_cloud(cloud, rec, mask_dict, cfg)

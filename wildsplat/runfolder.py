@@ -243,8 +243,8 @@ class RunFolder:
 
 # ---------------------------------------------------------------------- opening a run folder
 
-_HELD: dict[str, int] = {}
-"""Run folders this process holds the lock of (resolved path -> lock file descriptor)."""
+_HELD: set[str] = set()
+"""Run folders (resolved paths) this process holds the lock of."""
 
 
 def guard_inputs(root: Path, inputs: Iterable[Path]) -> None:
@@ -317,11 +317,11 @@ def _locked(root: Path) -> Iterator[None]:
     os.ftruncate(fd, 0)
     os.pwrite(fd, json.dumps(info).encode(), 0)
     key = str(root.resolve())
-    _HELD[key] = fd
+    _HELD.add(key)
     try:
         yield
     finally:
-        del _HELD[key]
+        _HELD.discard(key)
         path.unlink(missing_ok=True)  # before unlocking: a waiter then sees the file is gone
         os.close(fd)
 
