@@ -17,9 +17,10 @@ import numpy as np
 import torch
 
 from wildsplat.metrics import psnr
+from wildsplat.splat.config import PRESETS, TrainConfig
 from wildsplat.splat.render import RenderInfo, render
 from wildsplat.splat.surfel import render_surfels
-from wildsplat.splat.train import PRESETS, TrainConfig, Trainer, train
+from wildsplat.splat.train import Trainer, train
 from wildsplat.synthetic import SceneConfig, write_training_run
 
 sys.path.insert(0, str(Path(__file__).parent))

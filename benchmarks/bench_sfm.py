@@ -18,13 +18,15 @@ from pathlib import Path
 import numpy as np
 
 import wildsplat  # noqa: F401 -- import order: cv2 before pycolmap
+from wildsplat import cameras
+from wildsplat.cameras import CamerasConfig, Prior
 from wildsplat.errors import WildsplatError
 from wildsplat.ingest import IngestConfig, ingest
 from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import pose_metrics
 from wildsplat.reconstruction import Reconstruction
-from wildsplat.sfm.colmap import ColmapConfig, SolverResult, run_colmap
-from wildsplat.sfm.incremental import OwnSfmConfig, run_own
+from wildsplat.sfm.colmap import ColmapConfig, SolverResult
+from wildsplat.sfm.incremental import OwnSfmConfig
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 THREADS = 1
@@ -34,12 +36,9 @@ def solve(
     engine: str, image_dir: Path, names: list[str], focal: float | None, size: tuple[int, int] | None
 ) -> tuple[SolverResult | None, float]:
     t0 = time.perf_counter()
+    cfg = CamerasConfig(own=OwnSfmConfig(num_threads=THREADS), colmap=ColmapConfig(num_threads=THREADS))
     try:
-        if engine == "own":
-            result = run_own(image_dir, names, OwnSfmConfig(num_threads=THREADS), focal, progress=False)
-        else:
-            mapper = "global" if engine == "colmap-global" else "incremental"
-            result = run_colmap(image_dir, names, ColmapConfig(mapper=mapper, num_threads=THREADS), focal, size)
+        result = cameras.solve(engine, image_dir, names, cfg, Prior(focal, size=size), progress=False)  # type: ignore[arg-type]
     except WildsplatError:
         return None, time.perf_counter() - t0
     return result, time.perf_counter() - t0

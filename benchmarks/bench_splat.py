@@ -40,13 +40,12 @@ from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import align_reconstruction, chamfer
 from wildsplat.reconstruction import DenseCloud
 from wildsplat.runfolder import open_run
+from wildsplat.splat.config import PRESETS, TrainConfig
 from wildsplat.splat.mesh import MeshConfig, extract_mesh
 from wildsplat.splat.model import Gaussians
 from wildsplat.splat.render import project
 from wildsplat.splat.torch_raster import rasterize_torch
 from wildsplat.splat.train import (
-    PRESETS,
-    TrainConfig,
     Trainer,
     View,
     load_views,

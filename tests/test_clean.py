@@ -1,4 +1,5 @@
 import logging
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -108,6 +109,9 @@ def test_mask_files_any_encoding_size_and_missing(tmp_path, scene, caplog):
     assert sorted(loaded) == [1, 2, 3] and len(missing) == len(rec.images) - 3
     for iid in (1, 2, 3):
         assert loaded[iid].shape == (384, 512) and loaded[iid].sum() == 100 * 200
+    # <image stem>.png (LLFF, the ethiopian_head masks) when <image name>.png is not there.
+    (tmp_path / f"{names[0]}.png").rename(tmp_path / f"{Path(names[0]).stem}.png")
+    assert load_masks(rec, tmp_path)[0][1].sum() == 100 * 200
 
 
 def test_everything_removed_is_a_clear_error(scene):

@@ -26,6 +26,15 @@ def test_demo_writes_a_usable_run_folder_and_report(demo_run):
     assert summary["counts"]["images_registered"] == 16 and summary["counts"]["sparse_points"] > 100
     assert summary["metrics"]["reprojection"]["mean"] < 1.0
     assert {"ingest", "cameras.features", "cameras.matching", "cameras.mapping", "export"} <= set(summary["timings"])
+    # The whole chain: auto keeps our SfM (it passes the pose check), a dense cloud, cleaned, trained.
+    cameras = summary["cameras"]
+    assert cameras["method"] == "own" and [t["method"] for t in cameras["tried"]] == ["own"]
+    assert cameras["check"]["passed"] and cameras["check"]["disagreeing_fraction"] == 0.0
+    assert summary["dense"]["counts"]["dense_points"] > 50 * summary["counts"]["sparse_points"]  # measured 200k vs 2.4k
+    assert summary["clean"]["counts"]["raw"] == summary["dense"]["counts"]["dense_points"]
+    test = summary["train"]["test"]
+    assert test["held_out"] and test["psnr"] >= 25.0  # measured 37.1 dB on the masked held-out views
+    assert (demo_run / "splats" / "point_cloud.ply").exists()
     assert "pycolmap" in summary["versions"]
     html = (demo_run / "report.html").read_text()
     assert "ATE RMSE" in html and "data:image/png;base64" in html
@@ -44,8 +53,30 @@ def test_rerun_reuses_finished_stages(demo_run, caplog):
     before = (demo_run / "cameras" / "images.bin").stat().st_mtime_ns
     with caplog.at_level(logging.INFO):
         assert main(["demo", "-o", str(demo_run), "--quiet"]) == 0
-    assert all(f"{stage}: reusing" in caplog.text for stage in ("ingest", "cameras", "masks", "export"))
+    assert all(
+        f"{stage}: reusing" in caplog.text for stage in ("ingest", "cameras", "masks", "export", "dense", "clean", "train")
+    )
     assert (demo_run / "cameras" / "images.bin").stat().st_mtime_ns == before
+
+
+def test_a_changed_setting_redoes_its_stage_and_those_after_it_only(demo_run, caplog, capsys):
+    splats = demo_run / "splats" / "point_cloud.ply"
+    dense = (demo_run / "dense" / "points.ply").stat().st_mtime_ns
+    trained = splats.stat().st_mtime_ns
+    # A late setting: only the training runs again.
+    with caplog.at_level(logging.INFO):
+        assert main(["demo", "-o", str(demo_run), "--quiet", "--iterations", "40"]) == 0
+    assert all(f"{stage}: reusing" in caplog.text for stage in ("ingest", "cameras", "export", "dense", "clean"))
+    assert "train: reusing" not in caplog.text and splats.stat().st_mtime_ns > trained
+    assert json.loads((demo_run / "summary.json").read_text())["train"]["iterations"] == 40
+    # An earlier one (the cleaning's threshold): cleaning and training run again, the dense cloud stays.
+    assert main(["clean", str(demo_run), "--sor-std", "3.0"]) == 0
+    caplog.clear()
+    with caplog.at_level(logging.INFO):
+        assert main(["demo", "-o", str(demo_run), "--quiet", "--iterations", "40"]) == 0
+    assert "dense: reusing" in caplog.text and "clean: reusing" not in caplog.text and "train: reusing" not in caplog.text
+    assert (demo_run / "dense" / "points.ply").stat().st_mtime_ns == dense
+    capsys.readouterr()
 
 
 def test_eval_json_and_table(demo_run, capsys):
@@ -103,27 +134,29 @@ def test_unrelated_images_register_nothing_and_leave_no_output(tmp_path, capsys,
     for i in range(3):
         cv2.imwrite(str(src / f"{i}.png"), (rng.random((200, 200, 3)) * 255).astype(np.uint8))
     out = tmp_path / "out"
-    _one_line_error(capsys, ["sfm", str(src), "-o", str(out), "--quiet", "--engine", engine], message)
+    _one_line_error(capsys, ["sfm", str(src), "-o", str(out), "--quiet", "--method", engine], message)
     assert not out.exists()
 
 
-def test_clean_keeps_the_raw_cloud_and_counts_stages(demo_run, capsys):
+def test_clean_starts_from_the_dense_cloud_and_counts_stages(demo_run, capsys):
     from wildsplat.io.ply import read_cloud
 
-    raw = len(read_cloud(demo_run / "points3D.ply"))
+    raw = len(read_cloud(demo_run / "dense" / "points.ply"))
     assert main(["clean", str(demo_run), "--sor-k", "8"]) == 0
     summary = json.loads((demo_run / "summary.json").read_text())
     counts = summary["clean"]["counts"]
     assert counts["raw"] == raw and counts["sor"] <= counts["mask"] <= raw
     assert len(read_cloud(demo_run / "points3D.ply")) == counts["sor"]
-    assert len(read_cloud(demo_run / "points3D.raw.ply")) == raw
+    assert len(read_cloud(demo_run / "dense" / "points.ply")) == raw  # the dense cloud stays as it was
     assert "Cleaning" in (demo_run / "report.md").read_text() and "trajectory.png" in (demo_run / "report.md").read_text()
     assert main(["clean", str(demo_run), "--sor-k", "8", "--masks", "none"]) == 0
     assert json.loads((demo_run / "summary.json").read_text())["clean"]["counts"]["raw"] == raw
     _one_line_error(capsys, ["clean", str(demo_run), "--masks", str(demo_run / "nope")], "does not exist")
-    # A new export replaces the raw copy: the next clean starts from the new cloud, not the old one.
+    # A new export writes the cameras' own cloud; cleaning still starts from the dense cloud.
     assert main(["export", str(demo_run), "--quiet"]) == 0
-    assert not (demo_run / "points3D.raw.ply").exists() and len(read_cloud(demo_run / "points3D.ply")) == raw
+    assert len(read_cloud(demo_run / "points3D.ply")) == summary["counts"]["sparse_points"]
+    assert main(["clean", str(demo_run)]) == 0
+    assert json.loads((demo_run / "summary.json").read_text())["clean"]["counts"]["raw"] == raw
 
 
 def test_pointmap_cli_writes_a_run_and_reuses_it(scene_dir, tmp_path, caplog):
@@ -150,5 +183,5 @@ def test_pointmap_cli_writes_a_run_and_reuses_it(scene_dir, tmp_path, caplog):
     assert len(read_model(out / "sparse" / "0").images) == 4
     with caplog.at_level(logging.INFO):
         assert main(args) == 0
-    assert all(f"{stage}: reusing" in caplog.text for stage in ("ingest", "pointmaps", "export", "clean"))
+    assert all(f"{stage}: reusing" in caplog.text for stage in ("ingest", "cameras", "export", "dense", "clean"))
     assert json.loads((out / "summary.json").read_text())["counts"]["points_cleaned"] == counts["points_cleaned"]

@@ -24,7 +24,7 @@ from wildsplat.io.colmap import read_model
 from wildsplat.runfolder import RunFolder
 from wildsplat.synthetic import SceneConfig, write_training_run
 
-SFM = ["--engine", "own", "--threads", "1", "--max-size", "256"]
+SFM = ["--method", "own", "--threads", "1", "--max-size", "256"]
 
 
 def interrupt_when(args: list[str], marker: str, delay: float = 0.0, timeout: float = 300.0) -> tuple[int, str]:
@@ -115,6 +115,29 @@ def test_training_interrupted_inside_the_kernels_resumes_to_the_same_splats(tmp_
     assert 0 < state["iteration"] < 400, state["iteration"]
     assert not (interrupted / "splats" / "point_cloud.ply").exists()
     assert main(["train", str(interrupted), "--resume", "--quiet", "--threads", "1"]) == 0
+    a = (whole / "splats" / "point_cloud.ply").read_bytes()
+    b = (interrupted / "splats" / "point_cloud.ply").read_bytes()
+    assert a == b
+
+
+def test_run_interrupted_in_training_continues_from_its_checkpoint(photos: Path, tmp_path: Path) -> None:
+    """The whole chain, Ctrl-C during its training, then the same command: every stage before is
+    reused, the training resumes from its checkpoint and ends with the splats of an uninterrupted
+    run, byte for byte."""
+    args = ["--method", "own", "--threads", "1", "--max-size", "256", "--iterations", "60"]
+    whole, interrupted = tmp_path / "whole", tmp_path / "interrupted"
+    assert main(["run", str(photos), "-o", str(whole), "--quiet", *args]) == 0
+    code, err = interrupt_when(["run", str(photos), "-o", str(interrupted), *args], "train:", delay=3.0)
+    assert_clean_interrupt(code, err, interrupted)
+    stages = RunFolder(interrupted)._state()["stages"]
+    assert {"ingest", "cameras", "export", "dense", "clean", "train.started"} <= set(stages) and "train" not in stages
+    assert (interrupted / "splats" / "checkpoint.pt").exists()
+    resumed = subprocess.run([sys.executable, "-m", "wildsplat.cli", "run", str(photos), "-o", str(interrupted), "--quiet",
+                              *args], capture_output=True, text=True)  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    for stage in ("ingest", "cameras", "export", "dense", "clean"):
+        assert f"{stage}: reusing" in resumed.stderr
+    assert "resuming at iteration" in resumed.stderr
     a = (whole / "splats" / "point_cloud.ply").read_bytes()
     b = (interrupted / "splats" / "point_cloud.ply").read_bytes()
     assert a == b

@@ -102,7 +102,7 @@ def test_existing_folders_with_user_files_are_refused(photos: Path, run_dir: Pat
     # and names the file (images/, sparse/0: an export with another setting); one that is reused
     # leaves it alone.
     out = run_dir
-    export_again = ["run", str(photos), "-o", str(out), *SFM, "--engine", "own", "--colmap-text"]
+    export_again = ["run", str(photos), "-o", str(out), *SFM, "--method", "own", "--until", "export", "--colmap-text"]
     for sub, rewritten in [("images", True), ("sparse/0", True), ("input", False), ("cameras", False)]:
         (out / sub / "holiday.jpg").write_bytes(b"my photo")
         if rewritten:
@@ -199,7 +199,25 @@ def test_a_changed_ingest_parameter_redoes_every_later_stage(
     assert (out / "sparse" / "0" / "images.bin").stat().st_mtime_ns == exported
     caplog.clear()
     with caplog.at_level(logging.INFO):
-        assert main(["run", str(photos), "-o", str(out), "--quiet", "--max-size", "320", "--engine", "own", "--colmap-text"]) == 0
+        assert (
+            main(
+                [
+                    "run",
+                    str(photos),
+                    "-o",
+                    str(out),
+                    "--quiet",
+                    "--max-size",
+                    "320",
+                    "--method",
+                    "own",
+                    "--until",
+                    "export",
+                    "--colmap-text",
+                ]
+            )
+            == 0
+        )
     assert "ingest: reusing" in caplog.text and "cameras: reusing" in caplog.text and "export: reusing" not in caplog.text
     assert (out / "sparse" / "0" / "images.txt").exists()
     # The bookkeeping itself: a stage reads the key of the stage before it.
@@ -269,7 +287,7 @@ def test_usage_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     one_line_error(capsys, ["run"], "Missing from wildsplat run: PATH, -o PATH, --out PATH")
     one_line_error(capsys, ["run", "x", "-o", "y", "--max-size", "abc"], "--max-size")
     one_line_error(capsys, ["bogus"], "Unrecognized options: bogus")
-    one_line_error(capsys, ["run", "x", "-o", "y", "--engine", "nope"], "--engine")
+    one_line_error(capsys, ["run", "x", "-o", "y", "--method", "nope"], "--method")
     assert main(["--version"]) == 0 and capsys.readouterr().out.startswith("wildsplat ")
     assert "(see wildsplat --help)" in usage_error(
         "╭─ X ─╮\n│ something broke │\n│ ─── │\n│ For full helptext, see wildsplat --help │\n╰─╯"
@@ -329,7 +347,7 @@ def test_few_registered_images_give_a_hint(scene_dir: Path, tmp_path: Path, caps
     registered = summary["counts"]["images_registered"]
     assert 2 <= registered <= 4  # the noise never registers
     assert summary["hints"] and f"only {registered} of 7 images registered ({100 * registered / 7:.0f}%)" in summary["hints"][0]
-    assert f"hint: only {registered} of 7" in printed and "--engine colmap-global" in printed
+    assert f"hint: only {registered} of 7" in printed and "--method colmap-global" in printed
 
 
 def test_no_temporaries_are_left_after_a_run(solved: Path) -> None:

@@ -12,26 +12,19 @@ import numpy as np
 import pytest
 import torch
 
+from wildsplat.clean import budget_cloud
 from wildsplat.cli import main
 from wildsplat.errors import WildsplatError
 from wildsplat.io.colmap import read_model, write_model
 from wildsplat.io.ply import read_vertices
 from wildsplat.reconstruction import DenseCloud
 from wildsplat.runfolder import open_run
+from wildsplat.splat.config import TrainConfig, resolve_config
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import Gaussians
 from wildsplat.splat.render import Camera
 from wildsplat.splat.surfel import render_surfels
-from wildsplat.splat.train import (
-    TrainConfig,
-    Trainer,
-    budget_cloud,
-    load_views,
-    resolve_config,
-    resolve_device,
-    schedule,
-    train,
-)
+from wildsplat.splat.train import Trainer, load_views, resolve_device, schedule, train
 from wildsplat.synthetic import SceneConfig, write_training_run
 
 SMALL = SceneConfig(num_views=9, width=128, height=96, focal=105.0)

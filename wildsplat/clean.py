@@ -76,28 +76,40 @@ def removal_table(counts: dict[str, int]) -> list[tuple[str, int, float]]:
 
 
 def load_masks(rec: Reconstruction, folder: Path) -> tuple[dict[int, Mask], list[str]]:
-    """Masks ``<image name>.png`` as booleans at each camera's size; 0/255, 0/1 and alpha all
-    work (a 4-channel mask uses its alpha). Returns the masks and the images that have none."""
+    """Masks of the images of ``rec`` by image id, at each camera's size (``read_masks``)."""
+    sizes = {im.name: (rec.cameras[im.camera_id].width, rec.cameras[im.camera_id].height) for im in rec.images.values()}
+    by_name, missing = read_masks(sizes, folder)
+    return {iid: by_name[im.name] for iid, im in rec.images.items() if im.name in by_name}, missing
+
+
+def mask_path(folder: Path, name: str) -> Path:
+    """The mask of image ``name``: ``<name>.png`` (COLMAP's convention), else ``<stem>.png``."""
+    full = folder / f"{name}.png"
+    stem = folder / f"{Path(name).stem}.png"
+    return stem if not full.exists() and stem.exists() else full
+
+
+def read_masks(sizes: dict[str, tuple[int, int]], folder: Path) -> tuple[dict[str, Mask], list[str]]:
+    """Masks of the images named in ``sizes`` as booleans at their ``(width, height)``; 0/255, 0/1
+    and alpha all work (a 4-channel mask uses its alpha). Returns the masks and the images that
+    have none."""
     if not folder.is_dir():
         raise WildsplatError(f"mask folder {folder} does not exist")
-    masks: dict[int, Mask] = {}
+    masks: dict[str, Mask] = {}
     missing: list[str] = []
-    for iid, im in rec.images.items():
-        path = folder / f"{im.name}.png"
+    for name, (width, height) in sizes.items():
+        path = mask_path(folder, name)
         if not path.exists():
-            missing.append(im.name)
+            missing.append(name)
             continue
         raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if raw is None:
             raise WildsplatError(f"mask {path} is not a readable image")
         m = raw[..., 3] if raw.ndim == 3 and raw.shape[2] == 4 else raw if raw.ndim == 2 else raw.max(axis=2)
-        cam = rec.cameras[im.camera_id]
-        if m.shape != (cam.height, cam.width):
-            log.warning(
-                "mask %s is %dx%d, image is %dx%d: resized (nearest)", path.name, m.shape[1], m.shape[0], cam.width, cam.height
-            )
-            m = cv2.resize(m, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
-        masks[iid] = m > 0
+        if m.shape != (height, width):
+            log.warning("mask %s is %dx%d, image is %dx%d: resized (nearest)", path.name, m.shape[1], m.shape[0], width, height)
+            m = cv2.resize(m, (width, height), interpolation=cv2.INTER_NEAREST)
+        masks[name] = m > 0
     return masks, missing
 
 
@@ -182,6 +194,25 @@ def voxel_downsample(cloud: DenseCloud, size: float) -> DenseCloud:
         normals = (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
     conf = None if cloud.confidence is None else mean(cloud.confidence).astype(np.float32)
     return DenseCloud(mean(cloud.xyz).astype(np.float32), np.round(mean(cloud.rgb)).astype(np.uint8), conf, normals)
+
+
+def budget_cloud(cloud: DenseCloud, budget: int) -> DenseCloud:
+    """About ``budget`` points: the cleaning stage's voxel downsampling at the voxel size, found by
+    bisection on the number of occupied voxels, that leaves that many."""
+    if len(cloud) <= budget:
+        return cloud
+    xyz = np.asarray(cloud.xyz, np.float64)
+    lo, hi = 0.0, float(np.max(xyz.max(0) - xyz.min(0)))
+    size = hi
+    for _ in range(30):
+        mid = (lo + hi) / 2
+        occupied = len(np.unique(np.floor(xyz / mid).astype(np.int64), axis=0))
+        if abs(occupied - budget) < 0.05 * budget:
+            size = mid
+            break
+        lo, hi = (mid, hi) if occupied > budget else (lo, mid)
+        size = hi
+    return voxel_downsample(cloud, size)
 
 
 def clean_cloud(

@@ -12,38 +12,43 @@ import re
 import sys
 from collections.abc import Callable
 from contextlib import redirect_stderr
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import tyro
 
 from wildsplat import interrupt
+from wildsplat.cameras import CamerasConfig, Method, MethodChoice
 from wildsplat.clean import CleanConfig, removal_table
+from wildsplat.dense import DenseConfig
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.export import ExportConfig
 from wildsplat.ingest import IngestConfig
 from wildsplat.pipeline import (
-    Engine,
     ReferenceSpec,
     RunConfig,
+    Stage,
     clean_mask_folder,
     evaluate,
     export_run,
     load_run_model,
     run_pipeline,
-    run_pointmap_pipeline,
     stage_clean,
+    stage_train,
     write_run_report,
 )
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.pipeline import PointmapConfig, Source
 from wildsplat.pointmap.refine import RefineConfig
 from wildsplat.pointmap.stereo import StereoConfig
+from wildsplat.posecheck import PoseCheckConfig
 from wildsplat.report import summary_tables
 from wildsplat.runfolder import RunFolder, library_versions, open_run
 from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.features import FeatureConfig
 from wildsplat.sfm.incremental import MapperConfig, OwnSfmConfig
+from wildsplat.splat.config import TrainConfig, resolve_config
 from wildsplat.synthetic import SceneConfig, write_scene
 
 log = logging.getLogger("wildsplat")
@@ -66,23 +71,34 @@ Features = Literal["auto", "sift", "asift", "orb"]
 
 
 def _run_config(
-    engine: Engine, max_size: int, fps: float, camera_model: str, camera_mode: CameraMode, threads: int, features: Features,
-    colmap_text: bool = False,
+    method: MethodChoice, max_size: int, fps: float, camera_model: str, camera_mode: CameraMode, threads: int,
+    features: Features, colmap_text: bool = False, until: Stage = "export", pointmap: PointmapConfig | None = None,
 ) -> RunConfig:  # fmt: skip
     _check_threads(threads)
-    if engine == "own" and camera_model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
-        raise WildsplatError(f"--engine own estimates SIMPLE_RADIAL or SIMPLE_PINHOLE cameras, not {camera_model}")
+    if method in ("own", "auto") and camera_model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
+        raise WildsplatError(f"--method {method} (our SfM) estimates SIMPLE_RADIAL or SIMPLE_PINHOLE cameras, not {camera_model}")
     own_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE"] = "SIMPLE_RADIAL"
     if camera_model == "SIMPLE_PINHOLE":
         own_model = "SIMPLE_PINHOLE"
     mapper = MapperConfig(camera_mode=camera_mode, camera_model=own_model)
-    return RunConfig(
-        engine=engine,
-        ingest=IngestConfig(max_size=max_size, fps=fps),
+    cameras = CamerasConfig(
+        method=method,
         colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=threads),
         own=OwnSfmConfig(features=FeatureConfig(kind=features), mapper=mapper, num_threads=threads),
-        export=ExportConfig(colmap_text=colmap_text),
+        pointmap=pointmap or PointmapConfig(stereo=StereoConfig(threads=_cores(threads))),
+        check=PoseCheckConfig(threads=threads),
     )
+    return RunConfig(
+        until=until,
+        ingest=IngestConfig(max_size=max_size, fps=fps),
+        cameras=cameras,
+        export=ExportConfig(colmap_text=colmap_text),
+        dense=DenseConfig(stereo=StereoConfig(threads=_cores(threads))),
+    )
+
+
+def _cores(threads: int) -> int:
+    return threads if threads > 0 else (os.cpu_count() or 1)
 
 
 def _print_summary(summary: dict[str, object], out: Path) -> None:
@@ -95,12 +111,20 @@ def _print_summary(summary: dict[str, object], out: Path) -> None:
     print(f"\nrun folder: {out}\nreport: {out / 'report.html'}")
 
 
-def demo(out: Out = Path("demo_run"), views: int = 16, quiet: bool = False) -> None:
-    """Render the synthetic ground-truth scene and run the whole pipeline on it.
+DEMO_ITERATIONS = 500
+DEMO_RESOLUTION = 256
+"""The demo's training: long enough for a held-out PSNR above 25 dB, short enough for the whole
+chain in a few minutes on two cores (docs/BENCHMARKS.md)."""
+
+
+def demo(out: Out = Path("demo_run"), views: int = 16, iterations: int = DEMO_ITERATIONS, quiet: bool = False) -> None:
+    """Render the synthetic ground-truth scene and run the whole chain on it (--method auto, dense stereo,
+    cleaning with its masks, a short 3DGS training), then print the ATE and the held-out PSNR.
 
     Args:
         out: Run folder to write.
         views: Number of synthetic views on the orbit.
+        iterations: Training iterations.
         quiet: No progress bars.
     """
     check_range("views", views, 3)
@@ -114,22 +138,41 @@ def demo(out: Out = Path("demo_run"), views: int = 16, quiet: bool = False) -> N
             with run.writing(scene_dir):
                 write_scene(scene_dir, cfg, progress=not quiet)
         reference = ReferenceSpec(scene_dir / "transforms.json")
-        summary = run_pipeline(scene_dir / "images", out, RunConfig(), reference, scene_dir / "masks", progress=not quiet,
-                               command="demo")  # fmt: skip
+        run_cfg = _run_config("auto", 512, 2.0, "SIMPLE_RADIAL", "single", -1, "auto", until="train")
+        train_cfg = resolve_config(TrainConfig(), "cpu", iterations=iterations, resolution=DEMO_RESOLUTION)
+        summary = run_pipeline(scene_dir / "images", out, replace(run_cfg, train=train_cfg), reference, scene_dir / "masks",
+                               progress=not quiet, command="demo")  # fmt: skip
     _print_summary(summary, out)
+    poses, test = summary["metrics"]["poses"], summary["train"]["test"]
+    print(f"\ndemo: ATE {poses['ate_rmse_pct']:.3f}% of the trajectory diameter, held-out PSNR {test['psnr']:.2f} dB")
+
+
+Preset = Literal["cpu", "quality"]
+Model = Literal["3dgs", "2dgs"]
+
+
+def _masks_option(masks: str | None) -> tuple[Path | None, str | None]:
+    """``--masks DIR|auto|none`` as the mask folder of the run and the cleaning's masks."""
+    if masks in ("auto", "none"):
+        return None, masks
+    return (None if masks is None else Path(masks)), None
 
 
 def run(
     input: Input,
     out: Out,
-    engine: Engine = "colmap",
+    method: MethodChoice = "auto",
+    until: Stage = "train",
+    model: Model = "3dgs",
+    preset: Preset = "cpu",
+    iterations: int | None = None,
+    masks: str | None = None,
     max_size: int = 512,
     fps: float = 2.0,
     camera_model: str = "SIMPLE_RADIAL",
     camera_mode: CameraMode = "single",
     threads: int = -1,
     features: Features = "auto",
-    masks: Path | None = None,
     reference: Path | None = None,
     reference_images: Path | None = None,
     reference_crop: tuple[float, float] = (0.0, 0.0),
@@ -138,19 +181,29 @@ def run(
     force: bool = False,
     quiet: bool = False,
 ) -> None:
-    """Images or a video in, a splat-ready run folder with a report out.
+    """Photos or a video in; cameras, a dense clean cloud, trained splats and a report out.
+
+    Stages: ingest, cameras, export (a splat-ready folder), dense, clean, train; then the evaluation
+    and the report. A rerun reuses every stage whose inputs and settings are unchanged.
 
     Args:
         input: A folder of images or a video file.
         out: Run folder to write (reruns reuse finished stages).
-        engine: Camera solver.
+        method: Camera method. auto: our SfM, then the pointmap pipeline and COLMAP's global mapper when
+            ours registers under 80% of the images or fails the pose check; the model that passes with the
+            most images is kept.
+        until: The last stage to run.
+        model: 3dgs (Gaussians) or 2dgs (surfels).
+        preset: Training preset. cpu: 3,000 iterations at long side 256 (about 12-14 min here); quality: the
+            papers' 30,000 at the run's resolution.
+        iterations: Training iterations (overrides the preset's).
+        masks: Object masks: a folder of <image name>.png, auto (GrabCut, for the cleaning), or none.
         max_size: Long side of the working images (0 keeps the original size).
         fps: Frames per second sampled from a video.
-        camera_model: COLMAP camera model to estimate.
+        camera_model: COLMAP camera model to estimate (our SfM: SIMPLE_RADIAL or SIMPLE_PINHOLE).
         camera_mode: One camera for all images, or one per image.
-        threads: Threads for the camera solver (-1: all cores).
-        features: Local features of --engine own (auto: ASIFT up to 12 images, else SIFT).
-        masks: Folder of object masks named <image name>.png.
+        threads: Threads for every stage (-1: all cores).
+        features: Local features of our SfM (auto: ASIFT up to 12 images, else SIFT).
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
@@ -159,42 +212,51 @@ def run(
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
-    cfg = _run_config(engine, max_size, fps, camera_model, camera_mode, threads, features, colmap_text)
+    cfg = _run_config(method, max_size, fps, camera_model, camera_mode, threads, features, colmap_text, until)
+    mask_dir, clean_masks = _masks_option(masks)
+    train_cfg = resolve_config(TrainConfig(model=model, threads=threads), preset,
+                               **({} if iterations is None else {"iterations": iterations}))  # fmt: skip
+    cfg = replace(cfg, clean_masks=clean_masks, train=train_cfg)
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
-    summary = run_pipeline(input, out, cfg, ref, masks, progress=not quiet, force=force)
+    summary = run_pipeline(input, out, cfg, ref, mask_dir, progress=not quiet, force=force)
     _print_summary(summary, out)
 
 
 def sfm(
     input: Input,
     out: Out,
-    engine: Engine = "own",
+    method: Method = "own",
     max_size: int = 512,
     fps: float = 2.0,
     camera_model: str = "SIMPLE_RADIAL",
     camera_mode: CameraMode = "single",
     threads: int = -1,
     features: Features = "auto",
+    masks: Path | None = None,
     force: bool = False,
     quiet: bool = False,
 ) -> None:
-    """Cameras and a sparse cloud from images or a video, exported as a run folder.
+    """The camera stage alone: cameras and a sparse cloud from images or a video, exported as a run
+    folder ('wildsplat run --until export' with one method).
 
     Args:
         input: A folder of images or a video file.
         out: Run folder to write.
-        engine: Camera solver: our own incremental SfM, or COLMAP (incremental / global) through pycolmap.
+        method: Camera solver: our own incremental SfM, COLMAP (incremental / global) through pycolmap, or the
+            pointmap pipeline.
         max_size: Long side of the working images (0 keeps the original size).
         fps: Frames per second sampled from a video.
-        camera_model: Camera model to estimate (own engine: SIMPLE_RADIAL or SIMPLE_PINHOLE).
+        camera_model: Camera model to estimate (own: SIMPLE_RADIAL or SIMPLE_PINHOLE).
         camera_mode: One camera for all images (one per image size), or one per image.
         threads: Threads for the camera solver (-1: all cores).
-        features: Local features of --engine own (auto: ASIFT up to 12 images, else SIFT).
+        features: Local features of our SfM (auto: ASIFT up to 12 images, else SIFT).
+        masks: Folder of object masks named <image name>.png or <image stem>.png (a model that fails the pose
+            check is solved again with features inside them).
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
-    cfg = _run_config(engine, max_size, fps, camera_model, camera_mode, threads, features)
-    summary = run_pipeline(input, out, cfg, progress=not quiet, force=force, command="sfm")
+    cfg = _run_config(method, max_size, fps, camera_model, camera_mode, threads, features)
+    summary = run_pipeline(input, out, cfg, masks=masks, progress=not quiet, force=force, command="sfm")
     _print_summary(summary, out)
 
 
@@ -223,7 +285,8 @@ def pointmap(
     force: bool = False,
     quiet: bool = False,
 ) -> None:
-    """Cameras and a dense cloud without SfM: pairwise pointmaps + global alignment (DUSt3R-style).
+    """The camera stage by pointmaps + global alignment (DUSt3R-style, no SfM): cameras and a dense
+    cloud, exported and cleaned ('wildsplat run --method pointmap --until clean' with its options).
 
     Args:
         input: A folder of images (one size) or a video file.
@@ -267,8 +330,9 @@ def pointmap(
                          precision=precision, stereo=StereoConfig(threads=cores), focal=focal,
                          refine=RefineConfig(enabled=not no_refine))  # fmt: skip
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
-    summary = run_pointmap_pipeline(input, out, cfg, IngestConfig(max_size=max_size, fps=fps), ref, masks,
-                                    None if no_clean else CleanConfig(), progress=not quiet, force=force)  # fmt: skip
+    run_cfg = _run_config("pointmap", max_size, fps, "SIMPLE_RADIAL", "single", threads, "auto",
+                          until="export" if no_clean else "clean", pointmap=cfg)  # fmt: skip
+    summary = run_pipeline(input, out, run_cfg, ref, masks, progress=not quiet, force=force, command="pointmap")
     _print_summary(summary, out)
 
 
@@ -361,7 +425,7 @@ def clean(
 def train(
     run_dir: Input,
     model: Literal["3dgs", "2dgs"] = "3dgs",
-    preset: Literal["none", "cpu"] = "none",
+    preset: Literal["none", "cpu", "quality"] = "none",
     iterations: int | None = None,
     resolution: int | None = None,
     init_gaussians: int | None = None,
@@ -403,8 +467,6 @@ def train(
         quiet: No progress bar.
     """
     from wildsplat.splat.mesh import MeshConfig
-    from wildsplat.splat.train import TrainConfig, resolve_config  # PyTorch and numba load only for training
-    from wildsplat.splat.train import train as train_splats
 
     _check_threads(threads)
     check_range("mesh_voxels", mesh_voxels, 16)
@@ -413,19 +475,16 @@ def train(
     cfg = TrainConfig(model=model, sh_degree=sh_degree, test_every=test_every, threads=threads, device=device)
     cfg = resolve_config(cfg, None if preset == "none" else preset, **{k: v for k, v in given.items() if v is not None})
     with open_run(run_dir, existing=True) as run:
-        result = train_splats(
-            run_dir, cfg, resume=resume, progress=not quiet, mesh=MeshConfig(voxels=mesh_voxels) if mesh else None
-        )
-        run.update_summary(train=result.metrics, timings={f"train.{k}": v for k, v in result.timings.items()},
-                           parameters={"train": result.config})  # fmt: skip
+        stage_train(run, cfg, None, not quiet, resume, MeshConfig(voxels=mesh_voxels) if mesh else None)
         if run.sparse.is_dir():
             write_run_report(run, load_run_model(run_dir))
-    test = result.metrics["test"]
+        metrics = run.summary()["train"]
+    test = metrics["test"]
     split = "held-out" if test["held_out"] else "training"
-    print(f"{result.metrics['gaussians']} Gaussians, {split} PSNR {test['psnr']:.2f} dB, SSIM {test['ssim']:.4f}")
+    print(f"{metrics['gaussians']} Gaussians, {split} PSNR {test['psnr']:.2f} dB, SSIM {test['ssim']:.4f}")
     print(f"splats: {run_dir / 'splats' / 'point_cloud.ply'}")
-    if "mesh" in result.metrics:
-        m = result.metrics["mesh"]
+    if "mesh" in metrics:
+        m = metrics["mesh"]
         print(f"mesh: {run_dir / 'splats' / 'mesh.ply'} ({m['vertices']} vertices, {m['faces']} triangles)")
 
 

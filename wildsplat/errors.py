@@ -7,6 +7,11 @@ class WildsplatError(Exception):
     """Bad input or an unusable intermediate result, explained in one sentence."""
 
 
+class ResultKept(WildsplatError):
+    """A failure that leaves a result to inspect (a model that failed the pose check): the run
+    folder keeps what was written, even in a folder the command created."""
+
+
 def check_range(option: str, value: float | None, low: float | None = None, high: float | None = None,
                 low_open: bool = False) -> None:  # fmt: skip
     """Raise a one-line error naming ``option`` (as on the command line) when ``value`` is out of

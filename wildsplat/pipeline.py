@@ -1,9 +1,12 @@
-"""The main job: images or a video in, a splat-ready run folder with metrics and a report out.
+"""The main job: images or a video in, trained splats with metrics and a report out.
 
-    ingest -> cameras -> export -> evaluate -> report
+    ingest -> cameras -> export -> dense -> clean -> train -> evaluate -> report
 
 Each stage is a function over a ``RunFolder``; a stage that finished before with the same
-parameters is reused, so a rerun after a failure or a change of a late setting is cheap.
+parameters and the same inputs (the stamps of the stages it reads) is reused, so a rerun after a
+failure, an interruption or a change of a late setting redoes only what changed and what
+follows it. ``export`` writes the splat-ready folder (undistorted ``images/``, ``sparse/0``)
+that the dense stereo and the training read.
 """
 
 from __future__ import annotations
@@ -15,10 +18,15 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-from wildsplat.clean import CleanConfig, CleanResult, Mask, auto_masks, clean_cloud, load_masks, write_masks
-from wildsplat.errors import WildsplatError, check_range
+import cv2
+import numpy as np
+
+from wildsplat.cameras import CamerasConfig, Prior, solve_checked
+from wildsplat.clean import CleanConfig, CleanResult, Mask, auto_masks, clean_cloud, load_masks, read_masks, write_masks
+from wildsplat.dense import DenseConfig, dense_cloud
+from wildsplat.errors import ResultKept, WildsplatError, check_range
 from wildsplat.export import ExportConfig, export, write_init_cloud
 from wildsplat.ingest import VIDEO_SUFFIXES, IngestConfig, IngestResult, ingest, load_ingest
 from wildsplat.io.atomic import atomic_dir
@@ -26,17 +34,19 @@ from wildsplat.io.colmap import read_model, write_model
 from wildsplat.io.ply import read_cloud, write_cloud
 from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics, reprojection_stats
-from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
-from wildsplat.reconstruction import Reconstruction
+from wildsplat.reconstruction import DenseCloud, Reconstruction
 from wildsplat.report import write_report
 from wildsplat.runfolder import RunFolder, open_run
-from wildsplat.sfm.colmap import ColmapConfig, SolverResult, run_colmap
-from wildsplat.sfm.features import read_image
-from wildsplat.sfm.incremental import OwnSfmConfig, run_own
+from wildsplat.splat.config import TrainConfig, resolve_config
+
+if TYPE_CHECKING:
+    from wildsplat.splat.mesh import MeshConfig
+    from wildsplat.splat.train import TrainResult
 
 log = logging.getLogger(__name__)
 
-Engine = Literal["own", "colmap", "colmap-global"]
+Stage = Literal["cameras", "export", "dense", "clean", "train"]
+STAGES: tuple[Stage, ...] = ("cameras", "export", "dense", "clean", "train")
 
 REPORT_OUTPUTS = ("report.md", "report.html", "report")
 
@@ -75,12 +85,21 @@ class ReferenceSpec:
 
 @dataclass(frozen=True)
 class RunConfig:
-    engine: Engine = "colmap"
-    """Camera solver: our own incremental SfM, COLMAP's incremental mapper, or its global mapper."""
+    until: Stage = "train"
+    """The last stage to run: cameras, export (a splat-ready folder with the method's own cloud),
+    dense, clean or train."""
     ingest: IngestConfig = field(default_factory=IngestConfig)
-    colmap: ColmapConfig = field(default_factory=ColmapConfig)
-    own: OwnSfmConfig = field(default_factory=OwnSfmConfig)
+    cameras: CamerasConfig = field(default_factory=CamerasConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
+    dense: DenseConfig = field(default_factory=DenseConfig)
+    clean: CleanConfig = field(default_factory=CleanConfig)
+    clean_masks: str | None = None
+    """Masks of the cleaning: None (the run's masks/, when given), ``auto`` (GrabCut) or ``none``."""
+    train: TrainConfig = field(default_factory=lambda: resolve_config(TrainConfig(), "cpu"))
+    """Training settings; the CPU preset by default."""
+
+    def runs(self, stage: Stage) -> bool:
+        return STAGES.index(stage) <= STAGES.index(self.until)
 
 
 def _fingerprint(path: Path) -> list[Any]:
@@ -108,123 +127,88 @@ def stage_ingest(run: RunFolder, input_path: Path, cfg: IngestConfig, progress: 
     return result
 
 
-def stage_cameras(run: RunFolder, ingested: IngestResult, cfg: RunConfig, progress: bool = True) -> Reconstruction:
-    engine = cfg.engine
-    solver_cfg: ColmapConfig | OwnSfmConfig
-    if engine == "own":
-        solver_cfg = cfg.own
-    else:
-        solver_cfg = replace(cfg.colmap, mapper="global" if engine == "colmap-global" else "incremental")
-    params = {"engine": engine, "config": solver_cfg, "images": [i.name for i in ingested.images]}
-    if run.is_done("cameras", params, [run.cameras / "images.bin"], after=["ingest"]):
-        log.info("cameras: reusing the finished stage")
-        return read_model(run.cameras)
+def stage_cameras(run: RunFolder, ingested: IngestResult, cfg: CamerasConfig, progress: bool = True) -> Reconstruction:
+    """Cameras by ``cfg.method`` (``cameras.solve_checked``) into ``cameras/`` (a method's dense
+    cloud as ``cameras/dense.ply``), with every method's try and pose check in the summary.
+    ``auto`` fails when no model passes the check, and keeps the best one in
+    ``cameras-failed-check/``."""
     names = [i.name for i in ingested.images]
+    params = {"config": _cameras_params(cfg), "images": names, "masks": run.masks.is_dir()}
+    after = ["ingest", *(["masks"] if run.masks.is_dir() else [])]
+    dense_path = run.cameras / "dense.ply"
+    if run.is_done("cameras", params, [run.cameras / "images.bin"], after):
+        log.info("cameras: reusing the finished stage")
+        rec = read_model(run.cameras)
+        if dense_path.exists():
+            rec.dense = read_cloud(dense_path)
+        return rec
     sizes = {i.size for i in ingested.images}
-    focal = ingested.focal_prior()
-    result: SolverResult
-    if isinstance(solver_cfg, OwnSfmConfig):
-        video = Path(ingested.source).suffix.lower() in VIDEO_SUFFIXES
-        result = run_own(run.input, names, solver_cfg, focal, video, progress)
-    else:
-        result = run_colmap(run.input, names, solver_cfg, focal, next(iter(sizes)) if len(sizes) == 1 else None)
-    rec = result.reconstruction
-    with run.writing(run.cameras):
-        write_model(rec, run.cameras)
-    run.mark_done("cameras", params, after=["ingest"])
+    prior = Prior(ingested.focal_prior(), Path(ingested.source).suffix.lower() in VIDEO_SUFFIXES,
+                  next(iter(sizes)) if len(sizes) == 1 else None, run.masks if run.masks.is_dir() else None)  # fmt: skip
+    choice = solve_checked(cfg.method, run.input, names, cfg, prior, progress)
+    rec = choice.result.reconstruction
+    passed = choice.check is None or choice.check.passed
+    folder = run.cameras if passed or cfg.method != "auto" else run.failed_cameras
+    with run.writing(folder), atomic_dir(folder) as tmp:
+        write_model(rec, tmp)
+        if rec.dense is not None:
+            write_cloud(tmp / "dense.ply", rec.dense)
+    result = choice.result
     errors = rec.reprojection_errors()
-    run.update_summary(
-        timings={f"cameras.{k}": v for k, v in result.timings.items()},
-        parameters={"cameras": {"engine": engine, "config": solver_cfg}},
-        unregistered=result.unregistered,
-        cameras=result.details,
-        counts={"images_registered": len(rec.images), "sparse_points": len(rec.points3D),
-                "mean_track_length": rec.mean_track_length()},
-        metrics={"reprojection": reprojection_stats(errors)},
-    )  # fmt: skip
+    summary = {
+        "timings": {f"cameras.{k}": v for k, v in result.timings.items()},
+        "parameters": {"cameras": cfg},
+        "unregistered": result.unregistered,
+        "cameras": {**result.details, "method": choice.method, "why": choice.why,
+                    "check": None if choice.check is None else choice.check.as_dict(),
+                    "tried": [t.as_dict() for t in choice.trials]},
+        "counts": {"images_registered": len(rec.images), "sparse_points": len(rec.points3D),
+                   "mean_track_length": rec.mean_track_length(), **({"dense_points": len(rec.dense)} if rec.dense else {})},
+        "metrics": {"reprojection": reprojection_stats(errors)},
+    }  # fmt: skip
+    run.update_summary(**summary)
+    log.info("cameras: %s (%s)", choice.method, choice.why)
+    if not passed and cfg.method == "auto":
+        raise ResultKept(f"{choice.why}; the best model is kept in {folder} (it failed the check)")
     if result.unregistered:
         log.warning("%d image(s) not registered: %s", len(result.unregistered), ", ".join(result.unregistered))
-    _hint_if_poor(run, len(rec.images), len(names), engine)
+    hints = _registration_hints(len(rec.images), len(names), choice.method)
+    if not passed:
+        assert choice.check is not None
+        hints.append(f"the {choice.method} model failed the pose check ({choice.check.reason}): "
+                     f"try --method auto or {ALTERNATIVES[choice.method]}")  # fmt: skip
+    for hint in hints:
+        log.warning("%s", hint)
+    run.update_summary(hints=hints)
+    run.mark_done("cameras", params, after)
     return rec
+
+
+def _cameras_params(cfg: CamerasConfig) -> dict[str, Any]:
+    """What the camera stage's result depends on: a chosen method's settings (and the check's),
+    all of them for ``auto``."""
+    check = cfg.check if cfg.run_check else None
+    if cfg.method == "auto":
+        return {"method": "auto", "config": cfg}
+    own = {"own": cfg.own, "colmap": cfg.colmap, "colmap-global": cfg.colmap, "pointmap": cfg.pointmap}[cfg.method]
+    return {"method": cfg.method, "config": own, "check": check, "mask_features": cfg.mask_features}
 
 
 ALTERNATIVES = {
-    "colmap": "--engine own (our SfM) or --engine colmap-global",
-    "colmap-global": "--engine own (our SfM)",
-    "own": "--engine colmap-global, or --features asift",
-    "pointmap": "--graph complete, or 'wildsplat sfm --engine own'",
+    "colmap": "--method own (our SfM) or --method colmap-global",
+    "colmap-global": "--method own (our SfM)",
+    "own": "--method colmap-global, or --features asift",
+    "pointmap": "--graph complete, or --method own",
 }
 
 
-def _hint_if_poor(run: RunFolder, registered: int, used: int, engine: str) -> None:
-    """Fewer than 80% of the images posed: say so, and what to try, in the log and the summary."""
-    hints = []
-    if registered < 0.8 * used:
-        others = ALTERNATIVES[engine] + ("" if engine == "pointmap" else ", or 'wildsplat pointmap' for few or sparse views")
-        hints.append(f"only {registered} of {used} images registered ({100 * registered / used:.0f}%): try {others}; "
-                     f"photos that overlap more (each part of the object in 3 or more) help every method")  # fmt: skip
-        log.warning("%s", hints[0])
-    run.update_summary(hints=hints)
-
-
-def stage_pointmaps(run: RunFolder, ingested: IngestResult, cfg: PointmapConfig, progress: bool = True) -> Reconstruction:
-    """Cameras and the dense cloud by pointmaps + global alignment, in ``cameras/`` (the cloud as
-    ``cameras/dense.ply``)."""
-    names = [i.name for i in ingested.images]
-    params = {"engine": "pointmap", "config": cfg, "images": names}
-    dense_path = run.cameras / "dense.ply"
-    if run.is_done("cameras", params, [run.cameras / "images.bin", dense_path], after=["ingest"]):
-        log.info("pointmaps: reusing the finished stage")
-        rec = read_model(run.cameras)
-        rec.dense = read_cloud(dense_path)
-        return rec
-    images = [read_image(run.input / n) for n in names]
-    result = run_pointmaps(images, names, cfg, ingested.focal_prior(), progress)
-    rec = result.reconstruction
-    assert rec.dense is not None
-    with run.writing(run.cameras), atomic_dir(run.cameras) as tmp:
-        write_model(rec, tmp)
-        write_cloud(tmp / "dense.ply", rec.dense)
-    run.mark_done("cameras", params, after=["ingest"])
-    run.update_summary(
-        timings={f"cameras.{k}": v for k, v in result.timings.items()},
-        parameters={"cameras": {"engine": "pointmap", "config": cfg}},
-        unregistered=result.unconnected,
-        cameras={**result.details, "dropped_pairs": result.dropped},
-        counts=result.counts,
-    )
-    _hint_if_poor(run, len(rec.images), len(names), "pointmap")
-    return rec
-
-
-def run_pointmap_pipeline(
-    input_path: Path,
-    out: Path,
-    cfg: PointmapConfig | None = None,
-    ingest_cfg: IngestConfig | None = None,
-    reference: ReferenceSpec | None = None,
-    masks: Path | None = None,
-    clean: CleanConfig | None = None,
-    progress: bool = True,
-    force: bool = False,
-) -> dict[str, Any]:
-    """Method 2: ingest -> pointmaps + global alignment -> export -> clean (when ``clean`` is
-    given) -> evaluate -> report. ``cfg`` and ``ingest_cfg`` default to their defaults."""
-    cfg = cfg or PointmapConfig()
-    with _open_pipeline(input_path, out, reference, masks, force) as run:
-        run.update_summary(input=str(input_path), command="pointmap")
-        ingested = stage_ingest(run, input_path, ingest_cfg or IngestConfig(), progress)
-        rec = stage_pointmaps(run, ingested, cfg, progress)
-        if masks is not None:
-            stage_masks(run, masks, rec)
-        ideal = stage_export(run, rec, ExportConfig(), progress)
-        if clean is not None:
-            result = stage_clean(run, ideal, clean)
-            run.update_summary(counts={"points_cleaned": len(result.cloud)})
-        if reference is not None:
-            evaluate(run, ideal, reference)
-        write_run_report(run, ideal)
-        return run.summary()
+def _registration_hints(registered: int, used: int, method: str) -> list[str]:
+    """Fewer than 80% of the images posed: say so, and what to try."""
+    if registered >= 0.8 * used:
+        return []
+    others = ALTERNATIVES[method] + ("" if method == "pointmap" else ", or --method pointmap for few or sparse views")
+    return [f"only {registered} of {used} images registered ({100 * registered / used:.0f}%): try {others}; "
+            f"photos that overlap more (each part of the object in 3 or more) help every method"]  # fmt: skip
 
 
 @contextmanager
@@ -241,21 +225,26 @@ def _open_pipeline(
         for path in reference.paths():
             if path is not None and not path.exists():
                 raise WildsplatError(f"reference {path} does not exist")
+        reference.load()  # a bad reference stops the run before its work, not after the training
     inputs = [input_path, masks, *(reference.paths() if reference else [])]
     with open_run(out, inputs, source=input_path, force=force) as run:
         yield run
 
 
-def stage_masks(run: RunFolder, masks: Path, rec: Reconstruction) -> None:
-    """Copy ``masks/<image name>.png`` as 0/255 at working resolution (nearest neighbour)."""
+def stage_masks(run: RunFolder, masks: Path, ingested: IngestResult) -> None:
+    """Copy the object masks (``<image name>.png`` or ``<image stem>.png``) to ``masks/<image
+    name>.png`` as 0/255 at the working images' size (nearest neighbour), for every stage after."""
     params = {"masks": str(masks.resolve()), "files": _fingerprint(masks)}
-    if run.is_done("masks", params, [run.masks], after=["cameras"]):
+    if run.is_done("masks", params, [run.masks], after=["ingest"]):
         log.info("masks: reusing the finished stage")
         return
-    loaded, missing = load_masks(rec, masks)
+    loaded, missing = read_masks({i.name: i.size for i in ingested.images}, masks)
+    if not loaded:
+        raise WildsplatError(f"{masks} has no mask named <image name>.png or <image stem>.png for any of the images")
     with run.writing(run.masks), atomic_dir(run.masks) as tmp:
-        write_masks(loaded, rec, tmp)
-    run.mark_done("masks", params, after=["cameras"])
+        for name, mask in loaded.items():
+            cv2.imwrite(str(tmp / f"{name}.png"), mask.astype(np.uint8) * 255)
+    run.mark_done("masks", params, after=["ingest"])
     if missing:
         log.warning("no mask for %d image(s): %s", len(missing), ", ".join(missing))
 
@@ -304,6 +293,36 @@ def export_run(run_dir: Path, out: Path | None = None, cfg: ExportConfig | None 
             return export(rec, image_dir, target.root, cfg, masks, progress)
 
 
+def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progress: bool = True) -> DenseCloud:
+    """The dense cloud in ``dense/points.ply``, also written as the splats' start
+    (``points3D.ply``): the method's own when it made one (pointmaps), else stereo along the
+    exported cameras, restricted to the run's masks when it has them."""
+    params = {"config": cfg, "method_cloud": ideal.dense is not None}
+    after = ["export", *(["masks"] if run.masks.is_dir() else [])]
+    if run.is_done("dense", params, [run.dense_ply, run.ply], after):
+        log.info("dense: reusing the finished stage")
+        return read_cloud(run.dense_ply)
+    t0 = time.perf_counter()
+    if ideal.dense is not None:
+        cloud, counts, dropped = ideal.dense, {"dense_points": len(ideal.dense)}, {}
+        timings = {"dense": time.perf_counter() - t0}
+    else:
+        masks = load_masks(ideal, run.masks)[0] if run.masks.is_dir() else None
+        result = dense_cloud(ideal, run.images, cfg, masks, progress)
+        cloud, counts, dropped = result.cloud, result.counts, result.dropped
+        timings = {f"dense.{k}": v for k, v in result.timings.items()}
+    with run.writing(run.dense, run.ply, run.sparse / "points3D.ply"):
+        run.dense.mkdir(exist_ok=True)
+        write_cloud(run.dense_ply, cloud)
+        write_init_cloud(run.root, cloud)
+    run.mark_done("dense", params, after)
+    run.update_summary(timings=timings, dense={"counts": counts, "dropped_pairs": dropped, "source":
+                       "the method's cloud" if ideal.dense is not None else "stereo along the cameras"},
+                       counts={"dense_points": len(cloud)})  # fmt: skip
+    log.info("dense: %d points", len(cloud))
+    return cloud
+
+
 def clean_mask_folder(run: RunFolder, masks: str | None) -> Path | None:
     """The folder ``stage_clean`` reads masks from for its ``masks`` argument: the given folder,
     the run's own ``masks/`` for None, no folder for ``auto`` and ``none``."""
@@ -313,8 +332,9 @@ def clean_mask_folder(run: RunFolder, masks: str | None) -> Path | None:
 
 
 def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: str | None = None) -> CleanResult:
-    """Clean the cloud of the run whose exported model is ``rec``, in place; the unfiltered cloud
-    stays as ``points3D.raw.ply``.
+    """Clean the cloud of the run whose exported model is ``rec`` into ``points3D.ply``; it starts
+    from the dense stage's ``dense/points.ply``, or in a run without one from the exported cloud,
+    kept unfiltered as ``points3D.raw.ply``.
 
     ``masks``: a folder of ``<image name>.png``, ``auto`` (GrabCut, written to ``masks_auto/``),
     ``none``, or None for the run's own ``masks/`` when it has one. Reused when the export, the
@@ -322,17 +342,18 @@ def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: st
     """
     folder = clean_mask_folder(run, masks)
     params = {"config": cfg, "masks": masks, "files": _fingerprint(folder) if folder is not None and folder.is_dir() else None}
-    after = ["export", *(["masks"] if masks is None and run.masks.is_dir() else [])]
-    if run.is_done("clean", params, [run.ply, run.raw_ply], after):
+    dense = run.dense_ply.exists()
+    after = ["dense" if dense else "export", *(["masks"] if masks is None and run.masks.is_dir() else [])]
+    source = run.dense_ply if dense else run.raw_ply
+    if run.is_done("clean", params, [run.ply, source], after):
         log.info("clean: reusing the finished stage")
         return CleanResult(read_cloud(run.ply), run.summary().get("clean", {}).get("counts", {}))
-    raw_path = run.raw_ply
-    if not raw_path.exists():
+    if not source.exists():
         if not run.ply.exists():
             raise WildsplatError(f"{run.root} has no points3D.ply: run 'wildsplat run' or 'wildsplat sfm' first")
-        with run.writing(raw_path):
-            shutil.copy2(run.ply, raw_path)
-    cloud = read_cloud(raw_path)
+        with run.writing(source):
+            shutil.copy2(run.ply, source)
+    cloud = read_cloud(source)
     mask_dict: dict[int, Mask] | None = None
     missing: list[str] = []
     if masks == "auto":
@@ -354,6 +375,34 @@ def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: st
         clean={"counts": result.counts, "images_without_mask": missing},
         timings={f"clean.{k}": v for k, v in result.timings.items()},
     )
+    return result
+
+
+def stage_train(run: RunFolder, cfg: TrainConfig, after: str | None = None, progress: bool = True, resume: bool = False,
+                mesh: MeshConfig | None = None) -> TrainResult | None:  # fmt: skip
+    """Splats in ``splats/`` (``splat.train.train``); None when the stage is reused (the cloud
+    stage ``after`` and the settings unchanged; ``after`` defaults to the run's last cloud stage).
+    An interrupted training with the same inputs and settings continues from its checkpoint, as
+    does ``resume`` (with the checkpoint's own settings)."""
+    from wildsplat.splat.train import train  # PyTorch and numba load only for training
+
+    inputs = [after or next((s for s in ("clean", "dense", "export") if run.finished(s)), "export"),
+              *(["masks"] if run.masks.is_dir() else [])]  # fmt: skip
+
+    def key(c: TrainConfig) -> dict[str, Any]:  # threads and device do not change the result
+        return {"config": replace(c, threads=-1, device="auto"), "masks": run.masks.is_dir(), "mesh": mesh}
+
+    outputs = [run.splats / "point_cloud.ply"]
+    if not resume and run.is_done("train", key(cfg), outputs, inputs):
+        log.info("train: reusing the finished stage")
+        return None
+    resume = resume or run.is_done("train.started", key(cfg), [run.splats / "checkpoint.pt"], inputs)
+    if not resume:
+        run.mark_done("train.started", key(cfg), inputs)
+    result = train(run.root, cfg, resume=resume, progress=progress, mesh=mesh)
+    run.mark_done("train", key(result.config or cfg), inputs)
+    run.update_summary(train=result.metrics, timings={f"train.{k}": v for k, v in result.timings.items()},
+                       parameters={"train": result.config})  # fmt: skip
     return result
 
 
@@ -385,16 +434,29 @@ def run_pipeline(
     force: bool = False,
     command: str = "run",
 ) -> dict[str, Any]:
-    """Run every stage on ``input_path`` into the run folder ``out``; returns summary.json.
-    ``force``: replace the outputs of a run folder that holds a run of another input; ``command``
-    is recorded in the summary."""
+    """Run the stages up to ``cfg.until`` on ``input_path`` into the run folder ``out``; returns
+    summary.json. ``masks``: a folder of object masks (``<image name>.png``) for the stages
+    after the cameras. ``force``: replace the outputs of a run folder that holds a run of another
+    input; ``command`` is recorded in the summary."""
     with _open_pipeline(input_path, out, reference, masks, force) as run:
-        run.update_summary(input=str(input_path), command=command)
+        run.update_summary(input=str(input_path), command=command, until=cfg.until)
         ingested = stage_ingest(run, input_path, cfg.ingest, progress)
-        rec = stage_cameras(run, ingested, cfg, progress)
         if masks is not None:
-            stage_masks(run, masks, rec)
-        ideal = stage_export(run, rec, cfg.export, progress)
+            stage_masks(run, masks, ingested)
+        rec = stage_cameras(run, ingested, cfg.cameras, progress)
+        ideal = rec
+        if cfg.runs("export"):
+            ideal = stage_export(run, rec, cfg.export, progress)
+        cloud_stage = "export"
+        if cfg.runs("dense"):
+            stage_dense(run, ideal, cfg.dense, progress)
+            cloud_stage = "dense"
+        if cfg.runs("clean"):
+            result = stage_clean(run, ideal, cfg.clean, cfg.clean_masks)
+            run.update_summary(counts={"points_cleaned": len(result.cloud)})
+            cloud_stage = "clean"
+        if cfg.runs("train"):
+            stage_train(run, cfg.train, cloud_stage, progress)
         if reference is not None:
             evaluate(run, ideal, reference)
         write_run_report(run, ideal)

@@ -71,6 +71,25 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
     counts = summary.get("counts", {})
     if counts:
         tables.append(("Counts", ["quantity", "value"], [[k.replace("_", " "), _fmt(v)] for k, v in counts.items()]))
+    cameras = summary.get("cameras", {})
+    if cameras.get("tried"):
+        rows = [["kept", f"{cameras['method']}: {cameras['why']}"]]
+        for t in cameras["tried"]:
+            label = t["method"] + (" (features inside the masks)" if t.get("masked_features") else "")
+            check = t["check"]
+            if t["error"]:
+                verdict = f"no model: {t['error']}"
+            elif check is None:
+                verdict = f"{t['registered']} images (not checked)"
+            else:
+                verdict = (f"{t['registered']} images, pose check {'passed' if check['passed'] else 'FAILED'}: "
+                           f"{check['reason']}")  # fmt: skip
+            rows.append([f"{label} ({t['seconds']:.0f} s)", verdict])
+        tables.append(("Cameras: the methods tried and the pose check", ["method", "result"], rows))
+    dense = summary.get("dense", {})
+    if dense.get("counts"):
+        rows = [["source", dense["source"]]] + [[k.replace("_", " "), _fmt(v)] for k, v in dense["counts"].items()]
+        tables.append(("Dense cloud", ["quantity", "value"], rows))
     clean = summary.get("clean", {}).get("counts")
     if clean:
         rows = [[stage, str(points), f"{removed:.2f}%"] for stage, points, removed in removal_table(clean)]

@@ -6,10 +6,13 @@ Layout (see docs/ARCHITECTURE.md)::
     OUT/
       .wildsplat-run.json  the marker: version, input, finished stages, every file wildsplat wrote
       input/           working-resolution images and ingest.json (the ingest stage)
-      cameras/         the camera solver's own model, distortion included (COLMAP binary)
+      cameras/         the camera solver's own model, distortion included (COLMAP binary), and
+                       dense.ply when the method makes a dense cloud (pointmaps)
+      cameras-failed-check/  --method auto when no model passed the pose check: the best one
       images/          undistorted images that sparse/0 describes
       masks/           optional object masks, <image name>.png
       sparse/0/        PINHOLE model for 3DGS / 2DGS / gsplat, and its points3D.ply
+      dense/points.ply the dense stage's cloud (stereo along the cameras, or the method's own)
       points3D.ply     the cloud that initialises the splats
       points3D.raw.ply after `clean`: the exported cloud before cleaning (removed by a new export)
       transforms.json  the same cameras for nerfstudio
@@ -42,15 +45,16 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from wildsplat.errors import WildsplatError
+from wildsplat.errors import ResultKept, WildsplatError
 from wildsplat.io.atomic import file_mode, is_temporary, write_text
 
 log = logging.getLogger(__name__)
 
 MARKER = ".wildsplat-run.json"
 LOCK = ".wildsplat.lock"
-OUTPUTS = ("input", "cameras", "images", "masks", "masks_auto", "sparse", "splats", "points3D.ply", "points3D.raw.ply",
-           "transforms.json", "summary.json", "report.md", "report.html", "report")  # fmt: skip
+OUTPUTS = ("input", "cameras", "cameras-failed-check", "dense", "images", "masks", "masks_auto", "sparse", "splats",
+           "points3D.ply", "points3D.raw.ply", "transforms.json", "summary.json", "report.md", "report.html",
+           "report")  # fmt: skip
 """Top-level names of a run folder's outputs: an input found there would be overwritten."""
 
 
@@ -103,6 +107,9 @@ class RunFolder:
     images = property(lambda self: self.root / "images")
     masks = property(lambda self: self.root / "masks")
     masks_auto = property(lambda self: self.root / "masks_auto")
+    failed_cameras = property(lambda self: self.root / "cameras-failed-check")
+    dense = property(lambda self: self.root / "dense")
+    dense_ply = property(lambda self: self.root / "dense" / "points.ply")
     sparse = property(lambda self: self.root / "sparse" / "0")
     splats = property(lambda self: self.root / "splats")
     ply = property(lambda self: self.root / "points3D.ply")
@@ -214,6 +221,10 @@ class RunFolder:
         state = self._state()
         stamp = state["stages"].get(stage, "")
         return bool(stamp.split(".")[0] == self._key(state, params, after) and all(p.exists() for p in outputs))
+
+    def finished(self, stage: str) -> bool:
+        """``stage`` has run to its end here (with whatever parameters)."""
+        return stage in self._state()["stages"]
 
     def mark_done(self, stage: str, params: Any, after: Sequence[str] = ()) -> None:
         """Record ``stage`` as finished: its stamp is its key and when it ran, which the stages
@@ -362,7 +373,7 @@ def open_run(
             run.claim(source, force)
             try:
                 yield run
-            except KeyboardInterrupt:
+            except (KeyboardInterrupt, ResultKept):
                 raise
             except BaseException:
                 failed = True

@@ -51,10 +51,12 @@ def run_colmap(
     cfg: ColmapConfig = ColmapConfig(),
     focal_prior: float | None = None,
     image_size: tuple[int, int] | None = None,
+    mask_dir: Path | None = None,
 ) -> SolverResult:
     """Solve cameras for ``names`` in ``image_dir``; keeps the model with most registered images.
 
-    ``image_size`` is the common size of all images, or None when they differ.
+    ``image_size`` is the common size of all images, or None when they differ. ``mask_dir``:
+    features only inside ``<name>.png`` (COLMAP's own mask convention).
     """
     import pycolmap
 
@@ -65,6 +67,8 @@ def run_colmap(
         db = work / "database.db"
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = cfg.camera_model
+        if mask_dir is not None:
+            reader.mask_path = str(mask_dir)
         if focal_prior is not None and image_size is not None and cfg.camera_mode == "single":
             w, h = image_size
             n_extra = {"SIMPLE_PINHOLE": 0, "PINHOLE": 0, "SIMPLE_RADIAL": 1, "RADIAL": 2, "OPENCV": 4}[cfg.camera_model]

@@ -83,7 +83,7 @@ def read_image(path: Path) -> NDArray[np.uint8]:
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
-def _detect(rgb: NDArray[np.uint8], kind: str, cfg: FeatureConfig) -> Features:
+def _detect(rgb: NDArray[np.uint8], kind: str, cfg: FeatureConfig, mask: NDArray[np.uint8] | None = None) -> Features:
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     detector: cv2.Feature2D
     if kind == "orb":
@@ -92,7 +92,7 @@ def _detect(rgb: NDArray[np.uint8], kind: str, cfg: FeatureConfig) -> Features:
         detector = cv2.SIFT.create(nfeatures=cfg.max_features, contrastThreshold=cfg.contrast_threshold)
         if kind == "asift":
             detector = cv2.AffineFeature.create(detector, maxTilt=cfg.asift_max_tilt, minTilt=0)
-    kps, desc = detector.detectAndCompute(gray, None)
+    kps, desc = detector.detectAndCompute(gray, mask)
     if desc is None or not kps:
         h, w = gray.shape
         dim, dtype = (32, np.uint8) if kind == "orb" else (128, np.float32)
@@ -109,10 +109,23 @@ def _detect(rgb: NDArray[np.uint8], kind: str, cfg: FeatureConfig) -> Features:
 
 
 def extract_features(
-    image_dir: Path, names: list[str], cfg: FeatureConfig = FeatureConfig(), threads: int = 1, progress: bool = True
-) -> list[Features]:
-    """Features of the images ``image_dir / name``, each read in the worker that detects on it."""
-    return _detect_all(lambda k: read_image(image_dir / names[k]), len(names), cfg, threads, progress)
+    image_dir: Path, names: list[str], cfg: FeatureConfig = FeatureConfig(), threads: int = 1, progress: bool = True,
+    mask_dir: Path | None = None,
+) -> list[Features]:  # fmt: skip
+    """Features of the images ``image_dir / name``, each read in the worker that detects on it;
+    only inside ``mask_dir / <name>.png`` (COLMAP's convention, non-zero = keep) where it exists."""
+    return _detect_all(lambda k: read_image(image_dir / names[k]), len(names), cfg, threads, progress,
+                       None if mask_dir is None else lambda k: read_mask(mask_dir / f"{names[k]}.png"))  # fmt: skip
+
+
+def read_mask(path: Path) -> NDArray[np.uint8] | None:
+    """A feature mask (255 inside, 0 outside) from a mask file, or None when there is none."""
+    if not path.exists():
+        return None
+    raw = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if raw is None:
+        raise WildsplatError(f"mask {path} is not a readable image")
+    return np.where(raw > 0, 255, 0).astype(np.uint8)
 
 
 def detect_features(
@@ -123,12 +136,17 @@ def detect_features(
 
 
 def _detect_all(
-    load: Callable[[int], NDArray[np.uint8]], n: int, cfg: FeatureConfig, threads: int, progress: bool
-) -> list[Features]:
+    load: Callable[[int], NDArray[np.uint8]], n: int, cfg: FeatureConfig, threads: int, progress: bool,
+    load_mask: Callable[[int], NDArray[np.uint8] | None] | None = None,
+) -> list[Features]:  # fmt: skip
     kind = cfg.kind
     if kind == "auto":
         kind = "asift" if n <= cfg.asift_max_images else "sift"
-    return thread_map(lambda k: _detect(load(k), kind, cfg), range(n), threads, "features", progress)
+
+    def one(k: int) -> Features:
+        return _detect(load(k), kind, cfg, None if load_mask is None else load_mask(k))
+
+    return thread_map(one, range(n), threads, "features", progress)
 
 
 def _ratio_mutual_brute(d1: NDArray[np.float32], d2: NDArray[np.float32], cfg: MatchConfig) -> NDArray[np.int64]:

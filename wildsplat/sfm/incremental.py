@@ -612,8 +612,10 @@ def run_own(
     focal_prior: float | None = None,
     video: bool = False,
     progress: bool = True,
+    mask_dir: Path | None = None,
 ) -> SolverResult:
     """Solve cameras for ``names`` in ``image_dir`` with our own pipeline; keeps the largest model.
+    ``mask_dir``: features only inside ``<name>.png`` (object masks of a turntable capture).
 
     With ``features.kind == "auto"`` SIFT runs first; when it leaves images out of a set of at
     most ``asift_max_images``, the set is solved again with ASIFT and the better model is kept
@@ -630,7 +632,7 @@ def run_own(
             break
         try:
             result = _solve(image_dir, names, replace(cfg, features=replace(cfg.features, kind=kind)), focal_prior, video,
-                            threads, progress, timings)  # fmt: skip
+                            threads, progress, timings, mask_dir)  # fmt: skip
         except WildsplatError as exc:
             error = exc
             continue
@@ -645,7 +647,7 @@ def run_own(
 
 def _solve(
     image_dir: Path, names: list[str], cfg: OwnSfmConfig, focal_prior: float | None, video: bool, threads: int,
-    progress: bool, timings: dict[str, float],
+    progress: bool, timings: dict[str, float], mask_dir: Path | None,
 ) -> SolverResult:  # fmt: skip
     def lap(stage: str, t0: float) -> float:
         now = time.perf_counter()
@@ -653,7 +655,7 @@ def _solve(
         return now
 
     t0 = time.perf_counter()
-    features = extract_features(image_dir, names, cfg.features, threads, progress)
+    features = extract_features(image_dir, names, cfg.features, threads, progress, mask_dir)
     t0 = lap("features", t0)
     pairs = select_pairs(features, cfg.matching, video)
     matches = match_pairs(features, pairs, cfg.matching, threads, progress)

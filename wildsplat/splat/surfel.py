@@ -190,9 +190,3 @@ def normal_consistency(cam: Camera, r: SurfelRender) -> torch.Tensor:
     rendered depth (weighted by the detached alpha, so empty pixels do not count)."""
     surf = depth_to_normal(cam, r.depth) * r.alpha.detach()[..., None]
     return (1 - (r.normal * surf).sum(-1)).mean()
-
-
-LAMBDA_NORMAL = 0.05
-LAMBDA_DISTORTION = 1000.0
-"""The published 2DGS weights for bounded (object) scenes; the normal loss from iteration 7,000
-and the distortion loss from 3,000 of 30,000."""

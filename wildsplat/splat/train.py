@@ -15,7 +15,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import cv2
 import numba
@@ -24,96 +24,24 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from wildsplat.clean import voxel_downsample
-from wildsplat.errors import WildsplatError, check_range
+from wildsplat.clean import budget_cloud
+from wildsplat.errors import WildsplatError
 from wildsplat.interrupt import deferred
 from wildsplat.io.atomic import atomic_dir, atomic_file
 from wildsplat.io.colmap import read_model
 from wildsplat.io.ply import read_cloud
 from wildsplat.metrics import psnr, ssim
-from wildsplat.reconstruction import DenseCloud, Reconstruction
+from wildsplat.reconstruction import Reconstruction
 from wildsplat.runfolder import open_run
+from wildsplat.splat.config import TrainConfig
 from wildsplat.splat.gsplat_backend import available as gsplat_available
 from wildsplat.splat.gsplat_backend import gsplat
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import PARAMS, Gaussians
 from wildsplat.splat.render import Camera, RenderInfo, quat_to_rotmat, render
-from wildsplat.splat.surfel import LAMBDA_DISTORTION, LAMBDA_NORMAL, SurfelRender, normal_consistency, render_surfels
+from wildsplat.splat.surfel import SurfelRender, normal_consistency, render_surfels
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    model: Literal["3dgs", "2dgs"] = "3dgs"
-    """3dgs: Gaussians (Kerbl et al. 2023); 2dgs: surfels (Huang et al. 2024)."""
-    iterations: int = 30_000
-    resolution: int = 0
-    """Long side of the training images in pixels; 0 keeps the run's images."""
-    sh_degree: int = 3
-    init_gaussians: int = 100_000
-    """The initial cloud is voxel-downsampled to about this many points."""
-    max_gaussians: int = 1_000_000
-    """Densification never grows the model beyond this (memory)."""
-    lambda_dssim: float = 0.2
-    lambda_normal: float = LAMBDA_NORMAL
-    """2DGS normal consistency, from ``normal_from``."""
-    lambda_distortion: float = LAMBDA_DISTORTION
-    """2DGS depth distortion, from ``distortion_from``."""
-    normal_from: int = 7_000
-    distortion_from: int = 3_000
-    lr_means: float = 1.6e-4
-    """Times the scene extent; decays exponentially to ``lr_means_final``."""
-    lr_means_final: float = 1.6e-6
-    lr_sh_dc: float = 2.5e-3
-    lr_sh_rest: float = 2.5e-3 / 20
-    lr_opacity: float = 0.05
-    lr_scales: float = 5e-3
-    lr_quats: float = 1e-3
-    densify_from: int = 500
-    densify_until: int = 15_000
-    densify_every: int = 100
-    """Not scaled: the positional-gradient statistics need this many views to mean anything."""
-    opacity_reset_every: int = 3_000
-    """0: never reset opacities (short runs: a reset costs more than it can win back)."""
-    sh_up_every: int = 1_000
-    """Schedule steps for a 30,000-iteration run (all but ``densify_every``; the 2DGS loss starts
-    above too); scaled by ``iterations / 30000``, the opacity reset to no less than every 1,000 iterations (the model
-    needs that long to recover from one)."""
-    densify_grad_threshold: float = 0.0002
-    """Mean view-space positional gradient (NDC units, as 3DGS) above which a Gaussian densifies."""
-    percent_dense: float = 0.01
-    """Clone below, split above this fraction of the scene extent."""
-    prune_opacity: float = 0.005
-    test_every: int = 8
-    """Every n-th image (sorted by name) is held out for evaluation."""
-    evaluations: int = 3
-    """Held-out evaluations during training, besides the final one."""
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    seed: int = 0
-    threads: int = -1
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    """auto: CUDA through gsplat when both are there, else the CPU kernels."""
-    checkpoint_every_s: float = 300.0
-    """Seconds of training between two checkpoints (besides those at the evaluations, at the end
-    and on an interruption)."""
-
-    def __post_init__(self) -> None:
-        check_range("iterations", self.iterations, 1)
-        check_range("resolution", self.resolution, 0)
-        check_range("sh_degree", self.sh_degree, 0, 3)
-        check_range("init_gaussians", self.init_gaussians, 1)
-        check_range("max_gaussians", self.max_gaussians, 1)
-        check_range("test_every", self.test_every, 0)
-        check_range("checkpoint_every_s", self.checkpoint_every_s, 0, low_open=True)
-
-
-PRESETS: dict[str, dict[str, Any]] = {
-    "cpu": {"iterations": 3_000, "resolution": 256, "init_gaussians": 60_000, "max_gaussians": 200_000, "opacity_reset_every": 0},
-}
-"""``cpu``: at most 15 minutes on one core of the development machine (docs/BENCHMARKS.md). No
-opacity reset: on the synthetic scene a reset at iteration 1,000 of 3,000 took the held-out PSNR
-from 32.6 dB to 19.5 dB, and 2,000 iterations won back only 29.2 dB."""
 
 
 @dataclass
@@ -136,8 +64,11 @@ def view_camera(rec: Reconstruction, image_id: int, width: int, height: int) -> 
     )
 
 
-def load_views(run_dir: Path, resolution: int) -> list[View]:
-    """Undistorted cameras (sparse/0) and images (images/) of an exported run folder."""
+def load_views(run_dir: Path, resolution: int, background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> list[View]:
+    """Undistorted cameras (sparse/0) and images (images/) of an exported run folder. A run with
+    object masks (masks/) trains on the masked photos: outside its mask a photo shows
+    ``background``, which the splats render behind themselves, so the cleaned cloud (the object
+    only) is all the model has to explain (a turntable's background does not turn with it)."""
     sparse, images = run_dir / "sparse" / "0", run_dir / "images"
     if not (sparse / "images.bin").exists() and not (sparse / "images.txt").exists():
         raise WildsplatError(f"{run_dir} has no cameras (sparse/0): run 'wildsplat run' or 'wildsplat sfm' first")
@@ -158,6 +89,13 @@ def load_views(run_dir: Path, resolution: int) -> list[View]:
             w, h = round(w * scale), round(h * scale)
             bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)
         rgb = torch.from_numpy(np.ascontiguousarray(bgr[:, :, ::-1])).float() / 255.0
+        mask_path = run_dir / "masks" / f"{im.name}.png"
+        if mask_path.exists():
+            mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
+            if mask is None:
+                raise WildsplatError(f"{mask_path} is not an image: run 'wildsplat run' again")
+            inside = torch.from_numpy(cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST) > 127)[..., None]
+            rgb = torch.where(inside, rgb, torch.tensor(background, dtype=rgb.dtype))
         views.append(View(im.name, view_camera(rec, iid, w, h), rgb))
     return views
 
@@ -208,25 +146,6 @@ class Adam:
         for d in (self.m, self.v):
             for k in d:
                 d[k] = torch.cat([d[k], d[k].new_zeros((count, *d[k].shape[1:]))])
-
-
-def budget_cloud(cloud: DenseCloud, budget: int) -> DenseCloud:
-    """About ``budget`` points: the cleaning stage's voxel downsampling at the voxel size, found by
-    bisection on the number of occupied voxels, that leaves that many."""
-    if len(cloud) <= budget:
-        return cloud
-    xyz = np.asarray(cloud.xyz, np.float64)
-    lo, hi = 0.0, float(np.max(xyz.max(0) - xyz.min(0)))
-    size = hi
-    for _ in range(30):
-        mid = (lo + hi) / 2
-        occupied = len(np.unique(np.floor(xyz / mid).astype(np.int64), axis=0))
-        if abs(occupied - budget) < 0.05 * budget:
-            size = mid
-            break
-        lo, hi = (mid, hi) if occupied > budget else (lo, mid)
-        size = hi
-    return voxel_downsample(cloud, size)
 
 
 @dataclass
@@ -488,14 +407,6 @@ def scene_extent(views: list[View]) -> float:
     return max(1.1 * float((centers - centers.mean(0)).norm(dim=1).max()), 1e-6)
 
 
-def resolve_config(cfg: TrainConfig, preset: str | None, **explicit: Any) -> TrainConfig:
-    """``cfg`` with a preset's values, then the ``explicit`` ones: a preset sets defaults that
-    options given with it override (``--preset cpu --iterations 500`` trains 500 iterations)."""
-    if preset is not None and preset not in PRESETS:
-        raise WildsplatError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
-    return replace(cfg, **{**(PRESETS[preset] if preset else {}), **explicit})
-
-
 def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False, progress: bool = True,
           mesh: MeshConfig | None = None) -> TrainResult:  # fmt: skip
     """Train Gaussians on an exported run folder; writes ``splats/`` and returns the metrics.
@@ -542,7 +453,7 @@ def _train(run_dir: Path, cfg: TrainConfig, state: dict[str, Any] | None, progre
     if not cloud_path.exists():
         raise WildsplatError(f"{run_dir} has no points3D.ply: run 'wildsplat run' or 'wildsplat sfm' first")
     t0 = time.perf_counter()
-    views = load_views(run_dir, cfg.resolution)
+    views = load_views(run_dir, cfg.resolution, cfg.background)
     cloud = read_cloud(cloud_path)
     w, h = views[0].camera.width, views[0].camera.height
     need = estimate_memory(cfg.max_gaussians, w, h, cfg.sh_degree, cfg.model)

@@ -1,0 +1,203 @@
+"""The camera stage: every camera method behind one call, and the automatic choice between them.
+
+    solve(method, image_dir, names, cfg, prior) -> SolverResult
+
+Our incremental SfM, COLMAP's incremental and global mappers and the pointmap pipeline each
+return a ``SolverResult`` (the model, its dense cloud when the method makes one, the images left
+out, timings, details). ``solve_auto`` runs our SfM first and tries the others only when it
+registers too few images or its model fails the reference-free check (``posecheck``); it keeps
+the passing model with the most images and the fewest disagreeing pairs, and records every try.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+from wildsplat.errors import WildsplatError, check_range
+from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
+from wildsplat.posecheck import PairMatches, PoseCheck, PoseCheckConfig, check_poses, match_photos
+from wildsplat.sfm.colmap import ColmapConfig, SolverResult, run_colmap
+from wildsplat.sfm.features import read_image
+from wildsplat.sfm.incremental import OwnSfmConfig, run_own
+
+log = logging.getLogger(__name__)
+
+Method = Literal["own", "colmap", "colmap-global", "pointmap"]
+MethodChoice = Literal["auto", "own", "colmap", "colmap-global", "pointmap"]
+
+
+@dataclass(frozen=True)
+class CamerasConfig:
+    method: MethodChoice = "auto"
+    """auto: our SfM, then the pointmap pipeline and COLMAP's global mapper when ours registers too
+    few images or fails the pose check; or one method."""
+    own: OwnSfmConfig = field(default_factory=OwnSfmConfig)
+    colmap: ColmapConfig = field(default_factory=ColmapConfig)
+    pointmap: PointmapConfig = field(default_factory=PointmapConfig)
+    check: PoseCheckConfig = field(default_factory=PoseCheckConfig)
+    run_check: bool = True
+    """Check every model against the photos' own two-view geometries (``posecheck``)."""
+    auto_min_registered: float = 0.8
+    """auto: a model that registers less than this share of the images makes it try the others."""
+    mask_features: Literal["auto", "always", "never"] = "auto"
+    """With object masks: auto tries a method on the whole photos, then inside the masks when its
+    model fails the check (a turntable); always / never."""
+    auto_pointmap_graph: str = "matches-5"
+    """auto: the pointmap pipeline's pair graph beyond 20 images (its complete graph grows as n^2)."""
+
+    def __post_init__(self) -> None:
+        check_range("auto_min_registered", self.auto_min_registered, 0, 1)
+
+
+@dataclass(frozen=True)
+class Prior:
+    """What the ingest knows about the images."""
+
+    focal: float | None = None
+    video: bool = False
+    size: tuple[int, int] | None = None
+    """The common size of all images, or None when they differ."""
+    masks: Path | None = None
+    """Object masks ``<name>.png`` at the images' size: features (for the solvers and the check)
+    only inside them."""
+
+
+@dataclass
+class Trial:
+    """One method's try, for the log, the summary and the report."""
+
+    method: Method
+    masked: bool
+    """Features only inside the object masks."""
+    seconds: float
+    registered: int
+    check: PoseCheck | None = None
+    error: str | None = None
+
+    @property
+    def label(self) -> str:
+        return f"{self.method} (features inside the masks)" if self.masked else self.method
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"method": self.method, "masked_features": self.masked, "seconds": round(self.seconds, 2),
+                "registered": self.registered, "check": None if self.check is None else self.check.as_dict(),
+                "error": self.error}  # fmt: skip
+
+
+def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig = CamerasConfig(),
+          prior: Prior = Prior(), progress: bool = True) -> SolverResult:  # fmt: skip
+    """Cameras for ``names`` in ``image_dir`` by one ``method``."""
+    if method == "own":
+        return run_own(image_dir, names, cfg.own, prior.focal, prior.video, progress, prior.masks)
+    if method in ("colmap", "colmap-global"):
+        colmap = replace(cfg.colmap, mapper="global" if method == "colmap-global" else "incremental")
+        return run_colmap(image_dir, names, colmap, prior.focal, prior.size, prior.masks)
+    images = [read_image(image_dir / n) for n in names]
+    result = run_pointmaps(images, names, cfg.pointmap, prior.focal, progress)
+    details = {**result.details, "counts": result.counts, "dropped_pairs": result.dropped}
+    return SolverResult(result.reconstruction, result.unconnected, result.timings, details=details)
+
+
+@dataclass
+class Choice:
+    result: SolverResult
+    trial: Trial
+    trials: list[Trial]
+    why: str
+
+    @property
+    def method(self) -> Method:
+        return self.trial.method
+
+    @property
+    def check(self) -> PoseCheck | None:
+        return self.trial.check
+
+
+def candidates(method: MethodChoice, cfg: CamerasConfig, masks: bool) -> list[tuple[Method, bool]]:
+    """The tries of ``method`` in order: ``(method, features inside the masks)``. With masks and
+    ``mask_features="auto"`` a method runs on the whole photos first and inside the masks when that
+    model fails (the background carries matches that help an object capture; a turntable's
+    background moves against the object and is solvable only inside the masks)."""
+    methods: list[Method] = ["own", "pointmap", "colmap-global"] if method == "auto" else [method]
+    out: list[tuple[Method, bool]] = []
+    for m in methods:
+        maskable = masks and m != "pointmap"  # the pointmap pipeline matches whole images
+        if not maskable or cfg.mask_features != "always":
+            out.append((m, False))
+        if maskable and cfg.mask_features != "never":
+            out.append((m, True))
+    return out
+
+
+def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: CamerasConfig = CamerasConfig(),
+                  prior: Prior = Prior(), progress: bool = True) -> Choice:  # fmt: skip
+    """``solve`` with the pose check over the ``candidates`` of ``method``: the first model that
+    passes (for ``auto``: and registers ``auto_min_registered`` of the images) is kept, else the
+    passing one with the most images, else the best failing one with its check (the caller
+    decides: ``auto`` fails the stage, a chosen method warns). Raises when no try gives a model.
+    The check matches inside the masks when they are given: they say what the poses are about."""
+    photos: PairMatches | None = None
+
+    def checked(trial: Trial, result: SolverResult) -> None:
+        nonlocal photos
+        if not cfg.run_check:
+            return
+        if photos is None:
+            t0 = time.perf_counter()
+            photos = match_photos(image_dir, names, cfg.check, progress, prior.masks)
+            log.info("pose check: %d image pairs matched in %.1f s", len(photos.matches), time.perf_counter() - t0)
+        trial.check = check_poses(result.reconstruction, photos, cfg.check)
+        log.info("pose check of %s: %s", trial.label, trial.check.reason)
+
+    pointmap = cfg.pointmap if len(names) <= 20 or method != "auto" else replace(cfg.pointmap, graph=cfg.auto_pointmap_graph)
+    wanted = cfg.auto_min_registered * len(names) if method == "auto" else 0
+    trials: list[Trial] = []
+    found: list[tuple[Trial, SolverResult]] = []
+    for m, masked in candidates(method, cfg, prior.masks is not None):
+        t0 = time.perf_counter()
+        trial = Trial(m, masked, 0.0, 0)
+        log.info("cameras: trying %s", trial.label)
+        try:
+            result = solve(m, image_dir, names, replace(cfg, pointmap=pointmap), replace(prior, masks=prior.masks if masked
+                           else None), progress)  # fmt: skip
+        except WildsplatError as exc:
+            trial.seconds, trial.error = time.perf_counter() - t0, str(exc)
+            trials.append(trial)
+            log.info("cameras: %s gave no model: %s", trial.label, exc)
+            continue
+        trial.seconds, trial.registered = time.perf_counter() - t0, len(result.reconstruction.images)
+        checked(trial, result)
+        trials.append(trial)
+        found.append((trial, result))
+        if (trial.check is None or trial.check.passed) and trial.registered >= wanted:
+            why = (f"{trial.label} registered {trial.registered} of {len(names)} images"
+                   + ("" if trial.check is None else f" and passed the pose check ({trial.check.reason})"))  # fmt: skip
+            if len(trials) > 1:
+                why += "; tried before: " + "; ".join(_trial_line(t) for t in trials[:-1])
+            return Choice(result, trial, trials, why)
+    if not found:
+        raise WildsplatError("no camera method gave a model: " + "; ".join(_trial_line(t) for t in trials))
+    passing = [f for f in found if f[0].check is None or f[0].check.passed]
+    best_trial, best = max(passing or found, key=lambda f: (f[0].registered, -_disagreeing(f[0])))
+    tried = "; ".join(_trial_line(t) for t in trials)
+    if passing:
+        why = f"{best_trial.label} passed the pose check with the most images ({best_trial.registered} of {len(names)}); {tried}"
+    else:
+        why = f"no model passed the pose check: {tried}"
+    return Choice(best, best_trial, trials, why)
+
+
+def _disagreeing(trial: Trial) -> float:
+    return 0.0 if trial.check is None else float(trial.check.figures.get("disagreeing_fraction", 1.0))
+
+
+def _trial_line(t: Trial) -> str:
+    if t.error is not None:
+        return f"{t.label}: no model ({t.error})"
+    check = "" if t.check is None else f", check {'passed' if t.check.passed else 'failed'}: {t.check.reason}"
+    return f"{t.label}: {t.registered} images in {t.seconds:.0f} s{check}"

@@ -1,0 +1,188 @@
+"""A reference-free check of solved cameras: do the photos' own two-view geometries agree?
+
+Registration counts and reprojection errors are computed on the matches a solver kept, so a
+model that is wrong in a self-consistent way passes them: COLMAP's global mapper poses all 50
+frames of fox at 0.46 px and 75 degrees from the reference (docs/BENCHMARKS.md). This check
+does not trust the solver's matches. It matches the registered images afresh (SIFT, ratio
+test, every pair up to a budget), fits an essential matrix to each pair with the model's own
+intrinsics, and compares that relative pose with the model's: the share of the pair's own inliers
+that the model's epipolar geometry explains too. A pair disagrees when the model explains
+less than half; an image is contradicted when most of its pairs disagree.
+
+Images in no checked pair (too few matches with any other) are counted, not judged.
+
+It also counts matches that do not move between two photos. A turntable's background, or any
+static part of a capture whose object moves, is a second motion that no single set of poses
+explains: such a capture is flagged instead of passed, whatever the model.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wildsplat.errors import check_range
+from wildsplat.geometry import rotation_angle_deg
+from wildsplat.interrupt import thread_map
+from wildsplat.reconstruction import Reconstruction
+from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, extract_features, match_pairs, seed_opencv
+from wildsplat.sfm.verify import relative_pose, sampson_distances
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class PoseCheckConfig:
+    min_inliers: int = 40
+    """Inliers a pair's own essential matrix needs for the pair to be checked (below it the
+    matches of a wrong pair can fit a random essential matrix)."""
+    max_error_px: float = 2.0
+    """Epipolar inlier threshold, for the pair's essential matrix and the model's alike."""
+    min_explained: float = 0.5
+    """A pair disagrees with the model when the model's epipolar geometry explains less than this
+    fraction of what the pair's own essential matrix explains (fox: own SfM 0.4% of 566 pairs below
+    0.5, COLMAP global's wrong model 20%)."""
+    max_disagreeing: float = 0.05
+    """The model fails when more than this fraction of its checked pairs disagree ..."""
+    max_contradicted: float = 0.05
+    """... or more than this fraction of its images are contradicted (most of their pairs disagree)."""
+    min_pairs: int = 3
+    """With fewer checked pairs the check cannot judge the model, and does not pass it."""
+    static_px: float = 0.75
+    """A match that moves less than this between two photos is static."""
+    static_fraction: float = 0.25
+    """A pair whose matches are this static shows a second, still motion."""
+    max_static_pairs: float = 0.2
+    """A capture with more such pairs has two motions (a turntable, a fixed camera)."""
+    max_pairs: int = 1500
+    """Pairs matched at most (a seeded random sample of all pairs beyond it)."""
+    threads: int = -1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_range("max_pairs", self.max_pairs, 1)
+        check_range("min_inliers", self.min_inliers, 5)
+
+
+@dataclass
+class PairMatches:
+    """Putative matches of the photos, independent of any model (computed once, checked against many)."""
+
+    names: list[str]
+    features: list[Features]
+    matches: dict[tuple[int, int], NDArray[np.int64]]
+    static: dict[tuple[int, int], float]
+    """Fraction of each pair's matches that do not move."""
+
+
+@dataclass
+class PoseCheck:
+    passed: bool
+    reason: str
+    figures: dict[str, Any] = field(default_factory=dict)
+    contradicted: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"passed": self.passed, "reason": self.reason, **self.figures, "contradicted_images": self.contradicted}
+
+
+def _threads(cfg: PoseCheckConfig) -> int:
+    return cfg.threads if cfg.threads > 0 else (os.cpu_count() or 1)
+
+
+def match_photos(image_dir: Path, names: list[str], cfg: PoseCheckConfig = PoseCheckConfig(), progress: bool = True,
+                 mask_dir: Path | None = None) -> PairMatches:  # fmt: skip
+    """SIFT features (inside the masks of ``mask_dir``, when given) and ratio-test matches of
+    ``names`` (all pairs, or ``cfg.max_pairs`` of them)."""
+    threads = _threads(cfg)
+    features = extract_features(image_dir, names, FeatureConfig(kind="sift"), threads, progress, mask_dir)
+    n = len(names)
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    if len(pairs) > cfg.max_pairs:
+        rng = np.random.default_rng(cfg.seed)
+        pairs = sorted(pairs[k] for k in rng.choice(len(pairs), cfg.max_pairs, replace=False))
+    matches = match_pairs(features, pairs, MatchConfig(), threads, progress)
+    static = {}
+    for (i, j), m in matches.items():
+        moved = np.linalg.norm(features[i].keypoints[m[:, 0]] - features[j].keypoints[m[:, 1]], axis=1)
+        static[(i, j)] = float(np.mean(moved < cfg.static_px))
+    return PairMatches(names, features, matches, static)
+
+
+def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig = PoseCheckConfig()) -> PoseCheck:
+    """Compare the relative poses of ``rec`` with the essential matrices of ``photos``' pairs."""
+    by_name = rec.image_by_name()
+    static_pairs = sum(f >= cfg.static_fraction for f in photos.static.values())
+    static_share = static_pairs / max(len(photos.static), 1)
+    todo = [p for p in photos.matches if photos.names[p[0]] in by_name and photos.names[p[1]] in by_name]
+
+    def one(p: tuple[int, int]) -> tuple[float, float] | None:
+        seed_opencv(*p)
+        a, b = (by_name[photos.names[k]] for k in p)
+        ca, cb = rec.cameras[a.camera_id], rec.cameras[b.camera_id]
+        m = photos.matches[p]
+        with np.errstate(all="ignore"):  # a strong distortion diverges far out: those rays are dropped
+            r1 = ca.pixels_to_rays(photos.features[p[0]].keypoints[m[:, 0]])
+            r2 = cb.pixels_to_rays(photos.features[p[1]].keypoints[m[:, 1]])
+        finite = np.isfinite(r1).all(1) & np.isfinite(r2).all(1)
+        r1, r2 = r1[finite], r2[finite]
+        threshold = cfg.max_error_px / math.sqrt(ca.focal[0] * cb.focal[0])
+        pose = relative_pose(r1, r2, threshold)
+        if pose is None or pose[2].sum() < cfg.min_inliers:
+            return None
+        R, _, inl = pose
+        R_model = b.R @ a.R.T
+        t_model = b.tvec - R_model @ a.tvec
+        if np.linalg.norm(t_model) < 1e-12:  # the model says pure rotation: only the rotation can be compared
+            explained = rotation_angle_deg(R @ R_model.T) <= 2.0
+            return float(explained), rotation_angle_deg(R @ R_model.T)
+        model_inliers = np.abs(sampson_distances(R_model, t_model, r1, r2)) <= threshold
+        return min(float(model_inliers.sum() / inl.sum()), 1.0), rotation_angle_deg(R @ R_model.T)
+
+    results = thread_map(one, todo, _threads(cfg))
+    checked = [(p, r) for p, r in zip(todo, results, strict=True) if r is not None]
+    figures: dict[str, Any] = {"pairs_matched": len(todo), "pairs_checked": len(checked),
+                               "static_pairs_fraction": round(static_share, 4)}  # fmt: skip
+    if static_share > cfg.max_static_pairs:
+        reason = (f"{100 * static_share:.0f}% of the photo pairs have a still part (>= {100 * cfg.static_fraction:.0f}% of "
+                  "their matches do not move): two motions, such as a turntable's object and its background, that no "
+                  "single set of poses explains; give object masks (--masks) so that only the object is matched")  # fmt: skip
+        return PoseCheck(False, reason, figures)
+    if len(checked) < cfg.min_pairs:
+        return PoseCheck(False, f"only {len(checked)} image pairs have {cfg.min_inliers} essential-matrix inliers to check "
+                                f"the poses with (at least {cfg.min_pairs} needed)", figures)  # fmt: skip
+    explained = np.array([r[0] for _, r in checked])
+    rotation = np.array([r[1] for _, r in checked])
+    bad = explained < cfg.min_explained
+    votes: dict[str, list[bool]] = {}
+    for (p, _), is_bad in zip(checked, bad, strict=True):
+        for k in p:
+            votes.setdefault(photos.names[k], []).append(bool(is_bad))
+    contradicted = sorted(name for name, v in votes.items() if np.mean(v) > 0.5)
+    figures.update({
+        "explained_median": round(float(np.median(explained)), 4),
+        "disagreeing_fraction": round(float(bad.mean()), 4),
+        "rotation_difference_deg_median": round(float(np.median(rotation)), 3),
+        "images_checked": len(votes),
+        "images_unchecked": len(by_name) - len(votes),
+        "images_contradicted": len(contradicted),
+    })  # fmt: skip
+    if bad.mean() > cfg.max_disagreeing:
+        return PoseCheck(False, f"{100 * bad.mean():.1f}% of {len(checked)} image pairs disagree with the poses (the "
+                                f"poses explain less than {100 * cfg.min_explained:.0f}% of their two-view inliers; at most "
+                                f"{100 * cfg.max_disagreeing:.0f}% of the pairs may)", figures, contradicted)  # fmt: skip
+    if len(contradicted) > cfg.max_contradicted * len(votes):
+        return PoseCheck(False, f"{len(contradicted)} of {len(votes)} images are contradicted by most of their pairs: "
+                                f"{', '.join(contradicted[:5])}{' ...' if len(contradicted) > 5 else ''}", figures,
+                         contradicted)  # fmt: skip
+    return PoseCheck(True, f"{100 * (1 - bad.mean()):.1f}% of {len(checked)} image pairs agree with the poses", figures,
+                     contradicted)  # fmt: skip
