@@ -30,6 +30,7 @@ def test_demo_writes_a_usable_run_folder_and_report(demo_run):
     cameras = summary["cameras"]
     assert cameras["method"] == "own" and [t["method"] for t in cameras["tried"]] == ["own"]
     assert cameras["check"]["passed"] and cameras["check"]["disagreeing_fraction"] == 0.0
+    assert cameras["check"]["images_unchecked"] == 0  # the whole photos: every view is in a checked pair
     assert summary["dense"]["counts"]["dense_points"] > 50 * summary["counts"]["sparse_points"]  # measured 200k vs 2.4k
     assert summary["clean"]["counts"]["raw"] == summary["dense"]["counts"]["dense_points"]
     test = summary["train"]["test"]

@@ -4,9 +4,10 @@
 
 Our incremental SfM, COLMAP's incremental and global mappers and the pointmap pipeline each
 return a ``SolverResult`` (the model, its dense cloud when the method makes one, the images left
-out, timings, details). ``solve_auto`` runs our SfM first and tries the others only when it
-registers too few images or its model fails the reference-free check (``posecheck``); it keeps
-the passing model with the most images and the fewest disagreeing pairs, and records every try.
+out, timings, details). ``solve_checked`` with ``auto`` runs our SfM first and tries the others
+only when it registers too few images or its model fails the reference-free check
+(``posecheck``); it keeps the passing model with the most images and the fewest disagreeing
+pairs, and records every try.
 """
 
 from __future__ import annotations
@@ -33,8 +34,9 @@ MethodChoice = Literal["auto", "own", "colmap", "colmap-global", "pointmap"]
 @dataclass(frozen=True)
 class CamerasConfig:
     method: MethodChoice = "auto"
-    """auto: our SfM, then the pointmap pipeline and COLMAP's global mapper when ours registers too
-    few images or fails the pose check; or one method."""
+    """auto: our SfM, then COLMAP's global mapper and the pointmap pipeline (the slowest: ethiopian_head,
+    66 images, 618 s against 116 s) while no model registers enough images and passes the pose
+    check; or one method."""
     own: OwnSfmConfig = field(default_factory=OwnSfmConfig)
     colmap: ColmapConfig = field(default_factory=ColmapConfig)
     pointmap: PointmapConfig = field(default_factory=PointmapConfig)
@@ -123,7 +125,7 @@ def candidates(method: MethodChoice, cfg: CamerasConfig, masks: bool) -> list[tu
     ``mask_features="auto"`` a method runs on the whole photos first and inside the masks when that
     model fails (the background carries matches that help an object capture; a turntable's
     background moves against the object and is solvable only inside the masks)."""
-    methods: list[Method] = ["own", "pointmap", "colmap-global"] if method == "auto" else [method]
+    methods: list[Method] = ["own", "colmap-global", "pointmap"] if method == "auto" else [method]
     out: list[tuple[Method, bool]] = []
     for m in methods:
         maskable = masks and m != "pointmap"  # the pointmap pipeline matches whole images
@@ -140,18 +142,20 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
     passes (for ``auto``: and registers ``auto_min_registered`` of the images) is kept, else the
     passing one with the most images, else the best failing one with its check (the caller
     decides: ``auto`` fails the stage, a chosen method warns). Raises when no try gives a model.
-    The check matches inside the masks when they are given: they say what the poses are about."""
-    photos: PairMatches | None = None
+    A model is checked against the photos it was solved from: matches inside the masks for a
+    try with features inside them, whole photos otherwise (an object's few matches inside its
+    masks leave most pairs of an orbit unchecked; a turntable's background contradicts the
+    object's poses)."""
+    photos: dict[bool, PairMatches] = {}
 
     def checked(trial: Trial, result: SolverResult) -> None:
-        nonlocal photos
         if not cfg.run_check:
             return
-        if photos is None:
+        if trial.masked not in photos:
             t0 = time.perf_counter()
-            photos = match_photos(image_dir, names, cfg.check, progress, prior.masks)
-            log.info("pose check: %d image pairs matched in %.1f s", len(photos.matches), time.perf_counter() - t0)
-        trial.check = check_poses(result.reconstruction, photos, cfg.check)
+            photos[trial.masked] = match_photos(image_dir, names, cfg.check, progress, prior.masks if trial.masked else None)
+            log.info("pose check: %d image pairs matched in %.1f s", len(photos[trial.masked].matches), time.perf_counter() - t0)
+        trial.check = check_poses(result.reconstruction, photos[trial.masked], cfg.check)
         log.info("pose check of %s: %s", trial.label, trial.check.reason)
 
     pointmap = cfg.pointmap if len(names) <= 20 or method != "auto" else replace(cfg.pointmap, graph=cfg.auto_pointmap_graph)

@@ -189,9 +189,9 @@ def run(
     Args:
         input: A folder of images or a video file.
         out: Run folder to write (reruns reuse finished stages).
-        method: Camera method. auto: our SfM, then the pointmap pipeline and COLMAP's global mapper when
-            ours registers under 80% of the images or fails the pose check; the model that passes with the
-            most images is kept.
+        method: Camera method. auto: our SfM first; COLMAP's global mapper and the pointmap pipeline when
+            ours registers under 80% of the images or fails the pose check (of the models that pass, the one
+            with the most images is kept).
         until: The last stage to run.
         model: 3dgs (Gaussians) or 2dgs (surfels).
         preset: Training preset. cpu: 3,000 iterations at long side 256 (about 12-14 min here); quality: the
