@@ -177,16 +177,27 @@ def radius_outliers(xyz: NDArray[np.floating], radius: float, min_points: int) -
     return np.asarray(counts) - 1 >= min_points
 
 
+def voxel_index(xyz: NDArray[np.floating], size: float) -> NDArray[np.int64]:
+    """One integer per point that names its voxel of edge ``size``, ordered like the voxels'
+    integer coordinates (a 1-D key: ``np.unique(axis=0)`` on the coordinates themselves took most
+    of the dense stage's 100 s of fusion on fox's 2 million points)."""
+    cells = np.floor(np.asarray(xyz, dtype=np.float64) / size).astype(np.int64)
+    cells -= cells.min(0)
+    span = cells.max(0) + 1
+    if float(np.prod(span.astype(np.float64))) < 2.0**62:
+        return np.asarray((cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2], np.int64)
+    return np.asarray(np.unique(cells, axis=0, return_inverse=True)[1].ravel(), np.int64)
+
+
 def voxel_downsample(cloud: DenseCloud, size: float) -> DenseCloud:
     """One point per occupied voxel: the mean position, colour, confidence and normal."""
-    keys = np.floor(np.asarray(cloud.xyz, dtype=np.float64) / size).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(voxel_index(cloud.xyz, size), return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
 
     def mean(a: NDArray[np.generic]) -> NDArray[np.float64]:
-        out = np.zeros((len(counts), a.shape[1]) if a.ndim == 2 else len(counts))
-        np.add.at(out, inverse, a.astype(np.float64))
-        return out / (counts[:, None] if a.ndim == 2 else counts)
+        cols = a.reshape(len(a), -1).astype(np.float64)
+        out = np.stack([np.bincount(inverse, c, len(counts)) for c in cols.T], axis=1) / counts[:, None]
+        return out if a.ndim == 2 else out[:, 0]
 
     normals = None
     if cloud.normals is not None:
@@ -206,7 +217,7 @@ def budget_cloud(cloud: DenseCloud, budget: int) -> DenseCloud:
     size = hi
     for _ in range(30):
         mid = (lo + hi) / 2
-        occupied = len(np.unique(np.floor(xyz / mid).astype(np.int64), axis=0))
+        occupied = len(np.unique(voxel_index(xyz, mid)))
         if abs(occupied - budget) < 0.05 * budget:
             size = mid
             break

@@ -1,0 +1,68 @@
+"""The camera stage's contract: which methods auto tries in which order, what it keeps, and what a
+run that no model passes leaves behind."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from wildsplat import cameras
+from wildsplat.cameras import CamerasConfig, candidates
+from wildsplat.cli import main
+from wildsplat.posecheck import PairMatches, PoseCheck
+from wildsplat.sfm.colmap import SolverResult
+
+
+def test_auto_tries_the_cheap_methods_first_and_the_masks_after_the_whole_photos():
+    cfg = CamerasConfig()
+    assert candidates("auto", cfg, masks=False) == [("own", False), ("colmap-global", False), ("pointmap", False)]
+    assert candidates("auto", cfg, masks=True) == [
+        ("own", False), ("own", True), ("colmap-global", False), ("colmap-global", True), ("pointmap", False)
+    ]  # fmt: skip
+    assert candidates("colmap", CamerasConfig(mask_features="always"), masks=True) == [("colmap", True)]
+    assert candidates("own", CamerasConfig(mask_features="never"), masks=True) == [("own", False)]
+
+
+@pytest.fixture
+def fake_solvers(monkeypatch, scene):
+    """Every method returns the true cameras, and the pose check passes only the methods in ``passing``."""
+    tried: list[str] = []
+    passing: set[str] = set()
+
+    def solve(method, image_dir, names, cfg, prior, progress):
+        tried.append(method + (" masked" if prior.masks else ""))
+        return SolverResult(scene.reconstruction, [])
+
+    def check(rec, photos, cfg):
+        ok = tried[-1] in passing
+        return PoseCheck(ok, "forced pass" if ok else "forced failure", {"disagreeing_fraction": 0.0 if ok else 0.5})
+
+    monkeypatch.setattr(cameras, "solve", solve)
+    monkeypatch.setattr(cameras, "match_photos", lambda *a, **k: PairMatches([], [], {}, {}))
+    monkeypatch.setattr(cameras, "check_poses", check)
+    return tried, passing
+
+
+def test_auto_keeps_the_first_model_that_passes(scene_dir, tmp_path, fake_solvers):
+    tried, passing = fake_solvers
+    passing.add("colmap-global")
+    out = tmp_path / "run"
+    assert main(["run", str(scene_dir / "images"), "-o", str(out), "--until", "cameras", "--quiet"]) == 0
+    assert tried == ["own", "colmap-global"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cameras"]["method"] == "colmap-global"
+    assert [t["method"] for t in summary["cameras"]["tried"]] == ["own", "colmap-global"]
+    assert "tried before: own: 10 images" in summary["cameras"]["why"] and "forced failure" in summary["cameras"]["why"]
+
+
+def test_no_passing_model_stops_the_run_and_keeps_the_best_one(scene_dir, tmp_path, fake_solvers, capsys):
+    tried, _ = fake_solvers
+    out = tmp_path / "run"
+    assert main(["run", str(scene_dir / "images"), "-o", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("wildsplat: error: no model passed the pose check: own: 10 images")
+    assert "cameras-failed-check" in err[0] and tried == ["own", "colmap-global", "pointmap"]
+    assert (out / "cameras-failed-check" / "images.bin").exists()  # kept, although the command made the folder
+    assert not (out / "cameras").exists() and not (out / "splats").exists()
+    assert main(["run", str(scene_dir / "images"), "-o", str(out), "--quiet", "--until", "cameras"]) == 2  # not marked done
