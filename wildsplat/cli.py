@@ -306,7 +306,7 @@ def pointmap(
         fps: Frames per second sampled from a video.
         no_refine: Stereo: keep the aligned poses (no bundle adjustment on the matches, no second stereo pass).
         no_clean: Skip statistical outlier removal (and mask filtering) of the dense cloud.
-        masks: Folder of object masks named <image name>.png (used by the cleaning).
+        masks: Folder of object masks named <image name>.png or <image stem>.png (the cleaning and the training use them).
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.

@@ -32,7 +32,7 @@ from wildsplat.io.colmap import read_model
 from wildsplat.io.ply import read_cloud
 from wildsplat.metrics import psnr, ssim
 from wildsplat.reconstruction import Reconstruction
-from wildsplat.runfolder import open_run
+from wildsplat.runfolder import RunFolder, open_run
 from wildsplat.splat.config import TrainConfig
 from wildsplat.splat.gsplat_backend import available as gsplat_available
 from wildsplat.splat.gsplat_backend import gsplat
@@ -69,7 +69,8 @@ def load_views(run_dir: Path, resolution: int, background: tuple[float, float, f
     object masks (masks/) trains on the masked photos: outside its mask a photo shows
     ``background``, which the splats render behind themselves, so the cleaned cloud (the object
     only) is all the model has to explain (a turntable's background does not turn with it)."""
-    sparse, images = run_dir / "sparse" / "0", run_dir / "images"
+    folder = RunFolder(run_dir)
+    sparse, images = folder.sparse, folder.images
     if not (sparse / "images.bin").exists() and not (sparse / "images.txt").exists():
         raise WildsplatError(f"{run_dir} has no cameras (sparse/0): run 'wildsplat run' or 'wildsplat sfm' first")
     rec = read_model(sparse)
@@ -89,7 +90,7 @@ def load_views(run_dir: Path, resolution: int, background: tuple[float, float, f
             w, h = round(w * scale), round(h * scale)
             bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)
         rgb = torch.from_numpy(np.ascontiguousarray(bgr[:, :, ::-1])).float() / 255.0
-        mask_path = run_dir / "masks" / f"{im.name}.png"
+        mask_path = folder.masks / f"{im.name}.png"
         if mask_path.exists():
             mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
             if mask is None:
@@ -448,8 +449,8 @@ def _train(run_dir: Path, cfg: TrainConfig, state: dict[str, Any] | None, progre
         torch.set_num_threads(cfg.threads)
         numba.set_num_threads(min(cfg.threads, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
     torch.manual_seed(cfg.seed)
-    out = run_dir / "splats"
-    cloud_path = run_dir / "points3D.ply"
+    out = RunFolder(run_dir).splats
+    cloud_path = RunFolder(run_dir).ply
     if not cloud_path.exists():
         raise WildsplatError(f"{run_dir} has no points3D.ply: run 'wildsplat run' or 'wildsplat sfm' first")
     t0 = time.perf_counter()
