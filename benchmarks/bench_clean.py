@@ -31,7 +31,7 @@ def main() -> None:
     t0 = time.perf_counter()
     grabcut = auto_masks(scene.reconstruction, out / "images")
     t_auto = time.perf_counter() - t0
-    write_masks(grabcut, scene.reconstruction, out / "masks_auto")
+    write_masks({scene.reconstruction.images[i].name: m for i, m in grabcut.items()}, out / "masks_auto")
     iou = np.mean([(grabcut[i] & true_masks[i]).sum() / (grabcut[i] | true_masks[i]).sum() for i in true_masks])
     before = chamfer(cloud.xyz, truth)
     print(f"raw: {len(cloud)} points ({(labels == 0).sum()} object, {(labels == 1).sum()} background, "

@@ -283,7 +283,8 @@ def auto_masks(rec: Reconstruction, image_dir: Path, border: float = 0.1, iterat
     return masks
 
 
-def write_masks(masks: dict[int, Mask], rec: Reconstruction, folder: Path) -> None:
+def write_masks(masks: dict[str, Mask], folder: Path) -> None:
+    """Masks by image name as ``<name>.png``, 0/255 (what ``read_masks`` reads back)."""
     folder.mkdir(parents=True, exist_ok=True)
-    for iid, m in masks.items():
-        cv2.imwrite(str(folder / f"{rec.images[iid].name}.png"), m.astype(np.uint8) * 255)
+    for name, m in masks.items():
+        cv2.imwrite(str(folder / f"{name}.png"), m.astype(np.uint8) * 255)

@@ -25,6 +25,7 @@ from wildsplat.dense import DenseConfig
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.export import ExportConfig
 from wildsplat.ingest import IngestConfig
+from wildsplat.interrupt import cores
 from wildsplat.pipeline import (
     ReferenceSpec,
     RunConfig,
@@ -85,7 +86,7 @@ def _run_config(
         method=method,
         colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=threads),
         own=OwnSfmConfig(features=FeatureConfig(kind=features), mapper=mapper, num_threads=threads),
-        pointmap=pointmap or PointmapConfig(stereo=StereoConfig(threads=_cores(threads))),
+        pointmap=pointmap or PointmapConfig(stereo=StereoConfig(threads=cores(threads))),
         check=PoseCheckConfig(threads=threads),
     )
     return RunConfig(
@@ -93,12 +94,8 @@ def _run_config(
         ingest=IngestConfig(max_size=max_size, fps=fps),
         cameras=cameras,
         export=ExportConfig(colmap_text=colmap_text),
-        dense=DenseConfig(stereo=StereoConfig(threads=_cores(threads))),
+        dense=DenseConfig(stereo=StereoConfig(threads=cores(threads))),
     )
-
-
-def _cores(threads: int) -> int:
-    return threads if threads > 0 else (os.cpu_count() or 1)
 
 
 def _print_summary(summary: dict[str, object], out: Path) -> None:
@@ -324,10 +321,9 @@ def pointmap(
     check_range("focal", focal, 0, low_open=True)
     check_range("iterations", iterations, 1)
     check_range("min_confidence", min_confidence, 0)
-    cores = threads if threads > 0 else (os.cpu_count() or 1)
     cfg = PointmapConfig(source=source, graph=graph, align=AlignConfig(iterations=iterations, threads=threads),
                          align_size=align_size, min_confidence=min_confidence, checkpoint=checkpoint, device=device,
-                         precision=precision, stereo=StereoConfig(threads=cores), focal=focal,
+                         precision=precision, stereo=StereoConfig(threads=cores(threads)), focal=focal,
                          refine=RefineConfig(enabled=not no_refine))  # fmt: skip
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
     run_cfg = _run_config("pointmap", max_size, fps, "SIMPLE_RADIAL", "single", threads, "auto",

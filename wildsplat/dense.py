@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from wildsplat.clean import Mask, budget_cloud
 from wildsplat.errors import WildsplatError, check_range
+from wildsplat.pointmap.graph import strongest_partners
 from wildsplat.pointmap.stereo import StereoConfig, StereoSource
 from wildsplat.reconstruction import DenseCloud, Reconstruction
 from wildsplat.sfm.features import read_image
@@ -53,19 +54,17 @@ class DenseResult:
     """Pairs (``"a|b"``) that gave no depth, and why."""
 
 
-def stereo_pairs(rec: Reconstruction, neighbours: int) -> list[tuple[int, int]]:
-    """Image ids ``(a, b)``, ``a < b``: each image with the ``neighbours`` it shares most points with."""
+def stereo_pairs(rec: Reconstruction, ids: list[int], neighbours: int) -> list[tuple[int, int]]:
+    """Pairs ``(i, j)``, ``i < j``, of indices into ``ids`` (image ids): each image with the
+    ``neighbours`` it shares the most sparse points with."""
+    index = {iid: k for k, iid in enumerate(ids)}
     shared: dict[tuple[int, int], int] = {}
     for p in rec.points3D.values():
-        ids = sorted({int(i) for i in p.track[:, 0]})
-        for k, a in enumerate(ids):
-            for b in ids[k + 1 :]:
+        seen = sorted({index[int(i)] for i in p.track[:, 0]})
+        for k, a in enumerate(seen):
+            for b in seen[k + 1 :]:
                 shared[(a, b)] = shared.get((a, b), 0) + 1
-    pairs: set[tuple[int, int]] = set()
-    for iid in rec.images:
-        mine = sorted(((n, p) for p, n in shared.items() if iid in p), reverse=True)
-        pairs.update(p for _, p in mine[:neighbours])
-    return sorted(pairs)
+    return sorted(strongest_partners(len(ids), shared, neighbours))
 
 
 def dense_cloud(rec: Reconstruction, image_dir: Path, cfg: DenseConfig = DenseConfig(),
@@ -79,8 +78,7 @@ def dense_cloud(rec: Reconstruction, image_dir: Path, cfg: DenseConfig = DenseCo
         raise WildsplatError("dense stereo needs one undistorted camera for all images (one focal length, one size): "
                              "solve with --camera-mode single")  # fmt: skip
     ids = sorted(rec.images, key=lambda i: rec.images[i].name)
-    index = {iid: k for k, iid in enumerate(ids)}
-    pairs = [(index[a], index[b]) for a, b in stereo_pairs(rec, cfg.neighbours)]
+    pairs = stereo_pairs(rec, ids, cfg.neighbours)
     if not pairs:
         raise WildsplatError("no two registered images share sparse points: nothing to match densely")
     images = [read_image(image_dir / rec.images[i].name) for i in ids]
@@ -89,19 +87,19 @@ def dense_cloud(rec: Reconstruction, image_dir: Path, cfg: DenseConfig = DenseCo
     wanted = pairs + [(j, i) for i, j in pairs]
     predicted = source.predict(images, wanted, progress, poses)
     timings: dict[str, Any] = {"matching": source.timings.get("matching", 0.0), "stereo": source.timings.get("stereo", 0.0)}
-    t1 = time.perf_counter()
+    t_fusion = time.perf_counter()
     xyz: list[NDArray[np.float32]] = []
     rgb: list[NDArray[np.uint8]] = []
     conf: list[NDArray[np.float32]] = []
     s = cfg.stride
     for pm in predicted:
-        (R1, t1_), (R2, t2) = poses[pm.i], poses[pm.j]
-        baseline = float(np.linalg.norm(t2 - R2 @ R1.T @ t1_))  # the pointmaps have a unit baseline
+        (R1, t1), (R2, t2) = poses[pm.i], poses[pm.j]
+        baseline = float(np.linalg.norm(t2 - R2 @ R1.T @ t1))  # the pointmaps have a unit baseline
         pts, c = pm.pts_i[::s, ::s], pm.conf_i[::s, ::s]
         keep = (c > 0) & np.isfinite(pts).all(-1)
         if masks is not None and ids[pm.i] in masks:
             keep &= masks[ids[pm.i]][::s, ::s]
-        world = (baseline * pts[keep].astype(np.float64) - t1_) @ R1
+        world = (baseline * pts[keep].astype(np.float64) - t1) @ R1
         xyz.append(world.astype(np.float32))
         rgb.append(images[pm.i][::s, ::s][keep])
         conf.append(c[keep].astype(np.float32))
@@ -111,7 +109,7 @@ def dense_cloud(rec: Reconstruction, image_dir: Path, cfg: DenseConfig = DenseCo
     cloud = DenseCloud(np.concatenate(xyz), np.concatenate(rgb), np.concatenate(conf))
     fused = len(cloud)
     cloud = budget_cloud(cloud, cfg.max_points)
-    timings["fusion"] = time.perf_counter() - t1
+    timings["fusion"] = time.perf_counter() - t_fusion
     timings["total"] = time.perf_counter() - t0
     names = [rec.images[i].name for i in ids]
     dropped = {f"{names[a]}|{names[b]}": why for (a, b), why in source.dropped.items()}

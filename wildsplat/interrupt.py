@@ -8,6 +8,7 @@ raised when the block ends, between two kernel calls, where the state is whole.
 
 from __future__ import annotations
 
+import os
 import signal
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -61,6 +62,11 @@ def is_interrupt(exc: BaseException) -> bool:
             return True
         seen = seen.__cause__ or seen.__context__
     return False
+
+
+def cores(threads: int) -> int:
+    """The thread count of a ``--threads`` value: the count itself, or every core for -1."""
+    return threads if threads > 0 else (os.cpu_count() or 1)
 
 
 def thread_map(fn: Callable[[T], R], items: Sequence[T], threads: int, desc: str | None = None,

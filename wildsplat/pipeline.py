@@ -20,9 +20,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-import cv2
-import numpy as np
-
 from wildsplat.cameras import CamerasConfig, Prior, solve_checked
 from wildsplat.clean import CleanConfig, CleanResult, Mask, auto_masks, clean_cloud, load_masks, read_masks, write_masks
 from wildsplat.dense import DenseConfig, dense_cloud
@@ -242,8 +239,7 @@ def stage_masks(run: RunFolder, masks: Path, ingested: IngestResult) -> None:
     if not loaded:
         raise WildsplatError(f"{masks} has no mask named <image name>.png or <image stem>.png for any of the images")
     with run.writing(run.masks), atomic_dir(run.masks) as tmp:
-        for name, mask in loaded.items():
-            cv2.imwrite(str(tmp / f"{name}.png"), mask.astype(np.uint8) * 255)
+        write_masks(loaded, tmp)
     run.mark_done("masks", params, after=["ingest"])
     if missing:
         log.warning("no mask for %d image(s): %s", len(missing), ", ".join(missing))
@@ -359,7 +355,7 @@ def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: st
     if masks == "auto":
         mask_dict = auto_masks(rec, run.images)
         with run.writing(run.masks_auto), atomic_dir(run.masks_auto) as tmp:
-            write_masks(mask_dict, rec, tmp)
+            write_masks({rec.images[iid].name: m for iid, m in mask_dict.items()}, tmp)
     elif folder is not None and (masks is not None or folder.is_dir()):  # the run's own masks/ are optional
         mask_dict, missing = load_masks(rec, folder)
         if not mask_dict:

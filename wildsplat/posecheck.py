@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +29,7 @@ from numpy.typing import NDArray
 
 from wildsplat.errors import check_range
 from wildsplat.geometry import rotation_angle_deg
-from wildsplat.interrupt import thread_map
+from wildsplat.interrupt import cores, thread_map
 from wildsplat.reconstruction import Reconstruction
 from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, extract_features, match_pairs, seed_opencv
 from wildsplat.sfm.verify import relative_pose, sampson_distances
@@ -95,15 +94,11 @@ class PoseCheck:
         return {"passed": self.passed, "reason": self.reason, **self.figures, "contradicted_images": self.contradicted}
 
 
-def _threads(cfg: PoseCheckConfig) -> int:
-    return cfg.threads if cfg.threads > 0 else (os.cpu_count() or 1)
-
-
 def match_photos(image_dir: Path, names: list[str], cfg: PoseCheckConfig = PoseCheckConfig(), progress: bool = True,
                  mask_dir: Path | None = None) -> PairMatches:  # fmt: skip
     """SIFT features (inside the masks of ``mask_dir``, when given) and ratio-test matches of
     ``names`` (all pairs, or ``cfg.max_pairs`` of them)."""
-    threads = _threads(cfg)
+    threads = cores(cfg.threads)
     features = extract_features(image_dir, names, FeatureConfig(kind="sift"), threads, progress, mask_dir)
     n = len(names)
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
@@ -142,13 +137,13 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
         R, _, inl = pose
         R_model = b.R @ a.R.T
         t_model = b.tvec - R_model @ a.tvec
+        turn = rotation_angle_deg(R @ R_model.T)
         if np.linalg.norm(t_model) < 1e-12:  # the model says pure rotation: only the rotation can be compared
-            explained = rotation_angle_deg(R @ R_model.T) <= 2.0
-            return float(explained), rotation_angle_deg(R @ R_model.T)
+            return float(turn <= 2.0), turn
         model_inliers = np.abs(sampson_distances(R_model, t_model, r1, r2)) <= threshold
-        return min(float(model_inliers.sum() / inl.sum()), 1.0), rotation_angle_deg(R @ R_model.T)
+        return min(float(model_inliers.sum() / inl.sum()), 1.0), turn
 
-    results = thread_map(one, todo, _threads(cfg))
+    results = thread_map(one, todo, cores(cfg.threads))
     checked = [(p, r) for p, r in zip(todo, results, strict=True) if r is not None]
     figures: dict[str, Any] = {"pairs_matched": len(todo), "pairs_checked": len(checked),
                                "static_pairs_fraction": round(static_share, 4)}  # fmt: skip

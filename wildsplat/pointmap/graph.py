@@ -38,6 +38,16 @@ def make_pairs(n: int, kind: GraphKind = "complete", k: int = 3, ref: int = 0) -
     return sorted(edges | {(j, i) for i, j in edges})
 
 
+def strongest_partners(n: int, counts: dict[tuple[int, int], int], k: int) -> set[tuple[int, int]]:
+    """Unordered pairs: each of the ``n`` images with the ``k`` it shares the largest positive
+    ``counts`` with (matches, points; by unordered pair ``(i, j)``, ``i < j``)."""
+    edges: set[tuple[int, int]] = set()
+    for i in range(n):
+        mine = sorted(((c, p) for p, c in counts.items() if i in p and c > 0), reverse=True)
+        edges |= {p for _, p in mine[:k]}
+    return edges
+
+
 def pairs_by_matches(n: int, matches: dict[tuple[int, int], int], k: int) -> list[tuple[int, int]]:
     """Symmetric ordered pairs: each image with the ``k`` images it shares the most verified
     matches with (``matches`` by unordered pair), plus a maximum spanning tree over those counts
@@ -45,10 +55,7 @@ def pairs_by_matches(n: int, matches: dict[tuple[int, int], int], k: int) -> lis
     for videos that come back to a view, where a window over the file order misses the pairs."""
     if n < 2:
         raise WildsplatError(f"a scene graph needs at least 2 images, got {n}")
-    edges: set[tuple[int, int]] = set()
-    for i in range(n):
-        mine = sorted(((c, p) for p, c in matches.items() if i in p and c > 0), reverse=True)
-        edges |= {p for _, p in mine[:k]}
+    edges = strongest_partners(n, matches, k)
     if matches:
         rows, cols = zip(*matches, strict=True)
         weight = [-float(c) for c in matches.values()]  # scipy finds minimum trees

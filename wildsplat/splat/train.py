@@ -449,8 +449,8 @@ def _train(run_dir: Path, cfg: TrainConfig, state: dict[str, Any] | None, progre
         torch.set_num_threads(cfg.threads)
         numba.set_num_threads(min(cfg.threads, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
     torch.manual_seed(cfg.seed)
-    out = RunFolder(run_dir).splats
-    cloud_path = RunFolder(run_dir).ply
+    folder = RunFolder(run_dir)
+    out, cloud_path = folder.splats, folder.ply
     if not cloud_path.exists():
         raise WildsplatError(f"{run_dir} has no points3D.ply: run 'wildsplat run' or 'wildsplat sfm' first")
     t0 = time.perf_counter()
