@@ -10,6 +10,7 @@ import pytest
 from wildsplat import cameras
 from wildsplat.cameras import CamerasConfig, candidates
 from wildsplat.cli import main
+from wildsplat.io.colmap import read_model
 from wildsplat.posecheck import PairMatches, PoseCheck
 from wildsplat.sfm.colmap import SolverResult
 
@@ -29,6 +30,7 @@ def fake_solvers(monkeypatch, scene):
     """Every method returns the true cameras, and the pose check passes only the methods in ``passing``."""
     tried: list[str] = []
     passing: set[str] = set()
+    contradicted: list[str] = []
 
     def solve(method, image_dir, names, cfg, prior, progress):
         tried.append(method + (" masked" if prior.masks else ""))
@@ -36,16 +38,17 @@ def fake_solvers(monkeypatch, scene):
 
     def check(rec, photos, cfg):
         ok = tried[-1] in passing
-        return PoseCheck(ok, "forced pass" if ok else "forced failure", {"disagreeing_fraction": 0.0 if ok else 0.5})
+        return PoseCheck(ok, "forced pass" if ok else "forced failure", {"disagreeing_fraction": 0.0 if ok else 0.5},
+                         contradicted)  # fmt: skip
 
     monkeypatch.setattr(cameras, "solve", solve)
     monkeypatch.setattr(cameras, "match_photos", lambda *a, **k: PairMatches([], [], {}, {}))
     monkeypatch.setattr(cameras, "check_poses", check)
-    return tried, passing
+    return tried, passing, contradicted
 
 
 def test_auto_keeps_the_first_model_that_passes(scene_dir, tmp_path, fake_solvers):
-    tried, passing = fake_solvers
+    tried, passing, _ = fake_solvers
     passing.add("colmap-global")
     out = tmp_path / "run"
     assert main(["run", str(scene_dir / "images"), "-o", str(out), "--until", "cameras", "--quiet"]) == 0
@@ -57,7 +60,7 @@ def test_auto_keeps_the_first_model_that_passes(scene_dir, tmp_path, fake_solver
 
 
 def test_no_passing_model_stops_the_run_and_keeps_the_best_one(scene_dir, tmp_path, fake_solvers, capsys):
-    tried, _ = fake_solvers
+    tried, _, _ = fake_solvers
     out = tmp_path / "run"
     assert main(["run", str(scene_dir / "images"), "-o", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -66,3 +69,17 @@ def test_no_passing_model_stops_the_run_and_keeps_the_best_one(scene_dir, tmp_pa
     assert (out / "cameras-failed-check" / "images.bin").exists()  # kept, although the command made the folder
     assert not (out / "cameras").exists() and not (out / "splats").exists()
     assert main(["run", str(scene_dir / "images"), "-o", str(out), "--quiet", "--until", "cameras"]) == 2  # not marked done
+
+
+def test_a_passing_model_loses_the_images_the_check_contradicts(scene_dir, tmp_path, fake_solvers):
+    tried, passing, contradicted = fake_solvers
+    passing.add("own")
+    contradicted += ["view_002.png", "view_007.png"]
+    out = tmp_path / "run"
+    assert main(["run", str(scene_dir / "images"), "-o", str(out), "--until", "cameras", "--quiet"]) == 0
+    assert tried == ["own"]  # 8 of 10 images left: auto's 80% are still there
+    kept = read_model(out / "cameras")
+    kept.validate()
+    assert sorted(im.name for im in kept.images.values()) == [f"view_{i:03d}.png" for i in range(10) if i not in (2, 7)]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["unregistered"] == contradicted and summary["cameras"]["tried"][0]["registered"] == 8

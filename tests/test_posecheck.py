@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,8 +15,8 @@ from wildsplat.geometry import rotation_about_axis
 from wildsplat.ingest import IngestConfig, ingest
 from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics
-from wildsplat.posecheck import check_poses, match_photos
-from wildsplat.reconstruction import Image
+from wildsplat.posecheck import PoseCheck, both_checks, check_poses, match_photos
+from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
 from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.incremental import OwnSfmConfig
 from wildsplat.synthetic import SceneConfig, write_scene
@@ -30,21 +31,42 @@ def orbit(tmp_path_factory):
     return scene.reconstruction, match_photos(out / "images", names, progress=False)
 
 
-def test_the_true_cameras_pass_and_a_few_turned_by_20_degrees_fail(orbit):
+def _turned(truth, views):
+    wrong = copy.deepcopy(truth)
+    for iid in views:
+        im = wrong.images[iid]
+        R = rotation_about_axis(np.array([0.0, 1.0, 0.0]), math.radians(20)) @ im.R
+        wrong.images[iid] = Image.from_Rt(im.id, im.name, im.camera_id, R, im.tvec)
+    return wrong
+
+
+def test_the_true_cameras_pass_and_views_turned_by_20_degrees_are_found(orbit):
     truth, synthetic_photos = orbit
     good = check_poses(truth, synthetic_photos)
     assert good.passed, good.reason
     assert good.figures["disagreeing_fraction"] == 0.0 and good.figures["images_unchecked"] == 0
-    wrong = copy.deepcopy(truth)
-    turned = sorted(wrong.images)[3::8]  # views 3 and 11
-    for iid in turned:
-        im = wrong.images[iid]
-        R = rotation_about_axis(np.array([0.0, 1.0, 0.0]), math.radians(20)) @ im.R
-        wrong.images[iid] = Image.from_Rt(im.id, im.name, im.camera_id, R, im.tvec)
-    bad = check_poses(wrong, synthetic_photos)
-    assert not bad.passed
-    assert bad.figures["disagreeing_fraction"] > 0.1
-    assert {wrong.images[i].name for i in turned} <= set(bad.contradicted)
+    assert good.contradicted == []
+    turned = sorted(truth.images)[3::8]  # views 3 and 11
+    two = check_poses(_turned(truth, turned), synthetic_photos)
+    assert two.figures["disagreeing_fraction"] > 0.1
+    assert two.passed and two.contradicted == sorted(truth.images[i].name for i in turned), two.reason
+    # The first 6 views turned together: 7 of 16 images contradicted (view 6's pairs are mostly with 4 and 5).
+    six = check_poses(_turned(truth, sorted(truth.images)[:6]), synthetic_photos)
+    assert not six.passed and len(six.contradicted) > 0.25 * 16, six.reason
+
+
+def test_a_model_without_an_image_keeps_the_points_two_others_see():
+    cam = Camera(1, "SIMPLE_PINHOLE", 100, 100, np.array([100.0, 50.0, 50.0]))
+    kp = np.zeros((2, 2))
+    images = {i: Image.from_Rt(i, f"{i}.png", 1, np.eye(3), [float(i), 0, 0], keypoints=kp, point3D_ids=ids)
+              for i, ids in ((1, [10, 11]), (2, [10, 11]), (3, [10, -1]))}  # fmt: skip
+    points = {10: Point3D(np.zeros(3), np.zeros(3), 0.5, [[1, 0], [2, 0], [3, 0]]),
+              11: Point3D(np.ones(3), np.zeros(3), 0.5, [[1, 1], [2, 1]])}  # fmt: skip
+    rest = Reconstruction({1: cam}, images, points).without_images(["1.png"])
+    rest.validate()
+    assert sorted(rest.images) == [2, 3] and sorted(rest.points3D) == [10]
+    np.testing.assert_array_equal(rest.points3D[10].track, [[2, 0], [3, 0]])
+    np.testing.assert_array_equal(rest.images[2].point3D_ids, [10, -1])
 
 
 def _solved(name: str, images: str, method: str, tmp_path):
@@ -57,24 +79,24 @@ def _solved(name: str, images: str, method: str, tmp_path):
 
 
 def test_fox_colmap_global_models_are_judged_right_and_ours_passes(tmp_path):
-    """COLMAP's global mapper on fox is a coin flip: of the runs measured, some posed all 50 frames
-    at 0.15% ATE, others at 25-36% of the trajectory diameter with a reprojection error of 0.5 px.
-    Every model it gives must be judged by what it is, and the wrong ones must show up."""
+    """COLMAP's global mapper on fox is a coin flip: of 20 runs measured, 11 posed all 50 frames at
+    0.15-0.28% ATE, the others at 7-39% of the trajectory diameter, with a reprojection error of
+    0.5 px. In every wrong one the check found the frames placed wrong (1 to 11 of them): without
+    them the model was at 0.13-0.16%. Every model must be judged by what it is."""
     work, names, ours = _solved("fox", "images", "own", tmp_path)
     ref = read_reference(dataset("fox") / "transforms.json")
     photos = match_photos(work, names, progress=False)
     good = check_poses(ours, photos)
-    assert good.passed, good.reason  # measured: 0.35% of 566 pairs disagree
-    wrong = 0
+    assert good.passed and not good.contradicted, good.reason  # measured: 0.35% of 566 pairs disagree
     for k in range(4):
         _, _, theirs = _solved("fox", "images", "colmap-global", tmp_path / f"global{k}")
-        ate = pose_metrics(theirs, ref).ate_rmse_pct
         verdict = check_poses(theirs, photos)
-        assert verdict.passed == (ate < 5.0), (ate, verdict.reason)  # measured: 20% of the pairs disagree at 35% ATE
-        wrong += ate >= 5.0
-        if wrong:
+        kept = pose_metrics(theirs.without_images(verdict.contradicted), ref).ate_rmse_pct
+        assert verdict.passed == (kept < 5.0), (kept, verdict.reason)
+        if pose_metrics(theirs, ref).ate_rmse_pct >= 5.0:
+            assert verdict.contradicted and kept < 1.0, (kept, verdict.reason)
             return
-    pytest.skip("COLMAP's global mapper got fox right in all 4 runs: no wrong model to reject this time")
+    pytest.skip("COLMAP's global mapper got fox right in all 4 runs: no wrong model to find the wrong frames of")
 
 
 @pytest.mark.parametrize(("name", "images"), [("sceaux", "images"), ("dtu24", "image")])
@@ -83,3 +105,15 @@ def test_our_models_pass(name, images, tmp_path):
     verdict = check_poses(ours, match_photos(work, names, progress=False))
     assert verdict.passed, verdict.reason
     assert verdict.figures["disagreeing_fraction"] < 0.02  # measured: 0% on both
+
+
+def test_with_masks_the_object_overrules_the_whole_photos():
+    """ethiopian_head, measured: COLMAP global posed the whole photos by their background (48% ATE);
+    all 340 whole-photo pairs agreed, 19.5% of the 123 pairs inside the masks did not."""
+    whole = PoseCheck(True, "100.0% of 340 image pairs agree", {"pairs_checked": 340})
+    inside = PoseCheck(False, "19.5% of 123 image pairs disagree", {"pairs_checked": 123}, ["a.png"])
+    both = both_checks(whole, inside)
+    assert not both.passed and both.contradicted == ["a.png"] and both.figures["inside_masks"]["pairs_checked"] == 123
+    few = PoseCheck(False, "only 2 image pairs have 40 essential-matrix inliers", {"pairs_checked": 2}, judged=False)
+    assert both_checks(whole, few).passed and "not judged" in both_checks(whole, few).reason
+    assert not both_checks(replace(whole, passed=False), few).passed

@@ -7,7 +7,7 @@ return a ``SolverResult`` (the model, its dense cloud when the method makes one,
 out, timings, details). ``solve_checked`` with ``auto`` runs our SfM first and tries the others
 only when it registers too few images or its model fails the reference-free check
 (``posecheck``); it keeps the passing model with the most images and the fewest disagreeing
-pairs, and records every try.
+pairs, and records every try. A passing model loses the images the check contradicts.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Any, Literal
 
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
-from wildsplat.posecheck import PairMatches, PoseCheck, PoseCheckConfig, check_poses, match_photos
+from wildsplat.posecheck import PairMatches, PoseCheck, PoseCheckConfig, both_checks, check_poses, match_photos
 from wildsplat.sfm.colmap import ColmapConfig, SolverResult, run_colmap
 from wildsplat.sfm.features import read_image
 from wildsplat.sfm.incremental import OwnSfmConfig, run_own
@@ -142,21 +142,37 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
     passes (for ``auto``: and registers ``auto_min_registered`` of the images) is kept, else the
     passing one with the most images, else the best failing one with its check (the caller
     decides: ``auto`` fails the stage, a chosen method warns). Raises when no try gives a model.
-    A model is checked against the photos it was solved from: matches inside the masks for a
-    try with features inside them, whole photos otherwise (an object's few matches inside its
-    masks leave most pairs of an orbit unchecked; a turntable's background contradicts the
-    object's poses)."""
+    A model is checked against the photos it was solved from (matches inside the masks for a
+    try with features inside them, whole photos otherwise) and, with masks, against the matches
+    inside them too: on ethiopian_head (a turntable) COLMAP's global mapper once posed the
+    whole photos by their background, 48% ATE and 133 degrees off, and all 340 checked pairs of
+    whole photos agreed; 19.5% of the 123 pairs inside the masks did not."""
     photos: dict[bool, PairMatches] = {}
 
-    def checked(trial: Trial, result: SolverResult) -> None:
-        if not cfg.run_check:
-            return
-        if trial.masked not in photos:
+    def matched(masked: bool) -> PairMatches:
+        if masked not in photos:
             t0 = time.perf_counter()
-            photos[trial.masked] = match_photos(image_dir, names, cfg.check, progress, prior.masks if trial.masked else None)
-            log.info("pose check: %d image pairs matched in %.1f s", len(photos[trial.masked].matches), time.perf_counter() - t0)
-        trial.check = check_poses(result.reconstruction, photos[trial.masked], cfg.check)
-        log.info("pose check of %s: %s", trial.label, trial.check.reason)
+            photos[masked] = match_photos(image_dir, names, cfg.check, progress, prior.masks if masked else None)
+            log.info("pose check: %d image pairs matched in %.1f s", len(photos[masked].matches), time.perf_counter() - t0)
+        return photos[masked]
+
+    def checked(trial: Trial, result: SolverResult) -> SolverResult:
+        """The check's verdict on ``trial``, and the model without the images it contradicts
+        when it passes."""
+        if not cfg.run_check:
+            return result
+        check = check_poses(result.reconstruction, matched(trial.masked), cfg.check)
+        if prior.masks is not None and not trial.masked:
+            check = both_checks(check, check_poses(result.reconstruction, matched(True), cfg.check))
+        trial.check = check
+        log.info("pose check of %s: %s", trial.label, check.reason)
+        if not check.passed or not check.contradicted:
+            return result
+        log.warning("cameras: %s left out %d image(s) whose poses most of their photo pairs contradict: %s", trial.label,
+                    len(check.contradicted), ", ".join(check.contradicted))  # fmt: skip
+        trial.registered -= len(check.contradicted)
+        return replace(result, reconstruction=result.reconstruction.without_images(check.contradicted),
+                       unregistered=sorted(result.unregistered + check.contradicted))  # fmt: skip
 
     pointmap = cfg.pointmap if len(names) <= 20 or method != "auto" else replace(cfg.pointmap, graph=cfg.auto_pointmap_graph)
     wanted = cfg.auto_min_registered * len(names) if method == "auto" else 0
@@ -175,7 +191,7 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
             log.info("cameras: %s gave no model: %s", trial.label, exc)
             continue
         trial.seconds, trial.registered = time.perf_counter() - t0, len(result.reconstruction.images)
-        checked(trial, result)
+        result = checked(trial, result)
         trials.append(trial)
         found.append((trial, result))
         if (trial.check is None or trial.check.passed) and trial.registered >= wanted:

@@ -9,6 +9,11 @@ intrinsics, and compares that relative pose with the model's: the share of the p
 that the model's epipolar geometry explains too. A pair disagrees when the model explains
 less than half; an image is contradicted when most of its pairs disagree.
 
+A model passes when the pairs between its other images agree: its contradicted images (a few at
+most) are then the ones it placed wrong, and the caller leaves them out. On fox, COLMAP's global
+mapper once posed one frame of 50 far off (13% ATE over all 50, 0.15% over the 49 others), and
+once ten (24%, and 0.15% over the 40 others).
+
 Images in no checked pair (too few matches with any other) are counted, not judged.
 
 It also counts matches that do not move between two photos. A turntable's background, or any
@@ -20,7 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,9 +56,11 @@ class PoseCheckConfig:
     fraction of what the pair's own essential matrix explains (fox: own SfM 0.4% of 566 pairs below
     0.5, COLMAP global's wrong model 20%)."""
     max_disagreeing: float = 0.05
-    """The model fails when more than this fraction of its checked pairs disagree ..."""
-    max_contradicted: float = 0.05
-    """... or more than this fraction of its images are contradicted (most of their pairs disagree)."""
+    """The model fails when more than this fraction of the checked pairs between its
+    uncontradicted images disagree ..."""
+    max_contradicted: float = 0.25
+    """... or more than this fraction of its images are contradicted (most of their pairs
+    disagree): beyond it the agreeing majority is too small to trust."""
     min_pairs: int = 3
     """With fewer checked pairs the check cannot judge the model, and does not pass it."""
     static_px: float = 0.75
@@ -89,6 +96,9 @@ class PoseCheck:
     reason: str
     figures: dict[str, Any] = field(default_factory=dict)
     contradicted: list[str] = field(default_factory=list)
+    """Images most of whose pairs disagree: a passing model is right without them."""
+    judged: bool = True
+    """False when too few pairs could be checked to judge the model either way."""
 
     def as_dict(self) -> dict[str, Any]:
         return {"passed": self.passed, "reason": self.reason, **self.figures, "contradicted_images": self.contradicted}
@@ -154,7 +164,7 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
         return PoseCheck(False, reason, figures)
     if len(checked) < cfg.min_pairs:
         return PoseCheck(False, f"only {len(checked)} image pairs have {cfg.min_inliers} essential-matrix inliers to check "
-                                f"the poses with (at least {cfg.min_pairs} needed)", figures)  # fmt: skip
+                                f"the poses with (at least {cfg.min_pairs} needed)", figures, judged=False)  # fmt: skip
     explained = np.array([r[0] for _, r in checked])
     rotation = np.array([r[1] for _, r in checked])
     bad = explained < cfg.min_explained
@@ -163,21 +173,40 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
         for k in p:
             votes.setdefault(photos.names[k], []).append(bool(is_bad))
     contradicted = sorted(name for name, v in votes.items() if np.mean(v) > 0.5)
+    among_rest = np.array([not ({photos.names[k] for k in p} & set(contradicted)) for p, _ in checked])
+    rest_bad = float(bad[among_rest].mean()) if among_rest.any() else 1.0
     figures.update({
         "explained_median": round(float(np.median(explained)), 4),
         "disagreeing_fraction": round(float(bad.mean()), 4),
+        "disagreeing_fraction_uncontradicted": round(rest_bad, 4),
         "rotation_difference_deg_median": round(float(np.median(rotation)), 3),
         "images_checked": len(votes),
         "images_unchecked": len(by_name) - len(votes),
         "images_contradicted": len(contradicted),
     })  # fmt: skip
-    if bad.mean() > cfg.max_disagreeing:
-        return PoseCheck(False, f"{100 * bad.mean():.1f}% of {len(checked)} image pairs disagree with the poses (the "
-                                f"poses explain less than {100 * cfg.min_explained:.0f}% of their two-view inliers; at most "
-                                f"{100 * cfg.max_disagreeing:.0f}% of the pairs may)", figures, contradicted)  # fmt: skip
+    listed = f"{', '.join(contradicted[:5])}{' ...' if len(contradicted) > 5 else ''}"
     if len(contradicted) > cfg.max_contradicted * len(votes):
         return PoseCheck(False, f"{len(contradicted)} of {len(votes)} images are contradicted by most of their pairs: "
-                                f"{', '.join(contradicted[:5])}{' ...' if len(contradicted) > 5 else ''}", figures,
-                         contradicted)  # fmt: skip
-    return PoseCheck(True, f"{100 * (1 - bad.mean()):.1f}% of {len(checked)} image pairs agree with the poses", figures,
-                     contradicted)  # fmt: skip
+                                f"{listed}", figures, contradicted)  # fmt: skip
+    if rest_bad > cfg.max_disagreeing:
+        return PoseCheck(False, f"{100 * bad.mean():.1f}% of {len(checked)} image pairs disagree with the poses "
+                                f"({100 * rest_bad:.1f}% of those between uncontradicted images; the poses explain less "
+                                f"than {100 * cfg.min_explained:.0f}% of their two-view inliers; at most "
+                                f"{100 * cfg.max_disagreeing:.0f}% may)", figures, contradicted)  # fmt: skip
+    reason = f"{100 * (1 - rest_bad):.1f}% of {int(among_rest.sum())} image pairs agree with the poses"
+    if contradicted:
+        reason += f", once the {len(contradicted)} image(s) that most of their pairs contradict are left out: {listed}"
+    return PoseCheck(True, reason, figures, contradicted)
+
+
+def both_checks(whole: PoseCheck, inside: PoseCheck) -> PoseCheck:
+    """A model solved from whole photos, judged against them and against the matches inside the
+    object masks: the object's own two-view geometry overrules a background that moves
+    otherwise (a turntable, where the photos' dominant motion is the background's). The check
+    inside the masks counts only when it has enough pairs to judge."""
+    if not inside.judged:
+        return replace(whole, reason=f"{whole.reason}; inside the masks: not judged ({inside.reason})",
+                       figures={**whole.figures, "inside_masks": inside.figures})  # fmt: skip
+    return PoseCheck(whole.passed and inside.passed, f"{whole.reason}; inside the masks: {inside.reason}",
+                     {**whole.figures, "inside_masks": inside.figures}, sorted(set(whole.contradicted) |
+                     set(inside.contradicted)))  # fmt: skip

@@ -163,6 +163,10 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
         )
     if summary.get("unregistered"):
         headline.append("Unregistered images: " + ", ".join(summary["unregistered"]))
+    check = summary.get("cameras", {}).get("check") or {}
+    if check.get("passed") and check.get("contradicted_images"):
+        headline.append("Of these, left out by the pose check (most of their photo pairs contradict their poses): "
+                        + ", ".join(check["contradicted_images"]))  # fmt: skip
 
     md = [f"# {title}", "", *headline, ""]
     for name, header, rows in tables:
