@@ -42,7 +42,7 @@ def fake_solvers(monkeypatch, scene):
                          contradicted)  # fmt: skip
 
     monkeypatch.setattr(cameras, "solve", solve)
-    monkeypatch.setattr(cameras, "match_photos", lambda *a, **k: PairMatches([], [], {}, {}))
+    monkeypatch.setattr(cameras, "match_photos", lambda *a, **k: PairMatches([], [], {}))
     monkeypatch.setattr(cameras, "check_poses", check)
     return tried, passing, contradicted
 

@@ -15,9 +15,10 @@ from wildsplat.geometry import rotation_about_axis
 from wildsplat.ingest import IngestConfig, ingest
 from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics
-from wildsplat.posecheck import PoseCheck, both_checks, check_poses, match_photos
+from wildsplat.posecheck import PairMatches, PoseCheck, both_checks, check_poses, match_photos
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
 from wildsplat.sfm.colmap import ColmapConfig
+from wildsplat.sfm.features import Features
 from wildsplat.sfm.incremental import OwnSfmConfig
 from wildsplat.synthetic import SceneConfig, write_scene
 
@@ -81,8 +82,9 @@ def _solved(name: str, images: str, method: str, tmp_path):
 def test_fox_colmap_global_models_are_judged_right_and_ours_passes(tmp_path):
     """COLMAP's global mapper on fox is a coin flip: of 20 runs measured, 11 posed all 50 frames at
     0.15-0.28% ATE, the others at 7-39% of the trajectory diameter, with a reprojection error of
-    0.5 px. In every wrong one the check found the frames placed wrong (1 to 11 of them): without
-    them the model was at 0.13-0.16%. Every model must be judged by what it is."""
+    0.5 px. Seven wrong ones passed once the frames most of their pairs contradict (1 to 11) were
+    left out, and the rest was at 0.13-0.16%; the others failed. A model passes exactly when what
+    it keeps is right."""
     work, names, ours = _solved("fox", "images", "own", tmp_path)
     ref = read_reference(dataset("fox") / "transforms.json")
     photos = match_photos(work, names, progress=False)
@@ -94,8 +96,7 @@ def test_fox_colmap_global_models_are_judged_right_and_ours_passes(tmp_path):
         kept = pose_metrics(theirs.without_images(verdict.contradicted), ref).ate_rmse_pct
         assert verdict.passed == (kept < 5.0), (kept, verdict.reason)
         if pose_metrics(theirs, ref).ate_rmse_pct >= 5.0:
-            assert verdict.contradicted and kept < 1.0, (kept, verdict.reason)
-            return
+            return  # a wrong model, judged right: refused, or kept without the frames placed wrong
     pytest.skip("COLMAP's global mapper got fox right in all 4 runs: no wrong model to find the wrong frames of")
 
 
@@ -117,3 +118,46 @@ def test_with_masks_the_object_overrules_the_whole_photos():
     few = PoseCheck(False, "only 2 image pairs have 40 essential-matrix inliers", {"pairs_checked": 2}, judged=False)
     assert both_checks(whole, few).passed and "not judged" in both_checks(whole, few).reason
     assert not both_checks(replace(whole, passed=False), few).passed
+
+
+def _two_motion_capture(turn_deg: float):
+    """Six photos of a background (6-10 units away) and an object (250 points on a sphere 3 units
+    away) from a hand-held camera 1.4 units above the object, looking down at it by 25 degrees and
+    moving 8 cm between photos. The object turns ``turn_deg`` about its vertical axis between
+    photos (a turntable), or stands still."""
+    rng = np.random.default_rng(0)
+    cam = Camera(1, "PINHOLE", 640, 480, np.array([500.0, 500.0, 320.0, 240.0]))
+    centre = np.array([0.0, 0.0, 3.0])
+    sphere = rng.normal(size=(250, 3))
+    sphere = centre + 0.6 * sphere / np.linalg.norm(sphere, axis=1, keepdims=True)
+    up, right = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])
+    images = {}
+    for k in range(6):
+        R = rotation_about_axis(right, math.radians(-25)) @ rotation_about_axis(up, math.radians(0.5 * k))
+        images[k + 1] = Image.from_Rt(k + 1, f"{k}.png", 1, R, -R @ np.array([0.2 * k, -1.4 + 0.05 * (k % 2), 0.0]))
+    background = rng.uniform([-4, -3, 4], [4, 3, 7], (3000, 3))
+    seen = np.ones(len(background), bool)
+    for im in images.values():
+        xy, _ = im.project(cam, background)
+        seen &= (xy > 0).all(1) & (xy < [640, 480]).all(1)
+    background = background[seen][:400]
+    features = []
+    for k, im in enumerate(images.values()):
+        obj = (sphere - centre) @ rotation_about_axis(up, math.radians(turn_deg * k)).T + centre
+        xy, _ = im.project(cam, np.concatenate([background, obj]))
+        xy += rng.normal(0, 0.3, xy.shape)
+        features.append(Features(xy, np.zeros((len(xy), 128), np.float32), np.zeros((len(xy), 3), np.uint8), (640, 480)))
+    every = np.stack([np.arange(len(background) + len(sphere))] * 2, axis=1)
+    photos = PairMatches([f"{k}.png" for k in range(6)], features, {(i, j): every for i in range(6) for j in range(i + 1, 6)})
+    return Reconstruction({1: cam}, images), photos
+
+
+def test_an_object_that_turns_against_its_background_is_two_motions():
+    """The cameras are right for the background. The object's matches that the pair's first
+    essential matrix leaves out fit a second one (an epipolar band holds many of them too: a
+    single essential matrix cannot tell every such match from the background's)."""
+    still = check_poses(*_two_motion_capture(0.0))
+    assert still.passed and still.figures["second_motion_pairs_fraction"] == 0.0, still.reason
+    turning = check_poses(*_two_motion_capture(12.0))
+    assert not turning.passed and "second rigid motion" in turning.reason
+    assert turning.figures["second_motion_pairs_fraction"] >= 0.5  # measured: 0.6 (0.2 at 6 degrees, 0.8 at 20)

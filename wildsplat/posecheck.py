@@ -16,9 +16,14 @@ once ten (24%, and 0.15% over the 40 others).
 
 Images in no checked pair (too few matches with any other) are counted, not judged.
 
-It also counts matches that do not move between two photos. A turntable's background, or any
-static part of a capture whose object moves, is a second motion that no single set of poses
-explains: such a capture is flagged instead of passed, whatever the model.
+It also looks for a second rigid motion in each pair: an essential matrix fitted to the
+matches that the pair's first one leaves out. A turntable's object turning against its
+background, or any part of a capture that moves against the rest, is a motion that no single
+set of poses explains, and the first essential matrix (the background's, where it holds the
+most matches) would agree with a model posed by the background. Such a capture is flagged
+instead of passed, whatever the model. Share of the checked pairs with a second motion (the
+defaults below, whole photos): ethiopian_head (a turntable) 8.0%, 6.8% and 10.6% with the
+models of our SfM, COLMAP and COLMAP global; fox 0.9-1.8% (21 models), dtu24 1.0%, sceaux 0%.
 """
 
 from __future__ import annotations
@@ -63,12 +68,15 @@ class PoseCheckConfig:
     disagree): beyond it the agreeing majority is too small to trust."""
     min_pairs: int = 3
     """With fewer checked pairs the check cannot judge the model, and does not pass it."""
-    static_px: float = 0.75
-    """A match that moves less than this between two photos is static."""
-    static_fraction: float = 0.25
-    """A pair whose matches are this static shows a second, still motion."""
-    max_static_pairs: float = 0.2
-    """A capture with more such pairs has two motions (a turntable, a fixed camera)."""
+    second_motion_inliers: int = 30
+    """A pair holds a second motion when the matches its first essential matrix leaves out fit a
+    second one with at least this many inliers ..."""
+    second_motion_share: float = 0.2
+    """... and this fraction of the first one's ..."""
+    second_motion_deg: float = 2.0
+    """... whose rotation differs from the first one's by more than this."""
+    max_second_motion_pairs: float = 0.04
+    """A capture with more such pairs among the checked ones has two motions."""
     max_pairs: int = 1500
     """Pairs matched at most (a seeded random sample of all pairs beyond it)."""
     threads: int = -1
@@ -86,8 +94,6 @@ class PairMatches:
     names: list[str]
     features: list[Features]
     matches: dict[tuple[int, int], NDArray[np.int64]]
-    static: dict[tuple[int, int], float]
-    """Fraction of each pair's matches that do not move."""
 
 
 @dataclass
@@ -115,22 +121,17 @@ def match_photos(image_dir: Path, names: list[str], cfg: PoseCheckConfig = PoseC
     if len(pairs) > cfg.max_pairs:
         rng = np.random.default_rng(cfg.seed)
         pairs = sorted(pairs[k] for k in rng.choice(len(pairs), cfg.max_pairs, replace=False))
-    matches = match_pairs(features, pairs, MatchConfig(), threads, progress)
-    static = {}
-    for (i, j), m in matches.items():
-        moved = np.linalg.norm(features[i].keypoints[m[:, 0]] - features[j].keypoints[m[:, 1]], axis=1)
-        static[(i, j)] = float(np.mean(moved < cfg.static_px))
-    return PairMatches(names, features, matches, static)
+    return PairMatches(names, features, match_pairs(features, pairs, MatchConfig(), threads, progress))
 
 
 def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig = PoseCheckConfig()) -> PoseCheck:
     """Compare the relative poses of ``rec`` with the essential matrices of ``photos``' pairs."""
     by_name = rec.image_by_name()
-    static_pairs = sum(f >= cfg.static_fraction for f in photos.static.values())
-    static_share = static_pairs / max(len(photos.static), 1)
     todo = [p for p in photos.matches if photos.names[p[0]] in by_name and photos.names[p[1]] in by_name]
 
-    def one(p: tuple[int, int]) -> tuple[float, float] | None:
+    def one(p: tuple[int, int]) -> tuple[float, float, bool] | None:
+        """The share of the pair's own inliers the model explains, the rotation between the
+        two, and whether the pair holds a second motion."""
         seed_opencv(*p)
         a, b = (by_name[photos.names[k]] for k in p)
         ca, cb = rec.cameras[a.camera_id], rec.cameras[b.camera_id]
@@ -144,23 +145,29 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
         pose = relative_pose(r1, r2, threshold)
         if pose is None or pose[2].sum() < cfg.min_inliers:
             return None
-        R, _, inl = pose
+        R, t, inl = pose
+        left = np.abs(sampson_distances(R, t, r1, r2)) > threshold
+        enough = max(cfg.second_motion_inliers, cfg.second_motion_share * inl.sum())
+        second = relative_pose(r1[left], r2[left], threshold) if left.sum() >= enough else None
+        two = (second is not None and second[2].sum() >= enough
+               and rotation_angle_deg(second[0] @ R.T) > cfg.second_motion_deg)  # fmt: skip
         R_model = b.R @ a.R.T
         t_model = b.tvec - R_model @ a.tvec
         turn = rotation_angle_deg(R @ R_model.T)
         if np.linalg.norm(t_model) < 1e-12:  # the model says pure rotation: only the rotation can be compared
-            return float(turn <= 2.0), turn
+            return float(turn <= 2.0), turn, two
         model_inliers = np.abs(sampson_distances(R_model, t_model, r1, r2)) <= threshold
-        return min(float(model_inliers.sum() / inl.sum()), 1.0), turn
+        return min(float(model_inliers.sum() / inl.sum()), 1.0), turn, two
 
     results = thread_map(one, todo, cores(cfg.threads))
     checked = [(p, r) for p, r in zip(todo, results, strict=True) if r is not None]
+    two_motions = float(np.mean([r[2] for _, r in checked])) if checked else 0.0
     figures: dict[str, Any] = {"pairs_matched": len(todo), "pairs_checked": len(checked),
-                               "static_pairs_fraction": round(static_share, 4)}  # fmt: skip
-    if static_share > cfg.max_static_pairs:
-        reason = (f"{100 * static_share:.0f}% of the photo pairs have a still part (>= {100 * cfg.static_fraction:.0f}% of "
-                  "their matches do not move): two motions, such as a turntable's object and its background, that no "
-                  "single set of poses explains; give object masks (--masks) so that only the object is matched")  # fmt: skip
+                               "second_motion_pairs_fraction": round(two_motions, 4)}  # fmt: skip
+    if two_motions > cfg.max_second_motion_pairs:
+        reason = (f"{100 * two_motions:.1f}% of {len(checked)} image pairs hold a second rigid motion (at most "
+                  f"{100 * cfg.max_second_motion_pairs:.0f}% may), such as a turntable's object and its background, that "
+                  "no single set of poses explains; give object masks (--masks) so that only the object is matched")  # fmt: skip
         return PoseCheck(False, reason, figures)
     if len(checked) < cfg.min_pairs:
         return PoseCheck(False, f"only {len(checked)} image pairs have {cfg.min_inliers} essential-matrix inliers to check "
