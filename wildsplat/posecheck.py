@@ -9,7 +9,7 @@ intrinsics, and compares that relative pose with the model's: the share of the p
 that the model's epipolar geometry explains too. A pair disagrees when the model explains
 less than half; an image is contradicted when most of its pairs disagree.
 
-A model passes when the pairs between its other images agree: its contradicted images (a few at
+A model passes when the pairs between its other images agree: its contradicted images (a quarter at
 most) are then the ones it placed wrong, and the caller leaves them out. On fox, COLMAP's global
 mapper once posed one frame of 50 far off (13% ATE over all 50, 0.15% over the 49 others), and
 once ten (24%, and 0.15% over the 40 others).
