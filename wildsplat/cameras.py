@@ -170,7 +170,6 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
             return result
         log.warning("cameras: %s left out %d image(s) whose poses most of their photo pairs contradict: %s", trial.label,
                     len(check.contradicted), ", ".join(check.contradicted))  # fmt: skip
-        trial.registered -= len(check.contradicted)
         return replace(result, reconstruction=result.reconstruction.without_images(check.contradicted),
                        unregistered=sorted(result.unregistered + check.contradicted))  # fmt: skip
 
@@ -190,8 +189,9 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
             trials.append(trial)
             log.info("cameras: %s gave no model: %s", trial.label, exc)
             continue
-        trial.seconds, trial.registered = time.perf_counter() - t0, len(result.reconstruction.images)
+        trial.seconds = time.perf_counter() - t0
         result = checked(trial, result)
+        trial.registered = len(result.reconstruction.images)
         trials.append(trial)
         found.append((trial, result))
         if (trial.check is None or trial.check.passed) and trial.registered >= wanted:

@@ -180,7 +180,8 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
         for k in p:
             votes.setdefault(photos.names[k], []).append(bool(is_bad))
     contradicted = sorted(name for name, v in votes.items() if np.mean(v) > 0.5)
-    among_rest = np.array([not ({photos.names[k] for k in p} & set(contradicted)) for p, _ in checked])
+    wrong = set(contradicted)
+    among_rest = np.array([not ({photos.names[k] for k in p} & wrong) for p, _ in checked])
     rest_bad = float(bad[among_rest].mean()) if among_rest.any() else 1.0
     figures.update({
         "explained_median": round(float(np.median(explained)), 4),

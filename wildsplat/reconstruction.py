@@ -279,16 +279,18 @@ class Reconstruction:
         """A copy without the images ``names``: their observations leave the tracks, and points
         seen by fewer than two of the remaining images go. The dense cloud is kept whole (it
         carries no record of the views that made it)."""
-        drop = {im.id for im in self.images.values() if im.name in set(names)}
-        images = {i: im for i, im in self.images.items() if i not in drop}
+        gone = set(names)
+        drop = np.array([im.id for im in self.images.values() if im.name in gone], dtype=np.int64)
+        images = {i: im for i, im in self.images.items() if im.name not in gone}
         points = {}
         for pid, pt in self.points3D.items():
-            track = pt.track[~np.isin(pt.track[:, 0], list(drop))]
+            track = pt.track[~np.isin(pt.track[:, 0], drop)]
             if len(np.unique(track[:, 0])) >= 2:
                 points[pid] = Point3D(pt.xyz, pt.rgb, pt.error, track)
+        alive = np.fromiter(points, dtype=np.int64, count=len(points))
         kept = {
             i: Image(im.id, im.name, im.camera_id, im.qvec, im.tvec, im.keypoints,
-                     np.where(np.isin(im.point3D_ids, list(points)), im.point3D_ids, -1))
+                     np.where(np.isin(im.point3D_ids, alive), im.point3D_ids, -1))
             for i, im in images.items()
         }  # fmt: skip
         cameras = {c: cam for c, cam in self.cameras.items() if any(im.camera_id == c for im in kept.values())}
