@@ -40,6 +40,11 @@ def test_demo_writes_a_usable_run_folder_and_report(demo_run):
     html = (demo_run / "report.html").read_text()
     assert "ATE RMSE" in html and "data:image/png;base64" in html
     assert "% of the trajectory diameter" in (demo_run / "report.md").read_text()
+    # The inputs, each marked registered; the training curves, every 10 iterations, the loss falling.
+    assert "What went in: 16 images, 16 registered" in html and html.count("border:3px solid #2a2") == 16
+    curve = summary["train"]["curve"]
+    assert [c[0] for c in curve] == list(range(10, 501, 10)) and curve[-1][1] < 0.8 * curve[0][1]
+    assert "report/training.png" in (demo_run / "report.md").read_text()
     model = pycolmap.Reconstruction(str(demo_run / "sparse" / "0"))
     assert model.num_reg_images() == 16
     assert all(c.model.name == "PINHOLE" for c in model.cameras.values())
@@ -57,6 +62,7 @@ def test_rerun_reuses_finished_stages(demo_run, caplog):
     assert all(
         f"{stage}: reusing" in caplog.text for stage in ("ingest", "cameras", "masks", "export", "dense", "clean", "train")
     )
+    assert "plan: ingest -> masks -> cameras (auto) -> export -> dense -> clean -> train (3dgs, 500 iterations" in caplog.text
     assert (demo_run / "cameras" / "images.bin").stat().st_mtime_ns == before
 
 

@@ -6,6 +6,7 @@ ingest too), and Ctrl-C inside a numba kernel ended as 'internal error: SystemEr
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -119,6 +120,11 @@ def test_training_interrupted_inside_the_kernels_resumes_to_the_same_splats(tmp_
     b = (interrupted / "splats" / "point_cloud.ply").read_bytes()
     assert a == b
 
+    def curve(run: Path) -> list[list[float]]:
+        return json.loads((run / "summary.json").read_text())["train"]["curve"]
+
+    assert curve(interrupted) == curve(whole) and len(curve(whole)) == 40  # the report's curve, every 10 iterations
+
 
 def test_run_interrupted_in_training_continues_from_its_checkpoint(photos: Path, tmp_path: Path) -> None:
     """The whole chain, Ctrl-C during its training, then the same command: every stage before is
@@ -141,3 +147,8 @@ def test_run_interrupted_in_training_continues_from_its_checkpoint(photos: Path,
     a = (whole / "splats" / "point_cloud.ply").read_bytes()
     b = (interrupted / "splats" / "point_cloud.ply").read_bytes()
     assert a == b
+
+    def curve(run: Path) -> list[list[float]]:
+        return json.loads((run / "summary.json").read_text())["train"]["curve"]
+
+    assert curve(interrupted) == curve(whole) and len(curve(whole)) == 40  # the report's curve, every 10 iterations

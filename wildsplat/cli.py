@@ -34,6 +34,7 @@ from wildsplat.pipeline import (
     evaluate,
     export_run,
     load_run_model,
+    recording_warnings,
     run_pipeline,
     stage_clean,
     stage_train,
@@ -412,7 +413,8 @@ def clean(
         mask_folder = None  # the run's own masks/: cleaning reads it and writes elsewhere
     with open_run(run_dir, [mask_folder], existing=True) as run:
         rec = load_run_model(run_dir)
-        result = stage_clean(run, rec, cfg, masks)
+        with recording_warnings(run, "clean"):
+            result = stage_clean(run, rec, cfg, masks)
         write_run_report(run, rec)
     for stage, points, removed in removal_table(result.counts):
         print(f"  {stage:<14} {points:>10}  {removed:6.2f}% removed")
@@ -471,7 +473,8 @@ def train(
     cfg = TrainConfig(model=model, sh_degree=sh_degree, test_every=test_every, threads=threads, device=device)
     cfg = resolve_config(cfg, None if preset == "none" else preset, **{k: v for k, v in given.items() if v is not None})
     with open_run(run_dir, existing=True) as run:
-        stage_train(run, cfg, None, not quiet, resume, MeshConfig(voxels=mesh_voxels) if mesh else None)
+        with recording_warnings(run, "train"):
+            stage_train(run, cfg, None, not quiet, resume, MeshConfig(voxels=mesh_voxels) if mesh else None)
         if run.sparse.is_dir():
             write_run_report(run, load_run_model(run_dir))
         metrics = run.summary()["train"]
@@ -482,6 +485,22 @@ def train(
     if "mesh" in metrics:
         m = metrics["mesh"]
         print(f"mesh: {run_dir / 'splats' / 'mesh.ply'} ({m['vertices']} vertices, {m['faces']} triangles)")
+
+
+def view(run_dir: Input, port: int = 8080, host: str = "127.0.0.1") -> None:
+    """Look at a run folder in the browser: its cameras with their photos, the sparse and dense clouds
+    and the trained splats (viser; needs the 'view' extra: pip install -e '.[view]'). Serves until
+    Ctrl-C; only reads the run folder.
+
+    Args:
+        run_dir: Run folder written by 'wildsplat run' (any stage finished).
+        port: Port of the local web server.
+        host: Address to listen on (0.0.0.0 lets other machines connect).
+    """
+    from wildsplat.view import ViewConfig
+    from wildsplat.view import view as serve
+
+    serve(run_dir, ViewConfig(port=port, host=host))
 
 
 def _later(what: str) -> Callable[[], None]:
@@ -502,6 +521,7 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "train": train,
     "eval": eval,
     "export": export_cmd,
+    "view": view,
 }
 
 

@@ -98,6 +98,15 @@ class RunConfig:
     def runs(self, stage: Stage) -> bool:
         return STAGES.index(stage) <= STAGES.index(self.until)
 
+    def plan(self, masks: bool, reference: bool) -> str:
+        """The stages this configuration runs, in one line (``run`` says it before it starts)."""
+        steps = ["ingest", *(["masks"] if masks else []), f"cameras ({self.cameras.method})"]
+        steps += [s for s in ("export", "dense", "clean") if self.runs(s)]
+        if self.runs("train"):
+            t = self.train
+            steps.append(f"train ({t.model}, {t.iterations} iterations" + (f" at {t.resolution} px)" if t.resolution else ")"))
+        return " -> ".join([*steps, *(["evaluate"] if reference else []), "report"])
+
 
 def _fingerprint(path: Path) -> list[Any]:
     """Cheap identity of the input: names, sizes and modification times."""
@@ -420,6 +429,31 @@ def write_run_report(run: RunFolder, est: Reconstruction) -> None:
         write_report(run.root, summary, est, ref)
 
 
+class _Recorder(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+
+@contextmanager
+def recording_warnings(run: RunFolder, stage: str) -> Iterator[None]:
+    """Keep the warnings logged while ``stage`` runs in ``summary.json`` (``warnings.<stage>``), for the
+    report; a stage that was reused keeps those of the run that made it."""
+    recorder = _Recorder()
+    logger = logging.getLogger("wildsplat")
+    before = run.stamp(stage)
+    logger.addHandler(recorder)
+    try:
+        yield
+    finally:
+        logger.removeHandler(recorder)
+    if run.stamp(stage) != before:
+        run.update_summary(warnings={stage: recorder.messages})
+
+
 def run_pipeline(
     input_path: Path,
     out: Path,
@@ -435,24 +469,32 @@ def run_pipeline(
     after the cameras. ``force``: replace the outputs of a run folder that holds a run of another
     input; ``command`` is recorded in the summary."""
     with _open_pipeline(input_path, out, reference, masks, force) as run:
+        log.info("plan: %s", cfg.plan(masks is not None, reference is not None))
         run.update_summary(input=str(input_path), command=command, until=cfg.until)
-        ingested = stage_ingest(run, input_path, cfg.ingest, progress)
+        with recording_warnings(run, "ingest"):
+            ingested = stage_ingest(run, input_path, cfg.ingest, progress)
         if masks is not None:
-            stage_masks(run, masks, ingested)
-        rec = stage_cameras(run, ingested, cfg.cameras, progress)
+            with recording_warnings(run, "masks"):
+                stage_masks(run, masks, ingested)
+        with recording_warnings(run, "cameras"):
+            rec = stage_cameras(run, ingested, cfg.cameras, progress)
         ideal = rec
         if cfg.runs("export"):
-            ideal = stage_export(run, rec, cfg.export, progress)
+            with recording_warnings(run, "export"):
+                ideal = stage_export(run, rec, cfg.export, progress)
         cloud_stage = "export"
         if cfg.runs("dense"):
-            stage_dense(run, ideal, cfg.dense, progress)
+            with recording_warnings(run, "dense"):
+                stage_dense(run, ideal, cfg.dense, progress)
             cloud_stage = "dense"
         if cfg.runs("clean"):
-            result = stage_clean(run, ideal, cfg.clean, cfg.clean_masks)
+            with recording_warnings(run, "clean"):
+                result = stage_clean(run, ideal, cfg.clean, cfg.clean_masks)
             run.update_summary(counts={"points_cleaned": len(result.cloud)})
             cloud_stage = "clean"
         if cfg.runs("train"):
-            stage_train(run, cfg.train, cloud_stage, progress)
+            with recording_warnings(run, "train"):
+                stage_train(run, cfg.train, cloud_stage, progress)
         if reference is not None:
             evaluate(run, ideal, reference)
         write_run_report(run, ideal)

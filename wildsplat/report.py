@@ -4,17 +4,23 @@ from __future__ import annotations
 
 import base64
 import html
+import io
+import json
+import logging
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from wildsplat.clean import removal_table
+from wildsplat.errors import WildsplatError
 from wildsplat.io.atomic import atomic_file, write_text
 from wildsplat.metrics import align_reconstruction
 from wildsplat.reconstruction import Reconstruction
 
 Table = tuple[str, list[str], list[list[str]]]  # title, header, rows
+
+log = logging.getLogger(__name__)
 
 
 def _fmt(v: Any, digits: int = 3) -> str:
@@ -64,6 +70,64 @@ def plot_reprojection(errors: np.ndarray, path: Path, max_px: float = 4.0) -> No
     with atomic_file(path) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
+
+
+def plot_training(train: dict[str, Any], path: Path) -> None:
+    """Loss and PSNR over the iterations: the training views' curve and the held-out evaluations."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curve = np.asarray(train["curve"], np.float64)
+    fig, (ax_loss, ax_psnr) = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax_loss.semilogy(curve[:, 0], curve[:, 1], color="tab:blue")
+    ax_loss.set_xlabel("iteration")
+    ax_loss.set_title("training loss (L1 + D-SSIM)")
+    ax_psnr.plot(curve[:, 0], curve[:, 2], color="tab:blue", lw=1, label="training views")
+    split = "held-out views" if train["test"]["held_out"] else "all views (none held out)"
+    history = train["history"]
+    ax_psnr.plot([h["iteration"] for h in history], [h["psnr"] for h in history], "o-", color="tab:red", label=split)
+    ax_psnr.set_xlabel("iteration")
+    ax_psnr.set_ylabel("PSNR (dB)")
+    ax_psnr.legend(loc="best", fontsize=8)
+    for ax in (ax_loss, ax_psnr):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+
+
+def input_gallery(root: Path, summary: dict[str, Any], est: Reconstruction, long_side: int = 84) -> str:
+    """Every working image as a thumbnail, marked registered, left out by the pose check, or not registered."""
+    from PIL import Image as PILImage
+
+    ingest = root / "input" / "ingest.json"
+    if not ingest.is_file():
+        return ""
+    names = [im["name"] for im in json.loads(ingest.read_text())["images"]]
+    registered = {im.name for im in est.images.values()}
+    left_out = set((summary.get("cameras", {}).get("check") or {}).get("contradicted_images") or [])
+    cells = []
+    for name in names:
+        path = root / "input" / name
+        if not path.is_file():
+            continue
+        with PILImage.open(path) as opened:
+            im = opened.convert("RGB")
+        im.thumbnail((long_side, long_side))
+        buf = io.BytesIO()
+        im.save(buf, format="JPEG", quality=80)
+        mark, colour = (("registered", "#2a2") if name in registered else
+                        ("left out by the pose check", "#e80") if name in left_out else ("not registered", "#d22"))  # fmt: skip
+        cells.append(f"<figure style='margin:2px;border:3px solid {colour}' title='{html.escape(name)}: {mark}'>"
+                     f"<img alt='{html.escape(name)}' src='data:image/jpeg;base64,{base64.b64encode(buf.getvalue()).decode()}'>"
+                     f"<figcaption style='font-size:10px;max-width:{long_side}px;overflow:hidden'>{html.escape(name)}"
+                     f"{'' if name in registered else ': ' + mark}</figcaption></figure>")  # fmt: skip
+    frames = " (frames picked from the video)" if Path(json.loads(ingest.read_text())["source"]).is_file() else ""
+    return (f"<h2>What went in: {len(names)} images{frames}, {len(registered & set(names))} registered</h2>"
+            "<div style='display:flex;flex-wrap:wrap'>" + "".join(cells) + "</div>")  # fmt: skip
 
 
 def summary_tables(summary: dict[str, Any]) -> list[Table]:
@@ -132,6 +196,30 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
     return tables
 
 
+def scene_section(root: Path) -> str:
+    """The report's 3D view: viser's static client with the run's scene inside, loaded into a frame
+    when asked (software WebGL would slow every opening of the report), with no server or network."""
+    from wildsplat.view import REPORT_VIEW, scene_html
+
+    try:
+        page = scene_html(root, REPORT_VIEW)
+    except WildsplatError as exc:
+        log.info(f"report without its 3D view: {exc}")
+        return f"<h2>3D view</h2><p>Not included: {html.escape(str(exc))}.</p>"
+    # A JSON string inside <script>: only "</" and "<!--" could end or confuse the script element.
+    literal = json.dumps(page).replace("</", "<\\/").replace("<!--", "<\\!--")
+    return (
+        "<h2>3D view</h2><p>The cameras with their photos, the clouds and the splats; drag to orbit, scroll to zoom."
+        " It opens looking through the first camera.</p>"
+        "<button id='scene-open' type='button'>Open the 3D view</button>"
+        "<iframe id='scene' title='3D view' hidden style='width:100%;height:600px;border:1px solid #ccc'></iframe>"
+        f"<script>const SCENE = {literal};"
+        "document.getElementById('scene-open').addEventListener('click', (e) => {"
+        "const frame = document.getElementById('scene'); frame.hidden = false; frame.srcdoc = SCENE; e.target.remove();"
+        "});</script>"
+    )
+
+
 def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -150,11 +238,23 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
     if len(errors):
         plot_reprojection(errors, figdir / "reprojection.png")
         figures.append(("Reprojection errors", figdir / "reprojection.png"))
+    train = summary.get("train")
+    if train and train.get("curve"):
+        plot_training(train, figdir / "training.png")
+        figures.append(("Training curves", figdir / "training.png"))
     renders = sorted((root / "splats" / "renders").glob("*.png"))[:3]
     figures += [(f"Splats: {p.stem}, reference (left) and render (right)", p) for p in renders]
     title = f"wildsplat report: {summary.get('input', root.name)}"
     tables = summary_tables(summary)
     headline = []
+    cameras = summary.get("cameras", {})
+    if cameras.get("why"):
+        headline.append(f"Cameras: {cameras['why']}.")
+    if train:
+        test = train["test"]
+        split = f"held-out PSNR on {test['views']} views" if test["held_out"] else "PSNR on the training views"
+        headline.append(f"Splats ({train['model']}, {train['gaussians']} Gaussians): {split} {test['psnr']:.2f} dB, "
+                        f"SSIM {test['ssim']:.3f}.")  # fmt: skip
     poses = summary.get("metrics", {}).get("poses")
     if poses:
         headline.append(
@@ -168,11 +268,15 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
         headline.append("Of these, left out by the pose check (most of their photo pairs contradict their poses): "
                         + ", ".join(check["contradicted_images"]))  # fmt: skip
 
+    warnings = [f"{stage}: {m}" for stage, messages in (summary.get("warnings") or {}).items() for m in messages]
     md = [f"# {title}", "", *headline, ""]
+    if warnings:
+        md += ["## Warnings", "", *[f"- {w}" for w in warnings], ""]
     for name, header, rows in tables:
         md += [f"## {name}", "", _markdown_table(header, rows), ""]
     for caption, path in figures:
         md += [f"## {caption}", "", f"![{caption}]({path.relative_to(root).as_posix()})", ""]
+    md += ["The 3D view of the cameras, clouds and splats is in report.html; `wildsplat view` serves it live.", ""]
     write_text(root / "report.md", "\n".join(md))
 
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
@@ -180,6 +284,10 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
              "td,th{border:1px solid #ccc;padding:4px 8px;text-align:left}</style></head><body>",
              f"<h1>{html.escape(title)}</h1>"]  # fmt: skip
     parts += [f"<p>{html.escape(h)}</p>" for h in headline]
+    if warnings:
+        parts.append("<h2>Warnings</h2><ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in warnings) + "</ul>")
+    parts.append(input_gallery(root, summary, est))
+    parts.append(scene_section(root))
     for name, header, rows in tables:
         parts.append(f"<h2>{html.escape(name)}</h2><table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in header) + "</tr>")
         parts += ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows]

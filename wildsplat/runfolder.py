@@ -222,6 +222,10 @@ class RunFolder:
         stamp = state["stages"].get(stage, "")
         return bool(stamp.split(".")[0] == self._key(state, params, after) and all(p.exists() for p in outputs))
 
+    def stamp(self, stage: str) -> str:
+        """The stamp of ``stage``'s last finished run ('' if none): it changes whenever the stage runs."""
+        return str(self._state()["stages"].get(stage, ""))
+
     def finished(self, stage: str) -> bool:
         """``stage`` has run to its end here (with whatever parameters)."""
         return stage in self._state()["stages"]

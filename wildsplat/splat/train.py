@@ -43,6 +43,9 @@ from wildsplat.splat.surfel import SurfelRender, normal_consistency, render_surf
 
 log = logging.getLogger(__name__)
 
+CURVE_EVERY = 10
+"""Iterations per entry of the training curve (``Trainer.curve``)."""
+
 
 @dataclass
 class View:
@@ -190,6 +193,12 @@ class Trainer:
         self._reset_stats()
         self.rng = np.random.default_rng(cfg.seed)
         self.history: list[dict[str, float]] = []
+        self.curve: list[tuple[int, float, float]] = []
+        """Every ``CURVE_EVERY`` iterations: the iteration, the mean loss and the mean training-view PSNR
+        of the steps since the last entry (the report's training curves)."""
+        self.curve_window: list[tuple[float, float]] = []
+        """Loss and PSNR of the steps since the last curve entry (in the checkpoint: a resumed run
+        draws the same curve)."""
 
     def _reset_stats(self) -> None:
         n = len(self.params["means"])
@@ -338,6 +347,7 @@ class Trainer:
         return {"params": {k: v.detach() for k, v in self.params.items()}, "m": self.adam.m, "v": self.adam.v,
                 "adam_step": self.adam.step_count, "iteration": self.iteration, "sh_active": self.sh_active,
                 "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "history": self.history,
+                "curve": self.curve, "curve_window": self.curve_window,
                 "densify_stats": {"grad_accum": self.grad_accum, "denom": self.denom, "max_radii": self.max_radii},
                 "config": asdict(self.cfg)}  # fmt: skip
 
@@ -350,6 +360,8 @@ class Trainer:
         self.rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
         self.history = state["history"]
+        self.curve = state.get("curve", [])  # checkpoints from before the curve have none
+        self.curve_window = state.get("curve_window", [])
         # Mid-interval statistics too: a resumed run densifies exactly as an uninterrupted one.
         for name, value in state["densify_stats"].items():
             setattr(self, name, value.to(self.device))
@@ -481,6 +493,11 @@ def _train(run_dir: Path, cfg: TrainConfig, state: dict[str, Any] | None, progre
                 t_step = time.perf_counter()
                 with deferred():  # an interrupt waits for the step to finish: the checkpoint is then whole
                     stats = trainer.step()
+                    trainer.curve_window.append((stats["loss"], stats["psnr"]))
+                    if trainer.iteration % CURVE_EVERY == 0 or trainer.iteration == cfg.iterations:
+                        loss, psnr = np.mean(trainer.curve_window, axis=0)
+                        trainer.curve.append((trainer.iteration, float(loss), float(psnr)))
+                        trainer.curve_window = []
                     if trainer.iteration in eval_at:
                         trainer.history.append({"iteration": trainer.iteration, **trainer.evaluate()})
                 if trainer.iteration % 10 == 0 or trainer.iteration == cfg.iterations:
@@ -507,7 +524,7 @@ def _train(run_dir: Path, cfg: TrainConfig, state: dict[str, Any] | None, progre
         t0 = time.perf_counter()
         render_orbit(trainer, trainer.train, out / "orbit.gif")
         timings["orbit"] = time.perf_counter() - t0
-    metrics = {"model": cfg.model, "test": final, "history": trainer.history, "gaussians": len(gaussians),
+    metrics = {"model": cfg.model, "test": final, "history": trainer.history, "curve": trainer.curve, "gaussians": len(gaussians),
                "iterations": trainer.iteration, "resolution": [w, h], "train_views": len(trainer.train),
                "test_views": len(trainer.test)}  # fmt: skip
     if mesh is not None:

@@ -1,0 +1,138 @@
+"""What a person sees, in headless Chromium (Debian's package, driven by Playwright): the viewer of a
+small run folder and the report's offline 3D view."""
+
+from __future__ import annotations
+
+import io
+import shutil
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from PIL import Image
+from test_view import splat_run
+
+from wildsplat.io.colmap import read_model
+from wildsplat.report import write_report
+from wildsplat.runfolder import open_run
+
+WHITE = (255, 255, 255)
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+VISER_SPLAT_WARNING = "computeBoundingSphere(): Computed radius is NaN"
+"""Logged by viser's Gaussian-splat node itself (seen with 100 well-formed Gaussians), not by our data."""
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    pytest.importorskip("viser", reason="the 'view' extra (viser) is not installed: bash scripts/setup.sh dev")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="Playwright is not installed: bash scripts/setup.sh dev")
+    if not Path(CHROMIUM).is_file():
+        pytest.skip("Chromium is not installed (apt-get install chromium; scripts/test.sh installs it as root)")
+    with sync_api.sync_playwright() as p:
+        # As root Chromium needs --no-sandbox; the network flags keep it from calling home on a closed network.
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--disable-background-networking",
+                                                                    "--disable-component-update"])  # fmt: skip
+        yield browser
+        browser.close()
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return splat_run(tmp_path_factory.mktemp("browser") / "run")
+
+
+def console_errors(page: Any) -> list[str]:
+    errors: list[str] = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" and VISER_SPLAT_WARNING not in m.text else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    return errors
+
+
+def pixels(png: bytes) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(np.int16)
+
+
+def changed(a: np.ndarray, b: np.ndarray | tuple[int, int, int]) -> float:
+    """Fraction of pixels of ``a`` that differ from ``b`` (an image or a colour) by more than 24 levels."""
+    return float(np.mean(np.abs(a - np.asarray(b, np.int16)).max(-1) > 24))
+
+
+def settled(page: Any, until: Any, element: str | None = None, seconds: float = 90.0) -> np.ndarray:
+    """Screenshots of the page (or of its ``element``) until ``until(picture)`` holds (software WebGL
+    draws splats in its own time) or ``seconds`` pass; the last one."""
+    target = page if element is None else page.locator(element)
+    waited = 0.0
+    while True:
+        picture = pixels(target.screenshot(timeout=120_000))
+        if until(picture) or waited >= seconds:
+            return picture
+        page.wait_for_timeout(1_000)
+        waited += 1.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_the_viewer_opens_through_a_camera_draws_the_splats_and_flies_to_another(browser: Any, run: Path) -> None:
+    import viser.transforms as vtf
+
+    from wildsplat.view import ViewConfig, camera_views, read_run, start_viewer, stop
+
+    server = start_viewer(run, ViewConfig(port=free_port()))
+    try:
+        page = browser.new_page(viewport={"width": 900, "height": 600})
+        errors = console_errors(page)
+        page.goto(f"http://127.0.0.1:{server.get_port()}")
+        page.get_by_text("Connected").wait_for(timeout=60_000)
+        # viser's background is white; the untrained splats fill most of the view.
+        with_splats = settled(page, lambda p: changed(p, WHITE) > 0.5)
+        assert changed(with_splats, WHITE) > 0.5
+
+        client = next(iter(server.get_clients().values()))
+        views = camera_views(read_run(run))
+
+        def looks_through(view: Any) -> bool:
+            forward = vtf.SO3(client.camera.wxyz).as_matrix()[:, 2]
+            angle = np.degrees(np.arccos(np.clip(forward @ view.rotation[:, 2], -1, 1)))
+            return bool(np.allclose(client.camera.position, view.position, atol=1e-3) and angle < 0.5)
+
+        assert looks_through(views[0])
+        page.get_by_role("checkbox", name="splats").uncheck()
+        without = settled(page, lambda p: changed(with_splats, p) > 0.3)
+        assert changed(with_splats, without) > 0.3
+        # Fly to another input camera, as a person would: pick it, press the button.
+        page.get_by_role("combobox").first.click()
+        page.get_by_role("option", name=views[4].name).click()
+        page.get_by_role("button", name="Fly to this camera").click()
+        for _ in range(30):
+            if looks_through(views[4]):
+                break
+            page.wait_for_timeout(1_000)
+        assert looks_through(views[4])
+
+        assert errors == []
+    finally:
+        stop(server)
+
+
+def test_the_report_opens_offline_and_its_3d_view_draws(browser: Any, run: Path) -> None:
+    with open_run(run) as r, r.writing(run / "report.md", run / "report.html", run / "report"):
+        write_report(run, {"input": "synthetic"}, read_model(run / "sparse" / "0"), None)
+    context = browser.new_context(offline=True, viewport={"width": 900, "height": 900})
+    page = context.new_page()
+    errors = console_errors(page)
+    requests: list[str] = []
+    page.on("request", lambda r: requests.append(r.url))
+    page.goto((run / "report.html").as_uri())
+    page.click("#scene-open")
+    scene = settled(page, lambda p: changed(p, WHITE) > 0.5, "#scene")
+    assert changed(scene, WHITE) > 0.5
+    assert [u for u in requests if not u.startswith(("file:", "data:", "blob:", "about:"))] == []
+    assert errors == []
+    context.close()
