@@ -14,7 +14,7 @@ from wildsplat.metrics import pose_metrics
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.align import global_align
 from wildsplat.pointmap.graph import make_pairs, pairs_by_matches
-from wildsplat.pointmap.pipeline import PointmapConfig, parse_graph, run_pointmaps
+from wildsplat.pointmap.pipeline import PointmapConfig, parse_graph, resolve_graph, run_pointmaps
 from wildsplat.pointmap.refine import refine_poses
 from wildsplat.pointmap.stereo import NOT_POSED, StereoConfig, StereoSource
 from wildsplat.reconstruction import Image, Reconstruction
@@ -116,7 +116,7 @@ def test_graph_specs_and_memory_refusal():
         parse_graph("ring", 5)
     rgbs = [np.zeros((384, 512, 3), np.uint8)] * 40
     with pytest.raises(WildsplatError, match="sparser graph"):
-        run_pointmaps(rgbs, [f"{k}.png" for k in range(40)], PointmapConfig(max_memory_gb=1.0), progress=False)
+        run_pointmaps(rgbs, [f"{k}.png" for k in range(40)], PointmapConfig(graph="complete", max_memory_gb=1.0), progress=False)
 
 
 def _true_poses(scene: SyntheticScene) -> tuple[np.ndarray, np.ndarray]:
@@ -216,3 +216,11 @@ def test_graph_by_matches_picks_the_overlapping_views(arc_views):
     assert steps <= {1, 2} and len(pairs) >= 2 * 5  # measured: 7 pairs, all 5 neighbours and 2 next-but-one
     with pytest.raises(WildsplatError, match="needs --source stereo"):
         run_pointmaps(rgbs, [f"{k}.png" for k in range(6)], PointmapConfig(source="dust3r", graph="matches-3"), progress=False)
+
+
+def test_the_auto_graph_is_complete_for_few_images_and_sparse_beyond() -> None:
+    assert resolve_graph(PointmapConfig(), 20) == "complete"
+    assert resolve_graph(PointmapConfig(), 21) == "matches-5"  # fox's 50 frames: 12.8 GB with the complete graph
+    assert resolve_graph(PointmapConfig(source="dust3r"), 50) == "swin-5"  # matches-K needs the stereo matches
+    assert resolve_graph(PointmapConfig(graph="logwin-3"), 50) == "logwin-3"
+    assert len(parse_graph(resolve_graph(PointmapConfig(source="dust3r"), 50), 50)) < 50 * 49 / 4

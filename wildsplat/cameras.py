@@ -48,8 +48,6 @@ class CamerasConfig:
     mask_features: Literal["auto", "always", "never"] = "auto"
     """With object masks: auto tries a method on the whole photos, then inside the masks when its
     model fails the check (a turntable); always / never."""
-    auto_pointmap_graph: str = "matches-5"
-    """auto: the pointmap pipeline's pair graph beyond 20 images (its complete graph grows as n^2)."""
 
     def __post_init__(self) -> None:
         check_range("auto_min_registered", self.auto_min_registered, 0, 1)
@@ -173,7 +171,6 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
         return replace(result, reconstruction=result.reconstruction.without_images(check.contradicted),
                        unregistered=sorted(result.unregistered + check.contradicted))  # fmt: skip
 
-    pointmap = cfg.pointmap if len(names) <= 20 or method != "auto" else replace(cfg.pointmap, graph=cfg.auto_pointmap_graph)
     wanted = cfg.auto_min_registered * len(names) if method == "auto" else 0
     trials: list[Trial] = []
     found: list[tuple[Trial, SolverResult]] = []
@@ -182,8 +179,7 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
         trial = Trial(m, masked, 0.0, 0)
         log.info("cameras: trying %s", trial.label)
         try:
-            result = solve(m, image_dir, names, replace(cfg, pointmap=pointmap), replace(prior, masks=prior.masks if masked
-                           else None), progress)  # fmt: skip
+            result = solve(m, image_dir, names, cfg, replace(prior, masks=prior.masks if masked else None), progress)
         except WildsplatError as exc:
             trial.seconds, trial.error = time.perf_counter() - t0, str(exc)
             trials.append(trial)

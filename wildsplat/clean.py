@@ -119,13 +119,15 @@ def dilate(mask: Mask, iterations: int) -> Mask:
     return cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=iterations) > 0
 
 
-def mask_filter(xyz: NDArray[np.floating], rec: Reconstruction, masks: dict[int, Mask], cfg: CleanConfig) -> NDArray[np.bool_]:
+def mask_filter(
+    xyz: NDArray[np.floating], rec: Reconstruction, masks: dict[int, Mask], cfg: CleanConfig, progress: bool = True
+) -> NDArray[np.bool_]:
     """Keep-mask of points: see ``CleanConfig.min_outside_fraction``. Views in which a point is
     behind the camera or outside the frame do not vote."""
     xyz = np.asarray(xyz, dtype=np.float64)
     seen = np.zeros(len(xyz), dtype=np.int32)
     outside = np.zeros(len(xyz), dtype=np.int32)
-    for iid, mask in tqdm(masks.items(), desc="mask filter", disable=len(xyz) < 200_000):
+    for iid, mask in tqdm(masks.items(), desc="mask filter", disable=not progress or len(xyz) < 200_000):
         im = rec.images[iid]
         cam = rec.cameras[im.camera_id]
         big = dilate(mask, cfg.dilate)
@@ -227,7 +229,11 @@ def budget_cloud(cloud: DenseCloud, budget: int) -> DenseCloud:
 
 
 def clean_cloud(
-    cloud: DenseCloud, rec: Reconstruction, masks: dict[int, Mask] | None, cfg: CleanConfig = CleanConfig()
+    cloud: DenseCloud,
+    rec: Reconstruction,
+    masks: dict[int, Mask] | None,
+    cfg: CleanConfig = CleanConfig(),
+    progress: bool = True,
 ) -> CleanResult:
     """Run mask filter -> SOR (or adaptive SOR) -> radius filter -> voxels, counting each stage.
 
@@ -246,7 +252,7 @@ def clean_cloud(
         raise WildsplatError("the cloud to clean is empty")
     if masks:
         t0 = time.perf_counter()
-        step("mask", f"--dilate {cfg.dilate}", mask_filter(result.cloud.xyz, rec, masks, cfg), t0)
+        step("mask", f"--dilate {cfg.dilate}", mask_filter(result.cloud.xyz, rec, masks, cfg, progress), t0)
     if cfg.sor_k > 0:
         t0 = time.perf_counter()
         if cfg.adaptive:
@@ -266,11 +272,13 @@ def clean_cloud(
     return result
 
 
-def auto_masks(rec: Reconstruction, image_dir: Path, border: float = 0.1, iterations: int = 4) -> dict[int, Mask]:
+def auto_masks(
+    rec: Reconstruction, image_dir: Path, border: float = 0.1, iterations: int = 4, progress: bool = True
+) -> dict[int, Mask]:
     """Offline object masks: OpenCV GrabCut started from a centre rectangle that leaves
     ``border`` of each side as sure background. No weights, no downloads."""
     masks: dict[int, Mask] = {}
-    for iid, im in tqdm(rec.images.items(), desc="auto masks (GrabCut)"):
+    for iid, im in tqdm(rec.images.items(), desc="auto masks (GrabCut)", disable=not progress):
         img = cv2.imread(str(image_dir / im.name))
         if img is None:
             raise WildsplatError(f"image {image_dir / im.name} is not readable")

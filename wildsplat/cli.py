@@ -263,7 +263,7 @@ def pointmap(
     out: Out,
     source: Source = "stereo",
     checkpoint: str | None = None,
-    graph: str = "complete",
+    graph: str = "auto",
     focal: float | None = None,
     align_size: int = 128,
     iterations: int = 300,
@@ -292,8 +292,9 @@ def pointmap(
         source: stereo (offline dense stereo) or dust3r (the network; needs --checkpoint).
         checkpoint: DUSt3R weights: a .pth file, a Hugging Face folder, or (online) a hub id (default:
             $WILDSPLAT_DUST3R_CHECKPOINT).
-        graph: Pair graph: complete, swin-K, logwin-K, oneref[-R], or matches-K (stereo: each image with the K it
-            shares the most verified matches with; for videos and larger sets).
+        graph: Pair graph: auto (complete up to 20 images, then matches-5, or swin-5 with dust3r), complete, swin-K,
+            logwin-K, oneref[-R], or matches-K (stereo: each image with the K it shares the most verified matches
+            with; for videos and larger sets).
         focal: Known focal length in pixels of the working images (fixed); default: EXIF, else estimated.
         align_size: Long side of the grid the global alignment runs on.
         iterations: Global alignment iterations (cosine schedule).

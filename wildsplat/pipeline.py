@@ -336,7 +336,9 @@ def clean_mask_folder(run: RunFolder, masks: str | None) -> Path | None:
     return run.masks if masks is None else Path(masks)
 
 
-def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: str | None = None) -> CleanResult:
+def stage_clean(
+    run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: str | None = None, progress: bool = True
+) -> CleanResult:
     """Clean the cloud of the run whose exported model is ``rec`` into ``points3D.ply``; it starts
     from the dense stage's ``dense/points.ply``, or in a run without one from the exported cloud,
     kept unfiltered as ``points3D.raw.ply``.
@@ -362,7 +364,7 @@ def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: st
     mask_dict: dict[int, Mask] | None = None
     missing: list[str] = []
     if masks == "auto":
-        mask_dict = auto_masks(rec, run.images)
+        mask_dict = auto_masks(rec, run.images, progress=progress)
         with run.writing(run.masks_auto), atomic_dir(run.masks_auto) as tmp:
             write_masks({rec.images[iid].name: m for iid, m in mask_dict.items()}, tmp)
     elif folder is not None and (masks is not None or folder.is_dir()):  # the run's own masks/ are optional
@@ -371,7 +373,7 @@ def stage_clean(run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: st
             raise WildsplatError(f"{folder} has no mask named <image name>.png for any image of the model")
     if missing:
         log.warning("no mask for %d image(s), they do not vote: %s", len(missing), ", ".join(missing))
-    result = clean_cloud(cloud, rec, mask_dict, cfg)
+    result = clean_cloud(cloud, rec, mask_dict, cfg, progress)
     with run.writing(run.ply, run.sparse / "points3D.ply"):
         write_init_cloud(run.root, result.cloud)
     run.mark_done("clean", params, after)
@@ -489,7 +491,7 @@ def run_pipeline(
             cloud_stage = "dense"
         if cfg.runs("clean"):
             with recording_warnings(run, "clean"):
-                result = stage_clean(run, ideal, cfg.clean, cfg.clean_masks)
+                result = stage_clean(run, ideal, cfg.clean, cfg.clean_masks, progress)
             run.update_summary(counts={"points_cleaned": len(result.cloud)})
             cloud_stage = "clean"
         if cfg.runs("train"):

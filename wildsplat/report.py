@@ -106,7 +106,8 @@ def input_gallery(root: Path, summary: dict[str, Any], est: Reconstruction, long
     ingest = root / "input" / "ingest.json"
     if not ingest.is_file():
         return ""
-    names = [im["name"] for im in json.loads(ingest.read_text())["images"]]
+    ingested = json.loads(ingest.read_text())
+    names = [im["name"] for im in ingested["images"]]
     registered = {im.name for im in est.images.values()}
     left_out = set((summary.get("cameras", {}).get("check") or {}).get("contradicted_images") or [])
     cells = []
@@ -125,7 +126,7 @@ def input_gallery(root: Path, summary: dict[str, Any], est: Reconstruction, long
                      f"<img alt='{html.escape(name)}' src='data:image/jpeg;base64,{base64.b64encode(buf.getvalue()).decode()}'>"
                      f"<figcaption style='font-size:10px;max-width:{long_side}px;overflow:hidden'>{html.escape(name)}"
                      f"{'' if name in registered else ': ' + mark}</figcaption></figure>")  # fmt: skip
-    frames = " (frames picked from the video)" if Path(json.loads(ingest.read_text())["source"]).is_file() else ""
+    frames = " (frames picked from the video)" if Path(ingested["source"]).is_file() else ""
     return (f"<h2>What went in: {len(names)} images{frames}, {len(registered & set(names))} registered</h2>"
             "<div style='display:flex;flex-wrap:wrap'>" + "".join(cells) + "</div>")  # fmt: skip
 

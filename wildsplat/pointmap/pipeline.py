@@ -37,13 +37,19 @@ log = logging.getLogger(__name__)
 Source = Literal["stereo", "dust3r"]
 
 
+AUTO_COMPLETE = 20
+"""``graph="auto"`` pairs every image with every other up to this many images."""
+
+
 @dataclass(frozen=True)
 class PointmapConfig:
     source: Source = "stereo"
     """``stereo``: offline dense stereo; ``dust3r``: the network, from a user-supplied checkpoint."""
-    graph: str = "complete"
+    graph: str = "auto"
     """complete, swin-K, logwin-K, oneref (-R for reference image R), or (stereo) matches-K: each
-    image with the K it shares the most verified matches with, after matching every pair."""
+    image with the K it shares the most verified matches with, after matching every pair. auto:
+    complete up to ``AUTO_COMPLETE`` images, beyond (the complete graph's pairs grow as n^2: fox's
+    50 frames would need 12.8 GB) matches-5 with the stereo source and swin-5 with DUSt3R."""
     align: AlignConfig = field(default_factory=AlignConfig)
     align_size: int = 128
     """Long side of the grid the alignment runs on (the pointmaps are subsampled to it)."""
@@ -204,6 +210,13 @@ def _carry_over(
     return out
 
 
+def resolve_graph(cfg: PointmapConfig, n: int) -> str:
+    """The pair graph for ``n`` images: ``cfg.graph``, with ``auto`` made concrete."""
+    if cfg.graph != "auto":
+        return cfg.graph
+    return "complete" if n <= AUTO_COMPLETE else "matches-5" if cfg.source == "stereo" else "swin-5"
+
+
 def run_pointmaps(
     images: list[NDArray[np.uint8]], names: list[str], cfg: PointmapConfig = PointmapConfig(),
     focal_prior: float | None = None, progress: bool = True,
@@ -215,6 +228,7 @@ def run_pointmaps(
     if len({im.shape for im in images}) > 1:
         raise WildsplatError("the pointmap pipeline needs images of one size; resize them or use 'wildsplat sfm'")
     h, w = images[0].shape[:2]
+    cfg = replace(cfg, graph=resolve_graph(cfg, n))
     by_matches = re.fullmatch(r"matches(?:-(\d+))?", cfg.graph)
     if by_matches and cfg.source != "stereo":
         raise WildsplatError("--graph matches-K picks pairs by verified feature matches: it needs --source stereo")
