@@ -7,7 +7,7 @@ in Chromium, and the time until its 3D view has drawn (after its button is press
 run folder's dense cloud (else its splat start) becomes ``--splats`` untrained Gaussians in a copy
 (RUN_DIR-view-bench beside it), and `wildsplat view` on it is timed: until it serves, and until the
 first frame is visible in Chromium (5% of the page differs from viser's white background).
-Screenshots go to ``--shots``.
+Screenshots go to ``--shots``; ``--splats 0`` times the reports only.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def splat_copy(run: Path, count: int) -> Path:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("runs", type=Path, nargs="+")
-    parser.add_argument("--splats", type=int, default=300_000)
+    parser.add_argument("--splats", type=int, default=300_000, help="0: the reports only")
     parser.add_argument("--shots", type=Path, default=Path("/tmp/wildsplat-view-shots"))
     args = parser.parse_args()
     args.shots.mkdir(parents=True, exist_ok=True)
@@ -85,6 +85,8 @@ def main() -> None:
             size = (run / "report.html").stat().st_size / 1e6
             print(f"| {run.name} | {size:.1f} | {loaded:.2f} | {scene:.1f} |", flush=True)
 
+        if not args.splats:
+            return
         bench = splat_copy(args.runs[0], args.splats)
         t0 = time.perf_counter()
         server = start_viewer(bench, ViewConfig(port=8765))

@@ -131,8 +131,9 @@ def test_the_report_opens_offline_and_its_3d_view_draws(browser: Any, run: Path)
     page.on("request", lambda r: requests.append(r.url))
     page.goto((run / "report.html").as_uri())
     page.click("#scene-open")
-    scene = settled(page, lambda p: changed(p, WHITE) > 0.5, "#scene")
-    assert changed(scene, WHITE) > 0.5
+    # The cameras' photos and the cloud (the splats stay in the live viewer) on viser's white.
+    scene = settled(page, lambda p: changed(p, WHITE) > 0.2, "#scene")
+    assert changed(scene, WHITE) > 0.2
     assert [u for u in requests if not u.startswith(("file:", "data:", "blob:", "about:"))] == []
     assert errors == []
     context.close()

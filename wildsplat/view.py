@@ -52,6 +52,10 @@ class ViewConfig:
     """Gaussians sent to the browser; more are subsampled, the most opaque kept."""
     thumbnail: int = 256
     """Long side in pixels of the photo shown in each camera frustum and in the compare panel."""
+    splats: bool = True
+    """Draw the trained splats. A page opened from the disk cannot run viser's sorting worker
+    (Chromium 156: the splats stay in file order, back showing through front), so the report's
+    view leaves them to ``wildsplat view``."""
 
     def __post_init__(self) -> None:
         check_range("port", self.port, 1, 65535)
@@ -60,8 +64,8 @@ class ViewConfig:
         check_range("thumbnail", self.thumbnail, 16)
 
 
-REPORT_VIEW = ViewConfig(max_points=100_000, max_splats=200_000, thumbnail=128)
-"""The report's 3D view: fewer points and splats, so that a report stays within tens of megabytes."""
+REPORT_VIEW = ViewConfig(max_points=100_000, thumbnail=128, splats=False)
+"""The report's 3D view: the cameras and the clouds, fewer points, so that a report stays small."""
 
 
 @dataclass
@@ -265,16 +269,17 @@ def add_scene(server: viser.ViserServer, contents: RunContents, cfg: ViewConfig)
         server.initial_camera.near = 1.2 * _frustum_depth(first, frustum)
     else:
         server.initial_camera.position, server.initial_camera.look_at = center - size * np.array([0, 0.3, 1.0]), center
+    splats = contents.splats if cfg.splats else None
     for i, (name, cloud) in enumerate(contents.clouds.items()):
         keep = _subsample(len(cloud), cfg.max_points)
-        visible = contents.splats is None and i == len(contents.clouds) - 1
+        visible = splats is None and i == len(contents.clouds) - 1
         layers.nodes[name] = [
             server.scene.add_point_cloud(f"/{name.replace(' ', '_')}", points=np.asarray(cloud.xyz[keep], np.float32),
                                          colors=np.asarray(cloud.rgb[keep], np.uint8), precision="float32",
                                          point_size=size / (300 if name == "sparse points" else 900), visible=visible)
         ]  # fmt: skip
-    if contents.splats is not None:
-        s = contents.splats
+    if splats is not None:
+        s = splats
         keep = np.sort(np.argsort(-s.opacities[:, 0], kind="stable")[: cfg.max_splats])
         layers.nodes["splats (2DGS surfels)" if s.surfels else "splats"] = [
             server.scene.add_gaussian_splats("/splats", centers=s.centers[keep], covariances=s.covariances[keep],
