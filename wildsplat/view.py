@@ -53,7 +53,7 @@ class ViewConfig:
     thumbnail: int = 256
     """Long side in pixels of the photo shown in each camera frustum and in the compare panel."""
     splats: bool = True
-    """Draw the trained splats. A page opened from the disk cannot run viser's sorting worker
+    """Read and draw the trained splats. A page opened from the disk cannot run viser's sorting worker
     (Chromium 156: the splats stay in file order, back showing through front), so the report's
     view leaves them to ``wildsplat view``."""
 
@@ -116,8 +116,8 @@ def read_splats(path: Path) -> Splats:
     return Splats(col("x", "y", "z").astype(f32), cov.astype(f32), rgb.astype(f32), opacity.astype(f32), surfels)
 
 
-def read_run(root: Path) -> RunContents:
-    """The cameras (sparse/0, else the solver's cameras/), clouds and splats that ``root`` holds."""
+def read_run(root: Path, splats: bool = True) -> RunContents:
+    """The cameras (sparse/0, else the solver's cameras/), clouds and (``splats``) splats that ``root`` holds."""
     run = RunFolder(root)
     if not root.is_dir():
         raise WildsplatError(f"{root} does not exist")
@@ -141,11 +141,11 @@ def read_run(root: Path) -> RunContents:
         else:
             missing.append(what)
     splat_ply = run.splats / "point_cloud.ply"
-    splats = read_splats(splat_ply) if splat_ply.is_file() else None
-    if splats is None:
+    trained = read_splats(splat_ply) if splats and splat_ply.is_file() else None
+    if splats and trained is None:
         missing.append("splats: not trained yet ('wildsplat train' or 'wildsplat run' without --until)")
     unregistered = list(run.summary().get("unregistered", []))
-    return RunContents(rec, image_dir, unregistered, clouds, splats, missing)
+    return RunContents(rec, image_dir, unregistered, clouds, trained, missing)
 
 
 def _subsample(n: int, keep: int, seed: int = 0) -> NDArray[np.int64]:
@@ -269,17 +269,16 @@ def add_scene(server: viser.ViserServer, contents: RunContents, cfg: ViewConfig)
         server.initial_camera.near = 1.2 * _frustum_depth(first, frustum)
     else:
         server.initial_camera.position, server.initial_camera.look_at = center - size * np.array([0, 0.3, 1.0]), center
-    splats = contents.splats if cfg.splats else None
     for i, (name, cloud) in enumerate(contents.clouds.items()):
         keep = _subsample(len(cloud), cfg.max_points)
-        visible = splats is None and i == len(contents.clouds) - 1
+        visible = contents.splats is None and i == len(contents.clouds) - 1
         layers.nodes[name] = [
             server.scene.add_point_cloud(f"/{name.replace(' ', '_')}", points=np.asarray(cloud.xyz[keep], np.float32),
                                          colors=np.asarray(cloud.rgb[keep], np.uint8), precision="float32",
                                          point_size=size / (300 if name == "sparse points" else 900), visible=visible)
         ]  # fmt: skip
-    if splats is not None:
-        s = splats
+    if contents.splats is not None:
+        s = contents.splats
         keep = np.sort(np.argsort(-s.opacities[:, 0], kind="stable")[: cfg.max_splats])
         layers.nodes["splats (2DGS surfels)" if s.surfels else "splats"] = [
             server.scene.add_gaussian_splats("/splats", centers=s.centers[keep], covariances=s.covariances[keep],
@@ -378,7 +377,7 @@ def _server(host: str, port: int) -> viser.ViserServer:
 
 def start_viewer(root: Path, cfg: ViewConfig = ViewConfig()) -> viser.ViserServer:
     """Serve the run folder ``root`` at ``http://cfg.host:cfg.port``; the caller stops the server."""
-    contents = read_run(root)
+    contents = read_run(root, cfg.splats)
     _check_port(cfg.host, cfg.port)
     server = _server(cfg.host, cfg.port)
     try:
@@ -406,7 +405,7 @@ def view(root: Path, cfg: ViewConfig = ViewConfig()) -> None:
 def scene_html(root: Path, cfg: ViewConfig = ViewConfig()) -> str:
     """The run's 3D scene as one self-contained HTML page (viser's static client with the scene
     inside): it opens from the disk with no server and no network."""
-    contents = read_run(root)
+    contents = read_run(root, cfg.splats)
     server = _server("127.0.0.1", 0)
     try:
         add_scene(server, contents, cfg)
