@@ -204,7 +204,7 @@ ALTERNATIVES = {
     "colmap": "--method own (our SfM) or --method colmap-global",
     "colmap-global": "--method own (our SfM)",
     "own": "--method colmap-global, or --features asift",
-    "pointmap": "--graph complete, or --method own",
+    "pointmap": "a denser --graph (matches-10; the default is complete up to 20 images), or --method own",
 }
 
 
