@@ -197,11 +197,11 @@ def _look_depth(contents: RunContents, scene_center: NDArray[np.float64], size: 
     return max(float(np.median(np.linalg.norm(contents.rec.centers() - scene_center, axis=1))), 1e-3 * size)
 
 
-def camera_views(contents: RunContents) -> list[CameraView]:
-    """One view per registered image, in name order."""
+def camera_views(contents: RunContents, scale: tuple[NDArray[np.float64], float] | None = None) -> list[CameraView]:
+    """One view per registered image, in name order; ``scale``: the scene's ``_scene_scale``, if known."""
     if contents.rec is None:
         return []
-    center, size = _scene_scale(contents)
+    center, size = scale or _scene_scale(contents)
     depth = _look_depth(contents, center, size)
     rec = contents.rec
     return [camera_view(im, rec.cameras[im.camera_id], depth) for im in sorted(rec.images.values(), key=lambda i: i.name)]
@@ -221,6 +221,8 @@ class Layers:
     """The scene nodes of each layer, to switch them on and off together."""
 
     nodes: dict[str, list[Any]] = field(default_factory=dict)
+    views: list[CameraView] = field(default_factory=list)
+    """The input cameras the scene drew, for the fly-to."""
 
     def set_visible(self, layer: str, visible: bool) -> None:
         for node in self.nodes.get(layer, []):
@@ -249,9 +251,9 @@ def add_scene(server: viser.ViserServer, contents: RunContents, cfg: ViewConfig)
     the first input camera. Shown at first: the cameras, and the splats or else the last cloud."""
     import viser.transforms as vtf
 
-    views = camera_views(contents)
     center, size = _scene_scale(contents)
-    layers = Layers()
+    views = camera_views(contents, (center, size))
+    layers = Layers(views=views)
     if views:
         up = np.mean([v.up for v in views], 0)
         server.scene.set_up_direction(up / max(float(np.linalg.norm(up)), 1e-12))
@@ -294,7 +296,7 @@ def add_controls(server: viser.ViserServer, contents: RunContents, layers: Layer
         for name, nodes in layers.nodes.items():
             box = server.gui.add_checkbox(name, initial_value=bool(nodes[0].visible))
             box.on_update(functools.partial(_switch, layers, name))
-    views = {v.name: v for v in camera_views(contents)}
+    views = {v.name: v for v in layers.views}
     if views and contents.image_dir is not None:
         image_dir = contents.image_dir
         first = next(iter(views))
