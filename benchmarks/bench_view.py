@@ -24,7 +24,7 @@ from playwright.sync_api import Page, sync_playwright
 
 from wildsplat.io.ply import read_cloud
 from wildsplat.pipeline import load_run_model, write_run_report
-from wildsplat.runfolder import open_run
+from wildsplat.runfolder import RunFolder, open_run
 from wildsplat.splat.model import Gaussians
 from wildsplat.view import ViewConfig, start_viewer, stop
 
@@ -48,6 +48,8 @@ def splat_copy(run: Path, count: int) -> Path:
     """A copy of ``run`` whose splats are ``count`` untrained Gaussians from its densest cloud."""
     out = run.parent / f"{run.name}-view-bench"
     if out.exists():
+        if not RunFolder(out).is_run_folder:
+            raise SystemExit(f"{out} exists and is not a wildsplat run folder: not touching it")
         shutil.rmtree(out)
     shutil.copytree(run, out, ignore=shutil.ignore_patterns("splats", "report*"))
     cloud = read_cloud(out / "dense" / "points.ply" if (out / "dense" / "points.ply").is_file() else out / "points3D.ply")
