@@ -85,10 +85,12 @@ def test_points_outside_the_frame_or_behind_do_not_vote(scene, masks):
 def test_voxel_and_radius_known_answers():
     xyz = np.array([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [1.5, 0.2, 0.2]], dtype=np.float32)
     rgb = np.array([[0, 0, 0], [100, 100, 100], [9, 9, 9]], dtype=np.uint8)
-    out = voxel_downsample(DenseCloud(xyz, rgb), 1.0)
+    views = np.array([2, 5, 3], dtype=np.uint8)
+    out = voxel_downsample(DenseCloud(xyz, rgb, views=views), 1.0)
     order = np.argsort(out.xyz[:, 0])
     np.testing.assert_allclose(out.xyz[order], [[0.2, 0.2, 0.2], [1.5, 0.2, 0.2]], atol=1e-6)
     np.testing.assert_array_equal(out.rgb[order], [[50, 50, 50], [9, 9, 9]])
+    assert out.views is not None and out.views[order].tolist() == [5, 3]  # the most views of a voxel's points
     keep = radius_outliers(np.r_[np.zeros((5, 3)), [[10.0, 0, 0]]], radius=0.5, min_points=2)
     assert keep.tolist() == [True] * 5 + [False]
 

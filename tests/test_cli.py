@@ -19,6 +19,7 @@ def demo_run(tmp_path_factory):
 
 def test_demo_writes_a_usable_run_folder_and_report(demo_run):
     summary = json.loads((demo_run / "summary.json").read_text())
+    html = (demo_run / "report.html").read_text()
     poses = summary["metrics"]["poses"]
     assert poses["num_matched"] == 16
     assert poses["ate_rmse_pct"] < 1.0  # measured 0.05%
@@ -31,13 +32,17 @@ def test_demo_writes_a_usable_run_folder_and_report(demo_run):
     assert cameras["method"] == "own" and [t["method"] for t in cameras["tried"]] == ["own"]
     assert cameras["check"]["passed"] and cameras["check"]["disagreeing_fraction"] == 0.0
     assert cameras["check"]["images_unchecked"] == 0  # the whole photos: every view is in a checked pair
-    assert summary["dense"]["counts"]["dense_points"] > 50 * summary["counts"]["sparse_points"]  # measured 200k vs 2.4k
+    # Multi-view stereo inside the object masks: measured 100k points from 2.4k sparse ones, every image's depth map kept.
+    dense = summary["dense"]
+    assert dense["counts"]["dense_points"] > 30 * summary["counts"]["sparse_points"]
+    assert dense["counts"]["depth_maps"] == 16 and not dense["dropped_images"] and dense["failed"] is None
+    assert all(0.05 < i["valid"] < 0.5 and i["agreement"] > 0.3 for i in dense["images"].values())  # masked: ~14%, 45-77%
+    assert len(list((demo_run / "dense" / "depth").glob("*.npy"))) == 16 and "Depth map of view_000.png" in html
     assert summary["clean"]["counts"]["raw"] == summary["dense"]["counts"]["dense_points"]
     test = summary["train"]["test"]
     assert test["held_out"] and test["psnr"] >= 25.0  # measured 37.1 dB on the masked held-out views
     assert (demo_run / "splats" / "point_cloud.ply").exists()
     assert "pycolmap" in summary["versions"]
-    html = (demo_run / "report.html").read_text()
     assert "ATE RMSE" in html and "data:image/png;base64" in html
     assert "% of the trajectory diameter" in (demo_run / "report.md").read_text()
     # The inputs, each marked registered; the training curves, every 10 iterations, the loss falling.

@@ -14,6 +14,7 @@ def _cloud(n=1000, seed=0):
         rng.integers(0, 256, (n, 3)).astype(np.uint8),
         rng.random(n).astype(np.float32),
         rng.normal(size=(n, 3)).astype(np.float32),
+        rng.integers(2, 16, n).astype(np.uint8),
     )
 
 
@@ -26,8 +27,10 @@ def test_round_trip(tmp_path):
         (cloud.rgb, back.rgb),
         (cloud.confidence, back.confidence),
         (cloud.normals, back.normals),
+        (cloud.views, back.views),
     ]:
         assert np.array_equal(a, b)
+    assert "property uchar views" in (tmp_path / "c.ply").read_bytes()[:400].decode(errors="ignore")
 
 
 def test_pycolmap_reads_ours_and_we_read_pycolmaps(tmp_path):

@@ -192,7 +192,8 @@ def voxel_index(xyz: NDArray[np.floating], size: float) -> NDArray[np.int64]:
 
 
 def voxel_downsample(cloud: DenseCloud, size: float) -> DenseCloud:
-    """One point per occupied voxel: the mean position, colour, confidence and normal."""
+    """One point per occupied voxel: the mean position, colour, confidence and normal, the most
+    views of its points."""
     _, inverse, counts = np.unique(voxel_index(cloud.xyz, size), return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
 
@@ -206,7 +207,11 @@ def voxel_downsample(cloud: DenseCloud, size: float) -> DenseCloud:
         n = mean(cloud.normals)
         normals = (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
     conf = None if cloud.confidence is None else mean(cloud.confidence).astype(np.float32)
-    return DenseCloud(mean(cloud.xyz).astype(np.float32), np.round(mean(cloud.rgb)).astype(np.uint8), conf, normals)
+    views = None
+    if cloud.views is not None:
+        views = np.zeros(len(counts), np.uint8)
+        np.maximum.at(views, inverse, cloud.views)
+    return DenseCloud(mean(cloud.xyz).astype(np.float32), np.round(mean(cloud.rgb)).astype(np.uint8), conf, normals, views)
 
 
 def budget_cloud(cloud: DenseCloud, budget: int) -> DenseCloud:

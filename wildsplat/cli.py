@@ -21,7 +21,7 @@ import tyro
 from wildsplat import interrupt
 from wildsplat.cameras import CamerasConfig, Method, MethodChoice
 from wildsplat.clean import CleanConfig, removal_table
-from wildsplat.dense import DenseConfig
+from wildsplat.dense import DenseConfig, DepthMethod
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.export import ExportConfig
 from wildsplat.ingest import IngestConfig
@@ -37,6 +37,7 @@ from wildsplat.pipeline import (
     recording_warnings,
     run_pipeline,
     stage_clean,
+    stage_dense,
     stage_train,
     write_run_report,
 )
@@ -95,7 +96,7 @@ def _run_config(
         ingest=IngestConfig(max_size=max_size, fps=fps),
         cameras=cameras,
         export=ExportConfig(colmap_text=colmap_text),
-        dense=DenseConfig(stereo=StereoConfig(threads=cores(threads))),
+        dense=DenseConfig(threads=cores(threads), stereo=StereoConfig(threads=cores(threads))),
     )
 
 
@@ -421,6 +422,40 @@ def clean(
         print(f"  {stage:<14} {points:>10}  {removed:6.2f}% removed")
 
 
+def dense(
+    run_dir: Input,
+    method: DepthMethod = "sgbm",
+    sources: int = 4,
+    planes: int = 192,
+    min_views: int = 2,
+    threads: int = -1,
+    quiet: bool = False,
+) -> None:
+    """Multi-view stereo along a run's exported cameras: a depth map per image (dense/depth/) and
+    the fused cloud (dense/points.ply, also the splats' start points3D.ply). The run command's dense stage.
+
+    Args:
+        run_dir: Run folder with the exported model (sparse/0) and its images (images/).
+        method: sgbm (rectified pairs; images it cannot match take the plane sweep) or planesweep (normalised cross-correlation).
+        sources: Source views per image.
+        planes: Depth hypotheses of the plane sweep.
+        min_views: Other views that must agree with a depth for it to enter the cloud.
+        threads: Depth maps computed at once (-1: all cores).
+        quiet: No progress bars.
+    """
+    _check_threads(threads)
+    cfg = DenseConfig(method=method, sources=sources, planes=planes, min_views=min_views, threads=cores(threads),
+                      stereo=StereoConfig(threads=cores(threads)))  # fmt: skip
+    with open_run(run_dir, existing=True) as run:
+        rec = load_run_model(run_dir)
+        with recording_warnings(run, "dense"):
+            cloud = stage_dense(run, rec, cfg, not quiet)
+        write_run_report(run, rec)
+    if cloud is None:
+        raise WildsplatError(f"dense: {run.summary()['dense']['failed']}")
+    print(f"dense: {len(cloud)} points in {run.dense_ply}")
+
+
 def train(
     run_dir: Input,
     model: Literal["3dgs", "2dgs"] = "3dgs",
@@ -518,6 +553,7 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "sfm": sfm,
     "pointmap": pointmap,
     "hybrid": _later("hybrid"),
+    "dense": dense,
     "clean": clean,
     "train": train,
     "eval": eval,

@@ -20,11 +20,14 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
+import cv2
+import numpy as np
+
 from wildsplat.cameras import CamerasConfig, Prior, solve_checked
 from wildsplat.clean import CleanConfig, CleanResult, Mask, auto_masks, clean_cloud, load_masks, read_masks, write_masks
-from wildsplat.dense import DenseConfig, dense_cloud
+from wildsplat.dense import DenseConfig, DenseResult, dense_cloud
 from wildsplat.errors import ResultKept, WildsplatError, check_range
-from wildsplat.export import ExportConfig, export, write_init_cloud
+from wildsplat.export import ExportConfig, export, splat_init_cloud, write_init_cloud
 from wildsplat.ingest import VIDEO_SUFFIXES, IngestConfig, IngestResult, ingest, load_ingest
 from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import read_model, write_model
@@ -298,32 +301,67 @@ def export_run(run_dir: Path, out: Path | None = None, cfg: ExportConfig | None 
             return export(rec, image_dir, target.root, cfg, masks, progress)
 
 
-def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progress: bool = True) -> DenseCloud:
-    """The dense cloud in ``dense/points.ply``, also written as the splats' start
-    (``points3D.ply``): the method's own when it made one (pointmaps), else stereo along the
-    exported cameras, restricted to the run's masks when it has them."""
+def write_depth_maps(folder: Path, result: DenseResult, image_dir: Path) -> None:
+    """Each depth map as ``<image name>.npy`` (float32, 0 where none) and a preview
+    ``<image name>.png``: the photo beside its inverse depth, coloured."""
+    folder.mkdir()
+    for name, dm in result.depths.items():
+        np.save(folder / f"{name}.npy", dm.depth)
+        photo = cv2.imread(str(image_dir / name), cv2.IMREAD_COLOR)
+        valid = dm.depth > 0
+        inv = np.zeros_like(dm.depth)
+        inv[valid] = 1.0 / dm.depth[valid]
+        lo, hi = np.percentile(inv[valid], [2, 98]) if valid.any() else (0.0, 1.0)
+        scaled = np.clip((inv - lo) / max(hi - lo, 1e-12) * 255, 0, 255).astype(np.uint8)
+        coloured = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)
+        coloured[~valid] = 0
+        cv2.imwrite(str(folder / f"{name}.png"), np.concatenate([photo, coloured], axis=1))
+
+
+def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progress: bool = True) -> DenseCloud | None:
+    """The dense cloud in ``dense/points.ply`` (the depth maps in ``dense/depth/``), also written as
+    the splats' start (``points3D.ply``): the method's own when it made one (pointmaps), else
+    multi-view stereo along the exported cameras, restricted to the run's masks when it has them.
+    None when the stereo fails or fuses fewer than ``cfg.min_points``: the splats then start from
+    the sparse points, with the reason in ``summary.json`` (``dense.failed``)."""
     params = {"config": cfg, "method_cloud": ideal.dense is not None}
     after = ["export", *(["masks"] if run.masks.is_dir() else [])]
     if run.is_done("dense", params, [run.dense_ply, run.ply], after):
         log.info("dense: reusing the finished stage")
         return read_cloud(run.dense_ply)
     t0 = time.perf_counter()
+    result = None
     if ideal.dense is not None:
         cloud, counts, dropped = ideal.dense, {"dense_points": len(ideal.dense)}, {}
         timings = {"dense": time.perf_counter() - t0}
     else:
         masks = load_masks(ideal, run.masks)[0] if run.masks.is_dir() else None
-        result = dense_cloud(ideal, run.images, cfg, masks, progress)
+        try:
+            result = dense_cloud(ideal, run.images, cfg, masks, progress)
+            if len(result.cloud) < cfg.min_points:
+                raise WildsplatError(f"multi-view stereo fused {len(result.cloud)} points, fewer than the "
+                                     f"{cfg.min_points} the splats need")  # fmt: skip
+        except WildsplatError as exc:
+            log.warning("dense: %s; the splats start from the sparse points", exc)
+            with run.writing(run.dense, run.ply, run.sparse / "points3D.ply"):
+                shutil.rmtree(run.dense, ignore_errors=True)
+                write_init_cloud(run.root, splat_init_cloud(ideal))
+            run.update_summary(dense={"failed": str(exc)})
+            return None
         cloud, counts, dropped = result.cloud, result.counts, result.dropped
         timings = {f"dense.{k}": v for k, v in result.timings.items()}
     with run.writing(run.dense, run.ply, run.sparse / "points3D.ply"):
-        run.dense.mkdir(exist_ok=True)
-        write_cloud(run.dense_ply, cloud)
+        shutil.rmtree(run.dense, ignore_errors=True)
+        with atomic_dir(run.dense) as tmp:
+            write_cloud(tmp / "points.ply", cloud)
+            if result is not None:
+                write_depth_maps(tmp / "depth", result, run.images)
         write_init_cloud(run.root, cloud)
     run.mark_done("dense", params, after)
-    run.update_summary(timings=timings, dense={"counts": counts, "dropped_pairs": dropped, "source":
-                       "the method's cloud" if ideal.dense is not None else "stereo along the cameras"},
-                       counts={"dense_points": len(cloud)})  # fmt: skip
+    run.update_summary(timings=timings, dense={
+        "counts": counts, "dropped_images": dropped, "failed": None, "images": {} if result is None else result.images,
+        "source": "the method's cloud" if ideal.dense is not None else f"multi-view stereo ({cfg.method})"},
+        counts={"dense_points": len(cloud)})  # fmt: skip
     log.info("dense: %d points", len(cloud))
     return cloud
 
@@ -487,8 +525,8 @@ def run_pipeline(
         cloud_stage = "export"
         if cfg.runs("dense"):
             with recording_warnings(run, "dense"):
-                stage_dense(run, ideal, cfg.dense, progress)
-            cloud_stage = "dense"
+                if stage_dense(run, ideal, cfg.dense, progress) is not None:
+                    cloud_stage = "dense"
         if cfg.runs("clean"):
             with recording_warnings(run, "clean"):
                 result = stage_clean(run, ideal, cfg.clean, cfg.clean_masks, progress)

@@ -222,6 +222,8 @@ class DenseCloud:
     rgb: NDArray[np.uint8]
     confidence: NDArray[np.float32] | None = None
     normals: NDArray[np.float32] | None = None
+    views: NDArray[np.uint8] | None = None
+    """Per point, how many views' depth maps agree with it (multi-view stereo clouds)."""
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -232,6 +234,7 @@ class DenseCloud:
             self.rgb[keep],
             None if self.confidence is None else self.confidence[keep],
             None if self.normals is None else self.normals[keep],
+            None if self.views is None else self.views[keep],
         )
 
 

@@ -152,8 +152,16 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
             rows.append([f"{label} ({t['seconds']:.0f} s)", verdict])
         tables.append(("Cameras: the methods tried and the pose check", ["method", "result"], rows))
     dense = summary.get("dense", {})
-    if dense.get("counts"):
+    if dense.get("failed"):
+        rows = [["failed (the splats start from the sparse points)", dense["failed"]]]
+        tables.append(("Dense cloud", ["quantity", "value"], rows))
+    elif dense.get("counts"):
         rows = [["source", dense["source"]]] + [[k.replace("_", " "), _fmt(v)] for k, v in dense["counts"].items()]
+        per_image = list(dense.get("images", {}).values())
+        if per_image:
+            rows.append(["pixels with a depth (mean over the images)", f"{np.mean([i['valid'] for i in per_image]):.1%}"])
+            rows.append(["of those, agreed by enough other views (mean)", f"{np.mean([i['agreement'] for i in per_image]):.1%}"])
+        rows += [[f"left out: {name}", why] for name, why in dense.get("dropped_images", {}).items()]
         tables.append(("Dense cloud", ["quantity", "value"], rows))
     clean = summary.get("clean", {}).get("counts")
     if clean:
@@ -244,6 +252,9 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
     if train and train.get("curve"):
         plot_training(train, figdir / "training.png")
         figures.append(("Training curves", figdir / "training.png"))
+    depths = sorted((root / "dense" / "depth").glob("*.png"))
+    shown = depths[:: max(len(depths) // 3, 1)][:3]
+    figures += [(f"Depth map of {p.stem}: photo (left), inverse depth (right, black: none)", p) for p in shown]
     renders = sorted((root / "splats" / "renders").glob("*.png"))[:3]
     figures += [(f"Splats: {p.stem}, reference (left) and render (right)", p) for p in renders]
     title = f"wildsplat report: {summary.get('input', root.name)}"

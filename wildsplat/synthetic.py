@@ -24,7 +24,7 @@ from wildsplat.io.colmap import write_model
 from wildsplat.io.ply import write_cloud
 from wildsplat.io.transforms import write_transforms
 from wildsplat.pointmap import PairPointmaps
-from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
+from wildsplat.reconstruction import Camera, DenseCloud, Image, Point3D, Reconstruction
 from wildsplat.runfolder import open_run
 
 Array = NDArray[np.float64]
@@ -251,6 +251,60 @@ class SyntheticScene:
             pts.append(p)
             count += len(p)
         return np.concatenate(pts)[:n]
+
+    def surface_distance(self, points: Array) -> Array:
+        """Distance of each point ``(N, 3)`` to the nearest surface of the scene (floor, wall,
+        box, sphere); exact away from where the sphere enters the box."""
+        c = self.config
+        p = np.asarray(points, dtype=np.float64)
+        floor = np.abs(p[:, 2])
+        wall = np.hypot(np.abs(np.hypot(p[:, 0], p[:, 1]) - c.wall_radius), np.clip(p[:, 2] - c.wall_height, 0, None))
+        centre, half = (self.box_min + self.box_max) / 2, (self.box_max - self.box_min) / 2
+        q = np.abs(p - centre) - half
+        box = np.abs(np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(1), 0))
+        sphere = np.abs(np.linalg.norm(p - self.sphere_center, axis=1) - c.sphere_radius)
+        return np.minimum.reduce([floor, wall, box, sphere])
+
+    @property
+    def object_size(self) -> float:
+        """The object's (box and sphere) largest extent: the box's side or its height with the sphere."""
+        c = self.config
+        return float(max(c.box_size, self.sphere_center[2] + c.sphere_radius))
+
+    def sparse_model(self, per_view: int = 300, seed: int = 0) -> Reconstruction:
+        """The true cameras with sparse points as a perfect SfM would give them: ``per_view``
+        surface points back-projected from each view's true depth, tracked in every view that sees
+        them unoccluded. For the stages after the cameras measured free of camera errors."""
+        rng = np.random.default_rng(seed)
+        rec = Reconstruction(self.reconstruction.cameras, {})
+        renders = {iid: self.render(iid)[1] for iid in self.reconstruction.images}
+        xyz = []
+        for iid, im in self.reconstruction.images.items():
+            cam = rec.cameras[im.camera_id]
+            rows, cols = np.nonzero(renders[iid] > 0)
+            pick = rng.choice(len(rows), size=min(per_view, len(rows)), replace=False)
+            px = np.stack([cols[pick] + 0.5, rows[pick] + 0.5], 1)
+            xyz.append(im.backproject(cam, px, renders[iid][rows[pick], cols[pick]]))
+        pts = np.concatenate(xyz)
+        tracks: list[list[tuple[int, int]]] = [[] for _ in pts]
+        seen_by: dict[int, NDArray[np.int64]] = {}
+        for iid, im in self.reconstruction.images.items():
+            cam = rec.cameras[im.camera_id]
+            uv, z = im.project(cam, pts)
+            cols, rows = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+            inside = (z > 0) & (cols >= 0) & (cols < cam.width) & (rows >= 0) & (rows < cam.height)
+            true = np.zeros(len(pts))
+            true[inside] = renders[iid][rows[inside], cols[inside]]
+            seen_by[iid] = np.flatnonzero(inside & (np.abs(true - z) < 0.01 * z))
+            rec.images[iid] = Image(iid, im.name, im.camera_id, im.qvec, im.tvec, uv[seen_by[iid]], seen_by[iid] + 1)
+            for k, pid in enumerate(seen_by[iid]):
+                tracks[pid].append((iid, k))
+        for pid, track in enumerate(tracks):
+            if len(track) >= 2:
+                rec.points3D[pid + 1] = Point3D(pts[pid], np.full(3, 128, np.uint8), 0.0, np.array(track, np.int64))
+        for iid, im in rec.images.items():
+            im.point3D_ids = np.where([len(tracks[p]) >= 2 for p in seen_by[iid]], seen_by[iid] + 1, -1).astype(np.int64)
+        return rec
 
 
 def noisy_dense_cloud(

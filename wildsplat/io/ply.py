@@ -106,7 +106,7 @@ def read_vertices(path: str | Path) -> dict[str, NDArray[np.generic]]:
 
 
 def write_cloud(path: str | Path, cloud: DenseCloud) -> None:
-    """``x y z [nx ny nz] red green blue [confidence]`` as float32 / uint8."""
+    """``x y z [nx ny nz] red green blue [confidence] [views]`` as float32 / uint8."""
     xyz = np.asarray(cloud.xyz, dtype=np.float32)
     table: dict[str, NDArray[np.generic]] = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}
     if cloud.normals is not None:
@@ -116,6 +116,8 @@ def write_cloud(path: str | Path, cloud: DenseCloud) -> None:
     table |= {"red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2]}
     if cloud.confidence is not None:
         table["confidence"] = np.asarray(cloud.confidence, dtype=np.float32)
+    if cloud.views is not None:
+        table["views"] = np.asarray(cloud.views, dtype=np.uint8)
     write_vertices(path, table)
 
 
@@ -132,4 +134,5 @@ def read_cloud(path: str | Path) -> DenseCloud:
     if all(k in v for k in ("nx", "ny", "nz")):
         normals = np.stack([v["nx"], v["ny"], v["nz"]], axis=1).astype(np.float32)
     conf = v["confidence"].astype(np.float32) if "confidence" in v else None
-    return DenseCloud(xyz, rgb, conf, normals)
+    views = v["views"].astype(np.uint8) if "views" in v else None
+    return DenseCloud(xyz, rgb, conf, normals, views)
