@@ -105,7 +105,7 @@ def test_memory_estimate_refuses_before_starting(small, small_images):
         dense_cloud(rec, small_images[0], DenseConfig(max_memory_gb=0.001), progress=False)
 
 
-def test_dense_command_and_the_fallback_to_the_sparse_points(small, small_images, tmp_path, capsys):
+def test_dense_command_and_the_fallback_to_the_sparse_points(small, small_images, tmp_path, capsys, caplog):
     """``wildsplat dense`` on an exported run writes depth maps, the cloud and the report; a dense
     stage that fuses too few points says so and leaves the sparse points as the splats' start."""
     _, rec = small
@@ -126,6 +126,10 @@ def test_dense_command_and_the_fallback_to_the_sparse_points(small, small_images
         summary = run.summary()
     assert "fewer than the 10000000 the splats need" in summary["dense"]["failed"]
     assert len(read_cloud(run_dir / "points3D.ply")) == len(rec.points3D) and not (run_dir / "dense").exists()
+    # The failed stage is finished too: a rerun with the same settings reuses it and says why it failed.
+    with open_run(run_dir, existing=True) as run, caplog.at_level("INFO", logger="wildsplat"):
+        assert stage_dense(run, rec, DenseConfig(method="planesweep", planes=64, min_points=10**7), progress=False) is None
+    assert "dense: reusing the finished stage (it failed: multi-view stereo fused" in caplog.text
     assert main(["dense", str(tmp_path / "nothing")]) == 2
     assert capsys.readouterr().err.count("\n") == 1
 

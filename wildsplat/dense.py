@@ -85,8 +85,9 @@ class DenseConfig:
     """Forward-backward reprojection error (pixels) within which two views agree."""
     max_points: int = 2_000_000
     """The fused cloud is voxel-downsampled to about this many points."""
-    min_points: int = 10_000
-    """A fused cloud with fewer points is a failure: the splats start from the sparse points."""
+    min_points: int = 1_000
+    """A fused cloud with fewer points, or with fewer than the sparse points, is a failure: the
+    splats start from the sparse points."""
     max_memory_gb: float = 6.0
     """Configurations whose estimated peak memory exceeds this are refused before they start."""
     threads: int = 1

@@ -326,9 +326,10 @@ def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progres
     the sparse points, with the reason in ``summary.json`` (``dense.failed``)."""
     params = {"config": cfg, "method_cloud": ideal.dense is not None}
     after = ["export", *(["masks"] if run.masks.is_dir() else [])]
-    if run.is_done("dense", params, [run.dense_ply, run.ply], after):
-        log.info("dense: reusing the finished stage")
-        return read_cloud(run.dense_ply)
+    failed = run.summary().get("dense", {}).get("failed")
+    if run.is_done("dense", params, [run.ply] if failed else [run.dense_ply, run.ply], after):
+        log.info("dense: reusing the finished stage%s", f" (it failed: {failed})" if failed else "")
+        return None if failed else read_cloud(run.dense_ply)
     t0 = time.perf_counter()
     result = None
     if ideal.dense is not None:
@@ -338,15 +339,17 @@ def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progres
         masks = load_masks(ideal, run.masks)[0] if run.masks.is_dir() else None
         try:
             result = dense_cloud(ideal, run.images, cfg, masks, progress)
-            if len(result.cloud) < cfg.min_points:
-                raise WildsplatError(f"multi-view stereo fused {len(result.cloud)} points, fewer than the "
-                                     f"{cfg.min_points} the splats need")  # fmt: skip
+            least = max(cfg.min_points, len(ideal.points3D))
+            if len(result.cloud) < least:
+                raise WildsplatError(f"multi-view stereo fused {len(result.cloud)} points, fewer than the {least} "
+                                     "the splats need (and than the sparse points)")  # fmt: skip
         except WildsplatError as exc:
             log.warning("dense: %s; the splats start from the sparse points", exc)
             with run.writing(run.dense, run.ply, run.sparse / "points3D.ply"):
                 shutil.rmtree(run.dense, ignore_errors=True)
                 write_init_cloud(run.root, splat_init_cloud(ideal))
             run.update_summary(dense={"failed": str(exc)})
+            run.mark_done("dense", params, after)
             return None
         cloud, counts, dropped = result.cloud, result.counts, result.dropped
         timings = {f"dense.{k}": v for k, v in result.timings.items()}
