@@ -132,10 +132,12 @@ def test_run_interrupted_in_training_continues_from_its_checkpoint(photos: Path,
     """The whole chain, Ctrl-C during its training, then the same command: every stage before is
     reused, the training resumes from its checkpoint and ends with the splats of an uninterrupted
     run, byte for byte."""
-    args = ["--method", "own", "--threads", "1", "--max-size", "256", "--iterations", "60"]
+    # 200 iterations: about 8 s of training here, so that the interrupt 2 s into it lands inside it
+    # on an idle machine too (60 iterations from the multi-view cloud ended within the 3 s).
+    args = ["--method", "own", "--threads", "1", "--max-size", "256", "--iterations", "200"]
     whole, interrupted = tmp_path / "whole", tmp_path / "interrupted"
     assert main(["run", str(photos), "-o", str(whole), "--quiet", *args]) == 0
-    code, err = interrupt_when(["run", str(photos), "-o", str(interrupted), *args], "train:", delay=3.0)
+    code, err = interrupt_when(["run", str(photos), "-o", str(interrupted), *args], "train:", delay=2.0)
     assert_clean_interrupt(code, err, interrupted)
     stages = RunFolder(interrupted)._state()["stages"]
     assert {"ingest", "cameras", "export", "dense", "clean", "train.started"} <= set(stages) and "train" not in stages
@@ -150,4 +152,4 @@ def test_run_interrupted_in_training_continues_from_its_checkpoint(photos: Path,
     b = (interrupted / "splats" / "point_cloud.ply").read_bytes()
     assert a == b
 
-    assert training_curve(interrupted) == training_curve(whole) and len(training_curve(whole)) == 6  # every 10 iterations
+    assert training_curve(interrupted) == training_curve(whole) and len(training_curve(whole)) == 20  # every 10 iterations
