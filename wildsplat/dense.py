@@ -458,8 +458,9 @@ def dense_cloud(rec: Reconstruction, image_dir: Path, cfg: DenseConfig = DenseCo
     if cfg.method == "sgbm":
         if len({_camera_key(rec, i) for i in ids}) == 1:
             depths, why = sgbm_depths(rec, ids, sources, images, cfg, masks, progress)
-            if why:
-                log.info("dense: %d image(s) that no pair matched take the plane sweep", len(why))
+            unpaired = [i for i in why if i not in dropped]  # the dropped have no source to sweep with either
+            if unpaired:
+                log.info("dense: %d image(s) that no pair matched take the plane sweep", len(unpaired))
         else:
             log.info("dense: the images have more than one camera, which rectified pairs need; "
                      "the plane sweep makes every depth map")  # fmt: skip
