@@ -4,7 +4,8 @@
 
 1.5M object-surface points, 750k background points (floor and wall, back-projected from the
 true depth maps), 10% uniform floaters around the object, 3 mm noise; masks: the true object
-masks, then GrabCut's 'auto' masks. Prints a Markdown table.
+masks, then the 'auto' masks that ``geometric_masks`` draws from the cameras and this cloud.
+Prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from wildsplat.clean import CleanConfig, auto_masks, clean_cloud, write_masks
+from wildsplat.clean import CleanConfig, clean_cloud, write_masks
+from wildsplat.masks import geometric_masks
 from wildsplat.metrics import chamfer
 from wildsplat.reconstruction import DenseCloud
 from wildsplat.synthetic import SceneConfig, SyntheticScene, noisy_dense_cloud, write_scene
@@ -29,17 +31,17 @@ def main() -> None:
     out = Path("/tmp/wildsplat-bench-clean")
     write_scene(out, scene.config, progress=False)
     t0 = time.perf_counter()
-    grabcut = auto_masks(scene.reconstruction, out / "images")
+    auto = geometric_masks(scene.reconstruction, out / "images", cloud.xyz).masks
     t_auto = time.perf_counter() - t0
-    write_masks({scene.reconstruction.images[i].name: m for i, m in grabcut.items()}, out / "masks_auto")
-    iou = np.mean([(grabcut[i] & true_masks[i]).sum() / (grabcut[i] | true_masks[i]).sum() for i in true_masks])
+    write_masks({scene.reconstruction.images[i].name: m for i, m in auto.items()}, out / "masks_auto")
+    iou = np.mean([(auto[i] & true_masks[i]).sum() / (auto[i] | true_masks[i]).sum() for i in true_masks])
     before = chamfer(cloud.xyz, truth)
     print(f"raw: {len(cloud)} points ({(labels == 0).sum()} object, {(labels == 1).sum()} background, "
           f"{(labels == 2).sum()} floaters); Chamfer to the true surface {before['chamfer']:.4f}")  # fmt: skip
-    print(f"auto masks (GrabCut, 16 views): mean IoU with the true masks {iou:.3f}, {t_auto:.1f} s\n")
+    print(f"auto masks (geometric, 16 views): mean IoU with the true masks {iou:.3f}, {t_auto:.1f} s\n")
     print("| masks | SOR | object kept | background removed | floaters removed | Chamfer | points left | time |")
     print("|---|---|---|---|---|---|---|---|")
-    for mask_name, masks in (("true", true_masks), ("auto", grabcut)):
+    for mask_name, masks in (("true", true_masks), ("auto", auto)):
         for cfg in (CleanConfig(), CleanConfig(adaptive=True)):
             t0 = time.perf_counter()
             result = clean_cloud(cloud, scene.reconstruction, masks, cfg)

@@ -114,6 +114,13 @@ def test_mask_files_any_encoding_size_and_missing(tmp_path, scene, caplog):
     # <image stem>.png (LLFF, the ethiopian_head masks) when <image name>.png is not there.
     (tmp_path / f"{names[0]}.png").rename(tmp_path / f"{Path(names[0]).stem}.png")
     assert load_masks(rec, tmp_path)[0][1].sum() == 100 * 200
+    # Another aspect ratio, or the mask of a rotated photo, is refused by name rather than stretched.
+    cv2.imwrite(str(tmp_path / f"{names[2]}.png"), np.zeros((512, 384), np.uint8))
+    with pytest.raises(WildsplatError, match=rf"{names[2]}.png is 384x512, its image 512x384: transposed"):
+        load_masks(rec, tmp_path)
+    cv2.imwrite(str(tmp_path / f"{names[2]}.png"), np.zeros((300, 512), np.uint8))
+    with pytest.raises(WildsplatError, match="a different aspect ratio, not stretched"):
+        load_masks(rec, tmp_path)
 
 
 def test_everything_removed_is_a_clear_error(scene):

@@ -2,6 +2,7 @@ import json
 import logging
 import shutil
 
+import cv2
 import numpy as np
 import pycolmap
 import pytest
@@ -164,6 +165,21 @@ def test_clean_starts_from_the_dense_cloud_and_counts_stages(demo_run, capsys):
     assert main(["clean", str(demo_run), "--sor-k", "8", "--masks", "none"]) == 0
     assert json.loads((demo_run / "summary.json").read_text())["clean"]["counts"]["raw"] == raw
     _one_line_error(capsys, ["clean", str(demo_run), "--masks", str(demo_run / "nope")], "does not exist")
+    # Auto masks from the cameras and the dense cloud, in masks_auto/ and the report; measured IoU 0.95 with the true ones.
+    assert main(["clean", str(demo_run), "--masks", "auto"]) == 0
+    auto = json.loads((demo_run / "summary.json").read_text())["clean"]["auto_masks"]
+    assert auto["skipped"] is None and auto["plane"] is False  # the masked dense cloud holds no floor
+    ious = []
+    for truth in sorted((demo_run / "masks").iterdir()):
+        a = cv2.imread(str(demo_run / "masks_auto" / truth.name), cv2.IMREAD_GRAYSCALE) > 0
+        b = cv2.imread(str(truth), cv2.IMREAD_GRAYSCALE) > 0
+        ious.append((a & b).sum() / (a | b).sum())
+    assert len(ious) == 16 and np.mean(ious) > 0.9, ious
+    assert "report/auto_masks.png" in (demo_run / "report.md").read_text()
+    # A user corrects masks_auto/ and cleans with it: read, not written.
+    before = (demo_run / "masks_auto" / "view_000.png.png").read_bytes()
+    assert main(["clean", str(demo_run), "--masks", str(demo_run / "masks_auto")]) == 0
+    assert (demo_run / "masks_auto" / "view_000.png.png").read_bytes() == before
     # A new export writes the cameras' own cloud; cleaning still starts from the dense cloud.
     assert main(["export", str(demo_run), "--quiet"]) == 0
     assert len(read_cloud(demo_run / "points3D.ply")) == summary["counts"]["sparse_points"]

@@ -17,21 +17,26 @@ def test_undistortion_matches_an_ideal_camera_render(tmp_path):
     rec = Reconstruction(cameras={1: distorted}, images=dict(truth.images))
     src = tmp_path / "src"
     src.mkdir()
+    (tmp_path / "masks").mkdir()
     pts = scene.sample_surface(50, seed=1)
     for iid, im in truth.images.items():
         scene.reconstruction.cameras[1] = distorted
-        rgb, _, _ = scene.render(iid)
+        rgb, _, mask = scene.render(iid)
         cv2.imwrite(str(src / im.name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(tmp_path / "masks" / f"{im.name}.png"), mask.astype(np.uint8) * 255)
         xy, _ = im.project(distorted, pts)
         rec.images[iid] = Image(im.id, im.name, 1, im.qvec, im.tvec, xy, np.arange(50) + iid * 100)
         for k in range(50):
             rec.points3D[int(iid * 100 + k)] = Point3D(pts[k], [0, 0, 0], 0.0, [[iid, k]])
-    ideal = export(rec, src, tmp_path / "out", progress=False)
+    ideal = export(rec, src, tmp_path / "out", masks_dir=tmp_path / "masks", progress=False)
     cam = ideal.cameras[1]
     assert cam.model == "PINHOLE" and cam.principal_point == (256.0, 192.0)
     scene.reconstruction.cameras[1] = cam
     for iid, im in ideal.images.items():
-        expected, _, _ = scene.render(iid)
+        expected, _, true_mask = scene.render(iid)
+        # The mask went through the images' mapping: it is the ideal camera's mask but for edge pixels.
+        mask = cv2.imread(str(tmp_path / "out" / "masks" / f"{im.name}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        assert (mask != true_mask).sum() < 0.02 * true_mask.sum()
         got = cv2.cvtColor(cv2.imread(str(tmp_path / "out" / "images" / im.name)), cv2.COLOR_BGR2RGB)
         valid = got.sum(axis=2) > 0
         valid = cv2.erode(valid.astype(np.uint8), np.ones((5, 5))) > 0
@@ -45,3 +50,4 @@ def test_undistortion_matches_an_ideal_camera_render(tmp_path):
     assert model.num_reg_images() == 4 and model.cameras[1].model.name == "PINHOLE"
     assert (tmp_path / "out" / "sparse" / "0" / "points3D.ply").exists()
     assert (tmp_path / "out" / "transforms.json").exists() and (tmp_path / "out" / "points3D.ply").exists()
+    assert '"mask_path": "masks/' in (tmp_path / "out" / "transforms.json").read_text()

@@ -91,8 +91,9 @@ def mask_path(folder: Path, name: str) -> Path:
 
 def read_masks(sizes: dict[str, tuple[int, int]], folder: Path) -> tuple[dict[str, Mask], list[str]]:
     """Masks of the images named in ``sizes`` as booleans at their ``(width, height)``; 0/255, 0/1
-    and alpha all work (a 4-channel mask uses its alpha). Returns the masks and the images that
-    have none."""
+    and alpha all work (a 4-channel mask uses its alpha), other sizes of the same aspect ratio are
+    resized. Returns the masks and the images that have none; a mask of another aspect ratio, or
+    transposed, is an error that names it."""
     if not folder.is_dir():
         raise WildsplatError(f"mask folder {folder} does not exist")
     masks: dict[str, Mask] = {}
@@ -106,6 +107,12 @@ def read_masks(sizes: dict[str, tuple[int, int]], folder: Path) -> tuple[dict[st
         if raw is None:
             raise WildsplatError(f"mask {path} is not a readable image")
         m = raw[..., 3] if raw.ndim == 3 and raw.shape[2] == 4 else raw if raw.ndim == 2 else raw.max(axis=2)
+        if m.shape != (height, width) and m.shape == (width, height):
+            raise WildsplatError(f"mask {path} is {m.shape[1]}x{m.shape[0]}, its image {width}x{height}: "
+                                 "transposed (rotated), not stretched")  # fmt: skip
+        if abs(m.shape[1] / m.shape[0] - width / height) > 0.01 * width / height:
+            raise WildsplatError(f"mask {path} is {m.shape[1]}x{m.shape[0]}, its image {width}x{height}: a different "
+                                 "aspect ratio, not stretched")  # fmt: skip
         if m.shape != (height, width):
             log.warning("mask %s is %dx%d, image is %dx%d: resized (nearest)", path.name, m.shape[1], m.shape[0], width, height)
             m = cv2.resize(m, (width, height), interpolation=cv2.INTER_NEAREST)
@@ -275,25 +282,6 @@ def clean_cloud(
         result.counts["voxel"] = len(result.cloud)
         result.timings["voxel"] = time.perf_counter() - t0
     return result
-
-
-def auto_masks(
-    rec: Reconstruction, image_dir: Path, border: float = 0.1, iterations: int = 4, progress: bool = True
-) -> dict[int, Mask]:
-    """Offline object masks: OpenCV GrabCut started from a centre rectangle that leaves
-    ``border`` of each side as sure background. No weights, no downloads."""
-    masks: dict[int, Mask] = {}
-    for iid, im in tqdm(rec.images.items(), desc="auto masks (GrabCut)", disable=not progress):
-        img = cv2.imread(str(image_dir / im.name))
-        if img is None:
-            raise WildsplatError(f"image {image_dir / im.name} is not readable")
-        h, w = img.shape[:2]
-        rect = (int(border * w), int(border * h), int((1 - 2 * border) * w), int((1 - 2 * border) * h))
-        gc = np.zeros((h, w), np.uint8)
-        bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-        cv2.grabCut(img, gc, rect, bgd, fgd, iterations, cv2.GC_INIT_WITH_RECT)
-        masks[iid] = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
-    return masks
 
 
 def write_masks(masks: dict[str, Mask], folder: Path) -> None:

@@ -196,7 +196,7 @@ def run(
         preset: Training preset. cpu: 3,000 iterations at long side 256 (about 12-14 min here); quality: the
             papers' 30,000 at the run's resolution.
         iterations: Training iterations (overrides the preset's).
-        masks: Object masks: a folder of <image name>.png, auto (GrabCut, for the cleaning), or none.
+        masks: Object masks: a folder of <image name>.png, auto (drawn from the cameras and the cloud, for the cleaning), or none.
         max_size: Long side of the working images (0 keeps the original size).
         fps: Frames per second sampled from a video.
         camera_model: COLMAP camera model to estimate (our SfM: SIMPLE_RADIAL or SIMPLE_PINHOLE).
@@ -401,7 +401,7 @@ def clean(
 
     Args:
         run_dir: Run folder with sparse/0 and points3D.ply.
-        masks: Mask folder (<image name>.png), 'auto' (GrabCut, offline), 'none'; default: the run's masks/.
+        masks: Mask folder (<image name>.png), 'auto' (drawn from the cameras and the cloud), 'none'; default: the run's.
         dilate: 3x3 dilation iterations applied to every mask.
         sor_k: Neighbours for statistical outlier removal (0: off).
         sor_std: Standard deviations above the mean neighbour distance that are kept.
@@ -411,8 +411,9 @@ def clean(
     """
     cfg = CleanConfig(dilate=dilate, sor_k=sor_k, sor_std=sor_std, adaptive=adaptive, radius=radius, voxel=voxel)
     mask_folder = clean_mask_folder(RunFolder(run_dir), masks)
-    if mask_folder is not None and mask_folder.resolve() == RunFolder(run_dir).masks.resolve():
-        mask_folder = None  # the run's own masks/: cleaning reads it and writes elsewhere
+    own = RunFolder(run_dir)
+    if mask_folder is not None and mask_folder.resolve() in (own.masks.resolve(), own.masks_auto.resolve()):
+        mask_folder = None  # the run's own masks/ or corrected masks_auto/: cleaning reads them and writes elsewhere
     with open_run(run_dir, [mask_folder], existing=True) as run:
         rec = load_run_model(run_dir)
         with recording_warnings(run, "clean"):

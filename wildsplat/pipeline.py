@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from wildsplat.cameras import CamerasConfig, Prior, solve_checked
-from wildsplat.clean import CleanConfig, CleanResult, Mask, auto_masks, clean_cloud, load_masks, read_masks, write_masks
+from wildsplat.clean import CleanConfig, CleanResult, Mask, clean_cloud, load_masks, read_masks, write_masks
 from wildsplat.dense import DenseConfig, DenseResult, dense_cloud
 from wildsplat.errors import ResultKept, WildsplatError, check_range
 from wildsplat.export import ExportConfig, export, splat_init_cloud, write_init_cloud
@@ -33,6 +33,7 @@ from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import read_model, write_model
 from wildsplat.io.ply import read_cloud, write_cloud
 from wildsplat.io.reference import read_reference
+from wildsplat.masks import geometric_masks
 from wildsplat.metrics import pose_metrics, reprojection_stats
 from wildsplat.reconstruction import DenseCloud, Reconstruction
 from wildsplat.report import write_report
@@ -94,7 +95,7 @@ class RunConfig:
     dense: DenseConfig = field(default_factory=DenseConfig)
     clean: CleanConfig = field(default_factory=CleanConfig)
     clean_masks: str | None = None
-    """Masks of the cleaning: None (the run's masks/, when given), ``auto`` (GrabCut) or ``none``."""
+    """Masks of the cleaning: None (the run's masks/, when given), ``auto`` (from the geometry) or ``none``."""
     train: TrainConfig = field(default_factory=lambda: resolve_config(TrainConfig(), "cpu"))
     """Training settings; the CPU preset by default."""
 
@@ -142,8 +143,8 @@ def stage_cameras(run: RunFolder, ingested: IngestResult, cfg: CamerasConfig, pr
     ``auto`` fails when no model passes the check, and keeps the best one in
     ``cameras-failed-check/``."""
     names = [i.name for i in ingested.images]
-    params = {"config": _cameras_params(cfg), "images": names, "masks": run.masks.is_dir()}
-    after = ["ingest", *(["masks"] if run.masks.is_dir() else [])]
+    params = {"config": _cameras_params(cfg), "images": names, "masks": run.input_masks.is_dir()}
+    after = ["ingest", *(["masks"] if run.input_masks.is_dir() else [])]
     dense_path = run.cameras / "dense.ply"
     if run.is_done("cameras", params, [run.cameras / "images.bin"], after):
         log.info("cameras: reusing the finished stage")
@@ -153,7 +154,8 @@ def stage_cameras(run: RunFolder, ingested: IngestResult, cfg: CamerasConfig, pr
         return rec
     sizes = {i.size for i in ingested.images}
     prior = Prior(ingested.focal_prior(), Path(ingested.source).suffix.lower() in VIDEO_SUFFIXES,
-                  next(iter(sizes)) if len(sizes) == 1 else None, run.masks if run.masks.is_dir() else None)  # fmt: skip
+                  next(iter(sizes)) if len(sizes) == 1 else None,
+                  run.input_masks if run.input_masks.is_dir() else None)  # fmt: skip
     choice = solve_checked(cfg.method, run.input, names, cfg, prior, progress)
     rec = choice.result.reconstruction
     passed = choice.check is None or choice.check.passed
@@ -241,16 +243,17 @@ def _open_pipeline(
 
 
 def stage_masks(run: RunFolder, masks: Path, ingested: IngestResult) -> None:
-    """Copy the object masks (``<image name>.png`` or ``<image stem>.png``) to ``masks/<image
-    name>.png`` as 0/255 at the working images' size (nearest neighbour), for every stage after."""
+    """Copy the object masks (``<image name>.png`` or ``<image stem>.png``) to ``input_masks/<image
+    name>.png`` as 0/255 at the working images' size (nearest neighbour), for the cameras; the
+    export undistorts them into ``masks/`` for the stages after it."""
     params = {"masks": str(masks.resolve()), "files": _fingerprint(masks)}
-    if run.is_done("masks", params, [run.masks], after=["ingest"]):
+    if run.is_done("masks", params, [run.input_masks], after=["ingest"]):
         log.info("masks: reusing the finished stage")
         return
     loaded, missing = read_masks({i.name: i.size for i in ingested.images}, masks)
     if not loaded:
         raise WildsplatError(f"{masks} has no mask named <image name>.png or <image stem>.png for any of the images")
-    with run.writing(run.masks), atomic_dir(run.masks) as tmp:
+    with run.writing(run.input_masks), atomic_dir(run.input_masks) as tmp:
         write_masks(loaded, tmp)
     run.mark_done("masks", params, after=["ingest"])
     if missing:
@@ -259,7 +262,7 @@ def stage_masks(run: RunFolder, masks: Path, ingested: IngestResult) -> None:
 
 def export_outputs(run: RunFolder) -> list[Path]:
     """What an export writes into a run folder."""
-    return [run.images, run.sparse, run.ply, run.raw_ply, run.transforms]
+    return [run.images, run.masks, run.sparse, run.ply, run.raw_ply, run.transforms]
 
 
 def stage_export(
@@ -268,8 +271,8 @@ def stage_export(
     """The splat-ready model and folders (``images/``, ``sparse/0``, ``points3D.ply``,
     ``transforms.json``); reused when the cameras and the parameters are unchanged, unless not
     ``reuse`` (``wildsplat export`` always writes)."""
-    params = {"config": cfg, "masks": run.masks.is_dir()}
-    after = ["cameras", *(["masks"] if run.masks.is_dir() else [])]
+    params = {"config": cfg, "masks": run.input_masks.is_dir()}
+    after = ["cameras", *(["masks"] if run.input_masks.is_dir() else [])]
     if reuse and run.is_done("export", params, [run.sparse / "images.bin", run.ply, run.transforms, run.images], after):
         log.info("export: reusing the finished stage")
         ideal = read_model(run.sparse)
@@ -277,7 +280,7 @@ def stage_export(
         return ideal
     t0 = time.perf_counter()
     with run.writing(*export_outputs(run)):
-        ideal = export(rec, run.input, run.root, cfg, run.masks if run.masks.is_dir() else None, progress)
+        ideal = export(rec, run.input, run.root, cfg, run.input_masks if run.input_masks.is_dir() else None, progress)
     run.mark_done("export", params, after)
     run.update_summary(
         timings={"export": time.perf_counter() - t0},
@@ -294,7 +297,7 @@ def export_run(run_dir: Path, out: Path | None = None, cfg: ExportConfig | None 
         source = run.cameras if run.cameras.is_dir() else run.sparse
         rec = read_model(source)
         image_dir = run.input if run.input.is_dir() else run.images
-        masks = run.masks if run.masks.is_dir() else None
+        masks = run.input_masks if run.input_masks.is_dir() else None
         if out is None or out.resolve() == run.root.resolve():
             return stage_export(run, rec, cfg, progress, reuse=False)
         with open_run(out, [image_dir, masks, source]) as target, target.writing(*export_outputs(target)):
@@ -377,6 +380,25 @@ def clean_mask_folder(run: RunFolder, masks: str | None) -> Path | None:
     return run.masks if masks is None else Path(masks)
 
 
+def _auto_masks(
+    run: RunFolder, rec: Reconstruction, cloud: DenseCloud, progress: bool
+) -> tuple[dict[int, Mask] | None, dict[str, Any]]:
+    """Geometric object masks of the exported images, written to ``masks_auto/``; None (and
+    the reason, in a warning and in the summary) when the capture is not object-centric."""
+    try:
+        result = geometric_masks(rec, run.images, cloud.xyz.astype(np.float64), progress=progress)
+    except WildsplatError as exc:
+        log.warning("clean: %s; the cloud is cleaned without masks", exc)
+        with run.writing(run.masks_auto):
+            shutil.rmtree(run.masks_auto, ignore_errors=True)
+        return None, {"skipped": str(exc)}
+    with run.writing(run.masks_auto), atomic_dir(run.masks_auto) as tmp:
+        write_masks({rec.images[iid].name: m for iid, m in result.masks.items()}, tmp)
+    log.info("clean: auto masks of %d images in masks_auto/ (%d object points)", len(result.masks), result.object_points)
+    return result.masks, {"skipped": None, "object_points": result.object_points, "plane": result.plane is not None,
+                          "timings": result.timings}  # fmt: skip
+
+
 def stage_clean(
     run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: str | None = None, progress: bool = True
 ) -> CleanResult:
@@ -384,7 +406,8 @@ def stage_clean(
     from the dense stage's ``dense/points.ply``, or in a run without one from the exported cloud,
     kept unfiltered as ``points3D.raw.ply``.
 
-    ``masks``: a folder of ``<image name>.png``, ``auto`` (GrabCut, written to ``masks_auto/``),
+    ``masks``: a folder of ``<image name>.png``, ``auto`` (``masks.geometric_masks``, written to
+    ``masks_auto/``),
     ``none``, or None for the run's own ``masks/`` when it has one. Reused when the export, the
     masks and the parameters are unchanged.
     """
@@ -404,10 +427,9 @@ def stage_clean(
     cloud = read_cloud(source)
     mask_dict: dict[int, Mask] | None = None
     missing: list[str] = []
+    auto: dict[str, Any] = {}
     if masks == "auto":
-        mask_dict = auto_masks(rec, run.images, progress=progress)
-        with run.writing(run.masks_auto), atomic_dir(run.masks_auto) as tmp:
-            write_masks({rec.images[iid].name: m for iid, m in mask_dict.items()}, tmp)
+        mask_dict, auto = _auto_masks(run, rec, cloud, progress)
     elif folder is not None and (masks is not None or folder.is_dir()):  # the run's own masks/ are optional
         mask_dict, missing = load_masks(rec, folder)
         if not mask_dict:
@@ -420,7 +442,7 @@ def stage_clean(
     run.mark_done("clean", params, after)
     run.update_summary(
         parameters={"clean": {**cfg.__dict__, "masks": masks or "run masks/"}},
-        clean={"counts": result.counts, "images_without_mask": missing},
+        clean={"counts": result.counts, "images_without_mask": missing, "auto_masks": auto or None},
         timings={f"clean.{k}": v for k, v in result.timings.items()},
     )
     return result

@@ -99,6 +99,28 @@ def plot_training(train: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+def plot_masks(images: Path, masks: Path, path: Path, shown: int = 4, height: int = 192) -> bool:
+    """A strip of up to ``shown`` photos with what their masks leave out darkened; False when
+    there is none to show."""
+    import cv2
+
+    files = sorted(masks.glob("*.png"))
+    picked = files[:: max(len(files) // shown, 1)][:shown]
+    tiles = []
+    for f in picked:
+        photo = cv2.imread(str(images / f.stem), cv2.IMREAD_COLOR)
+        mask = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        if photo is None or mask is None or photo.shape[:2] != mask.shape:
+            continue
+        photo[mask == 0] //= 4
+        tiles.append(cv2.resize(photo, (round(height * photo.shape[1] / photo.shape[0]), height), interpolation=cv2.INTER_AREA))
+    if not tiles:
+        return False
+    with atomic_file(path) as tmp:
+        tmp.write_bytes(cv2.imencode(".png", np.concatenate(tiles, axis=1))[1].tobytes())
+    return True
+
+
 def input_gallery(root: Path, summary: dict[str, Any], est: Reconstruction, long_side: int = 84) -> str:
     """Every working image as a thumbnail, marked registered, left out by the pose check, or not registered."""
     from PIL import Image as PILImage
@@ -255,6 +277,8 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
     depths = sorted((root / "dense" / "depth").glob("*.png"))
     shown = depths[:: max(len(depths) // 3, 1)][:3]
     figures += [(f"Depth map of {p.stem}: photo (left), inverse depth (right, black: none)", p) for p in shown]
+    if (root / "masks_auto").is_dir() and plot_masks(root / "images", root / "masks_auto", figdir / "auto_masks.png"):
+        figures.append(("Auto masks (masks_auto/): what they leave out is darkened", figdir / "auto_masks.png"))
     renders = sorted((root / "splats" / "renders").glob("*.png"))[:3]
     figures += [(f"Splats: {p.stem}, reference (left) and render (right)", p) for p in renders]
     title = f"wildsplat report: {summary.get('input', root.name)}"

@@ -10,7 +10,8 @@ Layout (see docs/ARCHITECTURE.md)::
                        dense.ply when the method makes a dense cloud (pointmaps)
       cameras-failed-check/  --method auto when no model passed the pose check: the best one
       images/          undistorted images that sparse/0 describes
-      masks/           optional object masks, <image name>.png
+      input_masks/     optional object masks of input/, <image name>.png (the masks stage)
+      masks/           the same masks for images/, undistorted like them (the export)
       sparse/0/        PINHOLE model for 3DGS / 2DGS / gsplat, and its points3D.ply
       dense/points.ply the dense stage's cloud (stereo along the cameras, or the method's own)
       points3D.ply     the cloud that initialises the splats
@@ -52,8 +53,8 @@ log = logging.getLogger(__name__)
 
 MARKER = ".wildsplat-run.json"
 LOCK = ".wildsplat.lock"
-OUTPUTS = ("input", "cameras", "cameras-failed-check", "dense", "images", "masks", "masks_auto", "sparse", "splats",
-           "points3D.ply", "points3D.raw.ply", "transforms.json", "summary.json", "report.md", "report.html",
+OUTPUTS = ("input", "input_masks", "cameras", "cameras-failed-check", "dense", "images", "masks", "masks_auto", "sparse",
+           "splats", "points3D.ply", "points3D.raw.ply", "transforms.json", "summary.json", "report.md", "report.html",
            "report")  # fmt: skip
 """Top-level names of a run folder's outputs: an input found there would be overwritten."""
 
@@ -105,6 +106,7 @@ class RunFolder:
     input = property(lambda self: self.root / "input")
     cameras = property(lambda self: self.root / "cameras")
     images = property(lambda self: self.root / "images")
+    input_masks = property(lambda self: self.root / "input_masks")
     masks = property(lambda self: self.root / "masks")
     masks_auto = property(lambda self: self.root / "masks_auto")
     failed_cameras = property(lambda self: self.root / "cameras-failed-check")
