@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from wildsplat import cameras
@@ -83,3 +84,36 @@ def test_a_passing_model_loses_the_images_the_check_contradicts(scene_dir, tmp_p
     assert sorted(im.name for im in kept.images.values()) == [f"view_{i:03d}.png" for i in range(10) if i not in (2, 7)]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["unregistered"] == contradicted and summary["cameras"]["tried"][0]["registered"] == 8
+
+
+def test_auto_masks_mask_a_turntable_by_its_motion_and_solve_again_inside(scene_dir, tmp_path, fake_solvers, monkeypatch):
+    """The whole photos' model holds two rigid motions: auto stops trying other methods on the
+    whole photos, masks the object by its motion into input_masks/ and solves inside them."""
+    from wildsplat import pipeline
+
+    tried, _, _ = fake_solvers
+
+    def check(rec, photos, cfg):
+        if tried[-1].endswith("masked"):
+            return PoseCheck(True, "forced pass", {"disagreeing_fraction": 0.0})
+        return PoseCheck(False, "8.0% of 465 image pairs hold a second rigid motion", {}, two_motions=True)
+
+    monkeypatch.setattr(cameras, "check_poses", check)
+    drawn: list[int] = []
+
+    def motion(photos, sizes, cfg):
+        drawn.append(len(sizes))
+        return {f"view_{i:03d}.png": np.ones((h, w), bool) for i, (w, h) in enumerate(sizes)}
+
+    monkeypatch.setattr(pipeline, "motion_masks", motion)
+    out = tmp_path / "run"
+    args = ["run", str(scene_dir / "images"), "-o", str(out), "--until", "cameras", "--masks", "auto", "--quiet"]
+    assert main(args) == 0
+    assert tried == ["own", "own masked"] and drawn == [10]  # not COLMAP on the whole photos first
+    assert len(list((out / "input_masks").iterdir())) == 10
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["masks"]["source"].startswith("auto: turntable") and summary["cameras"]["method"] == "own"
+    assert main(args) == 0 and tried == ["own", "own masked"]  # reused
+    # Without --masks auto the same capture gets no masks: its check fails, as before.
+    assert main(["run", str(scene_dir / "images"), "-o", str(tmp_path / "plain"), "--until", "cameras", "--quiet"]) == 2
+    assert not (tmp_path / "plain" / "input_masks").exists()

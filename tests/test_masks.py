@@ -5,9 +5,11 @@ import pytest
 
 from wildsplat.clean import CleanConfig, clean_cloud
 from wildsplat.errors import WildsplatError
-from wildsplat.geometry import look_at
-from wildsplat.masks import convergence, geometric_masks
-from wildsplat.reconstruction import Image, Reconstruction
+from wildsplat.geometry import look_at, rotation_about_axis
+from wildsplat.masks import convergence, geometric_masks, motion_masks
+from wildsplat.posecheck import PairMatches
+from wildsplat.reconstruction import Camera, Image, Reconstruction
+from wildsplat.sfm.features import Features
 from wildsplat.synthetic import noisy_dense_cloud
 
 
@@ -51,3 +53,42 @@ def test_captures_whose_cameras_do_not_converge_are_told_apart(scene, tmp_path):
     assert "apart" in convergence(street)[1]
     with pytest.raises(WildsplatError, match=r"auto masks skipped: not an object-centric capture \(the cameras look"):
         geometric_masks(facade, tmp_path, np.zeros((10, 3)), progress=False)
+
+
+def test_a_turntable_object_is_masked_by_its_motion():
+    """16 photos from a hand-held camera (moving 4 px or so) of a background that stays and an
+    object that turns 22.5 degrees between photos, so that each of its points matches only the
+    photos two turns either side, the background every photo: the masks cover the object's
+    keypoints and leave the background's out."""
+    rng = np.random.default_rng(1)
+    cam = Camera(1, "PINHOLE", 640, 480, np.array([500.0, 500.0, 320.0, 240.0]))
+    centre = np.array([0.0, 0.0, 3.0])
+    sphere = rng.normal(size=(300, 3))
+    sphere = 0.6 * sphere / np.linalg.norm(sphere, axis=1, keepdims=True)
+    background = np.c_[rng.uniform(-5, 5, (600, 2)) * [1, 0.75], rng.uniform(6, 9, 600)]
+    background = background[np.abs(background[:, 0] / background[:, 2]) < 0.55]
+    features = []
+    for k in range(16):
+        R = rotation_about_axis(np.array([0.0, 1.0, 0.0]), np.radians(0.3 * np.sin(k)))
+        im = Image.from_Rt(k + 1, f"{k}.png", 1, R, np.array([0.01 * np.cos(k), 0.01 * np.sin(k), 0.0]))
+        obj = sphere @ rotation_about_axis(np.array([0.0, 1.0, 0.0]), np.radians(22.5 * k)).T + centre
+        xy, _ = im.project(cam, np.concatenate([background, obj]))
+        xy += rng.normal(0, 0.3, xy.shape)
+        features.append(Features(xy, np.zeros((len(xy), 128), np.float32), np.zeros((len(xy), 3), np.uint8), (640, 480)))
+    nb = len(background)
+    matches = {}
+    for i in range(16):
+        for j in range(i + 1, 16):
+            ids = np.arange(nb + len(sphere)) if min(j - i, 16 - (j - i)) <= 2 else np.arange(nb)
+            matches[i, j] = np.stack([ids, ids], axis=1)
+    photos = PairMatches([f"{k}.png" for k in range(16)], features, matches)
+    masks = motion_masks(photos, [(640, 480)] * 16)
+    inside_obj, inside_bg = [], []
+    for k, f in enumerate(features):
+        px = np.clip(np.floor(f.keypoints).astype(int), 0, [639, 479])
+        hit = masks[f"{k}.png"][px[:, 1], px[:, 0]]
+        inside_bg.append(hit[:nb].mean())
+        inside_obj.append(hit[nb:].mean())
+    # Measured 81% and 0%: the object's points near the turning axis and on its outline hardly
+    # move against the background, and those on the outline get no disk of moving neighbours.
+    assert np.mean(inside_obj) > 0.75 and np.mean(inside_bg) < 0.05, (np.mean(inside_obj), np.mean(inside_bg))

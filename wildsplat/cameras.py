@@ -108,6 +108,8 @@ class Choice:
     trial: Trial
     trials: list[Trial]
     why: str
+    photos: PairMatches | None = None
+    """The pose check's matches of the whole photos, when it made them."""
 
     @property
     def method(self) -> Method:
@@ -135,7 +137,7 @@ def candidates(method: MethodChoice, cfg: CamerasConfig, masks: bool) -> list[tu
 
 
 def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: CamerasConfig = CamerasConfig(),
-                  prior: Prior = Prior(), progress: bool = True) -> Choice:  # fmt: skip
+                  prior: Prior = Prior(), progress: bool = True, stop_on_two_motions: bool = False) -> Choice:  # fmt: skip
     """``solve`` with the pose check over the ``candidates`` of ``method``: the first model that
     passes (for ``auto``: and registers ``auto_min_registered`` of the images) is kept, else the
     passing one with the most images, else the best failing one with its check (the caller
@@ -144,7 +146,8 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
     try with features inside them, whole photos otherwise) and, with masks, against the matches
     inside them too: on ethiopian_head (a turntable) COLMAP's global mapper once posed the
     whole photos by their background, 48% ATE and 133 degrees off, and all 340 checked pairs of
-    whole photos agreed; 19.5% of the 123 pairs inside the masks did not."""
+    whole photos agreed; 19.5% of the 123 pairs inside the masks did not. ``stop_on_two_motions``:
+    return the first model whose check finds two rigid motions, for the caller to mask the object."""
     photos: dict[bool, PairMatches] = {}
 
     def matched(masked: bool) -> PairMatches:
@@ -190,12 +193,14 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
         trial.registered = len(result.reconstruction.images)
         trials.append(trial)
         found.append((trial, result))
+        if stop_on_two_motions and trial.check is not None and trial.check.two_motions:
+            return Choice(result, trial, trials, f"{trial.label}: {trial.check.reason}", photos.get(False))
         if (trial.check is None or trial.check.passed) and trial.registered >= wanted:
             why = (f"{trial.label} registered {trial.registered} of {len(names)} images"
                    + ("" if trial.check is None else f" and passed the pose check ({trial.check.reason})"))  # fmt: skip
             if len(trials) > 1:
                 why += "; tried before: " + "; ".join(_trial_line(t) for t in trials[:-1])
-            return Choice(result, trial, trials, why)
+            return Choice(result, trial, trials, why, photos.get(False))
     if not found:
         raise WildsplatError("no camera method gave a model: " + "; ".join(_trial_line(t) for t in trials))
     passing = [f for f in found if f[0].check is None or f[0].check.passed]
@@ -205,7 +210,7 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
         why = f"{best_trial.label} passed the pose check with the most images ({best_trial.registered} of {len(names)}); {tried}"
     else:
         why = f"no model passed the pose check: {tried}"
-    return Choice(best, best_trial, trials, why)
+    return Choice(best, best_trial, trials, why, photos.get(False))
 
 
 def _disagreeing(trial: Trial) -> float:

@@ -98,6 +98,7 @@ def read_masks(sizes: dict[str, tuple[int, int]], folder: Path) -> tuple[dict[st
         raise WildsplatError(f"mask folder {folder} does not exist")
     masks: dict[str, Mask] = {}
     missing: list[str] = []
+    resized: list[str] = []
     for name, (width, height) in sizes.items():
         path = mask_path(folder, name)
         if not path.exists():
@@ -114,9 +115,12 @@ def read_masks(sizes: dict[str, tuple[int, int]], folder: Path) -> tuple[dict[st
             raise WildsplatError(f"mask {path} is {m.shape[1]}x{m.shape[0]}, its image {width}x{height}: a different "
                                  "aspect ratio, not stretched")  # fmt: skip
         if m.shape != (height, width):
-            log.warning("mask %s is %dx%d, image is %dx%d: resized (nearest)", path.name, m.shape[1], m.shape[0], width, height)
+            resized.append(f"{path.name} ({m.shape[1]}x{m.shape[0]} to {width}x{height})")
             m = cv2.resize(m, (width, height), interpolation=cv2.INTER_NEAREST)
         masks[name] = m > 0
+    if resized:
+        log.warning("%d mask(s) resized to their images' size (nearest): %s", len(resized), ", ".join(resized[:3])
+                    + (", ..." if len(resized) > 3 else ""))  # fmt: skip
     return masks, missing
 
 

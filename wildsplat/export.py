@@ -46,7 +46,7 @@ def _needs_resampling(cam: Camera, ideal: Camera) -> bool:
     return cam.has_distortion or not np.allclose(cam.principal_point, ideal.principal_point, atol=1e-6)
 
 
-def _resampling_maps(rec: Reconstruction, ideal: dict[int, Camera]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+def resampling_maps(rec: Reconstruction, ideal: dict[int, Camera]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """``cv2.remap`` maps from each camera that needs resampling to its ideal PINHOLE camera."""
     maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for cid, cam in rec.cameras.items():
@@ -75,7 +75,7 @@ def undistort(
     ``masks`` (by image name, at the model's image sizes) go to ``masks_out`` through the same
     mapping, nearest neighbour, so that a mask covers the same pixels as its image."""
     ideal = {cid: ideal_camera(c, center_principal_point) for cid, c in rec.cameras.items()}
-    maps = _resampling_maps(rec, ideal)
+    maps = resampling_maps(rec, ideal)
     out = Reconstruction(cameras=ideal, points3D=dict(rec.points3D), dense=rec.dense)
     out_dir.mkdir(parents=True, exist_ok=True)
     resampled_masks: dict[str, Mask] = {}

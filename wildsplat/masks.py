@@ -26,7 +26,9 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from wildsplat.errors import WildsplatError, check_range
+from wildsplat.posecheck import PairMatches
 from wildsplat.reconstruction import Reconstruction
+from wildsplat.sfm.features import seed_opencv
 
 log = logging.getLogger(__name__)
 
@@ -217,18 +219,22 @@ def _outline(px: NDArray[np.int64], shape: tuple[int, ...], radius: int) -> Mask
 
 def _grabcut(img: NDArray[np.uint8], outline: Mask, sure_fg: Mask | None, band: int, iterations: int) -> Mask:
     """GrabCut with the outline as probable foreground, a band of ``band`` pixels either side of
-    its edge undecided and everything beyond it sure background."""
+    its edge and the rest of its convex hull undecided, everything beyond sure background."""
+    if not outline.any():
+        return outline
     disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band + 1, 2 * band + 1))
     inner = cv2.erode(outline.astype(np.uint8), disk) > 0
-    outer = cv2.dilate(outline.astype(np.uint8), disk) > 0
+    # Glossy or plain parts of an object get no depth, and the outline has bays there that
+    # reach its edge; in the hull, colour decides.
+    hull = np.zeros(outline.shape, np.uint8)
+    cv2.fillConvexPoly(hull, cv2.convexHull(cv2.findNonZero(outline.astype(np.uint8))), 1)
+    outer = cv2.dilate(hull, disk) > 0
     gc = np.full(outline.shape, cv2.GC_BGD, np.uint8)
     gc[outer] = cv2.GC_PR_BGD
     gc[outline] = cv2.GC_PR_FGD
     gc[inner] = cv2.GC_FGD
     if sure_fg is not None:
         gc[sure_fg] = cv2.GC_FGD
-    if not outline.any():
-        return outline
     # GrabCut's colour models learn from a margin of sure background around the band only: the
     # local background is the one to tell apart, and the work shrinks with the crop.
     rows, cols = np.nonzero(outer)
@@ -319,3 +325,104 @@ def geometric_masks(
         masks[iid] = cv2.resize(second[iid].astype(np.uint8), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST) > 0
     timings["segment"] = time.perf_counter() - t0
     return AutoMasks(masks, center, int(kept.sum()), plane, timings)
+
+
+@dataclass(frozen=True)
+class TurntableConfig:
+    static_share: float = 0.15
+    """A keypoint verified in this share of the other photos belongs to the background: a turning
+    object shows each of its points to a few photos only (on ethiopian_head under 1% of the object's
+    keypoints and 28% of the background's reach 12 of the 65 others)."""
+    min_static: int = 6
+    """... and in at least this many: with fewer photos, each shows more of the turning object."""
+    still_px: float = 0.015
+    """A match within this share of the longer side of where the background's homography puts it
+    stays with the background."""
+    min_matches: int = 15
+    """Verified matches a pair needs, and that its moving matches need to count."""
+    max_error_px: float = 2.0
+    """Fundamental-matrix inlier threshold, pixels."""
+    reach: float = 0.03
+    """Each moving keypoint marks a disk of this share of the longer side; the disks are closed
+    over 5% and the background's (static) keypoints cut out of them at 1%."""
+
+    def __post_init__(self) -> None:
+        check_range("static_share", self.static_share, 0, 1, low_open=True)
+        check_range("min_static", self.min_static, 1)
+        check_range("still_px", self.still_px, 0, 1, low_open=True)
+        check_range("min_matches", self.min_matches, 8)
+        check_range("max_error_px", self.max_error_px, 0, low_open=True)
+        check_range("reach", self.reach, 0, 0.5, low_open=True)
+
+
+def _verified(photos: PairMatches, p: tuple[int, int], cfg: TurntableConfig) -> NDArray[np.bool_] | None:
+    """The matches of pair ``p`` that one fundamental matrix explains (RANSAC), None when too few."""
+    m = photos.matches[p]
+    if len(m) < cfg.min_matches:
+        return None
+    seed_opencv(*p)
+    x1, x2 = photos.features[p[0]].keypoints[m[:, 0]], photos.features[p[1]].keypoints[m[:, 1]]
+    F, inl = cv2.findFundamentalMat(x1, x2, cv2.FM_RANSAC, cfg.max_error_px, 0.999)
+    return None if F is None or inl is None else inl.ravel() > 0
+
+
+def motion_masks(photos: PairMatches, sizes: list[tuple[int, int]], cfg: TurntableConfig = TurntableConfig()) -> dict[str, Mask]:
+    """Where the object is in each photo of a turntable capture (the object turns, the camera and
+    the background stay; the pose check finds one by its pairs with two rigid motions). The
+    background's keypoints are those that many photos share; in every pair their homography is
+    the background's motion, and the matches it leaves out that one fundamental matrix explains
+    are the object's. The masks cover the object's keypoints (and what turns with it: its
+    stand, labels) and leave the background's out: they are for the camera solver, and the
+    cleaning's auto masks draw the object's outline. ``sizes``: (width, height) per photo."""
+    n = len(photos.names)
+    keypoints = [f.keypoints for f in photos.features]
+    verified = {p: v for p in photos.matches if (v := _verified(photos, p, cfg)) is not None}
+    seen = [np.zeros(len(k), np.int64) for k in keypoints]
+    for (i, j), v in verified.items():
+        m = photos.matches[i, j][v]
+        np.add.at(seen[i], m[:, 0], 1)
+        np.add.at(seen[j], m[:, 1], 1)
+    static = [s >= max(cfg.min_static, cfg.static_share * (n - 1)) for s in seen]
+    moving = [np.zeros(len(k), np.int64) for k in keypoints]
+    still = [np.zeros(len(k), np.int64) for k in keypoints]
+    for i, j in verified:
+        # All the pair's matches: the first fundamental matrix, the background's, left the object's out.
+        m = photos.matches[i, j]
+        back = static[i][m[:, 0]] | static[j][m[:, 1]]
+        if back.sum() < 8:
+            continue
+        tol = cfg.still_px * max(*sizes[i], *sizes[j])
+        x1, x2 = keypoints[i][m[:, 0]].astype(np.float64), keypoints[j][m[:, 1]].astype(np.float64)
+        H, _ = cv2.findHomography(x1[back], x2[back], cv2.RANSAC, tol)
+        if H is None:
+            continue
+        stays = np.linalg.norm(cv2.perspectiveTransform(x1[None], H)[0] - x2, axis=1) < tol
+        np.add.at(still[i], m[stays, 0], 1)
+        np.add.at(still[j], m[stays, 1], 1)
+        rest = np.flatnonzero(~stays & ~back)
+        if len(rest) < cfg.min_matches:
+            continue
+        F, inl = cv2.findFundamentalMat(x1[rest], x2[rest], cv2.FM_RANSAC, cfg.max_error_px, 0.999)
+        if F is None or inl is None or inl.sum() < cfg.min_matches:
+            continue
+        turns = rest[inl.ravel() > 0]
+        np.add.at(moving[i], m[turns, 0], 1)
+        np.add.at(moving[j], m[turns, 1], 1)
+    masks = {}
+    for k, name in enumerate(photos.names):
+        w, h = sizes[k]
+        size = max(w, h)
+        img = np.zeros((h, w), np.uint8)
+        for x, y in keypoints[k][(moving[k] > still[k]) & ~static[k]]:
+            cv2.circle(img, (int(x), int(y)), max(1, round(cfg.reach * size)), 255, -1)
+        close = max(1, round(0.05 * size))
+        img = np.asarray(
+            cv2.morphologyEx(img, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close + 1,) * 2))
+        )
+        for x, y in keypoints[k][static[k]]:
+            cv2.circle(img, (int(x), int(y)), max(1, round(0.01 * size)), 0, -1)
+        masks[name] = img > 0
+    empty = [name for name, m in masks.items() if not m.any()]
+    if empty:
+        log.warning("turntable: no moving keypoints in %d photo(s), their masks are empty: %s", len(empty), ", ".join(empty))
+    return masks

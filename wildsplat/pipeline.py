@@ -33,7 +33,7 @@ from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import read_model, write_model
 from wildsplat.io.ply import read_cloud, write_cloud
 from wildsplat.io.reference import read_reference
-from wildsplat.masks import geometric_masks
+from wildsplat.masks import TurntableConfig, geometric_masks, motion_masks
 from wildsplat.metrics import pose_metrics, reprojection_stats
 from wildsplat.reconstruction import DenseCloud, Reconstruction
 from wildsplat.report import write_report
@@ -95,7 +95,10 @@ class RunConfig:
     dense: DenseConfig = field(default_factory=DenseConfig)
     clean: CleanConfig = field(default_factory=CleanConfig)
     clean_masks: str | None = None
-    """Masks of the cleaning: None (the run's masks/, when given), ``auto`` (from the geometry) or ``none``."""
+    """Masks of the cleaning: None (the run's masks/, when given), ``auto`` (from the geometry) or
+    ``none``. ``auto`` without given masks also masks a turntable's object for the cameras."""
+    turntable: TurntableConfig = field(default_factory=TurntableConfig)
+    """How ``auto`` masks a turntable's object by its motion."""
     train: TrainConfig = field(default_factory=lambda: resolve_config(TrainConfig(), "cpu"))
     """Training settings; the CPU preset by default."""
 
@@ -137,14 +140,22 @@ def stage_ingest(run: RunFolder, input_path: Path, cfg: IngestConfig, progress: 
     return result
 
 
-def stage_cameras(run: RunFolder, ingested: IngestResult, cfg: CamerasConfig, progress: bool = True) -> Reconstruction:
+def stage_cameras(
+    run: RunFolder, ingested: IngestResult, cfg: CamerasConfig, progress: bool = True, turntable: TurntableConfig | None = None
+) -> Reconstruction:
     """Cameras by ``cfg.method`` (``cameras.solve_checked``) into ``cameras/`` (a method's dense
     cloud as ``cameras/dense.ply``), with every method's try and pose check in the summary.
     ``auto`` fails when no model passes the check, and keeps the best one in
-    ``cameras-failed-check/``."""
+    ``cameras-failed-check/``. With ``turntable`` (auto masks asked for, none given): when the
+    first model's check finds two rigid motions, the object is masked by its motion
+    (``masks.motion_masks``, into ``input_masks/``) and the cameras are solved again inside."""
     names = [i.name for i in ingested.images]
-    params = {"config": _cameras_params(cfg), "images": names, "masks": run.input_masks.is_dir()}
-    after = ["ingest", *(["masks"] if run.input_masks.is_dir() else [])]
+
+    def inputs() -> tuple[dict[str, Any], list[str]]:
+        masked = run.input_masks.is_dir()
+        return {"config": _cameras_params(cfg), "images": names, "masks": masked}, ["ingest", *(["masks"] if masked else [])]
+
+    params, after = inputs()
     dense_path = run.cameras / "dense.ply"
     if run.is_done("cameras", params, [run.cameras / "images.bin"], after):
         log.info("cameras: reusing the finished stage")
@@ -156,7 +167,22 @@ def stage_cameras(run: RunFolder, ingested: IngestResult, cfg: CamerasConfig, pr
     prior = Prior(ingested.focal_prior(), Path(ingested.source).suffix.lower() in VIDEO_SUFFIXES,
                   next(iter(sizes)) if len(sizes) == 1 else None,
                   run.input_masks if run.input_masks.is_dir() else None)  # fmt: skip
-    choice = solve_checked(cfg.method, run.input, names, cfg, prior, progress)
+    turning = turntable is not None and prior.masks is None
+    choice = solve_checked(cfg.method, run.input, names, cfg, prior, progress, stop_on_two_motions=turning)
+    if turning and choice.check is not None and choice.check.two_motions and choice.photos is not None:
+        assert turntable is not None
+        log.warning("cameras: a turntable, it seems (%s): the object is masked by its motion and the cameras solved "
+                    "again inside the masks", choice.check.reason)  # fmt: skip
+        t0 = time.perf_counter()
+        moving = motion_masks(choice.photos, [i.size for i in ingested.images], turntable)
+        with run.writing(run.input_masks), atomic_dir(run.input_masks) as tmp:
+            write_masks(moving, tmp)
+        run.mark_done("masks", {"auto": "turntable", "config": turntable}, after=["ingest"])
+        run.update_summary(masks={"source": "auto: turntable (the object's motion)", "why": choice.check.reason},
+                           timings={"masks": time.perf_counter() - t0})  # fmt: skip
+        params, after = inputs()
+        prior = replace(prior, masks=run.input_masks)
+        choice = solve_checked(cfg.method, run.input, names, replace(cfg, mask_features="always"), prior, progress)
     rec = choice.result.reconstruction
     passed = choice.check is None or choice.check.passed
     folder = run.cameras if passed or cfg.method != "auto" else run.failed_cameras
@@ -542,7 +568,8 @@ def run_pipeline(
             with recording_warnings(run, "masks"):
                 stage_masks(run, masks, ingested)
         with recording_warnings(run, "cameras"):
-            rec = stage_cameras(run, ingested, cfg.cameras, progress)
+            turntable = cfg.turntable if cfg.clean_masks == "auto" and masks is None else None
+            rec = stage_cameras(run, ingested, cfg.cameras, progress, turntable)
         ideal = rec
         if cfg.runs("export"):
             with recording_warnings(run, "export"):

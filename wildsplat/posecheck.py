@@ -105,6 +105,8 @@ class PoseCheck:
     """Images most of whose pairs disagree: a passing model is right without them."""
     judged: bool = True
     """False when too few pairs could be checked to judge the model either way."""
+    two_motions: bool = False
+    """Failed because too many pairs hold a second rigid motion (a turntable, say)."""
 
     def as_dict(self) -> dict[str, Any]:
         return {"passed": self.passed, "reason": self.reason, **self.figures, "contradicted_images": self.contradicted}
@@ -168,7 +170,7 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
         reason = (f"{100 * two_motions:.1f}% of {len(checked)} image pairs hold a second rigid motion (at most "
                   f"{100 * cfg.max_second_motion_pairs:.0f}% may), such as a turntable's object and its background, that "
                   "no single set of poses explains; give object masks (--masks) so that only the object is matched")  # fmt: skip
-        return PoseCheck(False, reason, figures)
+        return PoseCheck(False, reason, figures, two_motions=True)
     if len(checked) < cfg.min_pairs:
         return PoseCheck(False, f"only {len(checked)} image pairs have {cfg.min_inliers} essential-matrix inliers to check "
                                 f"the poses with (at least {cfg.min_pairs} needed)", figures, judged=False)  # fmt: skip
