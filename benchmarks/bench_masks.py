@@ -108,7 +108,7 @@ def main() -> None:
                         f"{ate_on(run, common, reference):.3f}% vs {ate_on(given, common, reference):.3f}%")  # fmt: skip
         auto = s["clean"].get("auto_masks") or {}
         if auto.get("skipped"):
-            drawn, iou, per_image = f"skipped: {auto['skipped']}", "", ""
+            drawn, iou, per_image = auto["skipped"], "", ""
         else:
             drawn = f"drawn, {auto['object_points']} object points, plane {'found' if auto['plane'] else 'none'}"
             ious = iou_with_truth(run, truth) if truth is not None else []

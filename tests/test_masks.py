@@ -22,7 +22,7 @@ def test_masks_from_a_cloud_with_floor_wall_and_floaters_match_the_true_masks(sc
     auto = geometric_masks(scene.reconstruction, scene_dir / "images", cloud.xyz, progress=False)
     assert auto.plane is not None and abs(auto.plane[0][2]) > 0.99  # the floor, z = 0, found and left out
     ious = [_iou(auto.masks[i], scene.render(i)[2]) for i in scene.reconstruction.images]
-    # Measured 0.938 on 16 views with 2.5M points (benchmarks/bench_clean.py); GrabCut from a
+    # Measured 0.936 on 16 views with 2.5M points (benchmarks/bench_clean.py); GrabCut from a
     # centre rectangle reached 0.59.
     assert np.mean(ious) >= 0.92 and min(ious) >= 0.85, ious
     indexed = type(cloud)(cloud.xyz, cloud.rgb, np.arange(len(cloud), dtype=np.float32))

@@ -171,14 +171,17 @@ def stage_cameras(
     choice = solve_checked(cfg.method, run.input, names, cfg, prior, progress, stop_on_two_motions=turning)
     if turning and choice.check is not None and choice.check.two_motions and choice.photos is not None:
         assert turntable is not None
+        figures = choice.check.figures
+        why = (f"{100 * figures.get('second_motion_pairs_fraction', 0.0):.1f}% of {figures.get('pairs_checked', 0)} photo "
+               f"pairs of the {choice.trial.label} model hold a second rigid motion")  # fmt: skip
         log.warning("cameras: a turntable, it seems (%s): the object is masked by its motion and the cameras solved "
-                    "again inside the masks", choice.check.reason)  # fmt: skip
+                    "again inside the masks", why)  # fmt: skip
         t0 = time.perf_counter()
         moving = motion_masks(choice.photos, [i.size for i in ingested.images], turntable)
         with run.writing(run.input_masks), atomic_dir(run.input_masks) as tmp:
             write_masks(moving, tmp)
         run.mark_done("masks", {"auto": "turntable", "config": turntable}, after=["ingest"])
-        run.update_summary(masks={"source": "auto: turntable (the object's motion)", "why": choice.check.reason},
+        run.update_summary(masks={"source": "auto: turntable (the object's motion)", "why": why},
                            timings={"masks": time.perf_counter() - t0})  # fmt: skip
         params, after = inputs()
         prior = replace(prior, masks=run.input_masks)
@@ -433,9 +436,8 @@ def stage_clean(
     kept unfiltered as ``points3D.raw.ply``.
 
     ``masks``: a folder of ``<image name>.png``, ``auto`` (``masks.geometric_masks``, written to
-    ``masks_auto/``),
-    ``none``, or None for the run's own ``masks/`` when it has one. Reused when the export, the
-    masks and the parameters are unchanged.
+    ``masks_auto/``), ``none``, or None for the run's own ``masks/`` when it has one. Reused when
+    the export, the masks and the parameters are unchanged.
     """
     folder = clean_mask_folder(run, masks)
     params = {"config": cfg, "masks": masks, "files": _fingerprint(folder) if folder is not None and folder.is_dir() else None}

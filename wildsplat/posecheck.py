@@ -169,7 +169,8 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
     if two_motions > cfg.max_second_motion_pairs:
         reason = (f"{100 * two_motions:.1f}% of {len(checked)} image pairs hold a second rigid motion (at most "
                   f"{100 * cfg.max_second_motion_pairs:.0f}% may), such as a turntable's object and its background, that "
-                  "no single set of poses explains; give object masks (--masks) so that only the object is matched")  # fmt: skip
+                  "no single set of poses explains; give object masks (--masks DIR, or --masks auto to mask the object by its "
+                  "motion) so that only the object is matched")  # fmt: skip
         return PoseCheck(False, reason, figures, two_motions=True)
     if len(checked) < cfg.min_pairs:
         return PoseCheck(False, f"only {len(checked)} image pairs have {cfg.min_inliers} essential-matrix inliers to check "
