@@ -6,7 +6,7 @@ import pytest
 from wildsplat.clean import CleanConfig, clean_cloud
 from wildsplat.errors import WildsplatError
 from wildsplat.geometry import look_at, rotation_about_axis
-from wildsplat.masks import convergence, geometric_masks, motion_masks
+from wildsplat.masks import convergence, geometric_masks, motion_masks, object_points
 from wildsplat.posecheck import PairMatches
 from wildsplat.reconstruction import Camera, Image, Reconstruction
 from wildsplat.sfm.features import Features
@@ -92,3 +92,21 @@ def test_a_turntable_object_is_masked_by_its_motion():
     # Measured 81% and 0%: the object's points near the turning axis and on its outline hardly
     # move against the background, and those on the outline get no disk of moving neighbours.
     assert np.mean(inside_obj) > 0.75 and np.mean(inside_bg) < 0.05, (np.mean(inside_obj), np.mean(inside_bg))
+
+
+def test_an_object_on_a_wall_stands_apart_from_it(scene):
+    """A head mounted on a wall (fox): the cameras' axes meet a little behind the wall, which is
+    still the support, with every camera on one side; a face of the object is not."""
+    rng = np.random.default_rng(2)
+    wall = np.c_[rng.uniform(-2, 2, 40_000), np.zeros(40_000), rng.uniform(-2, 2, 40_000)]
+    ball = rng.normal(size=(20_000, 3))
+    ball = 0.4 * ball / np.linalg.norm(ball, axis=1, keepdims=True) + [0.0, -0.3, 0.0]
+    ball = ball[ball[:, 1] < 0]  # in front of the wall
+    angles = np.radians(np.linspace(-50, 50, 9))
+    target = np.array([0.0, 0.05, 0.0])  # behind the wall's surface
+    rig = _rig(scene.reconstruction.cameras[1], [(4 * np.sin(a), -4 * np.cos(a), 0.5) for a in angles], [target] * 9)
+    center, reason = convergence(rig)
+    assert reason is None and center[1] > 0
+    obj, plane = object_points(np.concatenate([wall, ball]), rig, center)
+    assert plane is not None and abs(plane[0][1]) > 0.99
+    assert len(obj) > 0.9 * len(ball) and (obj[:, 1] < -0.02).all()

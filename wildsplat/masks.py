@@ -53,6 +53,8 @@ class AutoMaskConfig:
     """Supporting-plane inliers lie within this fraction of the camera distance from it."""
     min_plane_fraction: float = 0.1
     """A plane is the support when it holds this share of the points near the object."""
+    max_behind: float = 0.1
+    """The supporting plane may pass this share of the camera distance in front of where the axes meet."""
     link_factor: float = 3.0
     """Points closer than this many median neighbour spacings belong to the same body."""
     size: int = 512
@@ -72,6 +74,7 @@ class AutoMaskConfig:
         check_range("max_points", self.max_points, 100)
         check_range("plane_tolerance", self.plane_tolerance, 0, low_open=True)
         check_range("min_plane_fraction", self.min_plane_fraction, 0, 1)
+        check_range("max_behind", self.max_behind, 0)
         check_range("link_factor", self.link_factor, 1)
         check_range("size", self.size, 64)
         check_range("band", self.band, 0, 0.5, low_open=True)
@@ -170,10 +173,11 @@ def object_points(
         raise WildsplatError(f"only {len(near)} points lie near where the cameras converge: no object to mask")
     plane = None
     n, d, on_plane = _plane_ransac(near, cfg.plane_tolerance * dist, rng)
-    side = np.sign(n @ center - d)
-    # The support has the object and the cameras on one side: a face of the object has cameras
-    # on both sides of it.
-    support = np.mean(side * (centers @ n - d) > 0) >= 0.9 and abs(n @ center - d) > 2 * cfg.plane_tolerance * dist
+    side = np.sign(np.median(centers @ n - d))
+    # The support (a floor, a table, a wall) has the cameras on one side, a face of the object
+    # has them on both. The axes meet near the object's middle: above a floor, or a little
+    # behind the wall an object hangs on (2% of the camera distance on fox).
+    support = np.mean(side * (centers @ n - d) > 0) >= 0.9 and side * (n @ center - d) > -cfg.max_behind * dist
     if on_plane.mean() >= cfg.min_plane_fraction and support:
         near = near[side * (near @ n - d) > cfg.plane_tolerance * dist]
         plane = (n * side, d * side)
