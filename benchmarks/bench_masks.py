@@ -1,7 +1,7 @@
 """`--masks auto` on captures with known masks, and on one it must refuse, one process per run.
 
     .venv/bin/python benchmarks/bench_masks.py [--out /tmp/wildsplat-bench-masks]
-        [--datasets synthetic ethiopian_head sceaux dtu24]
+        [--datasets synthetic ethiopian_head sceaux dtu24 fox]
 
 Each dataset runs `wildsplat run DATA --method own --masks auto --until clean` (and, for
 ethiopian_head, the same with its given masks, for the camera comparison). Printed: whether the
@@ -51,6 +51,8 @@ def inputs(name: str, out: Path) -> tuple[Path, list[str], Path | None, Path | N
         ref = ["--reference", str(d / "cameras.npz"), "--reference-images", str(d / "image"), "--reference-crop", "200", "0",
                "--reference-scale", "0.32"]  # fmt: skip
         return d / "image", ref, None, None
+    if name == "fox":
+        return DATA / name / "images", ["--reference", str(DATA / name / "transforms.json")], None, None
     return DATA / name / "images", [], None, None
 
 

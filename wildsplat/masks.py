@@ -8,6 +8,10 @@ of a rectangle, draws the edge. A point that most views' masks keep is the objec
 view, one that most reject is not; the second pass seeds every view with that vote, so the
 masks agree with each other. Captures whose cameras do not converge (a facade, a room) get no
 auto masks, with the reason.
+
+A turntable's photos show two rigid motions, the background's and the object's, which no set of
+poses explains; before the cameras can be solved, ``motion_masks`` keeps the background's
+matches out by masking what moves against it.
 """
 
 from __future__ import annotations
@@ -39,8 +43,8 @@ Array = NDArray[np.float64]
 @dataclass(frozen=True)
 class AutoMaskConfig:
     max_off_axis_deg: float = 12.0
-    """The point nearest to all optical axes must lie within this angle of the median camera's
-    axis, else the cameras do not converge on an object."""
+    """The point nearest to all optical axes must lie within this angle of the cameras' axes (the
+    median over the cameras), else they do not converge on an object."""
     min_spread_deg: float = 20.0
     """The cameras must see the convergence point from directions this far apart (median angle
     from their mean direction); a facade shot from a few steps apart is not an object capture."""
@@ -213,12 +217,10 @@ def _outline(px: NDArray[np.int64], shape: tuple[int, ...], radius: int) -> Mask
     img[px[:, 1], px[:, 0]] = 255
     disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
     img = np.asarray(cv2.morphologyEx(cv2.dilate(img, disk), cv2.MORPH_CLOSE, disk, iterations=2), np.uint8)
-    holes = img.copy()
-    flood = np.zeros((h + 2, w + 2), np.uint8)
-    for x, y in ((0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)):
-        if holes[y, x] == 0:
-            cv2.floodFill(holes, flood, (x, y), 128)
-    return (holes != 128) | (img > 0)
+    # A free frame around the image joins every stretch of background that reaches its border.
+    framed = np.pad(img, 1)
+    cv2.floodFill(framed, None, (0, 0), 128)
+    return np.asarray(framed[1:-1, 1:-1] != 128)
 
 
 def _grabcut(img: NDArray[np.uint8], outline: Mask, sure_fg: Mask | None, band: int, iterations: int) -> Mask:
