@@ -153,3 +153,27 @@ def test_run_interrupted_in_training_continues_from_its_checkpoint(photos: Path,
     assert a == b
 
     assert training_curve(interrupted) == training_curve(whole) and len(training_curve(whole)) == 20  # every 10 iterations
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the drop itself
+def test_an_interrupt_that_python_drops_still_ends_the_stage(tmp_path: Path) -> None:
+    """A signal handler that raises inside ``__del__`` only gets 'Exception ignored' printed;
+    the run must still stop before it marks the stage finished."""
+    from wildsplat import interrupt
+
+    class Dropped:
+        def __del__(self) -> None:
+            interrupt._handler(signal.SIGINT, None)
+
+    previous = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    interrupt.install()
+    try:
+        Dropped()  # the KeyboardInterrupt raised in __del__ is dropped here
+        run = RunFolder(tmp_path / "run")
+        with pytest.raises(KeyboardInterrupt):
+            run.mark_done("ingest", {})
+        interrupt.check()  # raised once, then cleared
+    finally:
+        signal.signal(signal.SIGINT, previous[0])
+        signal.signal(signal.SIGTERM, previous[1])
+    assert not run.finished("ingest")

@@ -23,10 +23,12 @@ R = TypeVar("R")
 
 _depth = 0
 _pending = False
+_seen = False
 
 
 def _handler(signum: int, frame: FrameType | None) -> None:
-    global _pending
+    global _pending, _seen
+    _seen = True
     if _depth:
         _pending = True
         return
@@ -35,8 +37,21 @@ def _handler(signum: int, frame: FrameType | None) -> None:
 
 def install() -> None:
     """SIGINT and SIGTERM raise ``KeyboardInterrupt``, held back inside ``deferred()`` blocks."""
+    global _seen
+    _seen = False
     signal.signal(signal.SIGINT, _handler)
     signal.signal(signal.SIGTERM, _handler)
+
+
+def check() -> None:
+    """Raise the interrupt that a signal handler raised where Python drops exceptions (in a
+    ``__del__`` or a weakref callback it only prints 'Exception ignored'): a stage that saw
+    one is not finished. Seen once when the suite ran beside a benchmark: Ctrl-C while the
+    ingest read its images, and the run went on to the end."""
+    global _seen
+    if _seen:
+        _seen = False
+        raise KeyboardInterrupt
 
 
 @contextmanager

@@ -46,6 +46,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from wildsplat import interrupt
 from wildsplat.errors import ResultKept, WildsplatError
 from wildsplat.io.atomic import file_mode, is_temporary, write_text
 
@@ -234,7 +235,8 @@ class RunFolder:
 
     def mark_done(self, stage: str, params: Any, after: Sequence[str] = ()) -> None:
         """Record ``stage`` as finished: its stamp is its key and when it ran, which the stages
-        after it read."""
+        after it read. Not after an interrupt (``interrupt.check``)."""
+        interrupt.check()
         state = self._state()
         state["stages"][stage] = f"{self._key(state, params, after)}.{time.time_ns()}"
         self._save_state(state)
