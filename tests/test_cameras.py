@@ -113,6 +113,7 @@ def test_auto_masks_mask_a_turntable_by_its_motion_and_solve_again_inside(scene_
     assert len(list((out / "input_masks").iterdir())) == 10
     summary = json.loads((out / "summary.json").read_text())
     assert summary["masks"]["source"].startswith("auto: turntable") and summary["cameras"]["method"] == "own"
+    assert "report/motion_masks.png" in (out / "report.md").read_text()
     assert main(args) == 0 and tried == ["own", "own masked"]  # reused
     # Without --masks auto the same capture gets no masks: its check fails, as before.
     assert main(["run", str(scene_dir / "images"), "-o", str(tmp_path / "plain"), "--until", "cameras", "--quiet"]) == 2

@@ -277,6 +277,10 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
     depths = sorted((root / "dense" / "depth").glob("*.png"))
     shown = depths[:: max(len(depths) // 3, 1)][:3]
     figures += [(f"Depth map of {p.stem}: photo (left), inverse depth (right, black: none)", p) for p in shown]
+    turntable = str((summary.get("masks") or {}).get("source", "")).startswith("auto")
+    if turntable and plot_masks(root / "input", root / "input_masks", figdir / "motion_masks.png"):
+        caption = "Turntable masks for the cameras (input_masks/): around the keypoints that turn"
+        figures.append((caption, figdir / "motion_masks.png"))
     if (root / "masks_auto").is_dir() and plot_masks(root / "images", root / "masks_auto", figdir / "auto_masks.png"):
         figures.append(("Auto masks (masks_auto/): what they leave out is darkened", figdir / "auto_masks.png"))
     renders = sorted((root / "splats" / "renders").glob("*.png"))[:3]
