@@ -8,7 +8,7 @@ from wildsplat.errors import WildsplatError
 from wildsplat.geometry import look_at, rotation_about_axis
 from wildsplat.masks import convergence, geometric_masks, motion_masks, object_points
 from wildsplat.posecheck import PairMatches
-from wildsplat.reconstruction import Camera, Image, Reconstruction
+from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
 from wildsplat.sfm.features import Features
 from wildsplat.synthetic import noisy_dense_cloud
 
@@ -25,7 +25,7 @@ def test_masks_from_a_cloud_with_floor_wall_and_floaters_match_the_true_masks(sc
     # Measured 0.936 on 16 views with 2.5M points (benchmarks/bench_clean.py); GrabCut from a
     # centre rectangle reached 0.59.
     assert np.mean(ious) >= 0.92 and min(ious) >= 0.85, ious
-    indexed = type(cloud)(cloud.xyz, cloud.rgb, np.arange(len(cloud), dtype=np.float32))
+    indexed = DenseCloud(cloud.xyz, cloud.rgb, np.arange(len(cloud), dtype=np.float32))
     kept = labels[clean_cloud(indexed, scene.reconstruction, auto.masks, CleanConfig(), False).cloud.confidence.astype(int)]
     # Measured: 100% of the object kept, 95.1% of the floaters removed (the mask filter, then SOR).
     assert (kept == 0).sum() / (labels == 0).sum() >= 0.97

@@ -108,7 +108,7 @@ def read_masks(sizes: dict[str, tuple[int, int]], folder: Path) -> tuple[dict[st
         if raw is None:
             raise WildsplatError(f"mask {path} is not a readable image")
         m = raw[..., 3] if raw.ndim == 3 and raw.shape[2] == 4 else raw if raw.ndim == 2 else raw.max(axis=2)
-        if m.shape != (height, width) and m.shape == (width, height):
+        if width != height and m.shape == (width, height):
             raise WildsplatError(f"mask {path} is {m.shape[1]}x{m.shape[0]}, its image {width}x{height}: "
                                  "transposed (rotated), not stretched")  # fmt: skip
         if abs(m.shape[1] / m.shape[0] - width / height) > 0.01 * width / height:

@@ -202,12 +202,12 @@ def object_points(
     return near[np.isin(labels, [first, *bodies])], None if plane is None else (plane[0], float(plane[1]))
 
 
-def _pixels(xy: Array, z: Array, shape: tuple[int, ...]) -> NDArray[np.int64]:
-    """(column, row) of the projections ``xy`` (COLMAP pixel coordinates) that land in front of
-    the camera and inside an image of ``shape``."""
-    px = np.floor(xy[z > 0]).astype(np.int64)
+def _pixels(xy: Array, z: Array, shape: tuple[int, ...]) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """(column, row) of every projection ``xy`` (COLMAP pixel coordinates), and which of them land
+    in front of the camera and inside an image of ``shape``."""
+    px = np.floor(xy).astype(np.int64)
     h, w = shape[:2]
-    return px[(px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)]
+    return px, (z > 0) & (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
 
 
 def _outline(px: NDArray[np.int64], shape: tuple[int, ...], radius: int) -> Mask:
@@ -261,7 +261,7 @@ def _grabcut(img: NDArray[np.uint8], outline: Mask, sure_fg: Mask | None, band: 
 def geometric_masks(
     rec: Reconstruction,
     image_dir: Path,
-    xyz: Array | None = None,
+    xyz: NDArray[np.floating] | None = None,
     cfg: AutoMaskConfig = AutoMaskConfig(),
     progress: bool = True,
 ) -> AutoMasks:
@@ -291,7 +291,8 @@ def geometric_masks(
         im = rec.images[iid]
         xy, z = im.project(rec.cameras[im.camera_id], points)
         img, scale = images[iid]
-        return _pixels(xy * scale, z, img.shape), float(np.median(z[z > 0])) if (z > 0).any() else 1.0
+        px, ok = _pixels(xy * scale, z, img.shape)
+        return px[ok], float(np.median(z[z > 0])) if (z > 0).any() else 1.0
 
     def segment(points: Array, force: bool, desc: str) -> dict[int, Mask]:
         """GrabCut of every image around the outline of ``points``; with ``force`` their pixels
@@ -318,9 +319,7 @@ def geometric_masks(
     for iid, m in first.items():
         im = rec.images[iid]
         xy, z = im.project(rec.cameras[im.camera_id], obj)
-        px = np.floor(xy * images[iid][1]).astype(np.int64)
-        h, w = m.shape
-        ok = (z > 0) & (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+        px, ok = _pixels(xy * images[iid][1], z, m.shape)
         seen += ok
         votes[ok] += m[px[ok, 1], px[ok, 0]]
     kept = votes >= cfg.min_votes * np.maximum(seen, 1)

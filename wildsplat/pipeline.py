@@ -415,7 +415,7 @@ def _auto_masks(
     """Geometric object masks of the exported images, written to ``masks_auto/``; None (and
     the reason, in a warning and in the summary) when the capture is not object-centric."""
     try:
-        result = geometric_masks(rec, run.images, cloud.xyz.astype(np.float64), progress=progress)
+        result = geometric_masks(rec, run.images, cloud.xyz, progress=progress)
     except WildsplatError as exc:
         log.warning("clean: %s; the cloud is cleaned without masks", exc)
         with run.writing(run.masks_auto):
