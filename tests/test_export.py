@@ -1,7 +1,9 @@
 import cv2
 import numpy as np
 import pycolmap
+import pytest
 
+from wildsplat.errors import WildsplatError
 from wildsplat.export import export
 from wildsplat.metrics import psnr
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
@@ -51,3 +53,20 @@ def test_undistortion_matches_an_ideal_camera_render(tmp_path):
     assert (tmp_path / "out" / "sparse" / "0" / "points3D.ply").exists()
     assert (tmp_path / "out" / "transforms.json").exists() and (tmp_path / "out" / "points3D.ply").exists()
     assert '"mask_path": "masks/' in (tmp_path / "out" / "transforms.json").read_text()
+
+
+def test_an_export_never_removes_masks_it_did_not_write(tmp_path):
+    """Exporting without masks removes an earlier export's masks/; a user's masks/ in the target
+    folder is refused by name and stays."""
+    scene = SyntheticScene(SceneConfig(num_views=3))
+    src = tmp_path / "photos"
+    src.mkdir()
+    for iid, im in scene.reconstruction.images.items():
+        cv2.imwrite(str(src / im.name), scene.render(iid)[0])
+    user = tmp_path / "scene" / "masks"
+    user.mkdir(parents=True)
+    (user / "view_000.png.png").write_bytes(b"the user's mask")
+    with pytest.raises(WildsplatError, match="is in the way"):
+        export(scene.reconstruction, src, tmp_path / "scene", progress=False)
+    assert not (tmp_path / "scene" / "images").exists()  # refused before anything was written
+    assert (user / "view_000.png.png").read_bytes() == b"the user's mask"

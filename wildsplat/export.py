@@ -150,6 +150,9 @@ def export(
     if masks_dir is not None and masks_dir.is_dir():
         sizes = {im.name: (rec.cameras[im.camera_id].width, rec.cameras[im.camera_id].height) for im in rec.images.values()}
         masks = read_masks(sizes, masks_dir)[0]
+    # The export replaces masks/ or removes a stale one: only ever wildsplat's own (a caller that
+    # is no run stage has no RunFolder.writing around it).
+    RunFolder(out).check_writable(out / "masks")
     with atomic_dir(out / "images") as tmp_images, atomic_dir(out / "masks") if masks else nullcontext() as tmp_masks:
         ideal = undistort(rec, image_dir, tmp_images, cfg.center_principal_point, progress, masks, tmp_masks)
     if not masks:
