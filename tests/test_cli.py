@@ -8,7 +8,10 @@ import pycolmap
 import pytest
 
 from wildsplat.cli import main
-from wildsplat.io.colmap import read_model
+from wildsplat.errors import WildsplatError
+from wildsplat.io.colmap import read_model, write_model
+from wildsplat.io.ply import read_cloud
+from wildsplat.splat.mesh import open3d
 
 
 @pytest.fixture(scope="module")
@@ -221,3 +224,70 @@ def test_pointmap_cli_writes_a_run_and_reuses_it(scene_dir, tmp_path, caplog):
         assert main(args) == 0
     assert all(f"{stage}: reusing" in caplog.text for stage in ("ingest", "cameras", "export", "dense", "clean"))
     assert json.loads((out / "summary.json").read_text())["counts"]["points_cleaned"] == counts["points_cleaned"]
+
+
+def _four_views(scene_dir, tmp_path):
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(4):
+        shutil.copy(scene_dir / "images" / f"view_{k:03d}.png", images)
+    return images
+
+
+def test_triangulate_cli_gives_points_at_the_given_poses(scene, scene_dir, tmp_path):
+    """``wildsplat triangulate``: a model of the full-size images (here twice the working size)
+    poses four views; the run folder holds points on the scene at exactly those poses."""
+    from wildsplat.reconstruction import Reconstruction
+
+    images = _four_views(scene_dir, tmp_path)
+    rec = scene.reconstruction
+    cam = rec.cameras[1]
+    model = tmp_path / "model"
+    write_model(Reconstruction({1: cam.scaled(2.0, 2.0, 2 * cam.width, 2 * cam.height)}, dict(rec.images)), model)
+    out = tmp_path / "tri"
+    assert main(["triangulate", str(images), "--poses", str(model), "-o", str(out), "--features", "sift", "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cameras"]["method"] == "given" and summary["cameras"]["check"]["passed"]
+    got = read_model(out / "cameras")
+    assert len(got.images) == 4 and np.allclose(got.cameras[1].params, cam.params)
+    for im in got.images.values():
+        assert np.allclose(im.tvec, rec.image_by_name()[im.name].tvec)
+    err = scene.surface_distance(got.points_xyz()) / scene.object_size
+    assert len(got.points3D) > 300 and np.median(err) < 5e-3  # measured 591 points, median 0.17%
+    assert len(read_model(out / "sparse" / "0").points3D) == len(got.points3D)
+
+
+def test_hybrid_cli_merges_the_pointmap_cloud_and_falls_back_when_too_few_points_triangulate(scene_dir, tmp_path):
+    """``wildsplat hybrid`` on four synthetic views: pointmap poses, points triangulated by both
+    triangulators, stereo, the pointmap cloud merged; with an unreachable --min-points, the
+    pointmap cloud alone, and the reason in summary.json."""
+    try:
+        open3d()
+    except WildsplatError as exc:
+        pytest.skip(str(exc))
+    images = _four_views(scene_dir, tmp_path)
+    out = tmp_path / "hy"
+    args = ["hybrid", str(images), "-o", str(out), "--focal", "420", "--features", "sift", "--until", "dense", "--quiet",
+            "--reference", str(scene_dir / "transforms.json")]  # fmt: skip
+    assert main([*args, "--min-points", "200"]) == 0  # four views far apart: measured 651 points
+    summary = json.loads((out / "summary.json").read_text())
+    hybrid, counts = summary["hybrid"], summary["hybrid"]["counts"]
+    assert hybrid["fallback"] is None and hybrid["icp"]["overlap"] > 0.9
+    assert "Hybrid method" in (out / "report.md").read_text()
+    assert counts["triangulated_own"] > 300 and counts["triangulated_colmap"] > 300 and counts["stereo"] > 10_000, counts
+    # The ICP matches 29% of the pointmap cloud at its fine distance (the rest reaches where the stereo has nothing).
+    assert counts["aligned"] > 0.2 * counts["pointmap_cloud"] and counts["merged"] > counts["stereo"]
+    assert summary["metrics"]["poses"]["ate_rmse_pct"] < 1.0
+    assert len(read_model(out / "dense" / "sparse").points3D) == counts["triangulated_own"]
+    assert not read_model(out / "sparse" / "0").points3D  # the export's: the pointmap method has no sparse points
+    assert len(read_cloud(out / "dense" / "points.ply")) == counts["merged"]
+    # The dense stage without the hybrid, in the same folder, leaves nothing of the hybrid behind
+    # (the pointmap export has no sparse points, so this stereo fails, and says so).
+    assert main(["dense", str(out), "--quiet"]) == 2
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["hybrid"] is None and summary["counts"]["sparse_points"] == 0 and summary["dense"]["failed"]
+    assert "Hybrid method" not in (out / "report.md").read_text()
+    assert main([*args, "--min-points", "1000000"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert "points triangulated" in summary["hybrid"]["fallback"]
+    assert summary["hybrid"]["counts"]["merged"] == summary["hybrid"]["counts"]["pointmap_cloud"]

@@ -24,11 +24,12 @@ from wildsplat.posecheck import PairMatches, PoseCheck, PoseCheckConfig, both_ch
 from wildsplat.sfm.colmap import ColmapConfig, SolverResult, run_colmap
 from wildsplat.sfm.features import read_image
 from wildsplat.sfm.incremental import OwnSfmConfig, run_own
+from wildsplat.triangulate import TriangulateConfig, read_poses, triangulate
 
 log = logging.getLogger(__name__)
 
-Method = Literal["own", "colmap", "colmap-global", "pointmap"]
-MethodChoice = Literal["auto", "own", "colmap", "colmap-global", "pointmap"]
+Method = Literal["own", "colmap", "colmap-global", "pointmap", "given"]
+MethodChoice = Literal["auto", "own", "colmap", "colmap-global", "pointmap", "given"]
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,11 @@ class CamerasConfig:
     method: MethodChoice = "auto"
     """auto: our SfM, then COLMAP's global mapper and the pointmap pipeline (the slowest: ethiopian_head,
     66 images, 618 s against 116 s) while no model registers enough images and passes the pose
-    check; or one method."""
+    check; or one method; ``given``: the poses of the model at ``poses``, with points triangulated."""
+    poses: Path | None = None
+    """``given``: a COLMAP model folder or a run folder (its ``sparse/0``) that poses the images."""
+    triangulate: TriangulateConfig = field(default_factory=TriangulateConfig)
+    """``given``: how the points are triangulated at the given poses."""
     own: OwnSfmConfig = field(default_factory=OwnSfmConfig)
     colmap: ColmapConfig = field(default_factory=ColmapConfig)
     pointmap: PointmapConfig = field(default_factory=PointmapConfig)
@@ -51,6 +56,8 @@ class CamerasConfig:
 
     def __post_init__(self) -> None:
         check_range("auto_min_registered", self.auto_min_registered, 0, 1)
+        if (self.method == "given") != (self.poses is not None):
+            raise WildsplatError("the method 'given' and a poses model go together")
 
 
 @dataclass(frozen=True)
@@ -91,6 +98,14 @@ class Trial:
 def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig = CamerasConfig(),
           prior: Prior = Prior(), progress: bool = True) -> SolverResult:  # fmt: skip
     """Cameras for ``names`` in ``image_dir`` by one ``method``."""
+    if method == "given":
+        assert cfg.poses is not None
+        t0 = time.perf_counter()
+        given = read_poses(cfg.poses, image_dir, names)
+        points = triangulate(given, image_dir, cfg.triangulate, progress)
+        timings = {**points.timings, "total": time.perf_counter() - t0}
+        unposed = sorted(set(names) - {im.name for im in given.images.values()})
+        return SolverResult(points.reconstruction, unposed, timings, details={"triangulation": points.counts})
     if method == "own":
         return run_own(image_dir, names, cfg.own, prior.focal, prior.video, progress, prior.masks)
     if method in ("colmap", "colmap-global"):
@@ -128,7 +143,7 @@ def candidates(method: MethodChoice, cfg: CamerasConfig, masks: bool) -> list[tu
     methods: list[Method] = ["own", "colmap-global", "pointmap"] if method == "auto" else [method]
     out: list[tuple[Method, bool]] = []
     for m in methods:
-        maskable = masks and m != "pointmap"  # the pointmap pipeline matches whole images
+        maskable = masks and m not in ("pointmap", "given")  # these match whole images
         if not maskable or cfg.mask_features != "always":
             out.append((m, False))
         if maskable and cfg.mask_features != "never":

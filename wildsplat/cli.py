@@ -24,6 +24,7 @@ from wildsplat.clean import CleanConfig, removal_table
 from wildsplat.dense import DenseConfig, DepthMethod
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.export import ExportConfig
+from wildsplat.hybrid import HybridConfig
 from wildsplat.ingest import IngestConfig
 from wildsplat.interrupt import cores
 from wildsplat.pipeline import (
@@ -53,6 +54,7 @@ from wildsplat.sfm.features import FeatureConfig
 from wildsplat.sfm.incremental import MapperConfig, OwnSfmConfig
 from wildsplat.splat.config import TrainConfig, resolve_config
 from wildsplat.synthetic import SceneConfig, write_scene
+from wildsplat.triangulate import TriangulateConfig, Triangulator
 
 log = logging.getLogger("wildsplat")
 
@@ -76,8 +78,11 @@ Features = Literal["auto", "sift", "asift", "orb"]
 def _run_config(
     method: MethodChoice, max_size: int, fps: float, camera_model: str, camera_mode: CameraMode, threads: int,
     features: Features, colmap_text: bool = False, until: Stage = "export", pointmap: PointmapConfig | None = None,
+    poses: Path | None = None, triangulate: TriangulateConfig | None = None,
 ) -> RunConfig:  # fmt: skip
     _check_threads(threads)
+    if poses is not None and not poses.exists():
+        raise WildsplatError(f"poses {poses} do not exist")
     if method in ("own", "auto") and camera_model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
         raise WildsplatError(f"--method {method} (our SfM) estimates SIMPLE_RADIAL or SIMPLE_PINHOLE cameras, not {camera_model}")
     own_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE"] = "SIMPLE_RADIAL"
@@ -86,6 +91,8 @@ def _run_config(
     mapper = MapperConfig(camera_mode=camera_mode, camera_model=own_model)
     cameras = CamerasConfig(
         method=method,
+        poses=poses,
+        triangulate=replace(triangulate or TriangulateConfig(), num_threads=threads),
         colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=threads),
         own=OwnSfmConfig(features=FeatureConfig(kind=features), mapper=mapper, num_threads=threads),
         pointmap=pointmap or PointmapConfig(stereo=StereoConfig(threads=cores(threads))),
@@ -157,10 +164,13 @@ def _masks_option(masks: str | None) -> tuple[Path | None, str | None]:
     return (None if masks is None else Path(masks)), None
 
 
+RunMethod = Literal["auto", "own", "colmap", "colmap-global", "pointmap", "hybrid"]
+
+
 def run(
     input: Input,
     out: Out,
-    method: MethodChoice = "auto",
+    method: RunMethod = "auto",
     until: Stage = "train",
     model: Model = "3dgs",
     preset: Preset = "cpu",
@@ -190,7 +200,8 @@ def run(
         out: Run folder to write (reruns reuse finished stages).
         method: Camera method. auto: our SfM first; COLMAP's global mapper and the pointmap pipeline when
             ours registers under 80% of the images or fails the pose check (of the models that pass, the one
-            with the most images is kept).
+            with the most images is kept). hybrid: the pointmap pipeline's cameras, then points triangulated and
+            stereo along them, merged with its cloud by ICP (see 'wildsplat hybrid').
         until: The last stage to run.
         model: 3dgs (Gaussians) or 2dgs (surfels).
         preset: Training preset. cpu: 3,000 iterations at long side 256 (about 12-14 min here); quality: the
@@ -211,7 +222,10 @@ def run(
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
-    cfg = _run_config(method, max_size, fps, camera_model, camera_mode, threads, features, colmap_text, until)
+    cameras: MethodChoice = "pointmap" if method == "hybrid" else method
+    cfg = _run_config(cameras, max_size, fps, camera_model, camera_mode, threads, features, colmap_text, until)
+    if method == "hybrid":
+        cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate))
     mask_dir, clean_masks = _masks_option(masks)
     train_cfg = resolve_config(TrainConfig(model=model, threads=threads), preset,
                                **({} if iterations is None else {"iterations": iterations}))  # fmt: skip
@@ -332,6 +346,114 @@ def pointmap(
     run_cfg = _run_config("pointmap", max_size, fps, "SIMPLE_RADIAL", "single", threads, "auto",
                           until="export" if no_clean else "clean", pointmap=cfg)  # fmt: skip
     summary = run_pipeline(input, out, run_cfg, ref, masks, progress=not quiet, force=force, command="pointmap")
+    _print_summary(summary, out)
+
+
+Matching = Literal["guided", "verified"]
+
+
+def hybrid(
+    input: Input,
+    out: Out,
+    poses: str = "pointmap",
+    triangulator: Triangulator = "own",
+    matching: Matching = "guided",
+    refine_poses: bool = False,
+    features: Literal["auto", "sift", "asift"] = "auto",
+    focal: float | None = None,
+    min_points: int = 1000,
+    until: Stage = "clean",
+    masks: Path | None = None,
+    max_size: int = 512,
+    fps: float = 2.0,
+    reference: Path | None = None,
+    reference_images: Path | None = None,
+    reference_crop: tuple[float, float] = (0.0, 0.0),
+    reference_scale: float = 1.0,
+    threads: int = -1,
+    force: bool = False,
+    quiet: bool = False,
+) -> None:
+    """The hybrid method: cameras from the pointmap pipeline (or our SfM, or a given model), then points
+    triangulated and multi-view stereo along them, merged with the pointmap cloud by ICP; when too few points
+    triangulate, the pointmap cloud alone ('wildsplat run --method hybrid --until clean' with its options).
+
+    Args:
+        input: A folder of images (one size) or a video file.
+        out: Run folder to write (reruns reuse finished stages).
+        poses: pointmap, own (our SfM), or a COLMAP model folder or run folder (its sparse/0) that poses the input
+            images (for a run folder: its images/).
+        triangulator: own (our tracks and triangulation) or colmap (pycolmap's triangulate_points); the other one
+            runs too, for the report.
+        matching: guided (features matched near the poses' epipolar lines) or verified (ratio test and RANSAC,
+            which does not trust the poses).
+        refine_poses: Let a bundle adjustment move the poses and the focal (triangulator own; with poses degrees
+            off, --matching verified).
+        features: Features the triangulation matches (auto: ASIFT up to 12 images, else SIFT).
+        focal: Known focal length in pixels of the working images, for the pointmap pipeline (default: EXIF, else
+            estimated).
+        min_points: Fewer triangulated points than this fall back to the pointmap cloud.
+        until: The last stage to run.
+        masks: Folder of object masks named <image name>.png or <image stem>.png.
+        max_size: Long side of the working images.
+        fps: Frames per second sampled from a video.
+        reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
+        reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
+        reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
+        reference_scale: For cameras.npz: scale from original to reference_images.
+        threads: Threads for every stage (-1: all cores).
+        force: Replace the outputs of a run folder that holds a run of another input.
+        quiet: No progress bars.
+    """
+    check_range("focal", focal, 0, low_open=True)
+    method: MethodChoice = poses if poses in ("pointmap", "own") else "given"  # type: ignore[assignment]
+    tri = TriangulateConfig(triangulator=triangulator, matching=matching, refine_poses=refine_poses, features=features)
+    pm = PointmapConfig(focal=focal, stereo=StereoConfig(threads=cores(threads)))
+    cfg = _run_config(method, max_size, fps, "SIMPLE_RADIAL", "single", threads, "auto", until=until, pointmap=pm,
+                      poses=None if method != "given" else Path(poses), triangulate=tri)  # fmt: skip
+    cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate, min_points=min_points))
+    ref = _reference(reference, reference_images, reference_crop, reference_scale)
+    summary = run_pipeline(input, out, cfg, ref, masks, progress=not quiet, force=force, command="hybrid")
+    _print_summary(summary, out)
+
+
+def triangulate(
+    input: Input,
+    poses: Path,
+    out: Out,
+    triangulator: Triangulator = "own",
+    matching: Matching = "guided",
+    refine_poses: bool = False,
+    features: Literal["auto", "sift", "asift"] = "auto",
+    max_size: int = 512,
+    threads: int = -1,
+    colmap_text: bool = False,
+    force: bool = False,
+    quiet: bool = False,
+) -> None:
+    """A sparse model from known poses (a phone's AR session, a robot, a calibrated rig, another run): the
+    images' features matched and triangulated at the poses of a COLMAP model, checked against the photos
+    and exported as a run folder ('wildsplat run --until export' with the given poses).
+
+    Args:
+        input: A folder of images (matched to the model's images by file name).
+        poses: COLMAP model folder (cameras, images; points are ignored) or run folder (its sparse/0).
+        out: Run folder to write.
+        triangulator: own (our tracks and triangulation) or colmap (pycolmap's triangulate_points).
+        matching: guided (features matched near the poses' epipolar lines) or verified (ratio test and RANSAC).
+        refine_poses: Let a bundle adjustment move the poses and the focal (triangulator own; with poses degrees
+            off, --matching verified).
+        features: Features to match (auto: ASIFT up to 12 images, else SIFT).
+        max_size: Long side of the working images (the model's cameras are scaled to them).
+        threads: Threads (-1: all cores).
+        colmap_text: Also write sparse/0 as text.
+        force: Replace the outputs of a run folder that holds a run of another input.
+        quiet: No progress bars.
+    """
+    tri = TriangulateConfig(triangulator=triangulator, matching=matching, refine_poses=refine_poses, features=features)
+    cfg = _run_config("given", max_size, 2.0, "SIMPLE_RADIAL", "single", threads, "auto", colmap_text, poses=poses,
+                      triangulate=tri)  # fmt: skip
+    summary = run_pipeline(input, out, cfg, progress=not quiet, force=force, command="triangulate")
     _print_summary(summary, out)
 
 
@@ -540,20 +662,13 @@ def view(run_dir: Input, port: int = 8080, host: str = "127.0.0.1") -> None:
     serve(run_dir, ViewConfig(port=port, host=host))
 
 
-def _later(what: str) -> Callable[[], None]:
-    def command() -> None:
-        raise WildsplatError(f"'{what}' is not available in this version yet")
-
-    command.__doc__ = f"Not available yet: {what}."
-    return command
-
-
 COMMANDS: dict[str, Callable[..., None]] = {
     "run": run,
     "demo": demo,
     "sfm": sfm,
     "pointmap": pointmap,
-    "hybrid": _later("hybrid"),
+    "hybrid": hybrid,
+    "triangulate": triangulate,
     "dense": dense,
     "clean": clean,
     "train": train,

@@ -28,6 +28,7 @@ from wildsplat.clean import CleanConfig, CleanResult, Mask, clean_cloud, load_ma
 from wildsplat.dense import DenseConfig, DenseResult, dense_cloud
 from wildsplat.errors import ResultKept, WildsplatError, check_range
 from wildsplat.export import ExportConfig, export, splat_init_cloud, write_init_cloud
+from wildsplat.hybrid import HybridConfig, hybrid_cloud, into_frame
 from wildsplat.ingest import VIDEO_SUFFIXES, IngestConfig, IngestResult, ingest, load_ingest
 from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import read_model, write_model
@@ -35,9 +36,11 @@ from wildsplat.io.ply import read_cloud, write_cloud
 from wildsplat.io.reference import read_reference
 from wildsplat.masks import TurntableConfig, geometric_masks, motion_masks
 from wildsplat.metrics import pose_metrics, reprojection_stats
+from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
 from wildsplat.reconstruction import DenseCloud, Reconstruction
 from wildsplat.report import write_report
 from wildsplat.runfolder import RunFolder, open_run
+from wildsplat.sfm.features import read_image
 from wildsplat.splat.config import TrainConfig, resolve_config
 
 if TYPE_CHECKING:
@@ -101,6 +104,9 @@ class RunConfig:
     """How ``auto`` masks a turntable's object by its motion."""
     train: TrainConfig = field(default_factory=lambda: resolve_config(TrainConfig(), "cpu"))
     """Training settings; the CPU preset by default."""
+    hybrid: HybridConfig | None = None
+    """The hybrid method in place of the dense stage: points triangulated and stereo along the
+    exported cameras, merged with the pointmap cloud (``hybrid.hybrid_cloud``)."""
 
     def runs(self, stage: Stage) -> bool:
         return STAGES.index(stage) <= STAGES.index(self.until)
@@ -108,7 +114,8 @@ class RunConfig:
     def plan(self, masks: bool, reference: bool) -> str:
         """The stages this configuration runs, in one line (``run`` says it before it starts)."""
         steps = ["ingest", *(["masks"] if masks else []), f"cameras ({self.cameras.method})"]
-        steps += [s for s in ("export", "dense", "clean") if self.runs(s)]
+        steps += [("hybrid (triangulation, stereo, ICP)" if s == "dense" and self.hybrid else s)
+                  for s in ("export", "dense", "clean") if self.runs(s)]  # fmt: skip
         if self.runs("train"):
             t = self.train
             steps.append(f"train ({t.model}, {t.iterations} iterations" + (f" at {t.resolution} px)" if t.resolution else ")"))
@@ -230,6 +237,11 @@ def _cameras_params(cfg: CamerasConfig) -> dict[str, Any]:
     check = cfg.check if cfg.run_check else None
     if cfg.method == "auto":
         return {"method": "auto", "config": cfg}
+    if cfg.method == "given":
+        assert cfg.poses is not None
+        model = cfg.poses / "sparse" / "0" if (cfg.poses / "sparse" / "0").is_dir() else cfg.poses
+        return {"method": "given", "poses": str(cfg.poses.resolve()), "files": _fingerprint(model),
+                "config": cfg.triangulate, "check": check}  # fmt: skip
     own = {"own": cfg.own, "colmap": cfg.colmap, "colmap-global": cfg.colmap, "pointmap": cfg.pointmap}[cfg.method]
     return {"method": cfg.method, "config": own, "check": check, "mask_features": cfg.mask_features}
 
@@ -239,6 +251,7 @@ ALTERNATIVES = {
     "colmap-global": "--method own (our SfM)",
     "own": "--method colmap-global, or --features asift",
     "pointmap": "a denser --graph (matches-10; the default is complete up to 20 images), or --method own",
+    "given": "other poses, or --method auto to solve the cameras from the photos",
 }
 
 
@@ -350,6 +363,14 @@ def write_depth_maps(folder: Path, result: DenseResult, image_dir: Path) -> None
         cv2.imwrite(str(folder / f"{name}.png"), np.concatenate([photo, coloured], axis=1))
 
 
+def _forget_hybrid(run: RunFolder, ideal: Reconstruction) -> None:
+    """After a hybrid run in the same folder: its section, and the sparse count and reprojection
+    of its points, give way to the export's."""
+    if run.summary().get("hybrid"):
+        run.update_summary(hybrid=None, counts={"sparse_points": len(ideal.points3D)},
+                           metrics={"reprojection": reprojection_stats(ideal.reprojection_errors())})  # fmt: skip
+
+
 def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progress: bool = True) -> DenseCloud | None:
     """The dense cloud in ``dense/points.ply`` (the depth maps in ``dense/depth/``), also written as
     the splats' start (``points3D.ply``): the method's own when it made one (pointmaps), else
@@ -381,6 +402,7 @@ def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progres
                 shutil.rmtree(run.dense, ignore_errors=True)
                 write_init_cloud(run.root, splat_init_cloud(ideal))
             run.update_summary(dense={"failed": str(exc)})
+            _forget_hybrid(run, ideal)
             run.mark_done("dense", params, after)
             return None
         cloud, counts, dropped = result.cloud, result.counts, result.dropped
@@ -397,8 +419,70 @@ def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progres
         "counts": counts, "dropped_images": dropped, "failed": None, "images": {} if result is None else result.images,
         "source": "the method's cloud" if ideal.dense is not None else f"multi-view stereo ({cfg.method})"},
         counts={"dense_points": len(cloud)})  # fmt: skip
+    _forget_hybrid(run, ideal)
     log.info("dense: %d points", len(cloud))
     return cloud
+
+
+def _pointmap_cloud(run: RunFolder, ideal: Reconstruction, cfg: PointmapConfig, progress: bool) -> DenseCloud | None:
+    """The pointmap pipeline's cloud of the exported images, in the exported cameras' frame (for
+    cameras from another method); None, with a warning, when that pipeline fails."""
+    names = sorted(im.name for im in ideal.images.values())
+    focals = {float(np.mean(c.focal)) for c in ideal.cameras.values()}
+    try:
+        result = run_pointmaps([read_image(run.images / n) for n in names], names,
+                               replace(cfg, focal=focals.pop() if len(focals) == 1 else None), None, progress)  # fmt: skip
+        return into_frame(result.reconstruction, ideal)
+    except WildsplatError as exc:
+        log.warning("hybrid: no pointmap cloud to merge (%s)", exc)
+        return None
+
+
+def stage_hybrid(run: RunFolder, ideal: Reconstruction, cfg: HybridConfig, dense: DenseConfig, pointmap: PointmapConfig,
+                 progress: bool = True) -> Reconstruction:  # fmt: skip
+    """The hybrid method as the dense stage (``hybrid.hybrid_cloud``): the exported cameras with the
+    points triangulated at them in ``dense/sparse/`` (``sparse/0`` stays the export's, which a
+    later run without the hybrid reuses), the stereo's depth maps in ``dense/depth/``, the merged
+    cloud (or, when it breaks, the pointmap cloud alone) in ``dense/points.ply`` and as the
+    splats' start. The pointmap cloud is the camera method's own, or the pointmap pipeline's run
+    on the exported images. Returns the exported model with the points and the merged cloud."""
+    params = {"hybrid": cfg, "dense": dense, "method_cloud": ideal.dense is not None,
+              "pointmap": None if ideal.dense is not None else pointmap}  # fmt: skip
+    after = ["export", *(["masks"] if run.masks.is_dir() else [])]
+    if run.is_done("dense", params, [run.dense_ply, run.ply, run.dense / "sparse"], after):
+        log.info("hybrid: reusing the finished stage")
+        rec = read_model(run.dense / "sparse")
+        rec.dense = read_cloud(run.dense_ply)
+        return rec
+    t0 = time.perf_counter()
+    cloud = ideal.dense if ideal.dense is not None else _pointmap_cloud(run, ideal, pointmap, progress)
+    masks = load_masks(ideal, run.masks)[0] if run.masks.is_dir() else None
+    result = hybrid_cloud(ideal, run.images, cloud, cfg, dense, masks, progress)
+    rec = result.reconstruction
+    assert rec.dense is not None
+    with run.writing(run.dense, run.ply, run.sparse / "points3D.ply"):
+        shutil.rmtree(run.dense, ignore_errors=True)
+        with atomic_dir(run.dense) as tmp:
+            write_cloud(tmp / "points.ply", rec.dense)
+            write_model(replace(rec, dense=None), tmp / "sparse")
+            if result.stereo is not None:
+                write_depth_maps(tmp / "depth", result.stereo, run.images)
+        write_init_cloud(run.root, rec.dense)
+    run.mark_done("dense", params, after)
+    stereo = result.stereo
+    source = "the pointmap cloud alone (the hybrid fell back)" if result.fallback else "hybrid: stereo + pointmap cloud"
+    run.update_summary(
+        timings={"hybrid": time.perf_counter() - t0, **{f"hybrid.{k}": v for k, v in result.timings.items()}},
+        hybrid={"counts": result.counts, "fallback": result.fallback, "icp": None if result.icp is None else result.icp.as_dict(),
+                "triangulations": result.triangulations},
+        dense={"counts": result.counts, "failed": None, "dropped_images": {} if stereo is None else stereo.dropped,
+               "images": {} if stereo is None else stereo.images, "source": source},
+        counts={"dense_points": len(rec.dense), "sparse_points": len(rec.points3D), "mean_track_length": rec.mean_track_length()},
+        metrics={"reprojection": reprojection_stats(rec.reprojection_errors())},
+    )  # fmt: skip
+    log.info("hybrid: %d points triangulated, %d in the merged cloud%s", len(rec.points3D), len(rec.dense),
+             f" (fell back: {result.fallback})" if result.fallback else "")  # fmt: skip
+    return rec
 
 
 def clean_mask_folder(run: RunFolder, masks: str | None) -> Path | None:
@@ -579,7 +663,10 @@ def run_pipeline(
         cloud_stage = "export"
         if cfg.runs("dense"):
             with recording_warnings(run, "dense"):
-                if stage_dense(run, ideal, cfg.dense, progress) is not None:
+                if cfg.hybrid is not None:
+                    ideal = stage_hybrid(run, ideal, cfg.hybrid, cfg.dense, cfg.cameras.pointmap, progress)
+                    cloud_stage = "dense"
+                elif stage_dense(run, ideal, cfg.dense, progress) is not None:
                     cloud_stage = "dense"
         if cfg.runs("clean"):
             with recording_warnings(run, "clean"):

@@ -185,6 +185,19 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
             rows.append(["of those, agreed by enough other views (mean)", f"{np.mean([i['agreement'] for i in per_image]):.1%}"])
         rows += [[f"left out: {name}", why] for name, why in dense.get("dropped_images", {}).items()]
         tables.append(("Dense cloud", ["quantity", "value"], rows))
+    hybrid = summary.get("hybrid")
+    if hybrid:
+        rows = [["fell back to the pointmap cloud", hybrid["fallback"] or "no"]]
+        for name, t in hybrid["triangulations"].items():
+            used = " (used)" if t.get("used") else " (for comparison)"
+            rows.append([f"triangulator {name}{used}", t["error"] if "error" in t else
+                         f"{t['points']} points seen by {t['images_observing']} of {t['images']} images, "
+                         f"mean reprojection {_fmt(t['reprojection_px_mean'])} px"])  # fmt: skip
+        icp = hybrid.get("icp")
+        if icp:
+            rows.append(["ICP of the pointmap cloud", f"covers {icp['overlap']:.1%} of the stereo cloud, {icp['fitness']:.1%} "
+                         f"of it matched, scale {icp['scale']:.4f}, {icp['rotation_deg']:.3f} deg"])  # fmt: skip
+        tables.append(("Hybrid method", ["quantity", "value"], rows))
     clean = summary.get("clean", {}).get("counts")
     if clean:
         rows = [[stage, str(points), f"{removed:.2f}%"] for stage, points, removed in removal_table(clean)]

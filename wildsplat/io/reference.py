@@ -28,7 +28,7 @@ def sorted_image_names(folder: str | Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def _image_size(folder: Path, name: str) -> tuple[int, int]:
+def image_size(folder: Path, name: str) -> tuple[int, int]:
     from PIL import Image as PILImage
 
     with PILImage.open(folder / name) as img:
@@ -73,7 +73,7 @@ def read_idr_cameras(
         fx, fy = K[0, 0] * scale, K[1, 1] * scale
         cx = (K[0, 2] + OPENCV_TO_COLMAP_PIXEL - crop[0]) * scale
         cy = (K[1, 2] + OPENCV_TO_COLMAP_PIXEL - crop[1]) * scale
-        w, h = _image_size(image_dir, names[i])
+        w, h = image_size(image_dir, names[i])
         rec.cameras[i + 1] = Camera(i + 1, "PINHOLE", w, h, np.array([fx, fy, cx, cy]))
         rec.images[i + 1] = Image.from_Rt(i + 1, names[i], i + 1, R, -R @ center)
     return rec
@@ -104,7 +104,7 @@ def read_llff_poses(path: str | Path, image_dir: str | Path) -> Reconstruction:
         c2w = np.eye(4)
         c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = m[:, 1], m[:, 0], -m[:, 2], m[:, 3]
         w2c = np.linalg.inv(c2w)
-        w, h = _image_size(image_dir, names[i])
+        w, h = image_size(image_dir, names[i])
         f = f0 * w / w0
         rec.cameras[i + 1] = Camera(i + 1, "SIMPLE_PINHOLE", w, h, np.array([f, w / 2, h / 2]))
         rec.images[i + 1] = Image.from_Rt(i + 1, names[i], i + 1, w2c[:3, :3], w2c[:3, 3])

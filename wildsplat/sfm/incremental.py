@@ -457,6 +457,21 @@ class IncrementalMapper:
             self.cfg = cfg
         return self._model()
 
+    def triangulate_given(self, R: Array, t: Array) -> Model:
+        """Every image at the given poses, which stay: every track triangulated and filtered, the
+        observations it rejected given back where they fit the points, and what they free
+        triangulated again."""
+        self._reset()
+        self.registered[:] = True
+        self.order = list(range(len(self.features)))
+        self.R[:], self.t[:] = R, t
+        self._retriangulate()
+        self._filter()
+        self._complete_tracks()
+        self._retriangulate()
+        self._filter()
+        return self._model()
+
     def _reregister(self) -> int:
         """PnP of every image against the tracks the other images triangulate, kept where it
         finds clearly more inliers than the image's current pose: a pose that starts far off
@@ -550,6 +565,8 @@ def to_reconstruction(model: Model, features: list[Features], tracks: Tracks, ca
     errors: dict[int, list[float]] = {}
     for im in rec.images.values():
         has = im.point3D_ids >= 0
+        if not has.any():  # an image at a given pose may see no point
+            continue
         xy, _ = im.project(rec.cameras[im.camera_id], np.stack([rec.points3D[int(p)].xyz for p in im.point3D_ids[has]]))
         for pid, e in zip(im.point3D_ids[has], np.linalg.norm(xy - im.keypoints[has], axis=1), strict=True):
             errors.setdefault(int(pid), []).append(float(e))

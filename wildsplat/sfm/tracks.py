@@ -70,3 +70,56 @@ def build_tracks(num_keypoints: list[int], geometries: dict[Pair, TwoView]) -> T
     track = np.repeat(np.arange(len(counts)), counts)
     start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     return Tracks(image, node - offset[image], track, start, num_conflicting)
+
+
+def consistent_tracks(
+    num_keypoints: list[int], geometries: dict[Pair, TwoView], costs: dict[Pair, NDArray[np.float64]]
+) -> Tracks:
+    """Tracks from matches joined best first (lowest ``costs``, one per match of each pair), where
+    a match that would put two keypoints of one image into a track is left out instead of
+    dropping the track's observations there (``build_tracks``): many matches per keypoint, as
+    pose-guided matching finds, chain into large conflicting components that would lose most
+    of their observations. ``num_conflicting`` counts the matches left out."""
+    offset = np.concatenate([[0], np.cumsum(num_keypoints)]).astype(np.int64)
+    pairs = list(geometries)
+    if not pairs:
+        empty = np.zeros(0, np.int64)
+        return Tracks(empty, empty, empty, np.zeros(1, np.int64), 0)
+    a = np.concatenate([offset[i] + geometries[(i, j)].matches[:, 0] for i, j in pairs])
+    b = np.concatenate([offset[j] + geometries[(i, j)].matches[:, 1] for i, j in pairs])
+    order = np.argsort(np.concatenate([costs[p] for p in pairs]), kind="stable")
+    parent: dict[int, int] = {}
+    images: dict[int, set[int]] = {}
+
+    def root(x: int) -> int:
+        while parent.get(x, x) != x:
+            parent[x] = parent.get(parent[x], parent[x])
+            x = parent[x]
+        return x
+
+    image_of = np.searchsorted(offset, np.arange(int(offset[-1])), side="right") - 1
+    refused = 0
+    for k in order:
+        u, v = int(a[k]), int(b[k])
+        ru, rv = root(u), root(v)
+        if ru == rv:
+            continue
+        iu, iv = images.get(ru, {int(image_of[u])}), images.get(rv, {int(image_of[v])})
+        if iu & iv:
+            refused += 1
+            continue
+        if len(iu) < len(iv):
+            ru, rv, iu, iv = rv, ru, iv, iu
+        parent.setdefault(ru, ru)
+        parent[rv] = ru
+        images[ru] = iu | iv
+        images.pop(rv, None)
+    node = np.array(sorted(parent), np.int64)
+    comp = np.array([root(int(x)) for x in node], np.int64)
+    order2 = np.lexsort((image_of[node], comp))
+    node, comp = node[order2], comp[order2]
+    _, counts = np.unique(comp, return_counts=True)
+    image = image_of[node]
+    track = np.repeat(np.arange(len(counts)), counts)
+    start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return Tracks(image, node - offset[image], track, start, refused)

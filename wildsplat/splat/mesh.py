@@ -57,12 +57,13 @@ class Mesh:
         return t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
 
 
-def open3d() -> Any:
+def open3d(purpose: str = "mesh extraction") -> Any:
+    """The Open3D module, or a one-line error that says what ``purpose`` needs it for."""
     try:
         import open3d as o3d
     except ImportError as exc:
         hint = "; it needs the system's libusb-1.0 (Debian: apt install libusb-1.0-0)" if "libusb" in str(exc) else ""
-        raise WildsplatError(f"mesh extraction needs Open3D: pip install 'wildsplat[mesh]' ({exc}{hint})") from None
+        raise WildsplatError(f"{purpose} needs Open3D: pip install 'wildsplat[mesh]' ({exc}{hint})") from None
     return o3d
 
 
