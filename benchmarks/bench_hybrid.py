@@ -1,18 +1,22 @@
 """The hybrid method on dtu24's 10 evenly spaced views: its stages at the pointmap poses and at the
 ground-truth poses, and how it breaks as the poses get worse.
 
-    .venv/bin/python benchmarks/bench_hybrid.py [--out /tmp/wildsplat-bench-hybrid] [--only stages,curve,refine,sceaux]
+    .venv/bin/python benchmarks/bench_hybrid.py [--out /tmp/wildsplat-bench-hybrid] [--only stages,verified,curve,refine,sceaux]
 
 stages: ``hybrid.hybrid_cloud`` (both triangulators on the same guided matches, our stereo,
 the ICP and the merge) at the poses of the pointmap pipeline (``run_pointmaps``, focal
 estimated, as ``wildsplat hybrid`` runs it) and at the ground-truth poses, with the pointmap
 cloud brought into their frame.
 
+verified: both triangulators at the ground-truth poses on matches that do not use them (ours:
+ASIFT, ratio test, MAGSAC; COLMAP's: its SIFT, exhaustive matching and two-view geometry).
+
 curve: the ground-truth poses with noise: each camera turned by ``deg`` degrees about a random
 axis and its centre moved by ``deg`` (in radians) times its distance to the point the cameras
 look at, in a random direction (the same angle seen from the object); 3 seeds per level.
-Triangulated points (both triangulators), stereo points, the merged cloud, whether it fell
-back, and the clouds' accuracy: the median distance from their points to the stereo cloud at
+Triangulated points (both triangulators), stereo points and the stereo's agreement (the mean
+share of an image's depths that other views agree with, ``hybrid.agreement``), the merged cloud,
+whether it fell back, and the clouds' accuracy: the median distance from their points to the stereo cloud at
 the ground-truth poses, in % of that cloud's extent (``hybrid.extent``). A plot goes to
 ``docs/images/hybrid_fragility.png``.
 
@@ -39,7 +43,7 @@ from scipy.spatial import cKDTree
 
 from wildsplat.cameras import CamerasConfig
 from wildsplat.dense import DenseConfig
-from wildsplat.hybrid import HybridConfig, extent, hybrid_cloud, into_frame
+from wildsplat.hybrid import HybridConfig, agreement, extent, hybrid_cloud, into_frame
 from wildsplat.io.reference import read_reference
 from wildsplat.masks import convergence
 from wildsplat.metrics import pose_metrics
@@ -125,8 +129,8 @@ def stages(out: Path) -> dict[str, object]:
     pm = _pointmaps(image_dir, sel, out)
     rows: dict[str, object] = {}
     print("| poses | ATE (% diam.) | rot. err. (deg) | pointmap cloud | triangulated, own | triangulated, COLMAP | stereo "
-          "| aligned | merged | ICP overlap / scale | time (s) |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| stereo agreement | aligned | merged | ICP overlap / scale | time (s) |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for label, poses in (("pointmap", pm), ("ground truth", gt)):
         t0 = time.perf_counter()
         result = hybrid_cloud(poses, image_dir, into_frame(pm, poses), HybridConfig(), DENSE, progress=False)
@@ -134,7 +138,8 @@ def stages(out: Path) -> dict[str, object]:
         m = pose_metrics(poses, gt)
         c, icp = result.counts, result.icp
         print(f"| {label} | {m.ate_rmse_pct:.3f}% | {m.rot_error_mean_deg:.2f} | {c['pointmap_cloud']:,} | "
-              f"{c['triangulated_own']:,} | {c['triangulated_colmap']:,} | {c['stereo'] or 0:,} | {c['aligned'] or 0:,} | "
+              f"{c['triangulated_own']:,} | {c['triangulated_colmap']:,} | {c['stereo'] or 0:,} | "
+              f"{'-' if result.stereo is None else f'{agreement(result.stereo):.2f}'} | {c['aligned'] or 0:,} | "
               f"{c['merged']:,} | {'-' if icp is None else f'{icp.overlap:.3f} / {icp.transform.scale:.4f}'} | {seconds:.0f} |",
               flush=True)  # fmt: skip
         rows[label] = {**_row(result), "ate_pct": m.ate_rmse_pct, "rot_deg": m.rot_error_mean_deg, "seconds": seconds}
@@ -153,9 +158,9 @@ def curve(out: Path) -> dict[str, object]:
     ref_cloud = read_cloud(out / "reference_stereo.ply")
     tree, size = cKDTree(np.asarray(ref_cloud.xyz, np.float64)), extent(ref_cloud.xyz)
     rows = []
-    print("| noise (deg) | seed | rot. err. (deg) | triangulated, own | triangulated, COLMAP | stereo | merged | fell back "
-          "| stereo accuracy (% extent) | merged accuracy (% extent) | time (s) |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| noise (deg) | seed | rot. err. (deg) | triangulated, own | triangulated, COLMAP | stereo | stereo agreement "
+          "| merged | fell back | stereo accuracy (% extent) | merged accuracy (% extent) | time (s) |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for deg in LEVELS:
         for seed in SEEDS if deg else SEEDS[:1]:
             poses = perturb(gt, deg, seed)
@@ -165,12 +170,13 @@ def curve(out: Path) -> dict[str, object]:
             c = result.counts
             stereo = None if result.stereo is None else result.stereo.cloud
             row = {"deg": deg, "seed": seed, "rot_deg": pose_metrics(poses, gt).rot_error_mean_deg, **_row(result),
+                   "agreement": None if result.stereo is None else agreement(result.stereo),
                    "stereo_accuracy_pct": accuracy(stereo, tree, size),
                    "merged_accuracy_pct": accuracy(result.reconstruction.dense, tree, size), "seconds": seconds}  # fmt: skip
             rows.append(row)
             fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
             print(f"| {deg:g} | {seed} | {row['rot_deg']:.2f} | {c['triangulated_own']:,} | {c['triangulated_colmap']:,} | "
-                  f"{c['stereo'] or 0:,} | {c['merged']:,} | {'yes' if result.fallback else 'no'} | "
+                  f"{c['stereo'] or 0:,} | {fmt(row['agreement'])} | {c['merged']:,} | {'yes' if result.fallback else 'no'} | "
                   f"{fmt(row['stereo_accuracy_pct'])} | {fmt(row['merged_accuracy_pct'])} | {seconds:.0f} |",
                   flush=True)  # fmt: skip
     return {"rows": rows}
@@ -195,6 +201,21 @@ def refine(out: Path) -> dict[str, object]:
             print(f"| {deg:g} | {seed} | {before.rot_error_mean_deg:.2f} | {after.rot_error_mean_deg:.2f} | "
                   f"{after.ate_rmse_pct:.3f}% | {result.counts['points']:,} | {seconds:.1f} |", flush=True)  # fmt: skip
     return {"rows": rows}
+
+
+def verified(out: Path) -> dict[str, object]:
+    """Both triangulators at the true poses on matches that do not use them."""
+    image_dir, _, gt = dtu10()
+    rows: dict[str, object] = {}
+    print("| triangulator (verified matching) | matches | points | images observing | reprojection mean (px) |")
+    print("|---|---|---|---|---|")
+    for name in ("own", "colmap"):
+        result = triangulate(gt, image_dir, TriangulateConfig(triangulator=name, matching="verified"), False)  # type: ignore[arg-type]
+        c = result.counts
+        print(f"| {name} | {c.get('matches', '-')} | {c['points']:,} | {c['images_observing']} | {c['reprojection_px_mean']} |",
+              flush=True)  # fmt: skip
+        rows[name] = c
+    return rows
 
 
 def sceaux(out: Path) -> dict[str, object]:
@@ -233,7 +254,8 @@ def plot(curve_rows: list[dict[str, object]], refine_rows: list[dict[str, object
         by: dict[float, list[float]] = {}
         for r in rows:
             v = key(r) if callable(key) else r[key]  # type: ignore[index]
-            by.setdefault(float(r["deg"]), []).append(np.nan if v is None else float(v))  # type: ignore[arg-type]
+            # Both axes are logarithmic: a zero (the reference against itself, no stereo) is not drawn.
+            by.setdefault(float(r["deg"]), []).append(np.nan if not v else float(v))  # type: ignore[arg-type]
         xs = sorted(by)
         return [max(x, 0.03) for x in xs], [float(np.nanmean(by[x])) if not np.all(np.isnan(by[x])) else np.nan for x in xs]
 
@@ -243,7 +265,7 @@ def plot(curve_rows: list[dict[str, object]], refine_rows: list[dict[str, object
         a.plot(*series(curve_rows, key), marker="o", label=label)
     a.axhline(HybridConfig().min_points, color="grey", ls="--", lw=1, label="fallback below")
     if pointmap_rot is not None:
-        a.axvline(pointmap_rot, color="black", ls=":", lw=1, label="pointmap poses' rot. error")
+        a.axvline(pointmap_rot, color="black", ls=":", lw=1, label="pointmap poses' error vs the reference")
     a.set(xscale="log", yscale="log", xlabel="pose noise (deg; 0 drawn at 0.03)", ylabel="points (mean of 3 seeds)",
           title="dtu24, 10 views: points vs pose noise")  # fmt: skip
     a.legend(fontsize=7)
@@ -261,13 +283,13 @@ def plot(curve_rows: list[dict[str, object]], refine_rows: list[dict[str, object
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", type=Path, default=Path("/tmp/wildsplat-bench-hybrid"))
-    parser.add_argument("--only", default="stages,curve,refine,sceaux")
+    parser.add_argument("--only", default="stages,verified,curve,refine,sceaux")
     args = parser.parse_args()
     only = args.only.split(",")
     args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
-    for name, fn in (("stages", stages), ("curve", curve), ("refine", refine), ("sceaux", sceaux)):
+    for name, fn in (("stages", stages), ("verified", verified), ("curve", curve), ("refine", refine), ("sceaux", sceaux)):
         if name in only:
             print(f"\n## {name}", flush=True)
             results[name] = fn(args.out)

@@ -134,7 +134,12 @@ def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys, monkeypatch):
     _one_line_error(capsys, ["run", str(tmp_path / "junk.txt"), "-o", str(out), "--quiet"], "neither a folder")
     assert not out.exists()
     _one_line_error(capsys, ["eval", str(tmp_path), "--reference", str(tmp_path / "r.json")], "no sparse/0")
-    _one_line_error(capsys, ["hybrid"], "not available")
+    _one_line_error(capsys, ["hybrid"], "Missing from wildsplat hybrid")
+    _one_line_error(capsys, ["triangulate", str(tmp_path), "--poses", str(tmp_path / "none"), "-o", str(out)], "do not exist")
+    _one_line_error(capsys, ["hybrid", str(tmp_path), "-o", str(out), "--poses", str(tmp_path / "none")], "do not exist")
+    _one_line_error(capsys, ["triangulate", str(tmp_path), "--poses", str(tmp_path), "-o", str(out), "--triangulator", "colmap",
+                             "--refine-poses"], "use triangulator 'own'")  # fmt: skip
+    assert not out.exists()
     monkeypatch.delenv("WILDSPLAT_DUST3R_CHECKPOINT", raising=False)
     _one_line_error(capsys, ["pointmap", str(tmp_path), "-o", str(out), "--source", "dust3r", "--quiet"], "needs its weights")
     _one_line_error(capsys, ["train", str(tmp_path), "--model", "2dgs"], "is not a wildsplat run folder")

@@ -30,6 +30,16 @@ def _subset(scene: SyntheticScene, count: int) -> Reconstruction:
     return rec.without_images(names[count:])
 
 
+def _turned(rec: Reconstruction, deg: float, seed: int) -> Reconstruction:
+    """``rec`` with every camera turned in place by ``deg`` degrees about a random axis."""
+    rng = np.random.default_rng(seed)
+    out = Reconstruction(dict(rec.cameras))
+    for iid, im in rec.images.items():
+        turn = rotation_about_axis(rng.normal(size=3), np.radians(deg))
+        out.images[iid] = Image.from_Rt(iid, im.name, im.camera_id, turn @ im.R, im.tvec)
+    return out
+
+
 def open3d_or_skip() -> None:
     try:
         open3d()
@@ -97,11 +107,7 @@ def test_triangulation_at_the_true_poses_lies_on_the_surfaces(scene: SyntheticSc
 
 def test_refine_poses_brings_perturbed_poses_back(scene: SyntheticScene, scene_dir: Path) -> None:
     rec = _subset(scene, 5)
-    rng = np.random.default_rng(3)
-    noisy = Reconstruction(dict(rec.cameras))
-    for iid, im in rec.images.items():
-        turn = rotation_about_axis(rng.normal(size=3), np.radians(0.5))
-        noisy.images[iid] = Image.from_Rt(iid, im.name, im.camera_id, turn @ im.R, im.tvec)
+    noisy = _turned(rec, 0.5, 3)
     cfg = replace(FAST, refine_poses=True, epipolar_max=12.0)
     out = triangulate(noisy, scene_dir / "images", cfg, progress=False).reconstruction
     from wildsplat.metrics import pose_metrics
@@ -170,11 +176,7 @@ def test_hybrid_at_poses_a_degree_off_falls_back_because_the_stereo_disagrees(sc
     views, which must agree within a pixel, no longer do: the pointmap cloud is kept alone."""
     open3d_or_skip()
     rec = _subset(scene, 5)
-    rng = np.random.default_rng(0)
-    noisy = Reconstruction(dict(rec.cameras))
-    for iid, im in rec.images.items():
-        turn = rotation_about_axis(rng.normal(size=3), np.radians(1.0))
-        noisy.images[iid] = Image.from_Rt(iid, im.name, im.camera_id, turn @ im.R, im.tvec)
+    noisy = _turned(rec, 1.0, 0)
     xyz = scene.sample_surface(5_000).astype(np.float32)
     pointmap = DenseCloud(xyz, np.zeros((len(xyz), 3), np.uint8))
     cfg = HybridConfig(triangulate=replace(FAST, epipolar_max=12.0), compare=False, min_points=100)

@@ -16,10 +16,10 @@ pointmap alignment (or our SfM, or any run folder) and the chain is:
 
 It breaks where the poses are off: guided matching then finds few or wrong matches, few points
 triangulate, and the stereo, whose views must agree within a pixel, fuses little and that
-wrong. Too few points (``min_points``), too few images that see any (``min_view_fraction``) or
-a stereo whose views barely agree (``min_agreement``) make it fall back to the pointmap cloud
-alone, with the reason in the result; a pointmap cloud that does not cover the stereo cloud after the ICP
-is left out of the merge.
+wrong. Too few points (``min_points``), too few images that see any (``min_view_fraction``), or
+a stereo whose views barely agree (``min_agreement``) and that the pointmap cloud does not cover
+(``min_overlap``) make it fall back to the pointmap cloud alone, with the reason in the result;
+a pointmap cloud that does not cover a stereo whose views agree is left out of the merge.
 """
 
 from __future__ import annotations
@@ -57,10 +57,11 @@ class HybridConfig:
     """So do fewer images than this share that observe any triangulated point."""
     min_agreement: float = 0.15
     """So does a stereo whose views agree on less than this mean share of an image's depths
-    (``DenseResult.images`` ``agreement``): its views must agree within 1 px, which poses that
-    disagree with each other leave nothing to agree on. dtu24, 10 views: 0.39 at the true poses,
-    0.43 at the pointmap poses, 0.10, 0.03 and 0.02 with 0.1, 0.5 and 2 degrees of noise on the true
-    poses (docs/BENCHMARKS.md)."""
+    (``agreement``) when the pointmap cloud does not cover it either (``min_overlap``): its views
+    must agree within 1 px, which poses that disagree with each other leave nothing to agree on.
+    Where the pointmap cloud still covers the stereo, the two are merged. dtu24, 10 views: 0.39 at
+    the true poses, 0.41 at the pointmap poses, 0.10 and 0.03 with 0.1 and 0.5 degrees of noise on
+    the true poses (docs/BENCHMARKS.md)."""
     icp_coarse: float = 0.02
     """Correspondence distance of the scaled point-to-point ICP, as a share of the target cloud's
     extent (the 90th percentile distance from its median point)."""
@@ -71,8 +72,8 @@ class HybridConfig:
     """Both clouds are voxel-downsampled to about this many points for the ICP."""
     min_overlap: float = 0.5
     """The pointmap cloud is merged only when the aligned cloud covers this share of the target
-    (``Icp.overlap``; dtu24, 10 views at the pointmap poses: 0.997); below, the clouds do not
-    describe the same surface."""
+    (``Icp.overlap``; dtu24, 10 views: 0.995 at the pointmap poses); below, the clouds do not
+    describe the same surface, and the one whose views disagree is dropped (``min_agreement``)."""
     max_points: int = 2_000_000
     """The merged cloud is voxel-downsampled to about this many points."""
 
@@ -277,17 +278,10 @@ def hybrid_cloud(
         except WildsplatError as exc:
             log.warning("hybrid: the stereo along the poses failed (%s); the triangulated points stand in for it", exc)
         timings["stereo"] = time.perf_counter() - t0
-    if stereo is not None and pointmap is not None:
-        why = disagreement(stereo, cfg)
-    if why is not None:
-        assert pointmap is not None
-        log.warning("hybrid: %s; the cloud is the pointmap cloud alone", why)
-        counts["merged"] = len(pointmap)
-        return HybridResult(replace(points, dense=pointmap), counts, why, None, report, stereo, timings)
-    target = stereo.cloud if stereo is not None else sparse_cloud(points)
     match: Icp | None = None
+    target = stereo.cloud if stereo is not None else sparse_cloud(points)
     merged = target
-    if pointmap is not None:
+    if why is None and pointmap is not None:
         t0 = time.perf_counter()
         match = icp(pointmap, target, cfg)
         timings["icp"] = time.perf_counter() - t0
@@ -298,8 +292,15 @@ def hybrid_cloud(
             t0 = time.perf_counter()
             merged = merge(transformed(pointmap, match.transform), target, spacing(target.xyz), cfg.max_points)
             timings["merge"] = time.perf_counter() - t0
+        elif stereo is not None and (why := disagreement(stereo, cfg)) is not None:
+            why += f", and the pointmap cloud covers only {match.overlap:.0%} of the stereo cloud"
         else:
             log.warning("hybrid: the pointmap cloud does not cover the stereo cloud (%.0f%% of it after the ICP, %.0f%% "
                         "needed): left out", 100 * match.overlap, 100 * cfg.min_overlap)  # fmt: skip
+    if why is not None:
+        assert pointmap is not None
+        log.warning("hybrid: %s; the cloud is the pointmap cloud alone", why)
+        counts["merged"] = len(pointmap)
+        return HybridResult(replace(points, dense=pointmap), counts, why, match, report, stereo, timings)
     counts["merged"] = len(merged)
     return HybridResult(replace(points, dense=merged), counts, None, match, report, stereo, timings)

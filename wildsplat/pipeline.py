@@ -28,7 +28,7 @@ from wildsplat.clean import CleanConfig, CleanResult, Mask, clean_cloud, load_ma
 from wildsplat.dense import DenseConfig, DenseResult, dense_cloud
 from wildsplat.errors import ResultKept, WildsplatError, check_range
 from wildsplat.export import ExportConfig, export, splat_init_cloud, write_init_cloud
-from wildsplat.hybrid import HybridConfig, hybrid_cloud, into_frame
+from wildsplat.hybrid import HybridConfig, agreement, hybrid_cloud, into_frame
 from wildsplat.ingest import VIDEO_SUFFIXES, IngestConfig, IngestResult, ingest, load_ingest
 from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import read_model, write_model
@@ -474,7 +474,8 @@ def stage_hybrid(run: RunFolder, ideal: Reconstruction, cfg: HybridConfig, dense
     run.update_summary(
         timings={"hybrid": time.perf_counter() - t0, **{f"hybrid.{k}": v for k, v in result.timings.items()}},
         hybrid={"counts": result.counts, "fallback": result.fallback, "icp": None if result.icp is None else result.icp.as_dict(),
-                "triangulations": result.triangulations},
+                "triangulations": result.triangulations, "stereo_agreement": None if stereo is None else agreement(stereo),
+                "min_agreement": cfg.min_agreement},
         dense={"counts": result.counts, "failed": None, "dropped_images": {} if stereo is None else stereo.dropped,
                "images": {} if stereo is None else stereo.images, "source": source},
         counts={"dense_points": len(rec.dense), "sparse_points": len(rec.points3D), "mean_track_length": rec.mean_track_length()},

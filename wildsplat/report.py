@@ -193,6 +193,11 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
             rows.append([f"triangulator {name}{used}", t["error"] if "error" in t else
                          f"{t['points']} points seen by {t['images_observing']} of {t['images']} images, "
                          f"mean reprojection {_fmt(t['reprojection_px_mean'])} px"])  # fmt: skip
+        if hybrid.get("stereo_agreement") is not None:
+            # Where these poses sit on the fragility curve of docs/BENCHMARKS.md (dtu24, 10 views).
+            rows.append(["stereo: depths that other views agree with (mean)",
+                         f"{hybrid['stereo_agreement']:.1%} (falls back below {hybrid['min_agreement']:.0%}; dtu24, 10 views: "
+                         "39% at the true poses, 10% with 0.1 deg of noise on them, 3% with 0.5 deg)"])  # fmt: skip
         icp = hybrid.get("icp")
         if icp:
             rows.append(["ICP of the pointmap cloud", f"covers {icp['overlap']:.1%} of the stereo cloud, {icp['fitness']:.1%} "

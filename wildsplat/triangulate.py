@@ -6,25 +6,27 @@ A user with poses from elsewhere (a phone's AR session, a robot, a calibrated ri
 pointmap pipeline's alignment) needs points for them: for the splats to start from, for the
 multi-view stereo's depth ranges and source views. Two triangulators, the same thresholds:
 
-- ``own``: SIFT (RootSIFT), matches, our tracks and our multi-view triangulation with its
-  outlier filter and track completion (``IncrementalMapper.triangulate_given``).
-- ``colmap``: pycolmap's SIFT, exhaustive matching and ``triangulate_points`` with the given
-  poses (COLMAP's point triangulator: its track building, merging and filtering).
+- ``own``: our tracks and multi-view triangulation with its outlier filter and track
+  completion (``IncrementalMapper.triangulate_given``).
+- ``colmap``: pycolmap's ``triangulate_points`` at the given poses (COLMAP's point triangulator:
+  its track building, merging and filtering).
 
-Matches come either from the images alone (``verified``: ratio test and a RANSAC fundamental
-matrix, COLMAP's default two-view geometry for ``colmap``) or from the poses (``guided``: the
+Matches (``match_images``) come either from the images alone (``verified``: the ratio test and a
+RANSAC fundamental matrix; for ``colmap``, COLMAP's own SIFT, exhaustive matching and two-view
+geometry) or from the poses (``guided``, our SIFT or ASIFT features for both triangulators: the
 ratio test among the candidates that lie within ``epipolar_max`` pixels of each other's
 epipolar lines, as COLMAP's guided matching does with an estimated geometry). Views far apart
-share few matches that survive a global ratio test (dtu24, 10 of 49 views: 777 for COLMAP
-over all 45 pairs), while the known epipolar lines leave a handful of candidates per keypoint.
-Guided matching trusts the poses: with poses degrees off it finds the wrong matches or none,
-which is the fragility the hybrid method measures.
+share few matches that survive a ratio test over all features, while the known epipolar lines
+leave a handful of candidates per keypoint (dtu24, 10 of 49 views, true poses: COLMAP's
+triangulator makes 471 points on its own matching, 4,971 on guided matches; docs/BENCHMARKS.md).
+Guided matching trusts the poses: with poses degrees off it finds wrong matches or none, which
+is the fragility the hybrid method measures.
 
 The thresholds are the relaxed ones of the sparse-view method this project starts from
 (minimum triangulation angle 0.5 degrees, maximum reprojection error 12 px): poses from a
 global alignment are pixels off, and a strict filter would throw away every point.
-``refine_poses`` lets a bundle adjustment move the poses and the focal (our triangulator; the
-outlier threshold tightens from 32 px to ``max_error`` round by round).
+``refine_poses`` lets a bundle adjustment move the poses (our triangulator; the outlier
+threshold tightens from 32 px to ``max_error`` round by round).
 """
 
 from __future__ import annotations
@@ -75,17 +77,20 @@ class TriangulateConfig:
     ratio: float = 0.7
     """Guided matching: Lowe's ratio among the candidates near the epipolar line. Stricter than
     the 0.75 over all features: a repeated texture puts wrong candidates on the line that the
-    known poses cannot tell apart (synthetic scene, 5 views: 10% of the points more than 2% of
-    the object's size off its surfaces at 0.8, under 10% at 0.7, for 15% fewer points)."""
+    known poses cannot tell apart (synthetic scene, 5 views, SIFT: the 90th percentile of the
+    points' distance to the surfaces is 20% of the object's size at 0.8 and 2.0% at 0.7, for 15%
+    fewer points)."""
     min_angle: float = 0.5
     """Points seen under a smaller triangulation angle (degrees) are dropped."""
     max_error: float = 12.0
     """Observations that reproject worse than this (pixels) are dropped."""
     features: Literal["auto", "sift", "asift"] = "auto"
-    """Our triangulator's features: ``auto`` takes ASIFT up to ``FeatureConfig.asift_max_images``
-    images (as our SfM does: few views lie far apart), SIFT beyond."""
+    """Our features (guided matching for both triangulators, verified matching for ours):
+    ``auto`` takes ASIFT up to ``FeatureConfig.asift_max_images`` images (as our SfM does: few
+    views lie far apart), SIFT beyond."""
     refine_poses: bool = False
-    """Our triangulator: a bundle adjustment that moves the poses and the shared focal."""
+    """Our triangulator: a bundle adjustment that moves the poses (and the focal, when the images
+    share one camera)."""
     max_features: int = 8192
     """Feature budget per image."""
     num_threads: int = -1
