@@ -375,8 +375,9 @@ def hybrid(
     quiet: bool = False,
 ) -> None:
     """The hybrid method: cameras from the pointmap pipeline (or our SfM, or a given model), then points
-    triangulated and multi-view stereo along them, merged with the pointmap cloud by ICP; when too few points
-    triangulate, the pointmap cloud alone ('wildsplat run --method hybrid --until clean' with its options).
+    triangulated and multi-view stereo along them, merged with the pointmap cloud by ICP; when it breaks (too few
+    points, or stereo views that disagree), the pointmap cloud alone ('wildsplat run --method hybrid --until
+    clean' with its options).
 
     Args:
         input: A folder of images (one size) or a video file.
