@@ -6,12 +6,11 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
+from optional import open3d_or_skip
 
 from wildsplat.cli import main
-from wildsplat.errors import WildsplatError
 from wildsplat.io.colmap import read_model, write_model
 from wildsplat.io.ply import read_cloud
-from wildsplat.splat.mesh import open3d
 
 
 @pytest.fixture(scope="module")
@@ -266,10 +265,7 @@ def test_hybrid_cli_merges_the_pointmap_cloud_and_falls_back_when_too_few_points
     """``wildsplat hybrid`` on four synthetic views: pointmap poses, points triangulated by both
     triangulators, stereo, the pointmap cloud merged; with an unreachable --min-points, the
     pointmap cloud alone, and the reason in summary.json."""
-    try:
-        open3d()
-    except WildsplatError as exc:
-        pytest.skip(str(exc))
+    open3d_or_skip()
     images = _four_views(scene_dir, tmp_path)
     out = tmp_path / "hy"
     args = ["hybrid", str(images), "-o", str(out), "--focal", "420", "--features", "sift", "--until", "dense", "--quiet",

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from optional import open3d_or_skip
 
 from wildsplat.clean import budget_cloud
 from wildsplat.cli import main
@@ -141,13 +142,6 @@ def test_initial_cloud_meets_the_budget() -> None:
 def copy_run(run: Path, dest: Path) -> Path:
     shutil.copytree(run, dest, ignore=shutil.ignore_patterns("splats"))
     return dest
-
-
-def open3d_or_skip() -> None:
-    try:
-        open3d()
-    except WildsplatError as exc:
-        pytest.skip(str(exc))
 
 
 def test_2dgs_training_raises_held_out_psnr_and_writes_the_2dgs_layout(small_run: Path, tmp_path: Path) -> None:

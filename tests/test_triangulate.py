@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from optional import open3d_or_skip
 
 from wildsplat.errors import WildsplatError
 from wildsplat.geometry import Sim3, rotation_about_axis, rotation_angle_deg
@@ -16,7 +17,6 @@ from wildsplat.io.colmap import write_model
 from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
 from wildsplat.sfm.tracks import consistent_tracks
 from wildsplat.sfm.verify import TwoView
-from wildsplat.splat.mesh import open3d
 from wildsplat.synthetic import SyntheticScene
 from wildsplat.triangulate import TriangulateConfig, guided_matches, read_poses, relative_essential, triangulate
 
@@ -38,13 +38,6 @@ def _turned(rec: Reconstruction, deg: float, seed: int) -> Reconstruction:
         turn = rotation_about_axis(rng.normal(size=3), np.radians(deg))
         out.images[iid] = Image.from_Rt(iid, im.name, im.camera_id, turn @ im.R, im.tvec)
     return out
-
-
-def open3d_or_skip() -> None:
-    try:
-        open3d()
-    except WildsplatError as exc:
-        pytest.skip(str(exc))
 
 
 def test_relative_essential_holds_for_a_point_seen_by_two_cameras() -> None:

@@ -115,10 +115,7 @@ def _link_or_copy(src: Path, dst: Path) -> None:
 def splat_init_cloud(rec: Reconstruction) -> DenseCloud:
     """The dense cloud when there is one, else the sparse points; normals zero when unknown,
     because the 3DGS loader reads nx, ny, nz."""
-    if rec.dense is not None and len(rec.dense):
-        cloud = rec.dense
-    else:
-        cloud = DenseCloud(rec.points_xyz().astype(np.float32), rec.points_rgb())
+    cloud = rec.dense if rec.dense is not None and len(rec.dense) else rec.sparse_cloud()
     if cloud.normals is None:
         cloud = DenseCloud(cloud.xyz, cloud.rgb, cloud.confidence, np.zeros_like(cloud.xyz, dtype=np.float32))
     return cloud

@@ -180,10 +180,6 @@ def spacing(xyz: NDArray[np.floating], sample: int = 20_000) -> float:
     return float(np.median(d[:, 1]))
 
 
-def sparse_cloud(rec: Reconstruction) -> DenseCloud:
-    return DenseCloud(rec.points_xyz().astype(np.float32), rec.points_rgb())
-
-
 def into_frame(pointmap: Reconstruction, rec: Reconstruction) -> DenseCloud:
     """The pointmap model's cloud in ``rec``'s frame: the similarity between the two models'
     camera centres (by image name), the identity when ``rec``'s poses are the pointmap model's."""
@@ -279,7 +275,7 @@ def hybrid_cloud(
             log.warning("hybrid: the stereo along the poses failed (%s); the triangulated points stand in for it", exc)
         timings["stereo"] = time.perf_counter() - t0
     match: Icp | None = None
-    target = stereo.cloud if stereo is not None else sparse_cloud(points)
+    target = stereo.cloud if stereo is not None else points.sparse_cloud()
     merged = target
     if why is None and pointmap is not None:
         t0 = time.perf_counter()

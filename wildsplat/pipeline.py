@@ -31,7 +31,7 @@ from wildsplat.export import ExportConfig, export, splat_init_cloud, write_init_
 from wildsplat.hybrid import HybridConfig, agreement, hybrid_cloud, into_frame
 from wildsplat.ingest import VIDEO_SUFFIXES, IngestConfig, IngestResult, ingest, load_ingest
 from wildsplat.io.atomic import atomic_dir
-from wildsplat.io.colmap import read_model, write_model
+from wildsplat.io.colmap import find_model, read_model, write_model
 from wildsplat.io.ply import read_cloud, write_cloud
 from wildsplat.io.reference import read_reference
 from wildsplat.masks import TurntableConfig, geometric_masks, motion_masks
@@ -239,8 +239,7 @@ def _cameras_params(cfg: CamerasConfig) -> dict[str, Any]:
         return {"method": "auto", "config": cfg}
     if cfg.method == "given":
         assert cfg.poses is not None
-        model = cfg.poses / "sparse" / "0" if (cfg.poses / "sparse" / "0").is_dir() else cfg.poses
-        return {"method": "given", "poses": str(cfg.poses.resolve()), "files": _fingerprint(model),
+        return {"method": "given", "poses": str(cfg.poses.resolve()), "files": _fingerprint(find_model(cfg.poses) or cfg.poses),
                 "config": cfg.triangulate, "check": check}  # fmt: skip
     own = {"own": cfg.own, "colmap": cfg.colmap, "colmap-global": cfg.colmap, "pointmap": cfg.pointmap}[cfg.method]
     return {"method": cfg.method, "config": own, "check": check, "mask_features": cfg.mask_features}
@@ -363,6 +362,20 @@ def write_depth_maps(folder: Path, result: DenseResult, image_dir: Path) -> None
         cv2.imwrite(str(folder / f"{name}.png"), np.concatenate([photo, coloured], axis=1))
 
 
+def write_dense(run: RunFolder, cloud: DenseCloud, stereo: DenseResult | None, model: Reconstruction | None = None) -> None:
+    """``dense/`` afresh: the cloud (``points.ply``), the stereo's depth maps (``depth/``), a model
+    of the points the stage made (``sparse/``); the cloud is also the splats' start."""
+    with run.writing(run.dense, run.ply, run.sparse / "points3D.ply"):
+        shutil.rmtree(run.dense, ignore_errors=True)
+        with atomic_dir(run.dense) as tmp:
+            write_cloud(tmp / "points.ply", cloud)
+            if model is not None:
+                write_model(model, tmp / "sparse")
+            if stereo is not None:
+                write_depth_maps(tmp / "depth", stereo, run.images)
+        write_init_cloud(run.root, cloud)
+
+
 def _forget_hybrid(run: RunFolder, ideal: Reconstruction) -> None:
     """After a hybrid run in the same folder: its section, and the sparse count and reprojection
     of its points, give way to the export's."""
@@ -407,13 +420,7 @@ def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progres
             return None
         cloud, counts, dropped = result.cloud, result.counts, result.dropped
         timings = {f"dense.{k}": v for k, v in result.timings.items()}
-    with run.writing(run.dense, run.ply, run.sparse / "points3D.ply"):
-        shutil.rmtree(run.dense, ignore_errors=True)
-        with atomic_dir(run.dense) as tmp:
-            write_cloud(tmp / "points.ply", cloud)
-            if result is not None:
-                write_depth_maps(tmp / "depth", result, run.images)
-        write_init_cloud(run.root, cloud)
+    write_dense(run, cloud, result)
     run.mark_done("dense", params, after)
     run.update_summary(timings=timings, dense={
         "counts": counts, "dropped_images": dropped, "failed": None, "images": {} if result is None else result.images,
@@ -460,14 +467,7 @@ def stage_hybrid(run: RunFolder, ideal: Reconstruction, cfg: HybridConfig, dense
     result = hybrid_cloud(ideal, run.images, cloud, cfg, dense, masks, progress)
     rec = result.reconstruction
     assert rec.dense is not None
-    with run.writing(run.dense, run.ply, run.sparse / "points3D.ply"):
-        shutil.rmtree(run.dense, ignore_errors=True)
-        with atomic_dir(run.dense) as tmp:
-            write_cloud(tmp / "points.ply", rec.dense)
-            write_model(replace(rec, dense=None), tmp / "sparse")
-            if result.stereo is not None:
-                write_depth_maps(tmp / "depth", result.stereo, run.images)
-        write_init_cloud(run.root, rec.dense)
+    write_dense(run, rec.dense, result.stereo, replace(rec, dense=None))
     run.mark_done("dense", params, after)
     stereo = result.stereo
     source = "the pointmap cloud alone (the hybrid fell back)" if result.fallback else "hybrid: stereo + pointmap cloud"
@@ -685,7 +685,7 @@ def run_pipeline(
 
 def load_run_model(path: Path) -> Reconstruction:
     """The exported model of a run folder, or a COLMAP model folder given directly."""
-    for candidate in (path / "sparse" / "0", path):
-        if (candidate / "images.bin").exists() or (candidate / "images.txt").exists():
-            return read_model(candidate)
-    raise WildsplatError(f"{path} holds no sparse/0 model: run 'wildsplat run' or 'wildsplat sfm' first")
+    folder = find_model(path)
+    if folder is None:
+        raise WildsplatError(f"{path} holds no sparse/0 model: run 'wildsplat run' or 'wildsplat sfm' first")
+    return read_model(folder)

@@ -258,6 +258,10 @@ class Reconstruction:
             return np.zeros((0, 3), dtype=np.uint8)
         return np.stack([p.rgb for p in self.points3D.values()])
 
+    def sparse_cloud(self) -> DenseCloud:
+        """The sparse points as a cloud (positions and colours)."""
+        return DenseCloud(self.points_xyz().astype(np.float32), self.points_rgb())
+
     def centers(self) -> Array:
         return np.stack([im.center for im in self.images.values()])
 

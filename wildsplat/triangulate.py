@@ -47,6 +47,8 @@ from numpy.typing import NDArray
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.geometry import rotation_angle_deg
 from wildsplat.interrupt import thread_map
+from wildsplat.io.colmap import find_model, read_model, write_model
+from wildsplat.io.reference import image_size
 from wildsplat.reconstruction import Camera, Image, Reconstruction
 from wildsplat.sfm.bundle import BundleConfig
 from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, extract_features, match_pairs, select_pairs
@@ -182,10 +184,6 @@ def _intrinsics(cam: Camera) -> Array:
     return np.array([(fx + fy) / 2, cx, cy, cam.params[3] if cam.model == "SIMPLE_RADIAL" else 0.0])
 
 
-def _pairs(n: int) -> list[tuple[int, int]]:
-    return [(i, j) for i in range(n) for j in range(i + 1, n)]
-
-
 def _ordered(rec: Reconstruction) -> list[Image]:
     return sorted(rec.images.values(), key=lambda im: im.name)
 
@@ -218,16 +216,16 @@ def match_images(rec: Reconstruction, image_dir: Path, cfg: TriangulateConfig, p
                                 threads, progress)  # fmt: skip
     timings["features"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    match = MatchConfig(pairs="exhaustive")
+    pairs = select_pairs(features, match)
     if cfg.matching == "verified":
-        match = MatchConfig(pairs="exhaustive")
-        found = match_pairs(features, select_pairs(features, match), match, threads, progress)
+        found = match_pairs(features, pairs, match, threads, progress)
         matched = Matched(features, verify_pairs(features, found, VerifyConfig(), threads), None)
     else:
         cams = [rec.cameras[im.camera_id] for im in images]
         rays = [cam.pixels_to_rays(f.keypoints) for cam, f in zip(cams, features, strict=True)]
         focal = [float(np.mean(cam.focal)) for cam in cams]
         desc = [_unit(f.descriptors) for f in features]
-        pairs = _pairs(len(images))
 
         def one(p: tuple[int, int]) -> tuple[NDArray[np.int64], Array]:
             i, j = p
@@ -328,8 +326,6 @@ def triangulate_colmap(rec: Reconstruction, image_dir: Path, cfg: TriangulateCon
     COLMAP), so that the two triangulators differ only in how they build and filter points."""
     import pycolmap
 
-    from wildsplat.io.colmap import read_model, write_model
-
     images = _ordered(rec)
     names = [im.name for im in images]
     timings: dict[str, float] = {}
@@ -424,10 +420,7 @@ def read_poses(path: Path, image_dir: Path, names: list[str]) -> Reconstruction:
     """The posed images of the COLMAP model at ``path`` (a model folder, or a run folder's
     ``sparse/0``) that are among ``names`` (by file name), their cameras scaled to the sizes of
     the images in ``image_dir`` (a model of the full-size photos poses their working copies)."""
-    from wildsplat.io.colmap import read_model
-    from wildsplat.io.reference import image_size
-
-    model = read_model(path / "sparse" / "0" if (path / "sparse" / "0").is_dir() else path)
+    model = read_model(find_model(path) or path)
     wanted = set(names)
     rec = Reconstruction()
     for im in sorted(model.images.values(), key=lambda im: im.name):

@@ -29,6 +29,15 @@ def detect_format(folder: Path) -> str:
     raise WildsplatError(f"{folder} holds no COLMAP model (cameras, images and points3D as .bin or .txt)")
 
 
+def find_model(path: Path) -> Path | None:
+    """Where the model of ``path`` lies: a run folder's ``sparse/0``, or ``path`` itself when it
+    is a COLMAP model folder; None when neither holds one."""
+    for candidate in (path / "sparse" / "0", path):
+        if (candidate / "images.bin").exists() or (candidate / "images.txt").exists():
+            return candidate
+    return None
+
+
 def read_model(folder: str | Path) -> Reconstruction:
     """Read a COLMAP sparse model folder, binary preferred over text."""
     folder = Path(folder)

@@ -33,6 +33,36 @@ class Tracks:
         return np.diff(self.start)
 
 
+def _endpoints(num_keypoints: list[int], geometries: dict[Pair, TwoView]) -> tuple[NDArray[np.int64], ...]:
+    """Every match's two keypoints as global indices (keypoints of all images numbered in a row),
+    and where each image's keypoints start."""
+    offset = np.concatenate([[0], np.cumsum(num_keypoints)]).astype(np.int64)
+    a = np.concatenate([offset[i] + g.matches[:, 0] for (i, _), g in geometries.items()])
+    b = np.concatenate([offset[j] + g.matches[:, 1] for (_, j), g in geometries.items()])
+    return a, b, offset
+
+
+def _tracks(node: NDArray[np.int64], comp: NDArray[np.int64], offset: NDArray[np.int64], conflicting: int) -> Tracks:
+    """``Tracks`` of the global keypoints ``node`` grouped by their component label ``comp``:
+    components with fewer than two observations are dropped."""
+    image = np.searchsorted(offset, node, side="right") - 1
+    order = np.lexsort((image, comp))
+    node, image, comp = node[order], image[order], comp[order]
+    _, counts = np.unique(comp, return_counts=True)
+    keep_comp = counts >= 2
+    keep = np.repeat(keep_comp, counts)
+    node, image = node[keep], image[keep]
+    counts = counts[keep_comp]
+    track = np.repeat(np.arange(len(counts)), counts)
+    start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return Tracks(image, node - offset[image], track, start, conflicting)
+
+
+def _no_tracks() -> Tracks:
+    empty = np.zeros(0, np.int64)
+    return Tracks(empty, empty, empty, np.zeros(1, np.int64), 0)
+
+
 def build_tracks(num_keypoints: list[int], geometries: dict[Pair, TwoView]) -> Tracks:
     """Join verified matches transitively into tracks.
 
@@ -40,13 +70,10 @@ def build_tracks(num_keypoints: list[int], geometries: dict[Pair, TwoView]) -> T
     observations in that image are dropped (both: we cannot tell which is right), and the
     track is kept when at least two images remain.
     """
-    offset = np.concatenate([[0], np.cumsum(num_keypoints)]).astype(np.int64)
-    n = int(offset[-1])
     if not geometries:
-        empty = np.zeros(0, np.int64)
-        return Tracks(empty, empty, empty, np.zeros(1, np.int64), 0)
-    a = np.concatenate([offset[i] + g.matches[:, 0] for (i, _), g in geometries.items()])
-    b = np.concatenate([offset[j] + g.matches[:, 1] for (_, j), g in geometries.items()])
+        return _no_tracks()
+    a, b, offset = _endpoints(num_keypoints, geometries)
+    n = int(offset[-1])
     graph = coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(n, n))
     _, label = connected_components(graph, directed=False)
     used = np.zeros(n, bool)
@@ -58,18 +85,7 @@ def build_tracks(num_keypoints: list[int], geometries: dict[Pair, TwoView]) -> T
     key = comp * len(num_keypoints) + image
     _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     dup = counts[inverse] > 1
-    num_conflicting = len(np.unique(comp[dup]))
-    node, image, comp = node[~dup], image[~dup], comp[~dup]
-    order = np.lexsort((image, comp))
-    node, image, comp = node[order], image[order], comp[order]
-    _, counts = np.unique(comp, return_counts=True)
-    keep_comp = counts >= 2
-    keep = np.repeat(keep_comp, counts)
-    node, image, comp = node[keep], image[keep], comp[keep]
-    counts = counts[keep_comp]
-    track = np.repeat(np.arange(len(counts)), counts)
-    start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    return Tracks(image, node - offset[image], track, start, num_conflicting)
+    return _tracks(node[~dup], comp[~dup], offset, len(np.unique(comp[dup])))
 
 
 def consistent_tracks(
@@ -80,14 +96,11 @@ def consistent_tracks(
     dropping the track's observations there (``build_tracks``): many matches per keypoint, as
     pose-guided matching finds, chain into large conflicting components that would lose most
     of their observations. ``num_conflicting`` counts the matches left out."""
-    offset = np.concatenate([[0], np.cumsum(num_keypoints)]).astype(np.int64)
-    pairs = list(geometries)
-    if not pairs:
-        empty = np.zeros(0, np.int64)
-        return Tracks(empty, empty, empty, np.zeros(1, np.int64), 0)
-    a = np.concatenate([offset[i] + geometries[(i, j)].matches[:, 0] for i, j in pairs])
-    b = np.concatenate([offset[j] + geometries[(i, j)].matches[:, 1] for i, j in pairs])
-    order = np.argsort(np.concatenate([costs[p] for p in pairs]), kind="stable")
+    if not geometries:
+        return _no_tracks()
+    a, b, offset = _endpoints(num_keypoints, geometries)
+    order = np.argsort(np.concatenate([costs[p] for p in geometries]), kind="stable")
+    image_of = np.searchsorted(offset, np.arange(int(offset[-1])), side="right") - 1
     parent: dict[int, int] = {}
     images: dict[int, set[int]] = {}
 
@@ -97,7 +110,6 @@ def consistent_tracks(
             x = parent[x]
         return x
 
-    image_of = np.searchsorted(offset, np.arange(int(offset[-1])), side="right") - 1
     refused = 0
     for k in order:
         u, v = int(a[k]), int(b[k])
@@ -115,11 +127,4 @@ def consistent_tracks(
         images[ru] = iu | iv
         images.pop(rv, None)
     node = np.array(sorted(parent), np.int64)
-    comp = np.array([root(int(x)) for x in node], np.int64)
-    order2 = np.lexsort((image_of[node], comp))
-    node, comp = node[order2], comp[order2]
-    _, counts = np.unique(comp, return_counts=True)
-    image = image_of[node]
-    track = np.repeat(np.arange(len(counts)), counts)
-    start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    return Tracks(image, node - offset[image], track, start, refused)
+    return _tracks(node, np.array([root(int(x)) for x in node], np.int64), offset, refused)
