@@ -259,6 +259,10 @@ def test_triangulate_cli_gives_points_at_the_given_poses(scene, scene_dir, tmp_p
     err = scene.surface_distance(got.points_xyz()) / scene.object_size
     assert len(got.points3D) > 300 and np.median(err) < 5e-3  # measured 591 points, median 0.17%
     assert len(read_model(out / "sparse" / "0").points3D) == len(got.points3D)
+    # Poses are an input: a run folder never writes where they lie (here, its own model).
+    assert main(["triangulate", str(images), "--poses", str(out), "-o", str(out), "--quiet"]) == 2
+    assert main(["triangulate", str(images), "--poses", str(out / "cameras"), "-o", str(out), "--quiet"]) == 2
+    assert len(read_model(out / "cameras").points3D) == len(got.points3D)
 
 
 def test_hybrid_cli_merges_the_pointmap_cloud_and_falls_back_when_too_few_points_triangulate(scene_dir, tmp_path):

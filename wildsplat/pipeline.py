@@ -265,10 +265,10 @@ def _registration_hints(registered: int, used: int, method: str) -> list[str]:
 
 @contextmanager
 def _open_pipeline(
-    input_path: Path, out: Path, reference: ReferenceSpec | None, masks: Path | None, force: bool
+    input_path: Path, out: Path, reference: ReferenceSpec | None, masks: Path | None, force: bool, poses: Path | None = None
 ) -> Iterator[RunFolder]:
     """The run folder of a pipeline, opened after the input, the masks and the reference are
-    known to exist and to lie where no output goes."""
+    known to exist and to lie, with the given poses' model, where no output goes."""
     if not input_path.exists():
         raise WildsplatError(f"input {input_path} does not exist")
     if masks is not None and not masks.is_dir():
@@ -278,7 +278,7 @@ def _open_pipeline(
             if path is not None and not path.exists():
                 raise WildsplatError(f"reference {path} does not exist")
         reference.load()  # a bad reference stops the run before its work, not after the training
-    inputs = [input_path, masks, *(reference.paths() if reference else [])]
+    inputs = [input_path, masks, poses, *(reference.paths() if reference else [])]
     with open_run(out, inputs, source=input_path, force=force) as run:
         yield run
 
@@ -646,7 +646,7 @@ def run_pipeline(
     summary.json. ``masks``: a folder of object masks (``<image name>.png``) for the stages
     after the cameras. ``force``: replace the outputs of a run folder that holds a run of another
     input; ``command`` is recorded in the summary."""
-    with _open_pipeline(input_path, out, reference, masks, force) as run:
+    with _open_pipeline(input_path, out, reference, masks, force, cfg.cameras.poses) as run:
         log.info("plan: %s", cfg.plan(masks is not None, reference is not None))
         run.update_summary(input=str(input_path), command=command, until=cfg.until)
         with recording_warnings(run, "ingest"):
