@@ -19,6 +19,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from wildsplat import interrupt
+from wildsplat.bench import METHODS, PROJECT_DATASETS, BenchConfig, command_line, find_datasets, markdown, parse_views, run_bench
 from wildsplat.cameras import CamerasConfig, Method, MethodChoice
 from wildsplat.clean import CleanConfig, removal_table
 from wildsplat.dense import DenseConfig, DepthMethod
@@ -663,6 +664,42 @@ def view(run_dir: Input, port: int = 8080, host: str = "127.0.0.1") -> None:
     serve(run_dir, ViewConfig(port=port, host=host))
 
 
+def bench(
+    datasets: tyro.conf.Positional[list[Path]],
+    out: Out = Path("bench"),
+    views: str = "3,5,10,all",
+    methods: str = ",".join(METHODS),
+    until: Literal["cameras", "dense"] = "dense",
+    train: bool = False,
+    timeout: float = 1800.0,
+    config: Path | None = None,
+) -> None:
+    """Every camera method on every dataset and view count, side by side: images registered, pose
+    check, ATE and rotation error against the reference, dense points, time per stage and peak
+    memory, in OUT/bench.json and OUT/bench.md. One process per method run; a rerun reuses the
+    finished cases.
+
+    Args:
+        datasets: Data roots holding the datasets of the configuration (../shared/data), or dataset folders
+            (with a dataset.toml, or images/, a reference and masks/ as they are).
+        out: Bench folder to write (runs/, cases/, bench.json, bench.md).
+        views: View counts, evenly spaced in name order (all: every image).
+        methods: Camera methods to compare (wildsplat run --method), comma-separated.
+        until: The last stage of every run: cameras, or dense (the dense cloud's points).
+        train: Also train (the CPU preset) and report the held-out PSNR and SSIM.
+        timeout: Seconds one method run may take; a run stopped is a row with its time.
+        config: Dataset descriptions (TOML); default: the project's benchmarks/datasets.toml.
+    """
+    cfg = BenchConfig(parse_views(views), tuple(m.strip() for m in methods.split(",") if m.strip()),
+                      "train" if train else until, timeout)  # fmt: skip
+    if config is None and PROJECT_DATASETS.exists():
+        config = PROJECT_DATASETS
+    found = find_datasets(datasets, config)
+    report = run_bench(found, out, cfg, command_line(["bench", *sys.argv[2:]] if sys.argv[1:2] == ["bench"] else ["bench"]))
+    print(markdown(report), end="")
+    print(f"\nwildsplat: bench written to {out / 'bench.md'} and {out / 'bench.json'}")
+
+
 COMMANDS: dict[str, Callable[..., None]] = {
     "run": run,
     "demo": demo,
@@ -676,6 +713,7 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "eval": eval,
     "export": export_cmd,
     "view": view,
+    "bench": bench,
 }
 
 

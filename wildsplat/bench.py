@@ -1,0 +1,550 @@
+"""``wildsplat bench``: every camera method on every dataset and view count, side by side.
+
+Each case (a dataset, a view count, a method) is one ``wildsplat run`` process, so that its peak
+memory is its own and a crash or a timeout ends that case alone; its result goes to
+``cases/<case>.json`` as soon as it ends, and a rerun of the bench (the same code and
+command) reuses it, so an interrupted bench resumes where it stopped. Views are evenly spaced in
+name order. A dataset without a reference is measured against COLMAP on all its images, as a
+user would, and the table says so.
+
+Datasets are described by TOML tables (``benchmarks/datasets.toml`` holds the project's, with
+paths relative to a data root); a folder of one's own is described by a ``dataset.toml`` in it
+with the same keys, or found as it is: images in ``images/`` or ``image/`` (or the folder
+itself), a reference ``transforms.json``, ``poses_bounds.npy`` or ``sparse/0``, masks in
+``masks/``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import platform
+import shlex
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from PIL import Image
+
+from wildsplat.errors import WildsplatError, check_range
+from wildsplat.io.atomic import atomic_dir, write_text
+from wildsplat.runfolder import RunFolder, library_versions, open_run
+
+log = logging.getLogger("wildsplat")
+
+METHODS = ("own", "colmap", "colmap-global", "pointmap", "hybrid", "auto")
+"""The camera methods of ``wildsplat run --method``, in the order the bench runs them."""
+PROJECT_DATASETS = Path(__file__).resolve().parents[1] / "benchmarks" / "datasets.toml"
+"""The project's datasets (present in a clone of the repository)."""
+AUTO_MARGIN = 0.2
+"""``auto`` is within this fraction of the best method's ATE, or the table says why not."""
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """Images, and the reference and masks that ``wildsplat run`` takes for them."""
+
+    name: str
+    images: Path
+    reference: Path | None = None
+    """Reference cameras (COLMAP model folder, transforms.json, cameras.npz, poses_bounds.npy);
+    None: COLMAP on all the images is the reference."""
+    reference_images: Path | None = None
+    """The image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to."""
+    reference_crop: tuple[float, float] = (0.0, 0.0)
+    reference_scale: float = 1.0
+    masks: Path | None = None
+    """Object masks, ``<image name>.png`` or ``<image stem>.png``."""
+
+    def image_names(self) -> list[str]:
+        suffixes = Image.registered_extensions()
+        names = sorted(p.name for p in self.images.iterdir() if p.suffix.lower() in suffixes and not p.name.startswith("."))
+        if not names:
+            raise WildsplatError(f"dataset {self.name}: {self.images} holds no images")
+        return names
+
+    def reference_options(self) -> list[str]:
+        if self.reference is None:
+            return []
+        out = ["--reference", str(self.reference)]
+        if self.reference_images is not None:
+            out += ["--reference-images", str(self.reference_images)]
+        if self.reference_crop != (0.0, 0.0):
+            out += ["--reference-crop", *(f"{c:g}" for c in self.reference_crop)]
+        if self.reference_scale != 1.0:
+            out += ["--reference-scale", f"{self.reference_scale:g}"]
+        return out
+
+
+_PATH_KEYS = ("images", "reference", "reference_images", "masks")
+
+
+def dataset_from_table(name: str, table: dict[str, Any], root: Path, where: str) -> Dataset:
+    """A ``Dataset`` from a TOML table whose paths are relative to ``root``."""
+    known = {f.name for f in fields(Dataset)} - {"name"}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise WildsplatError(f"{where}: unknown key {unknown[0]!r} in dataset {name} (known: {', '.join(sorted(known))})")
+    if "images" not in table:
+        raise WildsplatError(f'{where}: dataset {name} names no images folder (images = "...")')
+    values: dict[str, Any] = {k: (root / v if k in _PATH_KEYS else v) for k, v in table.items()}
+    if "reference_crop" in values:
+        crop = values["reference_crop"]
+        if not (isinstance(crop, list) and len(crop) == 2):
+            raise WildsplatError(f"{where}: reference_crop of dataset {name} must be [left, top]")
+        values["reference_crop"] = (float(crop[0]), float(crop[1]))
+    if "reference_scale" in values:
+        values["reference_scale"] = float(values["reference_scale"])
+    dataset = Dataset(name=name, **values)
+    for key in _PATH_KEYS:
+        path = getattr(dataset, key)
+        if path is not None and not path.exists():
+            raise WildsplatError(f"{where}: {key} of dataset {name}, {path}, does not exist")
+    return dataset
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise WildsplatError(f"{path} is not valid TOML: {exc}") from None
+
+
+def _found(folder: Path) -> Dataset:
+    """A dataset folder as it is (see the module docstring)."""
+    images = next((folder / d for d in ("images", "image") if (folder / d).is_dir()), folder)
+    reference: Path | None = None
+    for candidate in ("transforms.json", "poses_bounds.npy", "sparse/0", "cameras.npz"):
+        if (folder / candidate).exists():
+            reference = folder / candidate
+            break
+    numbered = reference is not None and reference.suffix in (".npy", ".npz")
+    masks = folder / "masks" if (folder / "masks").is_dir() else None
+    return Dataset(folder.name, images, reference, images if numbered else None, masks=masks)
+
+
+def find_datasets(paths: list[Path], config: Path | None) -> list[Dataset]:
+    """The datasets at ``paths``: a folder with a ``dataset.toml``; a data root holding datasets of
+    ``config`` (those present); a folder that ``config`` names; or a dataset folder as it is."""
+    described = _read_toml(config) if config is not None else {}
+    out: list[Dataset] = []
+    for path in paths:
+        if not path.is_dir():
+            raise WildsplatError(f"{path} is not a folder (a dataset folder or a data root)")
+        own = path / "dataset.toml"
+        if own.exists():
+            out.append(dataset_from_table(path.name, _read_toml(own), path, str(own)))
+            continue
+        present = [name for name, table in described.items() if (path / str(table.get("images", ""))).is_dir()]
+        if present:
+            out += [dataset_from_table(name, described[name], path, str(config)) for name in present]
+        elif path.name in described and (path.parent / str(described[path.name].get("images", ""))).is_dir():
+            out.append(dataset_from_table(path.name, described[path.name], path.parent, str(config)))
+        else:
+            out.append(_found(path))
+    names = [d.name for d in out]
+    if len(set(names)) < len(names):
+        raise WildsplatError(f"two datasets are named {next(n for n in names if names.count(n) > 1)}: give each once")
+    return out
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    views: tuple[int | None, ...] = (3, 5, 10, None)
+    """View counts to run, evenly spaced in name order; None: all the images."""
+    methods: tuple[str, ...] = METHODS
+    until: Literal["cameras", "dense", "train"] = "dense"
+    """The last stage of every run: cameras, dense (the dense cloud's points) or train (the CPU
+    preset's held-out PSNR and SSIM)."""
+    timeout: float = 1800.0
+    """Seconds one method run may take before it is stopped (a row with the time it had)."""
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.methods) - set(METHODS))
+        if unknown or not self.methods:
+            raise WildsplatError(f"--methods: {unknown[0] if unknown else 'none given'} is not one of {', '.join(METHODS)}")
+        for v in self.views:
+            check_range("views", v, 1)
+        check_range("timeout", self.timeout, 0, low_open=True)
+
+
+@dataclass(frozen=True)
+class Case:
+    dataset: Dataset
+    views: int
+    of: int
+    method: str
+    until: str
+
+    @property
+    def label(self) -> str:
+        return "all" if self.views == self.of else str(self.views)
+
+    @property
+    def key(self) -> str:
+        return f"{self.dataset.name}-{self.label}-{self.method}"
+
+
+def select_views(names: list[str], count: int) -> list[str]:
+    """``count`` of ``names`` evenly spaced in their order, first and last included."""
+    idx = np.round(np.linspace(0, len(names) - 1, count)).astype(int) if count > 1 else np.array([0])
+    return [names[i] for i in idx]
+
+
+def cases(datasets: list[Dataset], cfg: BenchConfig) -> list[Case]:
+    """Every dataset, view count and method; a count at or above a dataset's images is its "all"
+    (once). With ``until=cameras`` the hybrid is left out: its cameras are the pointmap's."""
+    methods = [m for m in cfg.methods if not (cfg.until == "cameras" and m == "hybrid")]
+    out: list[Case] = []
+    for dataset in datasets:
+        n = len(dataset.image_names())
+        counts = sorted({n if v is None else min(v, n) for v in cfg.views})
+        out += [Case(dataset, k, n, m, cfg.until) for k in counts for m in methods]
+    return out
+
+
+@dataclass
+class Measured:
+    exit: int
+    seconds: float
+    peak_gb: float
+    timed_out: bool
+    last_line: str
+
+
+def measure(args: list[str], timeout: float, log_path: Path) -> Measured:
+    """Run ``args`` in its own process group with stdout and stderr into ``log_path``: its exit
+    code, wall time and peak resident memory (``wait4``'s, which covers the children it waited
+    for); the group is stopped after ``timeout`` seconds and on an interrupt."""
+    t0 = time.perf_counter()
+    with open(log_path, "w") as logfile:
+        proc = subprocess.Popen(args, stdout=logfile, stderr=subprocess.STDOUT, start_new_session=True)
+        timed_out = False
+        try:
+            while True:
+                pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+                if pid:
+                    break
+                if time.perf_counter() - t0 > timeout and not timed_out:
+                    timed_out = True
+                    _stop(proc.pid)
+                time.sleep(0.2)
+        except BaseException:
+            _stop(proc.pid)
+            os.wait4(proc.pid, 0)
+            raise
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    lines = [ln for ln in log_path.read_text(errors="replace").splitlines() if ln.strip()]
+    return Measured(proc.returncode, time.perf_counter() - t0, usage.ru_maxrss / 2**20, timed_out,
+                    lines[-1] if lines else "")  # fmt: skip
+
+
+def _stop(pid: int) -> None:
+    """SIGTERM to the group, SIGKILL after 10 s (a run stopped by SIGTERM keeps its finished stages)."""
+    for sig, wait in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 0.0)):
+        try:
+            os.killpg(pid, sig)
+        except ProcessLookupError:
+            return
+        deadline = time.perf_counter() + wait
+        while time.perf_counter() < deadline:
+            if os.waitid(os.P_PID, pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None:
+                return
+            time.sleep(0.1)
+
+
+def stage_seconds(timings: dict[str, float]) -> dict[str, float]:
+    """Seconds per stage from a summary's timings: ``<stage>.total`` or ``<stage>`` where recorded,
+    else the sum of ``<stage>.<part>``."""
+    stages: dict[str, float] = {}
+    for key in timings:
+        stage = key.split(".")[0]
+        if stage in stages:
+            continue
+        if stage in timings or f"{stage}.total" in timings:
+            stages[stage] = float(timings.get(f"{stage}.total", timings.get(stage, 0.0)))
+        else:
+            stages[stage] = float(sum(v for k, v in timings.items() if k.startswith(stage + ".")))
+    return stages
+
+
+def result_of(case: Case, measured: Measured, summary: dict[str, Any], args: list[str], reference: str) -> dict[str, Any]:
+    """One case's row: what its run registered and measured, from its summary.json."""
+    cams = summary.get("cameras", {})
+    check = cams.get("check") or {}
+    counts = summary.get("counts", {})
+    poses = summary.get("metrics", {}).get("poses", {})
+    test = summary.get("train", {}).get("test", {})
+    error = None
+    if measured.timed_out:
+        error = f"stopped after {measured.seconds:.0f} s (--timeout)"
+    elif measured.exit != 0:
+        error = measured.last_line.removeprefix("wildsplat: ").removeprefix("error: ")
+    return {
+        "case": case.key, "dataset": case.dataset.name, "views": case.views, "of": case.of, "method": case.method,
+        "until": case.until, "args": args, "reference": reference, "exit": measured.exit, "error": error,
+        "seconds": measured.seconds, "peak_gb": measured.peak_gb,
+        "registered": counts.get("images_registered"), "kept": cams.get("method"), "why": cams.get("why"),
+        "check": {k: check.get(k) for k in ("passed", "reason", "figures")} if check else None,
+        "ate_pct": poses.get("ate_rmse_pct"), "rotation_deg": poses.get("rot_error_mean_deg"),
+        "rotation_offset_removed_deg": poses.get("rot_error_offset_removed_mean_deg"),
+        "sparse_points": counts.get("sparse_points"), "dense_points": counts.get("dense_points"),
+        "points_cleaned": counts.get("points_cleaned"), "psnr": test.get("psnr"), "ssim": test.get("ssim"),
+        "stages": stage_seconds(summary.get("timings", {})),
+    }  # fmt: skip
+
+
+def commit() -> str | None:
+    """The checkout's commit (``+`` when it has changes), or None outside a git checkout."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True)  # fmt: skip
+    except OSError:
+        return None
+    if head.returncode != 0:
+        return None
+    return head.stdout.strip() + ("+" if dirty.stdout.strip() else "")
+
+
+def machine() -> dict[str, Any]:
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError, StopIteration):
+        cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                   if ln.startswith("model name"))  # fmt: skip
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    return {"cpu": cpu, "cores": os.cpu_count(), "memory_gb": round(memory, 1), "system": platform.platform()}
+
+
+@dataclass
+class Bench:
+    """The bench folder: inputs (the view subsets, as links), runs (one run folder per case),
+    cases (one result per case), bench.json and bench.md."""
+
+    root: Path
+    run: RunFolder = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.run = RunFolder(self.root)
+
+    def case_path(self, key: str) -> Path:
+        return self.root / "cases" / f"{key}.json"
+
+    def input_for(self, dataset: Dataset, count: int) -> Path:
+        """The dataset's images, or a folder of links to ``count`` of them."""
+        names = dataset.image_names()
+        if count >= len(names):
+            return dataset.images
+        folder = self.root / "inputs" / f"{dataset.name}-{count}"
+        chosen = select_views(names, count)
+        if not folder.is_dir() or sorted(p.name for p in folder.iterdir()) != chosen:
+            with self.run.writing(folder), atomic_dir(folder) as tmp:
+                for name in chosen:
+                    (tmp / name).symlink_to((dataset.images / name).resolve())
+        return folder
+
+    def fresh_run_folder(self, key: str) -> Path:
+        """``runs/<key>``, emptied of what an unfinished try left (only files wildsplat wrote)."""
+        path = self.root / "runs" / key
+        if RunFolder(path).is_run_folder:
+            RunFolder(path).remove_own()
+            path.rmdir()
+        return path
+
+    def save(self, key: str, result: dict[str, Any]) -> None:
+        path = self.case_path(key)
+        with self.run.writing(path):
+            path.parent.mkdir(exist_ok=True)
+            write_text(path, json.dumps(result, indent=1))
+
+    def load(self, key: str, args: list[str]) -> dict[str, Any] | None:
+        """A finished case's result, when it was run with the same arguments by the same code."""
+        path = self.case_path(key)
+        if not path.exists():
+            return None
+        result: dict[str, Any] = json.loads(path.read_text())
+        return result if result.get("args") == args and result.get("commit") == commit() else None
+
+
+def _case_args(case: Case, input_path: Path, run_dir: Path, reference: list[str]) -> list[str]:
+    masks = ["--masks", str(case.dataset.masks)] if case.dataset.masks is not None else []
+    return ["run", str(input_path), "-o", str(run_dir), "--method", case.method, "--until", case.until, "--quiet",
+            *masks, *reference]  # fmt: skip
+
+
+def run_case(bench: Bench, case: Case, reference: list[str], reference_label: str, timeout: float,
+             key: str | None = None) -> dict[str, Any]:  # fmt: skip
+    """The result of ``case`` (in ``runs/<key>``, ``case.key`` by default): reused when finished
+    before, else run in its own process."""
+    key = key or case.key
+    input_path = bench.input_for(case.dataset, case.views)
+    run_dir = bench.root / "runs" / key
+    args = _case_args(case, input_path, run_dir, reference)
+    done = bench.load(key, args)
+    if done is not None:
+        return done
+    bench.fresh_run_folder(key)
+    run_dir.parent.mkdir(exist_ok=True)
+    log_path = bench.root / "runs" / f"{key}.log"
+    with bench.run.writing(log_path):
+        measured = measure([sys.executable, "-m", "wildsplat", *args], timeout, log_path)
+    summary_path = RunFolder(run_dir).summary_path
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    result = {**result_of(case, measured, summary, args, reference_label), "commit": commit()}
+    bench.save(key, result)
+    return result
+
+
+def colmap_reference(bench: Bench, dataset: Dataset, timeout: float) -> tuple[list[str], str]:
+    """For a dataset without a reference: COLMAP on all its images (``runs/<name>-reference``), as
+    the reference of its cases; no reference when that run fails."""
+    n = len(dataset.image_names())
+    key = f"{dataset.name}-reference"
+    result = run_case(bench, Case(dataset, n, n, "colmap", "cameras"), [], "-", timeout, key)
+    model = bench.root / "runs" / key / "cameras"
+    if result["error"] or not (model / "images.bin").exists():
+        log.warning("bench: %s: COLMAP on all %d images failed (%s): its cases have no ATE", dataset.name, n, result["error"])
+        return [], f"none (COLMAP on all {n} images failed: {result['error']})"
+    return ["--reference", str(model)], f"COLMAP on all {n} images ({result['registered']} registered)"
+
+
+def run_bench(datasets: list[Dataset], out: Path, cfg: BenchConfig, command: str) -> dict[str, Any]:
+    """Run every case of ``cfg`` on ``datasets`` into the bench folder ``out``; returns bench.json
+    (also written, with bench.md, after every case)."""
+    todo = cases(datasets, cfg)
+    with open_run(out, inputs=[p for d in datasets for p in (d.images, d.reference, d.masks) if p is not None]) as run:
+        bench = Bench(run.root)
+        header = {"command": command, "commit": commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "machine": machine(),
+                  "versions": library_versions(), "config": asdict(cfg)}  # fmt: skip
+        results: list[dict[str, Any]] = []
+        references: dict[str, tuple[list[str], str]] = {}
+        for i, case in enumerate(todo, 1):
+            name = case.dataset.name
+            if name not in references:
+                references[name] = ((case.dataset.reference_options(), "given") if case.dataset.reference is not None
+                                    else colmap_reference(bench, case.dataset, cfg.timeout))  # fmt: skip
+            result = run_case(bench, case, *references[name], cfg.timeout)
+            results.append(result)
+            log.info("bench: [%d/%d] %s", i, len(todo), _one_line(result))
+            write_outputs(bench, {**header, "cases": results})
+        return {**header, "cases": results}
+
+
+def _one_line(r: dict[str, Any]) -> str:
+    what = f"{r['dataset']}, {r['views']} of {r['of']} views, {r['method']}: "
+    if r["error"]:
+        return what + f"error: {r['error']} ({r['seconds']:.0f} s)"
+    ate = "" if r["ate_pct"] is None else f", ATE {r['ate_pct']:.3g}%"
+    return what + f"{r['registered']}/{r['views']} registered{ate} ({r['seconds']:.0f} s)"
+
+
+def write_outputs(bench: Bench, report: dict[str, Any]) -> None:
+    json_path, md_path = bench.root / "bench.json", bench.root / "bench.md"
+    with bench.run.writing(json_path, md_path):
+        write_text(json_path, json.dumps(report, indent=1))
+        write_text(md_path, markdown(report))
+
+
+def _fmt(value: float | None, spec: str, suffix: str = "") -> str:
+    return "-" if value is None else f"{value:{spec}}{suffix}"
+
+
+def _short(text: str, limit: int = 160) -> str:
+    """A table cell's text: one line, at most ``limit`` characters (bench.json keeps it whole)."""
+    text = " ".join(text.split()).replace("|", "/")
+    return text if len(text) <= limit else text[: limit - 3].rstrip() + "..."
+
+
+def best_of(rows: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The method with the lowest ATE among those (not auto) that registered the most images."""
+    scored = [r for r in rows if r["method"] != "auto" and r["ate_pct"] is not None and r["registered"]]
+    if not scored:
+        return None
+    most = max(r["registered"] for r in scored)
+    return min((r for r in scored if r["registered"] == most), key=lambda r: r["ate_pct"])
+
+
+def auto_verdict(auto: dict[str, Any], best: dict[str, Any] | None) -> str:
+    """Whether ``auto`` is within AUTO_MARGIN of the best method's ATE, and why not when it is not."""
+    if best is None:
+        return "no other method has an ATE"
+    if auto["ate_pct"] is None:
+        return f"no ATE ({auto['error'] or 'no model'}); best {best['method']} {best['ate_pct']:.3g}%"
+    ratio = auto["ate_pct"] / best["ate_pct"] if best["ate_pct"] > 0 else float("inf")
+    within = auto["ate_pct"] <= (1 + AUTO_MARGIN) * best["ate_pct"]
+    if within:
+        return f"within {100 * AUTO_MARGIN:.0f}% of the best ({best['method']} {best['ate_pct']:.3g}%)"
+    fewer = (auto["registered"] or 0) < best["registered"]
+    why = f", and registers {auto['registered']} against {best['registered']}" if fewer else ""
+    return f"{ratio:.2g}x the best ({best['method']} {best['ate_pct']:.3g}%){why}"
+
+
+def markdown(report: dict[str, Any]) -> str:
+    """bench.json as Markdown: the machine, commit and command, then one table per dataset."""
+    m = report["machine"]
+    lines = [
+        f"`{report['command']}`",
+        "",
+        f"Commit {report['commit'] or 'unknown (not a git checkout)'}, {report['date']}; {m['cpu']}, {m['cores']} cores, "
+        f"{m['memory_gb']:g} GB; last stage: {report['config']['until']}, --timeout {report['config']['timeout']:g} s.",
+    ]  # fmt: skip
+    train = report["config"]["until"] == "train"
+    by_dataset: dict[str, list[dict[str, Any]]] = {}
+    for r in report["cases"]:
+        by_dataset.setdefault(r["dataset"], []).append(r)
+    for name, rows in by_dataset.items():
+        lines += ["", f"**{name}** ({rows[0]['of']} images; reference: {rows[0]['reference']})", ""]
+        head = ["views", "method", "registered", "pose check", "ATE (% diam.)", "rotation (deg)", "dense points",
+                "cameras / dense / all (s)", "peak (GB)", *(["PSNR / SSIM"] if train else []), "note"]  # fmt: skip
+        lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for views in sorted({r["views"] for r in rows}):
+            group = [r for r in rows if r["views"] == views]
+            best = best_of(group)
+            for r in group:
+                check = r["check"]
+                verdict = "-" if not check else ("pass" if check["passed"] else _short(f"fail: {check['reason']}", 100))
+                stages = r["stages"]
+                dense = stages.get("dense", stages.get("hybrid"))
+                times = f"{_fmt(stages.get('cameras'), '.0f')} / {_fmt(dense, '.0f')} / {r['seconds']:.0f}"
+                method = r["method"]
+                if method == "auto":
+                    method = "auto: none kept" if r["error"] or not r["kept"] else f"auto: {r['kept']}"
+                note = _short(r["error"] or "")
+                if r["method"] == "auto":
+                    note = "; ".join(filter(None, [auto_verdict(r, best), note]))
+                cells = [f"{views} of {r['of']}" if views < r["of"] else f"all {views}", method,
+                         "-" if r["registered"] is None else f"{r['registered']}/{views}", verdict,
+                         _fmt(r["ate_pct"], ".3g"), _fmt(r["rotation_deg"], ".3g"), _fmt(r["dense_points"], ","),
+                         times, _fmt(r["peak_gb"], ".2f"),
+                         *([f"{_fmt(r['psnr'], '.2f')} / {_fmt(r['ssim'], '.3f')}"] if train else []),
+                         note]  # fmt: skip
+                lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def parse_views(text: str) -> tuple[int | None, ...]:
+    """``3,5,10,all`` as view counts (None: all)."""
+    out: list[int | None] = []
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        if part == "all":
+            out.append(None)
+        elif part.isdigit() and int(part) > 0:
+            out.append(int(part))
+        else:
+            raise WildsplatError(f"--views: {part!r} is neither a positive number nor 'all' (e.g. --views 3,5,10,all)")
+    if not out:
+        raise WildsplatError("--views: no view count given (e.g. --views 3,5,10,all)")
+    return tuple(out)
+
+
+def command_line(argv: list[str]) -> str:
+    return "wildsplat " + " ".join(shlex.quote(a) for a in argv)
