@@ -296,3 +296,41 @@ def test_hybrid_cli_merges_the_pointmap_cloud_and_falls_back_when_too_few_points
     summary = json.loads((out / "summary.json").read_text())
     assert "points triangulated" in summary["hybrid"]["fallback"]
     assert summary["hybrid"]["counts"]["merged"] == summary["hybrid"]["counts"]["pointmap_cloud"]
+
+
+def test_a_bench_row_carries_the_runs_figures(demo_run):
+    from wildsplat.bench import Case, Dataset, Measured, markdown, result_of
+
+    summary = json.loads((demo_run / "summary.json").read_text())
+    case = Case(Dataset("demo", demo_run / "scene" / "images"), 16, 16, "auto", "train")
+    row = result_of(case, Measured(0, 120.0, 1.5, False, ""), summary, ["run"], "given")
+    assert (row["kept"], row["registered"], row["error"]) == ("own", 16, None)
+    assert row["ate_pct"] == summary["metrics"]["poses"]["ate_rmse_pct"] and row["check"]["passed"]
+    assert (row["psnr"], row["ssim"]) == (summary["train"]["test"]["psnr"], summary["train"]["test"]["ssim"])
+    assert row["dense_points"] == summary["counts"]["dense_points"] and row["points_cleaned"] > 0
+    assert row["stages"]["dense"] == summary["timings"]["dense.total"] and row["stages"]["train"] > row["stages"]["dense"]
+    machine = {"cpu": "test", "cores": 2, "memory_gb": 1.0}
+    md = markdown({"command": "wildsplat bench", "commit": None, "date": "today", "machine": machine,
+                   "config": {"until": "train", "timeout": 60.0}, "cases": [row]})  # fmt: skip
+    assert "PSNR / SSIM" in md and f"| {row['psnr']:.2f} / {row['ssim']:.3f} |" in md
+    assert "| all 16 | auto: own | 16/16 | pass |" in md and "no other method has an ATE" in md
+
+
+def test_a_reference_sharing_too_few_images_costs_the_metrics_not_the_run(demo_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(demo_run, run)
+    meta = json.loads((demo_run / "scene" / "transforms.json").read_text())
+    meta["frames"] = meta["frames"][:2]
+    (tmp_path / "two.json").write_text(json.dumps(meta))
+    scene = demo_run / "scene"
+    args = ["run", str(scene / "images"), "-o", str(run), "--until", "cameras", "--masks", str(scene / "masks"),
+            "--reference", str(tmp_path / "two.json"), "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["evaluation"]["skipped"] == "only 2 image names are shared with the reference; at least 3 are needed"
+    assert summary["metrics"]["poses"] is None and summary["counts"]["images_registered"] == 16
+    report = (run / "report.md").read_text()
+    assert "No pose metrics against the reference: only 2 image names" in report and "ATE RMSE" not in report
+    assert main([*args[:-3], "--reference", str(scene / "transforms.json"), "--quiet"]) == 0  # the whole reference again
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["evaluation"]["skipped"] is None and summary["metrics"]["poses"]["num_matched"] == 16

@@ -134,6 +134,8 @@ def _found(folder: Path) -> Dataset:
 def find_datasets(paths: list[Path], config: Path | None) -> list[Dataset]:
     """The datasets at ``paths``: a folder with a ``dataset.toml``; a data root holding datasets of
     ``config`` (those present); a folder that ``config`` names; or a dataset folder as it is."""
+    if not paths:
+        raise WildsplatError("no dataset given: name a data root (such as ../shared/data) or dataset folders")
     described = _read_toml(config) if config is not None else {}
     out: list[Dataset] = []
     for path in paths:
@@ -281,16 +283,18 @@ def result_of(case: Case, measured: Measured, summary: dict[str, Any], args: lis
     cams = summary.get("cameras", {})
     check = cams.get("check") or {}
     counts = summary.get("counts", {})
-    poses = summary.get("metrics", {}).get("poses", {})
+    poses = summary.get("metrics", {}).get("poses") or {}
     test = summary.get("train", {}).get("test", {})
     error = None
     if measured.timed_out:
         error = f"stopped after {measured.seconds:.0f} s (--timeout)"
     elif measured.exit != 0:
         error = measured.last_line.removeprefix("wildsplat: ").removeprefix("error: ")
+
     return {
         "case": case.key, "dataset": case.dataset.name, "views": case.views, "of": case.of, "method": case.method,
         "until": case.until, "args": args, "reference": reference, "exit": measured.exit, "error": error,
+        "no_ate": (summary.get("evaluation") or {}).get("skipped"),
         "seconds": measured.seconds, "peak_gb": measured.peak_gb,
         "registered": counts.get("images_registered"), "kept": cams.get("method"), "why": cams.get("why"),
         "check": {k: check.get(k) for k in ("passed", "reason", "figures")} if check else None,
@@ -483,9 +487,9 @@ def auto_verdict(auto: dict[str, Any], best: dict[str, Any] | None) -> str:
     within = auto["ate_pct"] <= (1 + AUTO_MARGIN) * best["ate_pct"]
     if within:
         return f"within {100 * AUTO_MARGIN:.0f}% of the best ({best['method']} {best['ate_pct']:.3g}%)"
-    fewer = (auto["registered"] or 0) < best["registered"]
-    why = f", and registers {auto['registered']} against {best['registered']}" if fewer else ""
-    return f"{ratio:.2g}x the best ({best['method']} {best['ate_pct']:.3g}%){why}"
+    short = (auto["registered"] or 0) < best["registered"]
+    fewer = f", and registers {auto['registered']} against {best['registered']}" if short else ""
+    return f"{ratio:.2g}x the best ({best['method']} {best['ate_pct']:.3g}%){fewer}; kept because: {auto['why']}"
 
 
 def markdown(report: dict[str, Any]) -> str:
@@ -518,7 +522,7 @@ def markdown(report: dict[str, Any]) -> str:
                 method = r["method"]
                 if method == "auto":
                     method = "auto: none kept" if r["error"] or not r["kept"] else f"auto: {r['kept']}"
-                note = _short(r["error"] or "")
+                note = _short(r["error"] or (f"no ATE: {r['no_ate']}" if r.get("no_ate") else ""))
                 if r["method"] == "auto":
                     note = "; ".join(filter(None, [auto_verdict(r, best), note]))
                 cells = [f"{views} of {r['of']}" if views < r["of"] else f"all {views}", method,

@@ -602,7 +602,8 @@ def evaluate(run: RunFolder | None, est: Reconstruction, reference: ReferenceSpe
 def write_run_report(run: RunFolder, est: Reconstruction) -> None:
     """(Re)write the report, with the reference that ``evaluate`` recorded, if any."""
     summary = run.summary()
-    ref = ReferenceSpec.from_json(summary["reference"]).load() if "reference" in summary else None
+    evaluated = "reference" in summary and summary.get("metrics", {}).get("poses")
+    ref = ReferenceSpec.from_json(summary["reference"]).load() if evaluated else None
     with run.writing(*(run.root / name for name in REPORT_OUTPUTS)):
         write_report(run.root, summary, est, ref)
 
@@ -678,7 +679,12 @@ def run_pipeline(
             with recording_warnings(run, "train"):
                 stage_train(run, cfg.train, cloud_stage, progress)
         if reference is not None:
-            evaluate(run, ideal, reference)
+            try:
+                evaluate(run, ideal, reference)
+                run.update_summary(evaluation={"skipped": None})
+            except WildsplatError as exc:  # the reference was read at the start: what fails is the model's overlap with it
+                log.warning("no pose metrics against the reference: %s", exc)
+                run.update_summary(evaluation={"skipped": str(exc)}, metrics={"poses": None})
         write_run_report(run, ideal)
         return run.summary()
 

@@ -320,6 +320,9 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
             f"ATE RMSE {poses['ate_rmse_pct']:.3f}% of the trajectory diameter, "
             f"mean rotation error {poses['rot_error_mean_deg']:.3f} deg."
         )
+    skipped = (summary.get("evaluation") or {}).get("skipped")
+    if skipped:
+        headline.append(f"No pose metrics against the reference: {skipped}.")
     if summary.get("unregistered"):
         headline.append("Unregistered images: " + ", ".join(summary["unregistered"]))
     check = summary.get("cameras", {}).get("check") or {}
