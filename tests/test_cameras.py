@@ -72,6 +72,31 @@ def test_no_passing_model_stops_the_run_and_keeps_the_best_one(scene_dir, tmp_pa
     assert main(["run", str(scene_dir / "images"), "-o", str(out), "--quiet", "--until", "cameras"]) == 2  # not marked done
 
 
+def test_models_the_check_cannot_judge_give_the_one_with_the_most_images(scene, scene_dir, tmp_path, fake_solvers,
+                                                                          monkeypatch):  # fmt: skip
+    """Sparse views (measured on 3-5 evenly spaced views of dtu24, fox and sceaux): under 3 photo
+    pairs with 40 inliers, so no model is judged either way; auto keeps the one with the most images."""
+    tried, _, _ = fake_solvers
+    registered = {"own": 9, "colmap-global": 10, "pointmap": 8}
+
+    def solve(method, image_dir, names, cfg, prior, progress):
+        tried.append(method)
+        left_out = names[registered[method] :]
+        return SolverResult(scene.reconstruction.without_images(left_out), left_out)
+
+    few = PoseCheck(False, "only 2 image pairs have 40 essential-matrix inliers", {"pairs_checked": 2}, judged=False)
+    monkeypatch.setattr(cameras, "solve", solve)
+    monkeypatch.setattr(cameras, "check_poses", lambda rec, photos, cfg: few)
+    out = tmp_path / "run"
+    assert main(["run", str(scene_dir / "images"), "-o", str(out), "--until", "cameras", "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert tried == ["own", "colmap-global", "pointmap"] and summary["cameras"]["method"] == "colmap-global"
+    assert summary["cameras"]["check"]["judged"] is False and summary["counts"]["images_registered"] == 10
+    assert "of the models the pose check could not judge" in summary["cameras"]["why"]
+    assert any("could not judge the colmap-global model" in h for h in summary["hints"])
+    assert (out / "cameras" / "images.bin").exists() and not (out / "cameras-failed-check").exists()
+
+
 def test_a_passing_model_loses_the_images_the_check_contradicts(scene_dir, tmp_path, fake_solvers):
     tried, passing, contradicted = fake_solvers
     passing.add("own")

@@ -118,6 +118,9 @@ def test_with_masks_the_object_overrules_the_whole_photos():
     few = PoseCheck(False, "only 2 image pairs have 40 essential-matrix inliers", {"pairs_checked": 2}, judged=False)
     assert both_checks(whole, few).passed and "not judged" in both_checks(whole, few).reason
     assert not both_checks(replace(whole, passed=False), few).passed
+    # Too few whole-photo pairs, enough inside the masks: the masks judge alone.
+    assert both_checks(replace(few, judged=False), inside).judged and not both_checks(few, inside).passed
+    assert both_checks(few, replace(inside, passed=True)).passed and not both_checks(few, few).judged
 
 
 def _two_motion_capture(turn_deg: float):

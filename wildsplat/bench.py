@@ -297,7 +297,7 @@ def result_of(case: Case, measured: Measured, summary: dict[str, Any], args: lis
         "no_ate": (summary.get("evaluation") or {}).get("skipped"),
         "seconds": measured.seconds, "peak_gb": measured.peak_gb,
         "registered": counts.get("images_registered"), "kept": cams.get("method"), "why": cams.get("why"),
-        "check": {k: check.get(k) for k in ("passed", "reason", "figures")} if check else None,
+        "check": check or None,
         "ate_pct": poses.get("ate_rmse_pct"), "rotation_deg": poses.get("rot_error_mean_deg"),
         "rotation_offset_removed_deg": poses.get("rot_error_offset_removed_mean_deg"),
         "sparse_points": counts.get("sparse_points"), "dense_points": counts.get("dense_points"),
@@ -415,9 +415,10 @@ def colmap_reference(bench: Bench, dataset: Dataset, timeout: float) -> tuple[li
     key = f"{dataset.name}-reference"
     result = run_case(bench, Case(dataset, n, n, "colmap", "cameras"), [], "-", timeout, key)
     model = bench.root / "runs" / key / "cameras"
-    if result["error"] or not (model / "images.bin").exists():
-        log.warning("bench: %s: COLMAP on all %d images failed (%s): its cases have no ATE", dataset.name, n, result["error"])
-        return [], f"none (COLMAP on all {n} images failed: {result['error']})"
+    if result["error"] or not (model / "images.bin").exists() or result["registered"] < 3:
+        why = result["error"] or f"it registered {result['registered']}"
+        log.warning("bench: %s: COLMAP on all %d images gives no reference (%s): its cases have no ATE", dataset.name, n, why)
+        return [], f"none: COLMAP on all {n} images ({why})"
     return ["--reference", str(model)], f"COLMAP on all {n} images ({result['registered']} registered)"
 
 

@@ -134,6 +134,11 @@ class Choice:
     def check(self) -> PoseCheck | None:
         return self.trial.check
 
+    @property
+    def accepted(self) -> bool:
+        """Passed the pose check, or none was run, or it could not judge the model."""
+        return self.check is None or self.check.passed or not self.check.judged
+
 
 def candidates(method: MethodChoice, cfg: CamerasConfig, masks: bool) -> list[tuple[Method, bool]]:
     """The tries of ``method`` in order: ``(method, features inside the masks)``. With masks and
@@ -155,8 +160,9 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
                   prior: Prior = Prior(), progress: bool = True, stop_on_two_motions: bool = False) -> Choice:  # fmt: skip
     """``solve`` with the pose check over the ``candidates`` of ``method``: the first model that
     passes (for ``auto``: and registers ``auto_min_registered`` of the images) is kept, else the
-    passing one with the most images, else the best failing one with its check (the caller
-    decides: ``auto`` fails the stage, a chosen method warns). Raises when no try gives a model.
+    passing one with the most images, else the one with the most images of those the check
+    could not judge, else the best failing one with its check (the caller decides: ``auto``
+    fails the stage, a chosen method warns). Raises when no try gives a model.
     A model is checked against the photos it was solved from (matches inside the masks for a
     try with features inside them, whole photos otherwise) and, with masks, against the matches
     inside them too: on ethiopian_head (a turntable) COLMAP's global mapper once posed the
@@ -219,10 +225,17 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
     if not found:
         raise WildsplatError("no camera method gave a model: " + "; ".join(_trial_line(t) for t in trials))
     passing = [f for f in found if f[0].check is None or f[0].check.passed]
-    best_trial, best = max(passing or found, key=lambda f: (f[0].registered, -_disagreeing(f[0])))
+    # Few or sparse views leave the check too few matched photo pairs to judge any model: then
+    # the model that registers the most images is kept, unjudged (a judged failure is evidence
+    # against a model, too few pairs is none either way).
+    unjudged = [f for f in found if f[0].check is not None and not f[0].check.judged]
+    best_trial, best = max(passing or unjudged or found, key=lambda f: (f[0].registered, -_disagreeing(f[0])))
     tried = "; ".join(_trial_line(t) for t in trials)
     if passing:
         why = f"{best_trial.label} passed the pose check with the most images ({best_trial.registered} of {len(names)}); {tried}"
+    elif unjudged:
+        why = (f"{best_trial.label} registered the most images ({best_trial.registered} of {len(names)}) of the models the "
+               f"pose check could not judge (too few photo pairs with enough matches); {tried}")  # fmt: skip
     else:
         why = f"no model passed the pose check: {tried}"
     return Choice(best, best_trial, trials, why, photos.get(False))

@@ -98,7 +98,8 @@ def align_reconstruction(est: Reconstruction, ref: Reconstruction) -> tuple[Sim3
     est_by_name = est.image_by_name()
     names = sorted(set(ref_by_name) & set(est_by_name))
     if len(names) < 3:
-        raise WildsplatError(f"only {len(names)} image names are shared with the reference; at least 3 are needed")
+        shared = "1 image name is" if len(names) == 1 else f"{len(names)} image names are"
+        raise WildsplatError(f"only {shared} shared with the reference; at least 3 are needed")
     C_est = np.stack([est_by_name[n].center for n in names])
     C_ref = np.stack([ref_by_name[n].center for n in names])
     return umeyama(C_est, C_ref), names

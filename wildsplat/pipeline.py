@@ -194,7 +194,7 @@ def stage_cameras(
         prior = replace(prior, masks=run.input_masks)
         choice = solve_checked(cfg.method, run.input, names, replace(cfg, mask_features="always"), prior, progress)
     rec = choice.result.reconstruction
-    passed = choice.check is None or choice.check.passed
+    passed = choice.accepted
     folder = run.cameras if passed or cfg.method != "auto" else run.failed_cameras
     with run.writing(folder), atomic_dir(folder) as tmp:
         write_model(rec, tmp)
@@ -220,7 +220,10 @@ def stage_cameras(
     if result.unregistered:
         log.warning("%d image(s) not registered: %s", len(result.unregistered), ", ".join(result.unregistered))
     hints = _registration_hints(len(rec.images), len(names), choice.method)
-    if not passed:
+    if choice.check is not None and not choice.check.judged:
+        hints.append(f"the pose check could not judge the {choice.method} model ({choice.check.reason}): its cameras are "
+                     f"unchecked; more photos, each overlapping its neighbours, let it judge them")  # fmt: skip
+    elif not passed:
         assert choice.check is not None
         hints.append(f"the {choice.method} model failed the pose check ({choice.check.reason}): "
                      f"try --method auto or {ALTERNATIVES[choice.method]}")  # fmt: skip

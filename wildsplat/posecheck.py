@@ -109,7 +109,8 @@ class PoseCheck:
     """Failed because too many pairs hold a second rigid motion (a turntable, say)."""
 
     def as_dict(self) -> dict[str, Any]:
-        return {"passed": self.passed, "reason": self.reason, **self.figures, "contradicted_images": self.contradicted}
+        return {"passed": self.passed, "judged": self.judged, "reason": self.reason, **self.figures,
+                "contradicted_images": self.contradicted}  # fmt: skip
 
 
 def match_photos(image_dir: Path, names: list[str], cfg: PoseCheckConfig = PoseCheckConfig(), progress: bool = True,
@@ -215,6 +216,9 @@ def both_checks(whole: PoseCheck, inside: PoseCheck) -> PoseCheck:
     object masks: the object's own two-view geometry overrules a background that moves
     otherwise (a turntable, where the photos' dominant motion is the background's). The check
     inside the masks counts only when it has enough pairs to judge."""
+    if not whole.judged and inside.judged:
+        return replace(inside, reason=f"inside the masks: {inside.reason}; whole photos: not judged ({whole.reason})",
+                       figures={**inside.figures, "whole_photos": whole.figures})  # fmt: skip
     if not inside.judged:
         return replace(whole, reason=f"{whole.reason}; inside the masks: not judged ({inside.reason})",
                        figures={**whole.figures, "inside_masks": inside.figures})  # fmt: skip
