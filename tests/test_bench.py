@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -94,14 +95,19 @@ def test_bench_on_the_synthetic_scene_measures_and_resumes(scene_dir: Path, tmp_
 
 def test_a_run_out_of_time_is_a_row_and_the_bench_goes_on(scene_dir: Path, tmp_path: Path) -> None:
     [scene] = find_datasets([scene_dir], None)
-    cfg = BenchConfig(views=(3, 5), methods=("colmap",), until="cameras", timeout=2.0)
+    cfg = BenchConfig(views=(3, 5), methods=("colmap",), until="cameras", timeout=2.0, threads=1)
     report = run_bench([scene], tmp_path / "bench", cfg, "test")
     assert [(r["views"], r["method"]) for r in report["cases"]] == [(3, "colmap"), (5, "colmap")]
     for r in report["cases"]:
         assert r["error"].startswith("stopped after") and r["exit"] != 0 and r["seconds"] < 30
+        assert r["args"][r["args"].index("--threads") + 1] == "1"
     assert sorted(p.name for p in (tmp_path / "bench" / "inputs" / "scene-3").iterdir()) == [
         "view_000.png", "view_004.png", "view_009.png"]  # fmt: skip
     assert "stopped after" in (tmp_path / "bench" / "bench.md").read_text()
+    # With time enough the stopped cases run again, in run folders emptied of the stopped tries.
+    again = run_bench([scene], tmp_path / "bench", replace(cfg, timeout=120.0), "test")
+    for r in again["cases"]:
+        assert not r["timed_out"] and r["exit"] == 2 and "COLMAP registered none" in r["error"]
 
 
 def test_bench_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -111,6 +117,7 @@ def test_bench_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtu
         (["bench", str(tmp_path), "--views", "3,x"], "--views: 'x' is neither"),
         (["bench", str(tmp_path), "--methods", "own,foo"], "--methods: foo is not one of"),
         (["bench", str(tmp_path), "--timeout", "0"], "--timeout must be above 0"),
+        (["bench", str(tmp_path), "--threads", "0"], "--threads must be -1 (all cores) or at least 1"),
         (["bench", str(tmp_path)], "holds no images"),
     ]:
         assert main(args) == 2

@@ -168,6 +168,10 @@ class BenchConfig:
     preset's held-out PSNR and SSIM)."""
     timeout: float = 1800.0
     """Seconds one method run may take before it is stopped (a row with the time it had)."""
+    threads: int = -1
+    """Threads of every run (-1: all cores). COLMAP's mappers repeat their results exactly only on
+    one thread (measured: 10 dtu24 views, COLMAP global, 3 and 6 registered in two runs on two
+    threads, 6 and 6 at the same ATE on one)."""
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.methods) - set(METHODS))
@@ -176,6 +180,8 @@ class BenchConfig:
         for v in self.views:
             check_range("views", v, 1)
         check_range("timeout", self.timeout, 0, low_open=True)
+        if self.threads == 0 or self.threads < -1:
+            raise WildsplatError(f"--threads must be -1 (all cores) or at least 1, not {self.threads}")
 
 
 @dataclass(frozen=True)
@@ -185,6 +191,7 @@ class Case:
     of: int
     method: str
     until: str
+    threads: int = -1
 
     @property
     def label(self) -> str:
@@ -209,7 +216,7 @@ def cases(datasets: list[Dataset], cfg: BenchConfig) -> list[Case]:
     for dataset in datasets:
         n = len(dataset.image_names())
         counts = sorted({n if v is None else min(v, n) for v in cfg.views})
-        out += [Case(dataset, k, n, m, cfg.until) for k in counts for m in methods]
+        out += [Case(dataset, k, n, m, cfg.until, cfg.threads) for k in counts for m in methods]
     return out
 
 
@@ -356,13 +363,13 @@ class Bench:
                     (tmp / name).symlink_to((dataset.images / name).resolve())
         return folder
 
-    def fresh_run_folder(self, key: str) -> Path:
-        """``runs/<key>``, emptied of what an unfinished try left (only files wildsplat wrote)."""
+    def fresh_run_folder(self, key: str) -> None:
+        """Empty ``runs/<key>`` of what an unfinished try left (only the files wildsplat wrote)."""
         path = self.root / "runs" / key
         if RunFolder(path).is_run_folder:
             RunFolder(path).remove_own()
-            path.rmdir()
-        return path
+            with contextlib.suppress(OSError):  # it holds a file of someone else's: the run will refuse it and say so
+                path.rmdir()
 
     def save(self, key: str, result: dict[str, Any]) -> None:
         path = self.case_path(key)
@@ -370,19 +377,23 @@ class Bench:
             path.parent.mkdir(exist_ok=True)
             write_text(path, json.dumps(result, indent=1))
 
-    def load(self, key: str, args: list[str]) -> dict[str, Any] | None:
-        """A finished case's result, when it was run with the same arguments by the same code."""
+    def load(self, key: str, args: list[str], timeout: float) -> dict[str, Any] | None:
+        """A finished case's result, when it was run with the same arguments by the same code (and,
+        when it was stopped, with no shorter a timeout than ``timeout``)."""
         path = self.case_path(key)
         if not path.exists():
             return None
         result: dict[str, Any] = json.loads(path.read_text())
-        return result if result.get("args") == args and result.get("commit") == commit() else None
+        if result.get("args") != args or result.get("commit") != commit():
+            return None
+        return None if result["timed_out"] and result["timeout"] < timeout else result
 
 
 def _case_args(case: Case, input_path: Path, run_dir: Path, reference: list[str]) -> list[str]:
     masks = ["--masks", str(case.dataset.masks)] if case.dataset.masks is not None else []
+    threads = ["--threads", str(case.threads)] if case.threads != -1 else []
     return ["run", str(input_path), "-o", str(run_dir), "--method", case.method, "--until", case.until, "--quiet",
-            *masks, *reference]  # fmt: skip
+            *masks, *threads, *reference]  # fmt: skip
 
 
 def run_case(bench: Bench, case: Case, reference: list[str], reference_label: str, timeout: float,
@@ -393,7 +404,7 @@ def run_case(bench: Bench, case: Case, reference: list[str], reference_label: st
     input_path = bench.input_for(case.dataset, case.views)
     run_dir = bench.root / "runs" / key
     args = _case_args(case, input_path, run_dir, reference)
-    done = bench.load(key, args)
+    done = bench.load(key, args, timeout)
     if done is not None:
         return done
     bench.fresh_run_folder(key)
@@ -403,17 +414,18 @@ def run_case(bench: Bench, case: Case, reference: list[str], reference_label: st
         measured = measure([sys.executable, "-m", "wildsplat", *args], timeout, log_path)
     summary_path = RunFolder(run_dir).summary_path
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    result = {**result_of(case, measured, summary, args, reference_label), "commit": commit()}
+    result = {**result_of(case, measured, summary, args, reference_label), "commit": commit(), "timeout": timeout,
+              "timed_out": measured.timed_out}  # fmt: skip
     bench.save(key, result)
     return result
 
 
-def colmap_reference(bench: Bench, dataset: Dataset, timeout: float) -> tuple[list[str], str]:
+def colmap_reference(bench: Bench, dataset: Dataset, timeout: float, threads: int) -> tuple[list[str], str]:
     """For a dataset without a reference: COLMAP on all its images (``runs/<name>-reference``), as
     the reference of its cases; no reference when that run fails."""
     n = len(dataset.image_names())
     key = f"{dataset.name}-reference"
-    result = run_case(bench, Case(dataset, n, n, "colmap", "cameras"), [], "-", timeout, key)
+    result = run_case(bench, Case(dataset, n, n, "colmap", "cameras", threads), [], "-", timeout, key)
     model = bench.root / "runs" / key / "cameras"
     if result["error"] or not (model / "images.bin").exists() or result["registered"] < 3:
         why = result["error"] or f"it registered {result['registered']}"
@@ -436,7 +448,7 @@ def run_bench(datasets: list[Dataset], out: Path, cfg: BenchConfig, command: str
             name = case.dataset.name
             if name not in references:
                 references[name] = ((case.dataset.reference_options(), "given") if case.dataset.reference is not None
-                                    else colmap_reference(bench, case.dataset, cfg.timeout))  # fmt: skip
+                                    else colmap_reference(bench, case.dataset, cfg.timeout, cfg.threads))  # fmt: skip
             result = run_case(bench, case, *references[name], cfg.timeout)
             results.append(result)
             log.info("bench: [%d/%d] %s", i, len(todo), _one_line(result))

@@ -672,6 +672,7 @@ def bench(
     until: Literal["cameras", "dense"] = "dense",
     train: bool = False,
     timeout: float = 1800.0,
+    threads: int = -1,
     config: Path | None = None,
 ) -> None:
     """Every camera method on every dataset and view count, side by side: images registered, pose
@@ -688,10 +689,11 @@ def bench(
         until: The last stage of every run: cameras, or dense (the dense cloud's points).
         train: Also train (the CPU preset) and report the held-out PSNR and SSIM.
         timeout: Seconds one method run may take; a run stopped is a row with its time.
+        threads: Threads of every run (-1: all cores); 1 makes COLMAP's mappers repeat their results exactly.
         config: Dataset descriptions (TOML); default: the project's benchmarks/datasets.toml.
     """
     cfg = BenchConfig(parse_views(views), tuple(m.strip() for m in methods.split(",") if m.strip()),
-                      "train" if train else until, timeout)  # fmt: skip
+                      "train" if train else until, timeout, threads)  # fmt: skip
     if config is None and PROJECT_DATASETS.exists():
         config = PROJECT_DATASETS
     found = find_datasets(datasets, config)
