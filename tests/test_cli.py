@@ -308,7 +308,8 @@ def test_a_bench_row_carries_the_runs_figures(demo_run):
     assert row["ate_pct"] == summary["metrics"]["poses"]["ate_rmse_pct"] and row["check"]["passed"]
     assert (row["psnr"], row["ssim"]) == (summary["train"]["test"]["psnr"], summary["train"]["test"]["ssim"])
     assert row["dense_points"] == summary["counts"]["dense_points"] and row["points_cleaned"] > 0
-    assert row["stages"]["dense"] == summary["timings"]["dense.total"] and row["stages"]["train"] > row["stages"]["dense"]
+    assert row["stages"]["dense"] == summary["timings"]["dense.total"]
+    assert row["stages"]["train"] == pytest.approx(sum(v for k, v in summary["timings"].items() if k.startswith("train.")))
     machine = {"cpu": "test", "cores": 2, "memory_gb": 1.0}
     md = markdown({"command": "wildsplat bench", "commit": None, "date": "today", "machine": machine,
                    "config": {"until": "train", "timeout": 60.0}, "cases": [row]})  # fmt: skip

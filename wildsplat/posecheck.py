@@ -60,9 +60,11 @@ class PoseCheckConfig:
     """A pair disagrees with the model when the model's epipolar geometry explains less than this
     fraction of what the pair's own essential matrix explains (fox: own SfM 0.4% of 566 pairs below
     0.5, COLMAP global's wrong model 20%)."""
-    max_disagreeing: float = 0.05
+    max_disagreeing: float = 0.01
     """The model fails when more than this fraction of the checked pairs between its
-    uncontradicted images disagree ..."""
+    uncontradicted images disagree (right models measured at 0-0.36%: fox, dtu24, sceaux and
+    every passing model of the 2026-12-17 bench; a wrong COLMAP global model of fox, 15.6% ATE
+    without its 10 contradicted frames, at 2.0% of 409 pairs) ..."""
     max_contradicted: float = 0.25
     """... or more than this fraction of its images are contradicted (most of their pairs
     disagree): beyond it the agreeing majority is too small to trust."""
@@ -215,7 +217,8 @@ def both_checks(whole: PoseCheck, inside: PoseCheck) -> PoseCheck:
     """A model solved from whole photos, judged against them and against the matches inside the
     object masks: the object's own two-view geometry overrules a background that moves
     otherwise (a turntable, where the photos' dominant motion is the background's). The check
-    inside the masks counts only when it has enough pairs to judge."""
+    inside the masks counts only when it has enough pairs to judge, and alone when the whole
+    photos have too few."""
     if not whole.judged and inside.judged:
         return replace(inside, reason=f"inside the masks: {inside.reason}; whole photos: not judged ({whole.reason})",
                        figures={**inside.figures, "whole_photos": whole.figures})  # fmt: skip
