@@ -57,6 +57,21 @@ def test_datasets_from_the_project_file_a_dataset_toml_or_as_they_are(tmp_path: 
         find_datasets([root, root / "fox"], PROJECT_DATASETS)
 
 
+def test_a_bench_folder_never_lies_in_a_datasets_folders(tmp_path: Path) -> None:
+    own = tmp_path / "mine"
+    for folder in ("images", "reference_images"):
+        (own / folder).mkdir(parents=True)
+    (own / "images" / "a.png").write_bytes(b"")
+    (own / "cameras.npz").write_bytes(b"")
+    (own / "dataset.toml").write_text('images = "images"\nreference = "cameras.npz"\nreference_images = "reference_images"\n')
+    [mine] = find_datasets([own], None)
+    cfg = BenchConfig(views=(None,), methods=("own",), until="cameras")
+    for inside in ("images", "reference_images"):
+        with pytest.raises(WildsplatError, match="is inside the input"):
+            run_bench([mine], own / inside / "bench", cfg, "test")
+        assert sorted(p.name for p in (own / inside).iterdir()) == (["a.png"] if inside == "images" else [])
+
+
 def test_the_project_file_describes_the_shared_datasets() -> None:
     dataset("dtu24")
     found = {d.name: d for d in find_datasets([DATA], PROJECT_DATASETS)}

@@ -288,7 +288,6 @@ def stage_seconds(timings: dict[str, float]) -> dict[str, float]:
 def result_of(case: Case, measured: Measured, summary: dict[str, Any], args: list[str], reference: str) -> dict[str, Any]:
     """One case's row: what its run registered and measured, from its summary.json."""
     cams = summary.get("cameras", {})
-    check = cams.get("check") or {}
     counts = summary.get("counts", {})
     poses = summary.get("metrics", {}).get("poses") or {}
     test = summary.get("train", {}).get("test", {})
@@ -304,7 +303,7 @@ def result_of(case: Case, measured: Measured, summary: dict[str, Any], args: lis
         "no_ate": (summary.get("evaluation") or {}).get("skipped"),
         "seconds": measured.seconds, "peak_gb": measured.peak_gb,
         "registered": counts.get("images_registered"), "kept": cams.get("method"), "why": cams.get("why"),
-        "check": check or None,
+        "check": cams.get("check") or None,
         "ate_pct": poses.get("ate_rmse_pct"), "rotation_deg": poses.get("rot_error_mean_deg"),
         "rotation_offset_removed_deg": poses.get("rot_error_offset_removed_mean_deg"),
         "sparse_points": counts.get("sparse_points"), "dense_points": counts.get("dense_points"),
@@ -438,7 +437,8 @@ def run_bench(datasets: list[Dataset], out: Path, cfg: BenchConfig, command: str
     """Run every case of ``cfg`` on ``datasets`` into the bench folder ``out``; returns bench.json
     (also written, with bench.md, after every case)."""
     todo = cases(datasets, cfg)
-    with open_run(out, inputs=[p for d in datasets for p in (d.images, d.reference, d.masks) if p is not None]) as run:
+    inputs = [p for d in datasets for p in (d.images, d.reference, d.reference_images, d.masks) if p is not None]
+    with open_run(out, inputs) as run:
         bench = Bench(run.root)
         header = {"command": command, "commit": commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "machine": machine(),
                   "versions": library_versions(), "config": asdict(cfg)}  # fmt: skip
