@@ -3,7 +3,9 @@ run that no model passes leaves behind."""
 
 from __future__ import annotations
 
+import copy
 import json
+import math
 
 import numpy as np
 import pytest
@@ -11,8 +13,10 @@ import pytest
 from wildsplat import cameras
 from wildsplat.cameras import CamerasConfig, candidates
 from wildsplat.cli import main
+from wildsplat.geometry import rotation_about_axis
 from wildsplat.io.colmap import read_model
 from wildsplat.posecheck import PairMatches, PoseCheck
+from wildsplat.reconstruction import Image
 from wildsplat.sfm.colmap import SolverResult
 
 
@@ -57,7 +61,7 @@ def test_auto_keeps_the_first_model_that_passes(scene_dir, tmp_path, fake_solver
     summary = json.loads((out / "summary.json").read_text())
     assert summary["cameras"]["method"] == "colmap-global"
     assert [t["method"] for t in summary["cameras"]["tried"]] == ["own", "colmap-global"]
-    assert "tried before: own: 10 images" in summary["cameras"]["why"] and "forced failure" in summary["cameras"]["why"]
+    assert "other tries: own: 10 images" in summary["cameras"]["why"] and "forced failure" in summary["cameras"]["why"]
 
 
 def test_no_passing_model_stops_the_run_and_keeps_the_best_one(scene_dir, tmp_path, fake_solvers, capsys):
@@ -75,7 +79,9 @@ def test_no_passing_model_stops_the_run_and_keeps_the_best_one(scene_dir, tmp_pa
 def test_models_the_check_cannot_judge_give_the_one_with_the_most_images(scene, scene_dir, tmp_path, fake_solvers,
                                                                           monkeypatch):  # fmt: skip
     """Sparse views (measured on 3-5 evenly spaced views of dtu24, fox and sceaux): under 3 photo
-    pairs with 40 inliers, so no model is judged either way; auto keeps the one with the most images."""
+    pairs with 40 inliers, so no model is judged either way; models of two methods that agree vouch
+    for each other's images, and auto keeps the one with the most images vouched for (9 of
+    COLMAP global's 10, where our SfM's 9 agree), without trying the pointmap pipeline."""
     tried, _, _ = fake_solvers
     registered = {"own": 9, "colmap-global": 10, "pointmap": 8}
 
@@ -90,11 +96,58 @@ def test_models_the_check_cannot_judge_give_the_one_with_the_most_images(scene, 
     out = tmp_path / "run"
     assert main(["run", str(scene_dir / "images"), "-o", str(out), "--until", "cameras", "--quiet"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert tried == ["own", "colmap-global", "pointmap"] and summary["cameras"]["method"] == "colmap-global"
+    assert tried == ["own", "colmap-global"] and summary["cameras"]["method"] == "colmap-global"
+    assert summary["cameras"]["unconfirmed_images"] == ["view_009.png"]
     assert summary["cameras"]["check"]["judged"] is False and summary["counts"]["images_registered"] == 10
-    assert "of the models the pose check could not judge" in summary["cameras"]["why"]
+    assert "could not be judged by the pose check" in summary["cameras"]["why"]
+    assert "9 of its images are vouched for by another method's model (own: agrees on 9 of 9 shared" in summary["cameras"]["why"]
     assert any("could not judge the colmap-global model" in h for h in summary["hints"])
     assert (out / "cameras" / "images.bin").exists() and not (out / "cameras-failed-check").exists()
+
+
+def test_a_pass_on_too_few_pairs_needs_another_method_to_agree(scene, scene_dir, tmp_path, fake_solvers, monkeypatch):
+    """Sparse views (measured on 5 fox views: our SfM's 4 images once passed on 3 pairs, 41 degrees
+    off): a pass that is not conclusive counts an image only where another method's model agrees.
+    Our SfM's model has two views turned by 30 degrees; COLMAP global's and the pointmap's are right."""
+    tried, _, _ = fake_solvers
+    truth = scene.reconstruction
+    wrong = copy.deepcopy(truth)
+    for iid in sorted(truth.images)[2:4]:
+        im = truth.images[iid]
+        R = rotation_about_axis(np.array([0.0, 1.0, 0.0]), math.radians(30)) @ im.R
+        wrong.images[iid] = Image.from_Rt(im.id, im.name, im.camera_id, R, im.tvec)
+    models = {"own": wrong, "colmap-global": truth, "pointmap": truth}
+
+    def solve(method, image_dir, names, cfg, prior, progress):
+        tried.append(method)
+        return SolverResult(models[method], [])
+
+    thin = PoseCheck(True, "100.0% of 3 image pairs agree (not conclusive)", {"disagreeing_fraction": 0.0}, conclusive=False)
+    monkeypatch.setattr(cameras, "solve", solve)
+    monkeypatch.setattr(cameras, "check_poses", lambda rec, photos, cfg: thin)
+    out = tmp_path / "run"
+    assert main(["run", str(scene_dir / "images"), "-o", str(out), "--until", "cameras", "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    # Own and COLMAP global vouch for 8 images each, disputing 2: the pointmap settles it.
+    assert tried == ["own", "colmap-global", "pointmap"] and summary["cameras"]["method"] == "colmap-global"
+    own, colmap_global, _ = summary["cameras"]["tried"]
+    # No photo matches here to settle the 2 views they disagree on: both lose them.
+    assert own["agreement"][0]["images_agreeing"] == 8 and len(own["agreement"][0]["disagreeing_lost"]) == 2
+    assert [a["images_agreeing"] for a in colmap_global["agreement"]] == [8, 10]
+    assert "10 of its images are vouched for by another method's model" in summary["cameras"]["why"]
+    assert summary["hints"] == []
+    # A right model of our SfM: COLMAP global agrees on every image, and the pointmap is not run.
+    models["own"] = truth
+    tried.clear()
+    assert main(["run", str(scene_dir / "images"), "-o", str(tmp_path / "again"), "--until", "cameras", "--quiet"]) == 0
+    assert tried == ["own", "colmap-global"]
+    assert json.loads((tmp_path / "again" / "summary.json").read_text())["cameras"]["method"] == "own"
+    # No other model: ours is kept, and said to be unconfirmed.
+    models["colmap-global"] = models["pointmap"] = truth.without_images([im.name for im in truth.images.values()][1:])
+    assert main(["run", str(scene_dir / "images"), "-o", str(tmp_path / "alone"), "--until", "cameras", "--quiet"]) == 0
+    alone = json.loads((tmp_path / "alone" / "summary.json").read_text())
+    assert alone["cameras"]["method"] == "own" and "its cameras are unconfirmed" in alone["cameras"]["why"]
+    assert any("unconfirmed" in h for h in alone["hints"])
 
 
 def test_a_passing_model_loses_the_images_the_check_contradicts(scene_dir, tmp_path, fake_solvers):

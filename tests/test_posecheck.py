@@ -15,7 +15,7 @@ from wildsplat.geometry import rotation_about_axis
 from wildsplat.ingest import IngestConfig, ingest
 from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics
-from wildsplat.posecheck import PairMatches, PoseCheck, both_checks, check_poses, match_photos
+from wildsplat.posecheck import PairMatches, PoseCheck, both_checks, check_poses, compare_models, match_photos
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
 from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.features import Features
@@ -54,6 +54,64 @@ def test_the_true_cameras_pass_and_views_turned_by_20_degrees_are_found(orbit):
     # The first 6 views turned together: 7 of 16 images contradicted (view 6's pairs are mostly with 4 and 5).
     six = check_poses(_turned(truth, sorted(truth.images)[:6]), synthetic_photos)
     assert not six.passed and len(six.contradicted) > 0.25 * 16, six.reason
+
+
+def test_a_pass_on_few_pairs_per_image_is_not_conclusive(orbit):
+    """16 views: every image in a checked pair, 2.3 pairs per image; every other view (45 degrees
+    apart): fewer pairs, which a self-consistent wrong model would not contradict."""
+    truth, synthetic_photos = orbit
+    full = check_poses(truth, synthetic_photos)
+    assert full.passed and full.conclusive and len(full.checked_images) == 16, full.reason
+    assert full.figures["pairs_checked"] >= 2 * 16
+    half = truth.without_images([im.name for im in truth.images.values() if im.id % 2])
+    sparse = check_poses(half, synthetic_photos)
+    assert sparse.passed and not sparse.conclusive and "not conclusive" in sparse.reason, sparse.reason
+    assert sparse.figures["pairs_checked"] < 2 * 8 and not sparse.as_dict()["conclusive"]
+
+
+def _moved(rec: Reconstruction, scale: float, axis: tuple[float, float, float], deg: float, shift: list[float]):
+    """``rec`` in another world frame: the same relative poses."""
+    out = copy.deepcopy(rec)
+    Rw = rotation_about_axis(np.array(axis), math.radians(deg))
+    for iid, im in rec.images.items():
+        R = im.R @ Rw.T
+        out.images[iid] = Image.from_Rt(im.id, im.name, im.camera_id, R, -R @ (scale * Rw @ im.center + shift))
+    return out
+
+
+def test_models_agree_image_by_image_in_any_world_frame_and_the_photos_settle_the_rest(orbit):
+    truth, synthetic_photos = orbit
+    same = compare_models(truth, _moved(truth, 3.0, (0.3, 1.0, 0.2), 70.0, [1.0, -2.0, 5.0]), "moved", synthetic_photos)
+    assert same is not None and len(same.agreeing) == 16 and not same.won and not same.lost
+    assert same.rotation_deg_median < 1e-6 and same.direction_deg_median < 1e-6
+    turned = sorted(truth.images)[3::8]  # views 3 and 11, by 20 degrees
+    names = sorted(truth.images[i].name for i in turned)
+    two = compare_models(truth, _turned(truth, turned), "turned", synthetic_photos)
+    assert two is not None and two.won == names and not two.lost
+    assert len(two.agreeing) == 14 and two.as_dict()["images_shared"] == 16
+    back = compare_models(_turned(truth, turned), truth, "truth", synthetic_photos)
+    assert back is not None and back.lost == names and not back.won
+    one = truth.without_images([im.name for im in truth.images.values() if im.id != 1])
+    assert compare_models(truth, one, "one image", synthetic_photos) is None
+
+
+def test_our_wrong_model_of_8_views_passes_thin_and_the_photos_side_with_the_truth(tmp_path):
+    """8 synthetic views, 45 degrees apart: our SfM places views 4-6 111-122 degrees off (43.9%
+    ATE) and its model passes the check on 5 pairs, not conclusively; against the true model
+    (the pointmap pipeline's, measured at 0.08% ATE, agrees with it) it loses those 3 views."""
+    scene = write_scene(tmp_path / "scene", SceneConfig(num_views=8), progress=False)
+    truth = scene.reconstruction
+    names = sorted(im.name for im in truth.images.values())
+    cfg = CamerasConfig(own=OwnSfmConfig(num_threads=2))
+    ours = solve("own", tmp_path / "scene" / "images", names, cfg, progress=False).reconstruction
+    photos = match_photos(tmp_path / "scene" / "images", names, progress=False)
+    verdict = check_poses(ours, photos)
+    assert verdict.passed and not verdict.conclusive, verdict.reason
+    wrong = compare_models(ours, truth, "truth", photos)
+    assert wrong is not None and wrong.lost and not wrong.won, wrong
+    right = compare_models(truth, ours, "ours", photos)
+    assert right is not None and right.won == wrong.lost and len(right.agreeing) + len(right.won) == 8
+    assert pose_metrics(ours.without_images(wrong.lost), truth).ate_rmse_pct < 1.0
 
 
 def test_a_model_without_an_image_keeps_the_points_two_others_see():
@@ -117,6 +175,10 @@ def test_with_masks_the_object_overrules_the_whole_photos():
     assert not both.passed and both.contradicted == ["a.png"] and both.figures["inside_masks"]["pairs_checked"] == 123
     few = PoseCheck(False, "only 2 image pairs have 40 essential-matrix inliers", {"pairs_checked": 2}, judged=False)
     assert both_checks(whole, few).passed and "not judged" in both_checks(whole, few).reason
+    assert not both_checks(whole, few).conclusive  # the object's own geometry is unchecked (a turntable?)
+    thin = replace(inside, passed=True, contradicted=[], conclusive=False)  # the demo: 9 pairs for 16 views
+    assert both_checks(whole, thin).passed and both_checks(whole, thin).conclusive
+    assert not both_checks(replace(whole, conclusive=False), thin).conclusive
     assert not both_checks(replace(whole, passed=False), few).passed
     # Too few whole-photo pairs, enough inside the masks: the masks judge alone.
     assert both_checks(replace(few, judged=False), inside).judged and not both_checks(few, inside).passed

@@ -312,6 +312,14 @@ def result_of(case: Case, measured: Measured, summary: dict[str, Any], args: lis
     }  # fmt: skip
 
 
+def _check_cell(check: dict[str, Any] | None) -> str:
+    if not check:
+        return "-"
+    if check["passed"]:
+        return "pass" if check.get("conclusive", True) else "pass, not conclusive"
+    return _short(f"{'fail' if check.get('judged', True) else 'not judged'}: {check['reason']}", 100)
+
+
 def commit() -> str | None:
     """The checkout's commit (``+`` when it has changes), or None outside a git checkout."""
     root = Path(__file__).resolve().parents[1]
@@ -528,7 +536,7 @@ def markdown(report: dict[str, Any]) -> str:
             best = best_of(group)
             for r in group:
                 check = r["check"]
-                verdict = "-" if not check else ("pass" if check["passed"] else _short(f"fail: {check['reason']}", 100))
+                verdict = _check_cell(check)
                 stages = r["stages"]
                 dense = stages.get("dense", stages.get("hybrid"))
                 times = f"{_fmt(stages.get('cameras'), '.0f')} / {_fmt(dense, '.0f')} / {r['seconds']:.0f}"

@@ -6,8 +6,10 @@ Our incremental SfM, COLMAP's incremental and global mappers and the pointmap pi
 return a ``SolverResult`` (the model, its dense cloud when the method makes one, the images left
 out, timings, details). ``solve_checked`` with ``auto`` runs our SfM first and tries the others
 only when it registers too few images or its model fails the reference-free check
-(``posecheck``); it keeps the passing model with the most images and the fewest disagreeing
-pairs, and records every try. A passing model loses the images the check contradicts.
+(``posecheck``) or passes it on too few photo pairs to be conclusive (sparse views); then the
+models of different methods vouch for each other's images where their relative poses agree, and
+it keeps the model with the most images so vouched for, and records every try. A passing model
+loses the images the check contradicts.
 """
 
 from __future__ import annotations
@@ -20,7 +22,16 @@ from typing import Any, Literal
 
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
-from wildsplat.posecheck import PairMatches, PoseCheck, PoseCheckConfig, both_checks, check_poses, match_photos
+from wildsplat.posecheck import (
+    ModelComparison,
+    PairMatches,
+    PoseCheck,
+    PoseCheckConfig,
+    both_checks,
+    check_poses,
+    compare_models,
+    match_photos,
+)
 from wildsplat.sfm.colmap import ColmapConfig, SolverResult, run_colmap
 from wildsplat.sfm.features import read_image
 from wildsplat.sfm.incremental import OwnSfmConfig, run_own
@@ -36,8 +47,9 @@ MethodChoice = Literal["auto", "own", "colmap", "colmap-global", "pointmap", "gi
 class CamerasConfig:
     method: MethodChoice = "auto"
     """auto: our SfM, then COLMAP's global mapper and the pointmap pipeline (the slowest: ethiopian_head,
-    66 images, 618 s against 116 s) while no model registers enough images and passes the pose
-    check; or one method; ``given``: the poses of the model at ``poses``, with points triangulated."""
+    66 images, 618 s against 116 s) while no model has enough images vouched for (by a
+    conclusive pass of the pose check, or by another method's model agreeing); or one method;
+    ``given``: the poses of the model at ``poses``, with points triangulated."""
     poses: Path | None = None
     """``given``: a COLMAP model folder or a run folder (its ``sparse/0``) that poses the images."""
     triangulate: TriangulateConfig = field(default_factory=TriangulateConfig)
@@ -84,15 +96,27 @@ class Trial:
     registered: int
     check: PoseCheck | None = None
     error: str | None = None
+    comparisons: list[ModelComparison] = field(default_factory=list)
+    """How the other methods' models agree with this one (auto, when the check is not conclusive)."""
 
     @property
     def label(self) -> str:
         return f"{self.method} (features inside the masks)" if self.masked else self.method
 
+    @property
+    def eligible(self) -> bool:
+        """Passed the check, or none was run, or it could not judge the model."""
+        return self.check is None or self.check.passed or not self.check.judged
+
+    @property
+    def conclusive(self) -> bool:
+        """Passed on enough photo pairs to stand alone, or no check was run."""
+        return self.check is None or (self.check.passed and self.check.conclusive)
+
     def as_dict(self) -> dict[str, Any]:
         return {"method": self.method, "masked_features": self.masked, "seconds": round(self.seconds, 2),
                 "registered": self.registered, "check": None if self.check is None else self.check.as_dict(),
-                "error": self.error}  # fmt: skip
+                "agreement": [c.as_dict() for c in self.comparisons], "error": self.error}  # fmt: skip
 
 
 def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig = CamerasConfig(),
@@ -134,10 +158,18 @@ class Choice:
     def check(self) -> PoseCheck | None:
         return self.trial.check
 
+    vouched: list[str] = field(default_factory=list)
+    """The kept model's images that its conclusive check or another method's model vouches for."""
+
     @property
     def accepted(self) -> bool:
         """Passed the pose check, or none was run, or it could not judge the model."""
-        return self.check is None or self.check.passed or not self.check.judged
+        return self.trial.eligible
+
+    @property
+    def unconfirmed(self) -> list[str]:
+        """The kept model's images that nothing vouches for."""
+        return sorted(set(self.result.reconstruction.image_by_name()) - set(self.vouched))
 
 
 def candidates(method: MethodChoice, cfg: CamerasConfig, masks: bool) -> list[tuple[Method, bool]]:
@@ -158,11 +190,15 @@ def candidates(method: MethodChoice, cfg: CamerasConfig, masks: bool) -> list[tu
 
 def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: CamerasConfig = CamerasConfig(),
                   prior: Prior = Prior(), progress: bool = True, stop_on_two_motions: bool = False) -> Choice:  # fmt: skip
-    """``solve`` with the pose check over the ``candidates`` of ``method``: the first model that
-    passes (for ``auto``: and registers ``auto_min_registered`` of the images) is kept, else the
-    passing one with the most images, else the one with the most images of those the check
-    could not judge, else the best failing one with its check (the caller decides: ``auto``
-    fails the stage, a chosen method warns). Raises when no try gives a model.
+    """``solve`` with the pose check over the ``candidates`` of ``method``, in order, until the
+    best model so far has images vouched for (for ``auto``: ``auto_min_registered`` of them). A
+    conclusive pass vouches for all of a model's images; a model that passes on too few
+    pairs, or that the check cannot judge, has the images vouched for on which another method's
+    model agrees with it (``compare_models``): on 5 fox
+    views a pass of our SfM 41 degrees off, on 10 dtu24 views its pass with 9 images where the
+    pointmap pipeline, agreeing, posed all 10. The best model (``_best``) is kept, else the best
+    failing one with its check (the caller decides: ``auto`` fails the stage, a chosen method
+    warns). Raises when no try gives a model.
     A model is checked against the photos it was solved from (matches inside the masks for a
     try with features inside them, whole photos otherwise) and, with masks, against the matches
     inside them too: on ethiopian_head (a turntable) COLMAP's global mapper once posed the
@@ -216,37 +252,93 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
         found.append((trial, result))
         if stop_on_two_motions and trial.check is not None and trial.check.two_motions:
             return Choice(result, trial, trials, f"{trial.label}: {trial.check.reason}", photos.get(False))
-        if (trial.check is None or trial.check.passed) and trial.registered >= wanted:
-            why = (f"{trial.label} registered {trial.registered} of {len(names)} images"
-                   + ("" if trial.check is None else f" and passed the pose check ({trial.check.reason})"))  # fmt: skip
-            if len(trials) > 1:
-                why += "; tried before: " + "; ".join(_trial_line(t) for t in trials[:-1])
-            return Choice(result, trial, trials, why, photos.get(False))
+        if cfg.run_check:
+            _compare(found, matched(prior.masks is not None), cfg.check)
+        best = _best(found)
+        vouched, disputed = _standing(*best)
+        if best[0].eligible and len(vouched) >= max(wanted, 1) and not disputed:
+            return Choice(best[1], best[0], trials, _why_kept(best, trials, len(names)), photos.get(False), vouched)
     if not found:
         raise WildsplatError("no camera method gave a model: " + "; ".join(_trial_line(t) for t in trials))
-    passing = [f for f in found if f[0].check is None or f[0].check.passed]
-    # Few or sparse views leave the check too few matched photo pairs to judge any model: then
-    # the model that registers the most images is kept, unjudged (a judged failure is evidence
-    # against a model, too few pairs is none either way).
-    unjudged = [f for f in found if f[0].check is not None and not f[0].check.judged]
-    best_trial, best = max(passing or unjudged or found, key=lambda f: (f[0].registered, -_disagreeing(f[0])))
-    tried = "; ".join(_trial_line(t) for t in trials)
-    if passing:
-        why = f"{best_trial.label} passed the pose check with the most images ({best_trial.registered} of {len(names)}); {tried}"
-    elif unjudged:
-        why = (f"{best_trial.label} registered the most images ({best_trial.registered} of {len(names)}) of the models the "
-               f"pose check could not judge (too few photo pairs with enough matches); {tried}")  # fmt: skip
+    best_trial, best_result = _best(found)
+    if best_trial.eligible:
+        why = _why_kept((best_trial, best_result), trials, len(names))
     else:
-        why = f"no model passed the pose check: {tried}"
-    return Choice(best, best_trial, trials, why, photos.get(False))
+        why = "no model passed the pose check: " + "; ".join(_trial_line(t) for t in trials)
+    return Choice(best_result, best_trial, trials, why, photos.get(False), _standing(best_trial, best_result)[0])
+
+
+def _compare(found: list[tuple[Trial, SolverResult]], photos: PairMatches, cfg: PoseCheckConfig) -> None:
+    """Each eligible model's agreement with the eligible models of the other methods, when its
+    check is not conclusive; ``photos`` (inside the masks, when there are masks: the object is what
+    matters) settle the images two models disagree on."""
+    for trial, result in found:
+        if trial.eligible and not trial.conclusive:
+            others = [(t, r) for t, r in found if t.method != trial.method and t.eligible]
+            compared = (compare_models(result.reconstruction, r.reconstruction, t.label, photos, cfg) for t, r in others)
+            trial.comparisons = [c for c in compared if c is not None]
+
+
+def _standing(trial: Trial, result: SolverResult) -> tuple[list[str], set[str]]:
+    """The images vouched for: all of a conclusive pass (or of a model not checked), else those on
+    which another method's model agrees with this one or loses to it on the photos; and the
+    images disputed: lost to another model and vouched for by none."""
+    if trial.conclusive:
+        return sorted(result.reconstruction.image_by_name()), set()
+    vouched = {n for c in trial.comparisons for n in c.agreeing + c.won}
+    return sorted(vouched), {n for c in trial.comparisons for n in c.lost} - vouched
+
+
+def _best(found: list[tuple[Trial, SolverResult]]) -> tuple[Trial, SolverResult]:
+    """Eligible models first; then the most images vouched for; then the fewest disputed; then
+    passed over not judged, the most images, the fewest disagreeing photo pairs, the earliest tried."""
+
+    def rank(k: int) -> tuple[Any, ...]:
+        trial, result = found[k]
+        vouched, disputed = _standing(trial, result)
+        passed = trial.check is None or trial.check.passed
+        return trial.eligible, len(vouched), -len(disputed), passed, trial.registered, -_disagreeing(trial), -k
+
+    return found[max(range(len(found)), key=rank)]
+
+
+def _why_kept(kept: tuple[Trial, SolverResult], trials: list[Trial], total: int) -> str:
+    trial, result = kept
+    if trial.check is None:
+        why = f"{trial.label} registered {trial.registered} of {total} images"
+    elif trial.conclusive:
+        why = f"{trial.label} registered {trial.registered} of {total} images and passed the pose check ({trial.check.reason})"
+    else:
+        verdict = "passed the pose check" if trial.check.passed else "could not be judged by the pose check"
+        why = f"{trial.label} registered {trial.registered} of {total} images and {verdict} ({trial.check.reason})"
+        vouched = len(_standing(trial, result)[0])
+        if vouched:
+            why += f"; {vouched} of its images are vouched for by another method's model ({_comparison_lines(trial)})"
+        else:
+            why += "; no other method's model agrees with it: its cameras are unconfirmed"
+    others = [t for t in trials if t is not trial]
+    if others:
+        why += "; other tries: " + "; ".join(_trial_line(t) for t in others)
+    return why
 
 
 def _disagreeing(trial: Trial) -> float:
     return 0.0 if trial.check is None else float(trial.check.figures.get("disagreeing_fraction", 1.0))
 
 
+def _comparison_lines(trial: Trial) -> str:
+    lines = []
+    for c in trial.comparisons:
+        line = f"{c.other}: agrees on {len(c.agreeing)} of {len(c.agreeing) + len(c.won) + len(c.lost)} shared"
+        if c.won or c.lost:
+            line += f", the photos favour this model on {len(c.won)} of the other {len(c.won) + len(c.lost)}"
+        lines.append(f"{line}, relative rotations {c.rotation_deg_median:.1f} deg apart (median)")
+    return "; ".join(lines)
+
+
 def _trial_line(t: Trial) -> str:
     if t.error is not None:
         return f"{t.label}: no model ({t.error})"
-    check = "" if t.check is None else f", check {'passed' if t.check.passed else 'failed'}: {t.check.reason}"
+    verdict = "" if t.check is None else "passed" if t.check.passed else "failed" if t.check.judged else "could not judge it"
+    check = "" if t.check is None else f", check {verdict}: {t.check.reason}"
     return f"{t.label}: {t.registered} images in {t.seconds:.0f} s{check}"

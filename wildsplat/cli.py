@@ -200,9 +200,10 @@ def run(
         input: A folder of images or a video file.
         out: Run folder to write (reruns reuse finished stages).
         method: Camera method. auto: our SfM first; COLMAP's global mapper and the pointmap pipeline when
-            ours registers under 80% of the images or fails the pose check (of the models that pass, the one
-            with the most images is kept). hybrid: the pointmap pipeline's cameras, then points triangulated and
-            stereo along them, merged with its cloud by ICP (see 'wildsplat hybrid').
+            ours registers under 80% of the images, fails the pose check, or passes it on too few photo pairs
+            to be conclusive (then a model counts the images on which another method's model agrees with it;
+            the model with the most images vouched for is kept). hybrid: the pointmap pipeline's cameras, then
+            points triangulated and stereo along them, merged with its cloud by ICP (see 'wildsplat hybrid').
         until: The last stage to run.
         model: 3dgs (Gaussians) or 2dgs (surfels).
         preset: Training preset. cpu: 3,000 iterations at long side 256 (about 12-14 min here); quality: the

@@ -55,7 +55,7 @@ def trajectory_diameter(centers: Array) -> float:
     return float(np.max(np.linalg.norm(c[:, None] - c[None], axis=-1)))
 
 
-def _relative_errors(R_est: Array, C_est: Array, R_ref: Array, C_ref: Array) -> tuple[Array, Array]:
+def relative_pose_errors(R_est: Array, C_est: Array, R_ref: Array, C_ref: Array) -> tuple[Array, Array]:
     """Per image pair: rotation error and angle between relative translation directions (deg)."""
     rot, trans = [], []
     for i, j in itertools.combinations(range(len(R_est)), 2):
@@ -120,7 +120,7 @@ def pose_metrics(est: Reconstruction, ref: Reconstruction, threshold_deg: float 
     rot_err = np.array([rotation_angle_deg(Ra @ Rr.T) for Ra, Rr in zip(R_aligned, R_ref, strict=True)])
     offset = _mean_rotation(R_ref @ np.transpose(R_aligned, (0, 2, 1)))
     rot_err_offset = np.array([rotation_angle_deg(offset @ Ra @ Rr.T) for Ra, Rr in zip(R_aligned, R_ref, strict=True)])
-    rel_rot, rel_trans = _relative_errors(R_est, C_est, R_ref, C_ref)
+    rel_rot, rel_trans = relative_pose_errors(R_est, C_est, R_ref, C_ref)
     pct = 100.0 / diameter if diameter > 0 else float("nan")
     return PoseMetrics(
         num_reference=len(ref.images),

@@ -208,7 +208,7 @@ def stage_cameras(
         "unregistered": result.unregistered,
         "cameras": {**result.details, "method": choice.method, "why": choice.why,
                     "check": None if choice.check is None else choice.check.as_dict(),
-                    "tried": [t.as_dict() for t in choice.trials]},
+                    "unconfirmed_images": choice.unconfirmed, "tried": [t.as_dict() for t in choice.trials]},
         "counts": {"images_registered": len(rec.images), "sparse_points": len(rec.points3D),
                    "mean_track_length": rec.mean_track_length(), **({"dense_points": len(rec.dense)} if rec.dense else {})},
         "metrics": {"reprojection": reprojection_stats(errors)},
@@ -220,9 +220,13 @@ def stage_cameras(
     if result.unregistered:
         log.warning("%d image(s) not registered: %s", len(result.unregistered), ", ".join(result.unregistered))
     hints = _registration_hints(len(rec.images), len(names), choice.method)
-    if choice.check is not None and not choice.check.judged:
-        hints.append(f"the pose check could not judge the {choice.method} model ({choice.check.reason}): its cameras are "
-                     f"unchecked; more photos, each overlapping its neighbours, let it judge them")  # fmt: skip
+    unconfirmed = choice.unconfirmed
+    if passed and choice.check is not None and unconfirmed:
+        what = "could not judge" if not choice.check.judged else "is not conclusive about"
+        listed = ", ".join(unconfirmed[:5]) + (" ..." if len(unconfirmed) > 5 else "")
+        hints.append(f"the pose check {what} the {choice.method} model ({choice.check.reason}), and no other method's "
+                     f"model agrees with {len(unconfirmed)} of its {len(rec.images)} images ({listed}): their cameras "
+                     "are unconfirmed; more photos, each overlapping its neighbours, let the check judge them")  # fmt: skip
     elif not passed:
         assert choice.check is not None
         hints.append(f"the {choice.method} model failed the pose check ({choice.check.reason}): "

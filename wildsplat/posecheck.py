@@ -14,7 +14,12 @@ most) are then the ones it placed wrong, and the caller leaves them out. On fox,
 mapper once posed one frame of 50 far off (13% ATE over all 50, 0.15% over the 49 others), and
 once ten (24%, and 0.15% over the 40 others).
 
-Images in no checked pair (too few matches with any other) are counted, not judged.
+Images in no checked pair (too few matches with any other) are counted, not judged. A pass on
+fewer than 1.5 checked pairs per image is not conclusive: sparse views leave too few pairs for a
+model that is wrong in a self-consistent way to contradict, so ``compare_models`` asks a second
+method's model instead (``cameras.solve_checked``). On 5 evenly spaced fox views, our SfM's 4
+images once passed on the 3 pairs of 3 of them and were 41 degrees off, and COLMAP global's 5
+passed on 5 pairs between 4 of them, the fifth 64 degrees off.
 
 It also looks for a second rigid motion in each pair: an essential matrix fitted to the
 matches that the pair's first one leaves out. A turntable's object turning against its
@@ -28,6 +33,7 @@ models of our SfM, COLMAP and COLMAP global; fox 0.9-1.8% (21 models), dtu24 1.0
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from dataclasses import dataclass, field, replace
@@ -40,6 +46,7 @@ from numpy.typing import NDArray
 from wildsplat.errors import check_range
 from wildsplat.geometry import rotation_angle_deg
 from wildsplat.interrupt import cores, thread_map
+from wildsplat.metrics import relative_pose_errors
 from wildsplat.reconstruction import Reconstruction
 from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, extract_features, match_pairs, seed_opencv
 from wildsplat.sfm.verify import relative_pose, sampson_distances
@@ -70,6 +77,18 @@ class PoseCheckConfig:
     disagree): beyond it the agreeing majority is too small to trust."""
     min_pairs: int = 3
     """With fewer checked pairs the check cannot judge the model, and does not pass it."""
+    conclusive_pairs_per_image: float = 1.5
+    """A pass is conclusive with at least this many checked pairs between the images it keeps, per
+    image; it vouches then for the images in a checked pair (right models: 16 synthetic views 2.3,
+    10 fox views 2.0, ethiopian_head inside its masks 1.9, 5 sceaux views 1.6; passing wrong ones,
+    on 5 fox and ethiopian_head views, 1.0, 41 to 177 degrees off; 3 views give at most 1.0)."""
+    agree_rotation_deg: float = 5.0
+    """Two models agree on an image pair when their relative rotations differ by at most this ...
+    (right models of 5 and 10 dtu24, fox and sceaux views: at most 4.9 degrees from each other and
+    5.9 from the reference; wrong ones 11-177 degrees, medians over their pairs) ..."""
+    agree_direction_deg: float = 10.0
+    """... and the directions from one camera centre to the other by at most this (right models: at
+    most 5.8 degrees from each other, 6.4 from the reference)."""
     second_motion_inliers: int = 30
     """A pair holds a second motion when the matches its first essential matrix leaves out fit a
     second one with at least this many inliers ..."""
@@ -109,10 +128,15 @@ class PoseCheck:
     """False when too few pairs could be checked to judge the model either way."""
     two_motions: bool = False
     """Failed because too many pairs hold a second rigid motion (a turntable, say)."""
+    conclusive: bool = True
+    """A pass with enough checked pairs per image to stand alone
+    (``PoseCheckConfig.conclusive_pairs_per_image``)."""
+    checked_images: list[str] = field(default_factory=list)
+    """The uncontradicted images in at least one checked pair."""
 
     def as_dict(self) -> dict[str, Any]:
-        return {"passed": self.passed, "judged": self.judged, "reason": self.reason, **self.figures,
-                "contradicted_images": self.contradicted}  # fmt: skip
+        return {"passed": self.passed, "judged": self.judged, "conclusive": self.passed and self.conclusive,
+                "reason": self.reason, **self.figures, "contradicted_images": self.contradicted}  # fmt: skip
 
 
 def match_photos(image_dir: Path, names: list[str], cfg: PoseCheckConfig = PoseCheckConfig(), progress: bool = True,
@@ -129,6 +153,37 @@ def match_photos(image_dir: Path, names: list[str], cfg: PoseCheckConfig = PoseC
     return PairMatches(names, features, match_pairs(features, pairs, MatchConfig(), threads, progress))
 
 
+def _pair_rays(rec: Reconstruction, photos: PairMatches, p: tuple[int, int], cfg: PoseCheckConfig
+               ) -> tuple[Array, Array, float, Array, Array]:  # fmt: skip
+    """The matches of pair ``p`` as rays of the model's cameras, the epipolar threshold in ray units,
+    and the model's relative pose (R, t) from the first image to the second."""
+    by_name = rec.image_by_name()
+    a, b = (by_name[photos.names[k]] for k in p)
+    ca, cb = rec.cameras[a.camera_id], rec.cameras[b.camera_id]
+    m = photos.matches[p]
+    with np.errstate(all="ignore"):  # a strong distortion diverges far out: those rays are dropped
+        r1 = ca.pixels_to_rays(photos.features[p[0]].keypoints[m[:, 0]])
+        r2 = cb.pixels_to_rays(photos.features[p[1]].keypoints[m[:, 1]])
+    finite = np.isfinite(r1).all(1) & np.isfinite(r2).all(1)
+    R_model = b.R @ a.R.T
+    return r1[finite], r2[finite], cfg.max_error_px / math.sqrt(ca.focal[0] * cb.focal[0]), R_model, b.tvec - R_model @ a.tvec
+
+
+def _explained(R: Array, t: Array, r1: Array, r2: Array, threshold: float) -> NDArray[np.bool_]:
+    """The ray pairs that the relative pose (R, t) explains: on their epipolar lines, or, for a pure
+    rotation, where R takes the one ray onto the other."""
+    if np.linalg.norm(t) < 1e-12:
+        turned = r1 @ R.T
+        cos = (turned * r2).sum(1) / (np.linalg.norm(turned, axis=1) * np.linalg.norm(r2, axis=1))
+        return np.arccos(np.clip(cos, -1.0, 1.0)) <= threshold
+    return np.abs(sampson_distances(R, t, r1, r2)) <= threshold
+
+
+def _explained_count(rec: Reconstruction, photos: PairMatches, p: tuple[int, int], cfg: PoseCheckConfig) -> int:
+    r1, r2, threshold, R, t = _pair_rays(rec, photos, p, cfg)
+    return int(_explained(R, t, r1, r2, threshold).sum())
+
+
 def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig = PoseCheckConfig()) -> PoseCheck:
     """Compare the relative poses of ``rec`` with the essential matrices of ``photos``' pairs."""
     by_name = rec.image_by_name()
@@ -138,15 +193,7 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
         """The share of the pair's own inliers the model explains, the rotation between the
         two, and whether the pair holds a second motion."""
         seed_opencv(*p)
-        a, b = (by_name[photos.names[k]] for k in p)
-        ca, cb = rec.cameras[a.camera_id], rec.cameras[b.camera_id]
-        m = photos.matches[p]
-        with np.errstate(all="ignore"):  # a strong distortion diverges far out: those rays are dropped
-            r1 = ca.pixels_to_rays(photos.features[p[0]].keypoints[m[:, 0]])
-            r2 = cb.pixels_to_rays(photos.features[p[1]].keypoints[m[:, 1]])
-        finite = np.isfinite(r1).all(1) & np.isfinite(r2).all(1)
-        r1, r2 = r1[finite], r2[finite]
-        threshold = cfg.max_error_px / math.sqrt(ca.focal[0] * cb.focal[0])
+        r1, r2, threshold, R_model, t_model = _pair_rays(rec, photos, p, cfg)
         pose = relative_pose(r1, r2, threshold)
         if pose is None or pose[2].sum() < cfg.min_inliers:
             return None
@@ -156,12 +203,10 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
         second = relative_pose(r1[left], r2[left], threshold) if left.sum() >= enough else None
         two = (second is not None and second[2].sum() >= enough
                and rotation_angle_deg(second[0] @ R.T) > cfg.second_motion_deg)  # fmt: skip
-        R_model = b.R @ a.R.T
-        t_model = b.tvec - R_model @ a.tvec
         turn = rotation_angle_deg(R @ R_model.T)
         if np.linalg.norm(t_model) < 1e-12:  # the model says pure rotation: only the rotation can be compared
             return float(turn <= 2.0), turn, two
-        model_inliers = np.abs(sampson_distances(R_model, t_model, r1, r2)) <= threshold
+        model_inliers = _explained(R_model, t_model, r1, r2, threshold)
         return min(float(model_inliers.sum() / inl.sum()), 1.0), turn, two
 
     results = thread_map(one, todo, cores(cfg.threads))
@@ -210,7 +255,12 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
     reason = f"{100 * (1 - rest_bad):.1f}% of {int(among_rest.sum())} image pairs agree with the poses"
     if contradicted:
         reason += f", once the {len(contradicted)} image(s) that most of their pairs contradict are left out: {listed}"
-    return PoseCheck(True, reason, figures, contradicted)
+    kept, pairs_kept = len(by_name) - len(contradicted), int(among_rest.sum())
+    conclusive = pairs_kept >= cfg.conclusive_pairs_per_image * kept
+    if not conclusive:
+        reason += f" (not conclusive: {pairs_kept} checked pairs for {kept} images)"
+    return PoseCheck(True, reason, figures, contradicted, conclusive=bool(conclusive),
+                     checked_images=sorted(set(votes) - wrong))  # fmt: skip
 
 
 def both_checks(whole: PoseCheck, inside: PoseCheck) -> PoseCheck:
@@ -218,13 +268,73 @@ def both_checks(whole: PoseCheck, inside: PoseCheck) -> PoseCheck:
     object masks: the object's own two-view geometry overrules a background that moves
     otherwise (a turntable, where the photos' dominant motion is the background's). The check
     inside the masks counts only when it has enough pairs to judge, and alone when the whole
-    photos have too few."""
+    photos have too few. A pass is conclusive when either check is (the whole photos of an object
+    capture hold more pairs: 37 of the demo's 16 views against 9 inside the masks); not when the
+    masks cannot judge (a turntable's whole photos pass by their background)."""
     if not whole.judged and inside.judged:
         return replace(inside, reason=f"inside the masks: {inside.reason}; whole photos: not judged ({whole.reason})",
                        figures={**inside.figures, "whole_photos": whole.figures})  # fmt: skip
     if not inside.judged:
+        # The object's own geometry is unchecked: a turntable's whole photos pass by their background.
         return replace(whole, reason=f"{whole.reason}; inside the masks: not judged ({inside.reason})",
-                       figures={**whole.figures, "inside_masks": inside.figures})  # fmt: skip
+                       figures={**whole.figures, "inside_masks": inside.figures}, conclusive=False)  # fmt: skip
+    contradicted = set(whole.contradicted) | set(inside.contradicted)
     return PoseCheck(whole.passed and inside.passed, f"{whole.reason}; inside the masks: {inside.reason}",
-                     {**whole.figures, "inside_masks": inside.figures}, sorted(set(whole.contradicted) |
-                     set(inside.contradicted)))  # fmt: skip
+                     {**whole.figures, "inside_masks": inside.figures}, sorted(contradicted),
+                     conclusive=whole.conclusive or inside.conclusive,
+                     checked_images=sorted(set(whole.checked_images + inside.checked_images) - contradicted))  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ModelComparison:
+    """Two models of the same photos, image by image: an image agrees when most of its pairs with
+    the other shared images have the same relative pose in both (``PoseCheckConfig.agree_rotation_deg``
+    and ``agree_direction_deg``); the relative poses need no alignment of the two models. Where
+    they disagree, the photos decide: the model whose epipolar geometry explains more of the
+    image's matches with the other shared images wins it."""
+
+    other: str
+    """The label of the model compared with."""
+    agreeing: list[str]
+    won: list[str]
+    """Images the models disagree on, whose matches this model explains better."""
+    lost: list[str]
+    """Images the models disagree on, whose matches the other model explains as well or better."""
+    rotation_deg_median: float
+    direction_deg_median: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"other": self.other, "images_shared": len(self.agreeing) + len(self.won) + len(self.lost),
+                "images_agreeing": len(self.agreeing), "disagreeing_won": self.won, "disagreeing_lost": self.lost,
+                "rotation_difference_deg_median": round(self.rotation_deg_median, 3),
+                "direction_difference_deg_median": round(self.direction_deg_median, 3)}  # fmt: skip
+
+
+def compare_models(a: Reconstruction, b: Reconstruction, other: str, photos: PairMatches,
+                   cfg: PoseCheckConfig = PoseCheckConfig()) -> ModelComparison | None:  # fmt: skip
+    """How ``b`` (labelled ``other``) agrees with ``a`` over the images both pose, the images they
+    disagree on settled by the matches of ``photos``; None when they share fewer than two images.
+    On 8 synthetic views our SfM placed 3 views 111-122 degrees off and passed the check on 5
+    pairs; the pointmap pipeline's model, right, won those 3."""
+    A, B = a.image_by_name(), b.image_by_name()
+    names = sorted(set(A) & set(B))
+    if len(names) < 2:
+        return None
+    rotation, direction = relative_pose_errors(
+        np.stack([A[n].R for n in names]), np.stack([A[n].center for n in names]),
+        np.stack([B[n].R for n in names]), np.stack([B[n].center for n in names]),
+    )  # fmt: skip
+    agree = (rotation <= cfg.agree_rotation_deg) & (direction <= cfg.agree_direction_deg)
+    votes = np.zeros((len(names), 2))
+    for (i, j), ok in zip(itertools.combinations(range(len(names)), 2), agree, strict=True):
+        votes[[i, j], int(ok)] += 1
+    agreeing = [n for n, (no, yes) in zip(names, votes, strict=True) if yes > no]
+    index = {n: k for k, n in enumerate(photos.names)}
+    shared = {index[n] for n in names if n in index}
+    won: list[str] = []
+    lost: list[str] = []
+    for name in sorted(set(names) - set(agreeing)):
+        pairs = [p for p in photos.matches if index.get(name) in p and set(p) <= shared]
+        explained = [sum(_explained_count(model, photos, p, cfg) for p in pairs) for model in (a, b)]
+        (won if explained[0] > explained[1] else lost).append(name)
+    return ModelComparison(other, agreeing, won, lost, float(np.median(rotation)), float(np.median(direction)))

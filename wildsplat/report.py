@@ -169,8 +169,14 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
             elif check is None:
                 verdict = f"{t['registered']} images (not checked)"
             else:
-                verdict = (f"{t['registered']} images, pose check {'passed' if check['passed'] else 'FAILED'}: "
-                           f"{check['reason']}")  # fmt: skip
+                outcome = "passed" if check["passed"] else "FAILED" if check.get("judged", True) else "could not judge it"
+                verdict = f"{t['registered']} images, pose check {outcome}: {check['reason']}"
+            for a in t.get("agreement", []):
+                verdict += (f"; agrees with {a['other']} on {a['images_agreeing']} of {a['images_shared']} shared images "
+                            f"(relative rotations {a['rotation_difference_deg_median']:.1f} deg apart, median)")  # fmt: skip
+                if a["disagreeing_won"] or a["disagreeing_lost"]:
+                    verdict += (f", the photos favour it on {len(a['disagreeing_won'])} of the other "
+                                f"{len(a['disagreeing_won']) + len(a['disagreeing_lost'])}")  # fmt: skip
             rows.append([f"{label} ({t['seconds']:.0f} s)", verdict])
         tables.append(("Cameras: the methods tried and the pose check", ["method", "result"], rows))
     dense = summary.get("dense", {})
