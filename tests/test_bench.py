@@ -12,6 +12,7 @@ from conftest import DATA, dataset
 from wildsplat.bench import PROJECT_DATASETS, BenchConfig, find_datasets, markdown, run_bench, select_views
 from wildsplat.cli import main
 from wildsplat.errors import WildsplatError
+from wildsplat.io.reference import ReferenceSpec
 
 
 def _listing(folder: Path) -> dict[str, float]:
@@ -31,7 +32,8 @@ def test_datasets_from_the_project_file_a_dataset_toml_or_as_they_are(tmp_path: 
     (root / "fox" / "transforms.json").write_text("{}")
     (root / "unrelated").mkdir()
     [fox] = find_datasets([root], PROJECT_DATASETS)  # a data root: the described datasets present there
-    assert fox.name == "fox" and fox.images == root / "fox" / "images" and fox.reference == root / "fox" / "transforms.json"
+    assert fox.name == "fox" and fox.images == root / "fox" / "images"
+    assert fox.reference == ReferenceSpec(root / "fox" / "transforms.json")
     assert find_datasets([root / "fox"], PROJECT_DATASETS) == [fox]  # a described dataset's own folder
     # A folder of one's own as it is: images/, a numbered reference (refers to images/), masks/.
     own = tmp_path / "mine"
@@ -39,14 +41,19 @@ def test_datasets_from_the_project_file_a_dataset_toml_or_as_they_are(tmp_path: 
     (own / "masks").mkdir()
     (own / "poses_bounds.npy").write_bytes(b"")
     [mine] = find_datasets([own], None)
-    assert (mine.images, mine.reference, mine.reference_images, mine.masks) == (
-        own / "images", own / "poses_bounds.npy", own / "images", own / "masks")  # fmt: skip
-    assert mine.reference_options() == ["--reference", str(own / "poses_bounds.npy"), "--reference-images", str(own / "images")]
+    assert (mine.images, mine.reference, mine.masks) == (
+        own / "images", ReferenceSpec(own / "poses_bounds.npy", own / "images"), own / "masks")  # fmt: skip
+    assert mine.reference is not None
+    assert mine.reference.options() == ["--reference", str(own / "poses_bounds.npy"), "--reference-images", str(own / "images")]
     # ... or described by its dataset.toml, paths relative to it; mistakes name the key and the file.
-    (own / "dataset.toml").write_text('images = "images"\nreference_crop = [200, 0]\nreference_scale = 0.32\n')
+    (own / "dataset.toml").write_text('images = "images"\nreference = "poses_bounds.npy"\nreference_crop = [200, 0]\n'
+                                      "reference_scale = 0.32\n")  # fmt: skip
     [described] = find_datasets([own], None)
-    assert described.reference is None and described.reference_options() == []
-    assert (described.reference_crop, described.reference_scale) == ((200.0, 0.0), 0.32)
+    assert described.reference == ReferenceSpec(own / "poses_bounds.npy", None, (200.0, 0.0), 0.32)
+    assert described.reference.options()[2:] == ["--reference-crop", "200", "0", "--reference-scale", "0.32"]
+    (own / "dataset.toml").write_text('images = "images"\nreference_scale = 0.32\n')
+    with pytest.raises(WildsplatError, match=r"dataset mine gives reference_scale but no reference"):
+        find_datasets([own], None)
     (own / "dataset.toml").write_text('images = "images"\nrefrence = "x"\n')
     with pytest.raises(WildsplatError, match=r"dataset.toml: unknown key 'refrence' in dataset mine"):
         find_datasets([own], None)
@@ -77,7 +84,7 @@ def test_the_project_file_describes_the_shared_datasets() -> None:
     found = {d.name: d for d in find_datasets([DATA], PROJECT_DATASETS)}
     assert set(found) == {"dtu24", "fox", "sceaux", "nle_tower", "ethiopian_head"}
     dtu = found["dtu24"]
-    assert (dtu.reference_crop, dtu.reference_scale, dtu.reference_images) == ((200.0, 0.0), 0.32, DATA / "dtu24" / "image")
+    assert dtu.reference == ReferenceSpec(DATA / "dtu24" / "cameras.npz", DATA / "dtu24" / "image", (200.0, 0.0), 0.32)
     assert found["ethiopian_head"].masks == DATA / "ethiopian_head" / "masks"
     assert found["sceaux"].reference is None and len(found["fox"].image_names()) == 50  # K.txt is no image
 

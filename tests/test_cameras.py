@@ -94,8 +94,7 @@ def test_models_the_check_cannot_judge_give_the_one_with_the_most_images(scene, 
     monkeypatch.setattr(cameras, "solve", solve)
     monkeypatch.setattr(cameras, "check_poses", lambda rec, photos, cfg: few)
     out = tmp_path / "run"
-    assert main(["run", str(scene_dir / "images"), "-o", str(out), "--until", "cameras", "--quiet"]) == 0
-    summary = json.loads((out / "summary.json").read_text())
+    summary = _cameras_only(scene_dir, out)
     assert tried == ["own", "colmap-global"] and summary["cameras"]["method"] == "colmap-global"
     assert summary["cameras"]["unconfirmed_images"] == ["view_009.png"]
     assert summary["cameras"]["check"]["judged"] is False and summary["counts"]["images_registered"] == 10
@@ -125,9 +124,7 @@ def test_a_pass_on_too_few_pairs_needs_another_method_to_agree(scene, scene_dir,
     thin = PoseCheck(True, "100.0% of 3 image pairs agree (not conclusive)", {"disagreeing_fraction": 0.0}, conclusive=False)
     monkeypatch.setattr(cameras, "solve", solve)
     monkeypatch.setattr(cameras, "check_poses", lambda rec, photos, cfg: thin)
-    out = tmp_path / "run"
-    assert main(["run", str(scene_dir / "images"), "-o", str(out), "--until", "cameras", "--quiet"]) == 0
-    summary = json.loads((out / "summary.json").read_text())
+    summary = _cameras_only(scene_dir, tmp_path / "run")
     # Own and COLMAP global vouch for 8 images each, disputing 2: the pointmap settles it.
     assert tried == ["own", "colmap-global", "pointmap"] and summary["cameras"]["method"] == "colmap-global"
     own, colmap_global, _ = summary["cameras"]["tried"]
@@ -139,15 +136,19 @@ def test_a_pass_on_too_few_pairs_needs_another_method_to_agree(scene, scene_dir,
     # A right model of our SfM: COLMAP global agrees on every image, and the pointmap is not run.
     models["own"] = truth
     tried.clear()
-    assert main(["run", str(scene_dir / "images"), "-o", str(tmp_path / "again"), "--until", "cameras", "--quiet"]) == 0
+    assert _cameras_only(scene_dir, tmp_path / "again")["cameras"]["method"] == "own"
     assert tried == ["own", "colmap-global"]
-    assert json.loads((tmp_path / "again" / "summary.json").read_text())["cameras"]["method"] == "own"
     # No other model: ours is kept, and said to be unconfirmed.
     models["colmap-global"] = models["pointmap"] = truth.without_images([im.name for im in truth.images.values()][1:])
-    assert main(["run", str(scene_dir / "images"), "-o", str(tmp_path / "alone"), "--until", "cameras", "--quiet"]) == 0
-    alone = json.loads((tmp_path / "alone" / "summary.json").read_text())
+    alone = _cameras_only(scene_dir, tmp_path / "alone")
     assert alone["cameras"]["method"] == "own" and "its cameras are unconfirmed" in alone["cameras"]["why"]
     assert any("unconfirmed" in h for h in alone["hints"])
+
+
+def _cameras_only(scene_dir, out):
+    """``wildsplat run --until cameras`` on the synthetic scene; its summary."""
+    assert main(["run", str(scene_dir / "images"), "-o", str(out), "--until", "cameras", "--quiet"]) == 0
+    return json.loads((out / "summary.json").read_text())
 
 
 def test_a_passing_model_loses_the_images_the_check_contradicts(scene_dir, tmp_path, fake_solvers):

@@ -61,7 +61,7 @@ def test_a_pass_on_few_pairs_per_image_is_not_conclusive(orbit):
     apart): fewer pairs, which a self-consistent wrong model would not contradict."""
     truth, synthetic_photos = orbit
     full = check_poses(truth, synthetic_photos)
-    assert full.passed and full.conclusive and len(full.checked_images) == 16, full.reason
+    assert full.passed and full.conclusive and full.figures["images_unchecked"] == 0, full.reason
     assert full.figures["pairs_checked"] >= 2 * 16
     half = truth.without_images([im.name for im in truth.images.values() if im.id % 2])
     sparse = check_poses(half, synthetic_photos)

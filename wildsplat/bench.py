@@ -27,7 +27,7 @@ import subprocess
 import sys
 import time
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -36,6 +36,7 @@ from PIL import Image
 
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.io.atomic import atomic_dir, write_text
+from wildsplat.io.reference import ReferenceSpec
 from wildsplat.runfolder import RunFolder, library_versions, open_run
 
 log = logging.getLogger("wildsplat")
@@ -54,13 +55,9 @@ class Dataset:
 
     name: str
     images: Path
-    reference: Path | None = None
+    reference: ReferenceSpec | None = None
     """Reference cameras (COLMAP model folder, transforms.json, cameras.npz, poses_bounds.npy);
     None: COLMAP on all the images is the reference."""
-    reference_images: Path | None = None
-    """The image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to."""
-    reference_crop: tuple[float, float] = (0.0, 0.0)
-    reference_scale: float = 1.0
     masks: Path | None = None
     """Object masks, ``<image name>.png`` or ``<image stem>.png``."""
 
@@ -71,31 +68,27 @@ class Dataset:
             raise WildsplatError(f"dataset {self.name}: {self.images} holds no images")
         return names
 
-    def reference_options(self) -> list[str]:
-        if self.reference is None:
-            return []
-        out = ["--reference", str(self.reference)]
-        if self.reference_images is not None:
-            out += ["--reference-images", str(self.reference_images)]
-        if self.reference_crop != (0.0, 0.0):
-            out += ["--reference-crop", *(f"{c:g}" for c in self.reference_crop)]
-        if self.reference_scale != 1.0:
-            out += ["--reference-scale", f"{self.reference_scale:g}"]
-        return out
+    def inputs(self) -> list[Path]:
+        """The folders and files the bench reads and never writes."""
+        return [self.images, *(self.reference.paths() if self.reference else []), *([self.masks] if self.masks else [])]
 
 
 _PATH_KEYS = ("images", "reference", "reference_images", "masks")
+_REFERENCE_KEYS = {"reference_images": "image_dir", "reference_crop": "crop", "reference_scale": "scale"}
 
 
 def dataset_from_table(name: str, table: dict[str, Any], root: Path, where: str) -> Dataset:
     """A ``Dataset`` from a TOML table whose paths are relative to ``root``."""
-    known = {f.name for f in fields(Dataset)} - {"name"}
+    known = {"images", "masks", "reference", *_REFERENCE_KEYS}
     unknown = sorted(set(table) - known)
     if unknown:
         raise WildsplatError(f"{where}: unknown key {unknown[0]!r} in dataset {name} (known: {', '.join(sorted(known))})")
     if "images" not in table:
         raise WildsplatError(f'{where}: dataset {name} names no images folder (images = "...")')
     values: dict[str, Any] = {k: (root / v if k in _PATH_KEYS else v) for k, v in table.items()}
+    for key, path in values.items():
+        if key in _PATH_KEYS and not path.exists():
+            raise WildsplatError(f"{where}: {key} of dataset {name}, {path}, does not exist")
     if "reference_crop" in values:
         crop = values["reference_crop"]
         if not (isinstance(crop, list) and len(crop) == 2):
@@ -103,12 +96,13 @@ def dataset_from_table(name: str, table: dict[str, Any], root: Path, where: str)
         values["reference_crop"] = (float(crop[0]), float(crop[1]))
     if "reference_scale" in values:
         values["reference_scale"] = float(values["reference_scale"])
-    dataset = Dataset(name=name, **values)
-    for key in _PATH_KEYS:
-        path = getattr(dataset, key)
-        if path is not None and not path.exists():
-            raise WildsplatError(f"{where}: {key} of dataset {name}, {path}, does not exist")
-    return dataset
+    details = {_REFERENCE_KEYS[k]: values.pop(k) for k in list(values) if k in _REFERENCE_KEYS}
+    if "reference" not in values:
+        if details:
+            raise WildsplatError(f"{where}: dataset {name} gives {', '.join(sorted(table.keys() & _REFERENCE_KEYS.keys()))} "
+                                 "but no reference")  # fmt: skip
+        return Dataset(name=name, **values)
+    return Dataset(name=name, **{**values, "reference": ReferenceSpec(values["reference"], **details)})
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
@@ -126,9 +120,11 @@ def _found(folder: Path) -> Dataset:
         if (folder / candidate).exists():
             reference = folder / candidate
             break
-    numbered = reference is not None and reference.suffix in (".npy", ".npz")
     masks = folder / "masks" if (folder / "masks").is_dir() else None
-    return Dataset(folder.name, images, reference, images if numbered else None, masks=masks)
+    if reference is None:
+        return Dataset(folder.name, images, masks=masks)
+    numbered = reference.suffix in (".npy", ".npz")
+    return Dataset(folder.name, images, ReferenceSpec(reference, images if numbered else None), masks)
 
 
 def find_datasets(paths: list[Path], config: Path | None) -> list[Dataset]:
@@ -445,7 +441,7 @@ def run_bench(datasets: list[Dataset], out: Path, cfg: BenchConfig, command: str
     """Run every case of ``cfg`` on ``datasets`` into the bench folder ``out``; returns bench.json
     (also written, with bench.md, after every case)."""
     todo = cases(datasets, cfg)
-    inputs = [p for d in datasets for p in (d.images, d.reference, d.reference_images, d.masks) if p is not None]
+    inputs = [p for d in datasets for p in d.inputs()]
     with open_run(out, inputs) as run:
         bench = Bench(run.root)
         header = {"command": command, "commit": commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "machine": machine(),
@@ -455,7 +451,8 @@ def run_bench(datasets: list[Dataset], out: Path, cfg: BenchConfig, command: str
         for i, case in enumerate(todo, 1):
             name = case.dataset.name
             if name not in references:
-                references[name] = ((case.dataset.reference_options(), "given") if case.dataset.reference is not None
+                given = case.dataset.reference
+                references[name] = ((given.options(), "given") if given is not None
                                     else colmap_reference(bench, case.dataset, cfg.timeout, cfg.threads))  # fmt: skip
             result = run_case(bench, case, *references[name], cfg.timeout)
             results.append(result)

@@ -149,6 +149,8 @@ class Choice:
     why: str
     photos: PairMatches | None = None
     """The pose check's matches of the whole photos, when it made them."""
+    vouched: list[str] = field(default_factory=list)
+    """The kept model's images that its conclusive check or another method's model vouches for."""
 
     @property
     def method(self) -> Method:
@@ -157,9 +159,6 @@ class Choice:
     @property
     def check(self) -> PoseCheck | None:
         return self.trial.check
-
-    vouched: list[str] = field(default_factory=list)
-    """The kept model's images that its conclusive check or another method's model vouches for."""
 
     @property
     def accepted(self) -> bool:

@@ -28,8 +28,8 @@ from wildsplat.export import ExportConfig
 from wildsplat.hybrid import HybridConfig
 from wildsplat.ingest import IngestConfig
 from wildsplat.interrupt import cores
+from wildsplat.io.reference import ReferenceSpec
 from wildsplat.pipeline import (
-    ReferenceSpec,
     RunConfig,
     Stage,
     clean_mask_folder,

@@ -26,14 +26,14 @@ import numpy as np
 from wildsplat.cameras import CamerasConfig, Prior, solve_checked
 from wildsplat.clean import CleanConfig, CleanResult, Mask, clean_cloud, load_masks, read_masks, write_masks
 from wildsplat.dense import DenseConfig, DenseResult, dense_cloud
-from wildsplat.errors import ResultKept, WildsplatError, check_range
+from wildsplat.errors import ResultKept, WildsplatError
 from wildsplat.export import ExportConfig, export, splat_init_cloud, write_init_cloud
 from wildsplat.hybrid import HybridConfig, agreement, hybrid_cloud, into_frame
 from wildsplat.ingest import VIDEO_SUFFIXES, IngestConfig, IngestResult, ingest, load_ingest
 from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import find_model, read_model, write_model
 from wildsplat.io.ply import read_cloud, write_cloud
-from wildsplat.io.reference import read_reference
+from wildsplat.io.reference import ReferenceSpec
 from wildsplat.masks import TurntableConfig, geometric_masks, motion_masks
 from wildsplat.metrics import pose_metrics, reprojection_stats
 from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
@@ -53,38 +53,6 @@ Stage = Literal["cameras", "export", "dense", "clean", "train"]
 STAGES: tuple[Stage, ...] = ("cameras", "export", "dense", "clean", "train")
 
 REPORT_OUTPUTS = ("report.md", "report.html", "report")
-
-
-@dataclass(frozen=True)
-class ReferenceSpec:
-    """Where the reference cameras are, for evaluation."""
-
-    path: Path
-    image_dir: Path | None = None
-    """Images that a numbered reference (cameras.npz, poses_bounds.npy) refers to, in sorted order."""
-    crop: tuple[float, float] = (0.0, 0.0)
-    """For cameras.npz: left and top crop, in original pixels, applied before ``scale``."""
-    scale: float = 1.0
-    """For cameras.npz: resize factor from the original images to ``image_dir``'s."""
-
-    def load(self) -> Reconstruction:
-        return read_reference(self.path, self.image_dir, self.crop, self.scale)
-
-    def __post_init__(self) -> None:
-        check_range("reference_scale", self.scale, 0, low_open=True)
-        check_range("reference_crop", min(self.crop), 0)
-
-    def paths(self) -> list[Path | None]:
-        return [self.path, self.image_dir]
-
-    def to_json(self) -> dict[str, Any]:
-        return {"path": str(self.path), "image_dir": None if self.image_dir is None else str(self.image_dir),
-                "crop": list(self.crop), "scale": self.scale}  # fmt: skip
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> ReferenceSpec:
-        image_dir = None if d["image_dir"] is None else Path(d["image_dir"])
-        return cls(Path(d["path"]), image_dir, (float(d["crop"][0]), float(d["crop"][1])), float(d["scale"]))
 
 
 @dataclass(frozen=True)
@@ -282,7 +250,7 @@ def _open_pipeline(
         raise WildsplatError(f"mask folder {masks} does not exist")
     if reference is not None:
         for path in reference.paths():
-            if path is not None and not path.exists():
+            if not path.exists():
                 raise WildsplatError(f"reference {path} does not exist")
         reference.load()  # a bad reference stops the run before its work, not after the training
     inputs = [input_path, masks, poses, *(reference.paths() if reference else [])]

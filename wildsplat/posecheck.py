@@ -79,7 +79,7 @@ class PoseCheckConfig:
     """With fewer checked pairs the check cannot judge the model, and does not pass it."""
     conclusive_pairs_per_image: float = 1.5
     """A pass is conclusive with at least this many checked pairs between the images it keeps, per
-    image; it vouches then for the images in a checked pair (right models: 16 synthetic views 2.3,
+    image; it vouches then for all of the model's images (right models: 16 synthetic views 2.3,
     10 fox views 2.0, ethiopian_head inside its masks 1.9, 5 sceaux views 1.6; passing wrong ones,
     on 5 fox and ethiopian_head views, 1.0, 41 to 177 degrees off; 3 views give at most 1.0)."""
     agree_rotation_deg: float = 5.0
@@ -131,8 +131,6 @@ class PoseCheck:
     conclusive: bool = True
     """A pass with enough checked pairs per image to stand alone
     (``PoseCheckConfig.conclusive_pairs_per_image``)."""
-    checked_images: list[str] = field(default_factory=list)
-    """The uncontradicted images in at least one checked pair."""
 
     def as_dict(self) -> dict[str, Any]:
         return {"passed": self.passed, "judged": self.judged, "conclusive": self.passed and self.conclusive,
@@ -259,8 +257,7 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
     conclusive = pairs_kept >= cfg.conclusive_pairs_per_image * kept
     if not conclusive:
         reason += f" (not conclusive: {pairs_kept} checked pairs for {kept} images)"
-    return PoseCheck(True, reason, figures, contradicted, conclusive=bool(conclusive),
-                     checked_images=sorted(set(votes) - wrong))  # fmt: skip
+    return PoseCheck(True, reason, figures, contradicted, conclusive=bool(conclusive))
 
 
 def both_checks(whole: PoseCheck, inside: PoseCheck) -> PoseCheck:
@@ -281,8 +278,7 @@ def both_checks(whole: PoseCheck, inside: PoseCheck) -> PoseCheck:
     contradicted = set(whole.contradicted) | set(inside.contradicted)
     return PoseCheck(whole.passed and inside.passed, f"{whole.reason}; inside the masks: {inside.reason}",
                      {**whole.figures, "inside_masks": inside.figures}, sorted(contradicted),
-                     conclusive=whole.conclusive or inside.conclusive,
-                     checked_images=sorted(set(whole.checked_images + inside.checked_images) - contradicted))  # fmt: skip
+                     conclusive=whole.conclusive or inside.conclusive)  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import zipfile
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
-from wildsplat.errors import WildsplatError
+from wildsplat.errors import WildsplatError, check_range
 from wildsplat.io.colmap import read_model
 from wildsplat.io.transforms import read_transforms
 from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL, Camera, Image, Reconstruction
@@ -135,3 +137,46 @@ def read_reference(
     raise WildsplatError(
         f"unknown reference format {path.name} (expected a COLMAP folder, transforms.json, cameras.npz or poses_bounds.npy)"
     )
+
+
+@dataclass(frozen=True)
+class ReferenceSpec:
+    """Where the reference cameras are, for evaluation."""
+
+    path: Path
+    image_dir: Path | None = None
+    """Images that a numbered reference (cameras.npz, poses_bounds.npy) refers to, in sorted order."""
+    crop: tuple[float, float] = (0.0, 0.0)
+    """For cameras.npz: left and top crop, in original pixels, applied before ``scale``."""
+    scale: float = 1.0
+    """For cameras.npz: resize factor from the original images to ``image_dir``'s."""
+
+    def load(self) -> Reconstruction:
+        return read_reference(self.path, self.image_dir, self.crop, self.scale)
+
+    def __post_init__(self) -> None:
+        check_range("reference_scale", self.scale, 0, low_open=True)
+        check_range("reference_crop", min(self.crop), 0)
+
+    def paths(self) -> list[Path]:
+        return [self.path] + ([] if self.image_dir is None else [self.image_dir])
+
+    def options(self) -> list[str]:
+        """The ``wildsplat run`` options that name this reference."""
+        out = ["--reference", str(self.path)]
+        if self.image_dir is not None:
+            out += ["--reference-images", str(self.image_dir)]
+        if self.crop != (0.0, 0.0):
+            out += ["--reference-crop", *(f"{c:g}" for c in self.crop)]
+        if self.scale != 1.0:
+            out += ["--reference-scale", f"{self.scale:g}"]
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        return {"path": str(self.path), "image_dir": None if self.image_dir is None else str(self.image_dir),
+                "crop": list(self.crop), "scale": self.scale}  # fmt: skip
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> ReferenceSpec:
+        image_dir = None if d["image_dir"] is None else Path(d["image_dir"])
+        return cls(Path(d["path"]), image_dir, (float(d["crop"][0]), float(d["crop"][1])), float(d["scale"]))
