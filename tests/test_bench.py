@@ -103,7 +103,9 @@ def test_bench_on_the_synthetic_scene_measures_and_resumes(scene_dir: Path, tmp_
     saved = json.loads((tmp_path / "bench" / "bench.json").read_text())
     assert saved["cases"] == report["cases"] and saved["machine"]["cores"] >= 1
     md = (tmp_path / "bench" / "bench.md").read_text()
-    assert md == markdown(saved) and "| all 10 | auto: own | 10/10 | pass |" in md and "within 20% of the best" in md
+    # 10 views, 36 degrees apart: our SfM's pass is not conclusive, and auto asks the other methods.
+    assert md == markdown(saved) and "| all 10 | auto: own | 10/10 | pass, not conclusive |" in md
+    assert "within 20% of the best" in md and "vouched for by another method's model" in auto["why"]
     # A rerun reuses every finished case: no process runs again.
     logs = _listing(tmp_path / "bench" / "runs")
     assert run_bench([scene], tmp_path / "bench", cfg, "wildsplat bench (test)")["cases"] == report["cases"]
