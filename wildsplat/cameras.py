@@ -161,11 +161,6 @@ class Choice:
         return self.trial.check
 
     @property
-    def accepted(self) -> bool:
-        """Passed the pose check, or none was run, or it could not judge the model."""
-        return self.trial.eligible
-
-    @property
     def unconfirmed(self) -> list[str]:
         """The kept model's images that nothing vouches for."""
         return sorted(set(self.result.reconstruction.image_by_name()) - set(self.vouched))
@@ -252,7 +247,7 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
         if stop_on_two_motions and trial.check is not None and trial.check.two_motions:
             return Choice(result, trial, trials, f"{trial.label}: {trial.check.reason}", photos.get(False))
         if cfg.run_check:
-            _compare(found, matched(prior.masks is not None), cfg.check)
+            _compare_new(found, matched(prior.masks is not None), cfg.check)
         best = _best(found)
         vouched, disputed = _standing(*best)
         if best[0].eligible and len(vouched) >= max(wanted, 1) and not disputed:
@@ -267,15 +262,22 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
     return Choice(best_result, best_trial, trials, why, photos.get(False), _standing(best_trial, best_result)[0])
 
 
-def _compare(found: list[tuple[Trial, SolverResult]], photos: PairMatches, cfg: PoseCheckConfig) -> None:
-    """Each eligible model's agreement with the eligible models of the other methods, when its
-    check is not conclusive; ``photos`` (inside the masks, when there are masks: the object is what
-    matters) settle the images two models disagree on."""
-    for trial, result in found:
-        if trial.eligible and not trial.conclusive:
-            others = [(t, r) for t, r in found if t.method != trial.method and t.eligible]
-            compared = (compare_models(result.reconstruction, r.reconstruction, t.label, photos, cfg) for t, r in others)
-            trial.comparisons = [c for c in compared if c is not None]
+def _compare_new(found: list[tuple[Trial, SolverResult]], photos: PairMatches, cfg: PoseCheckConfig) -> None:
+    """The last model of ``found`` compared with each earlier eligible model of another method, both
+    ways, for those whose check is not conclusive (``Trial.comparisons`` stay in the order tried);
+    ``photos`` (inside the masks, when there are masks: the object is what matters) settle the
+    images two models disagree on."""
+    new, new_result = found[-1]
+    if not new.eligible:
+        return
+    for old, old_result in found[:-1]:
+        if old.method == new.method or not old.eligible:
+            continue
+        for trial, mine, other, theirs in ((old, old_result, new, new_result), (new, new_result, old, old_result)):
+            if not trial.conclusive:
+                c = compare_models(mine.reconstruction, theirs.reconstruction, other.label, photos, cfg)
+                if c is not None:
+                    trial.comparisons.append(c)
 
 
 def _standing(trial: Trial, result: SolverResult) -> tuple[list[str], set[str]]:

@@ -162,7 +162,7 @@ def stage_cameras(
         prior = replace(prior, masks=run.input_masks)
         choice = solve_checked(cfg.method, run.input, names, replace(cfg, mask_features="always"), prior, progress)
     rec = choice.result.reconstruction
-    passed = choice.accepted
+    passed = choice.trial.eligible
     folder = run.cameras if passed or cfg.method != "auto" else run.failed_cameras
     with run.writing(folder), atomic_dir(folder) as tmp:
         write_model(rec, tmp)

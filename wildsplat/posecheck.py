@@ -47,7 +47,7 @@ from wildsplat.errors import check_range
 from wildsplat.geometry import rotation_angle_deg
 from wildsplat.interrupt import cores, thread_map
 from wildsplat.metrics import relative_pose_errors
-from wildsplat.reconstruction import Reconstruction
+from wildsplat.reconstruction import Image, Reconstruction
 from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, extract_features, match_pairs, seed_opencv
 from wildsplat.sfm.verify import relative_pose, sampson_distances
 
@@ -151,11 +151,11 @@ def match_photos(image_dir: Path, names: list[str], cfg: PoseCheckConfig = PoseC
     return PairMatches(names, features, match_pairs(features, pairs, MatchConfig(), threads, progress))
 
 
-def _pair_rays(rec: Reconstruction, photos: PairMatches, p: tuple[int, int], cfg: PoseCheckConfig
-               ) -> tuple[Array, Array, float, Array, Array]:  # fmt: skip
-    """The matches of pair ``p`` as rays of the model's cameras, the epipolar threshold in ray units,
-    and the model's relative pose (R, t) from the first image to the second."""
-    by_name = rec.image_by_name()
+def _pair_rays(rec: Reconstruction, by_name: dict[str, Image], photos: PairMatches, p: tuple[int, int],
+               cfg: PoseCheckConfig) -> tuple[Array, Array, float, Array, Array]:  # fmt: skip
+    """The matches of pair ``p`` as rays of the model's cameras (``by_name``: its images by name),
+    the epipolar threshold in ray units, and the model's relative pose (R, t) from the first image
+    to the second."""
     a, b = (by_name[photos.names[k]] for k in p)
     ca, cb = rec.cameras[a.camera_id], rec.cameras[b.camera_id]
     m = photos.matches[p]
@@ -177,8 +177,9 @@ def _explained(R: Array, t: Array, r1: Array, r2: Array, threshold: float) -> ND
     return np.abs(sampson_distances(R, t, r1, r2)) <= threshold
 
 
-def _explained_count(rec: Reconstruction, photos: PairMatches, p: tuple[int, int], cfg: PoseCheckConfig) -> int:
-    r1, r2, threshold, R, t = _pair_rays(rec, photos, p, cfg)
+def _explained_count(rec: Reconstruction, by_name: dict[str, Image], photos: PairMatches, p: tuple[int, int],
+                     cfg: PoseCheckConfig) -> int:  # fmt: skip
+    r1, r2, threshold, R, t = _pair_rays(rec, by_name, photos, p, cfg)
     return int(_explained(R, t, r1, r2, threshold).sum())
 
 
@@ -191,7 +192,7 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
         """The share of the pair's own inliers the model explains, the rotation between the
         two, and whether the pair holds a second motion."""
         seed_opencv(*p)
-        r1, r2, threshold, R_model, t_model = _pair_rays(rec, photos, p, cfg)
+        r1, r2, threshold, R_model, t_model = _pair_rays(rec, by_name, photos, p, cfg)
         pose = relative_pose(r1, r2, threshold)
         if pose is None or pose[2].sum() < cfg.min_inliers:
             return None
@@ -331,6 +332,6 @@ def compare_models(a: Reconstruction, b: Reconstruction, other: str, photos: Pai
     lost: list[str] = []
     for name in sorted(set(names) - set(agreeing)):
         pairs = [p for p in photos.matches if index.get(name) in p and set(p) <= shared]
-        explained = [sum(_explained_count(model, photos, p, cfg) for p in pairs) for model in (a, b)]
+        explained = [sum(_explained_count(model, images, photos, p, cfg) for p in pairs) for model, images in ((a, A), (b, B))]
         (won if explained[0] > explained[1] else lost).append(name)
     return ModelComparison(other, agreeing, won, lost, float(np.median(rotation)), float(np.median(direction)))
