@@ -41,7 +41,7 @@ from wildsplat.runfolder import RunFolder, library_versions, open_run
 
 log = logging.getLogger("wildsplat")
 
-METHODS = ("own", "colmap", "colmap-global", "pointmap", "hybrid", "auto")
+METHODS = ("own", "global", "colmap", "colmap-global", "pointmap", "hybrid", "auto")
 """The camera methods of ``wildsplat run --method``, in the order the bench runs them."""
 PROJECT_DATASETS = Path(__file__).resolve().parents[1] / "benchmarks" / "datasets.toml"
 """The project's datasets (present in a clone of the repository)."""

@@ -39,8 +39,8 @@ from wildsplat.triangulate import TriangulateConfig, read_poses, triangulate
 
 log = logging.getLogger(__name__)
 
-Method = Literal["own", "colmap", "colmap-global", "pointmap", "given"]
-MethodChoice = Literal["auto", "own", "colmap", "colmap-global", "pointmap", "given"]
+Method = Literal["own", "global", "colmap", "colmap-global", "pointmap", "given"]
+MethodChoice = Literal["auto", "own", "global", "colmap", "colmap-global", "pointmap", "given"]
 
 
 @dataclass(frozen=True)
@@ -130,8 +130,9 @@ def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig 
         timings = {**points.timings, "total": time.perf_counter() - t0}
         unposed = sorted(set(names) - {im.name for im in given.images.values()})
         return SolverResult(points.reconstruction, unposed, timings, details={"triangulation": points.counts})
-    if method == "own":
-        return run_own(image_dir, names, cfg.own, prior.focal, prior.video, progress, prior.masks)
+    if method in ("own", "global"):
+        own = cfg.own if method == "own" else replace(cfg.own, mapper=replace(cfg.own.mapper, engine="global"))
+        return run_own(image_dir, names, own, prior.focal, prior.video, progress, prior.masks)
     if method in ("colmap", "colmap-global"):
         colmap = replace(cfg.colmap, mapper="global" if method == "colmap-global" else "incremental")
         return run_colmap(image_dir, names, colmap, prior.focal, prior.size, prior.masks)

@@ -84,7 +84,7 @@ def _run_config(
     _check_threads(threads)
     if poses is not None and not poses.exists():
         raise WildsplatError(f"poses {poses} do not exist")
-    if method in ("own", "auto") and camera_model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
+    if method in ("own", "global", "auto") and camera_model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
         raise WildsplatError(f"--method {method} (our SfM) estimates SIMPLE_RADIAL or SIMPLE_PINHOLE cameras, not {camera_model}")
     own_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE"] = "SIMPLE_RADIAL"
     if camera_model == "SIMPLE_PINHOLE":
@@ -165,7 +165,7 @@ def _masks_option(masks: str | None) -> tuple[Path | None, str | None]:
     return (None if masks is None else Path(masks)), None
 
 
-RunMethod = Literal["auto", "own", "colmap", "colmap-global", "pointmap", "hybrid"]
+RunMethod = Literal["auto", "own", "global", "colmap", "colmap-global", "pointmap", "hybrid"]
 
 
 def run(
@@ -202,7 +202,8 @@ def run(
         method: Camera method. auto: our SfM first; COLMAP's global mapper and the pointmap pipeline when
             ours registers under 80% of the images, fails the pose check, or passes it on too few photo pairs
             to be conclusive (then a model counts the images on which another method's model agrees with it;
-            the model with the most images vouched for is kept). hybrid: the pointmap pipeline's cameras, then
+            the model with the most images vouched for is kept). global: our global SfM (rotation averaging and
+            positioning of every image at once, then bundle adjustment). hybrid: the pointmap pipeline's cameras, then
             points triangulated and stereo along them, merged with its cloud by ICP (see 'wildsplat hybrid').
         until: The last stage to run.
         model: 3dgs (Gaussians) or 2dgs (surfels).
@@ -257,8 +258,8 @@ def sfm(
     Args:
         input: A folder of images or a video file.
         out: Run folder to write.
-        method: Camera solver: our own incremental SfM, COLMAP (incremental / global) through pycolmap, or the
-            pointmap pipeline.
+        method: Camera solver: our own incremental (own) or global (global) SfM, COLMAP (incremental / global)
+            through pycolmap, or the pointmap pipeline.
         max_size: Long side of the working images (0 keeps the original size).
         fps: Frames per second sampled from a video.
         camera_model: Camera model to estimate (own: SIMPLE_RADIAL or SIMPLE_PINHOLE).

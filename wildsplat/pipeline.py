@@ -216,14 +216,15 @@ def _cameras_params(cfg: CamerasConfig) -> dict[str, Any]:
         assert cfg.poses is not None
         return {"method": "given", "poses": str(cfg.poses.resolve()), "files": _fingerprint(find_model(cfg.poses) or cfg.poses),
                 "config": cfg.triangulate, "check": check}  # fmt: skip
-    own = {"own": cfg.own, "colmap": cfg.colmap, "colmap-global": cfg.colmap, "pointmap": cfg.pointmap}[cfg.method]
-    return {"method": cfg.method, "config": own, "check": check, "mask_features": cfg.mask_features}
+    settings = {"own": cfg.own, "global": cfg.own, "colmap": cfg.colmap, "colmap-global": cfg.colmap, "pointmap": cfg.pointmap}
+    return {"method": cfg.method, "config": settings[cfg.method], "check": check, "mask_features": cfg.mask_features}
 
 
 ALTERNATIVES = {
     "colmap": "--method own (our SfM) or --method colmap-global",
     "colmap-global": "--method own (our SfM)",
-    "own": "--method colmap-global, or --features asift",
+    "own": "--method colmap-global, --method global (our global SfM), or --features asift",
+    "global": "--method own (our incremental SfM) or --method colmap-global",
     "pointmap": "a denser --graph (matches-10; the default is complete up to 20 images), or --method own",
     "given": "other poses, or --method auto to solve the cameras from the photos",
 }

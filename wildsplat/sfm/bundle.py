@@ -90,6 +90,17 @@ def project(R: Array, t: Array, intr: Array, X: Array) -> tuple[Array, Array]:
     return np.stack([intr[:, 0] * d * u + intr[:, 1], intr[:, 0] * d * v + intr[:, 2]], axis=1), z
 
 
+def unproject(xy: Array, intr: Array, iterations: int = 10) -> Array:
+    """Normalised rays ``(N, 3)`` (z = 1) of SIMPLE_RADIAL pixels, ``intr`` per row ``(N, 4)``: the inverse of ``project``."""
+    ud = (xy[:, 0] - intr[:, 1]) / intr[:, 0]
+    vd = (xy[:, 1] - intr[:, 2]) / intr[:, 0]
+    u, v = ud.copy(), vd.copy()
+    for _ in range(iterations):
+        d = 1 + intr[:, 3] * (u * u + v * v)
+        u, v = ud / d, vd / d
+    return np.stack([u, v, np.ones_like(u)], axis=1)
+
+
 def residuals(p: BundleProblem) -> Array:
     """``(N, 2)`` projected minus observed pixels."""
     i = p.obs_image

@@ -19,7 +19,7 @@ import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -29,9 +29,10 @@ from tqdm import tqdm
 from wildsplat.errors import WildsplatError
 from wildsplat.ingest import default_focal
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
-from wildsplat.sfm.bundle import BundleConfig, BundleProblem, bundle_adjust, project
+from wildsplat.sfm.bundle import BundleConfig, BundleProblem, bundle_adjust, project, unproject
 from wildsplat.sfm.colmap import SolverResult
 from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, extract_features, match_pairs, select_pairs
+from wildsplat.sfm.global_mapper import GlobalMapperConfig, global_poses, search_focal
 from wildsplat.sfm.tracks import Tracks, build_tracks
 from wildsplat.sfm.verify import TwoView, VerifyConfig, estimate_focal, relative_pose, verify_pairs
 
@@ -45,6 +46,11 @@ class MapperConfig:
     camera_mode: Literal["single", "per-image"] = "single"
     """One camera per image size (one device), or one camera per image."""
     camera_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE"] = "SIMPLE_RADIAL"
+    engine: Literal["incremental", "global"] = "incremental"
+    """incremental: grow a model from a seed pair; global: pose every image of the view graph at
+    once (``global_mapper``), then adjust."""
+    global_mapper: GlobalMapperConfig = field(default_factory=GlobalMapperConfig)
+    """The global engine's rotation averaging and positioning."""
     init_min_inliers: int = 50
     init_min_angle: float = 4.0
     """Median triangulation angle (degrees) the initial pair needs."""
@@ -76,17 +82,6 @@ class OwnSfmConfig:
     mapper: MapperConfig = field(default_factory=MapperConfig)
     num_threads: int = -1
     """Threads for features, matching and verification; -1 uses every core."""
-
-
-def undistort(xy: Array, intr: Array, iterations: int = 10) -> Array:
-    """Normalised rays ``(N, 3)`` of SIMPLE_RADIAL pixels, ``intr`` per row ``(N, 4)``."""
-    ud = (xy[:, 0] - intr[:, 1]) / intr[:, 0]
-    vd = (xy[:, 1] - intr[:, 2]) / intr[:, 0]
-    u, v = ud.copy(), vd.copy()
-    for _ in range(iterations):
-        d = 1 + intr[:, 3] * (u * u + v * v)
-        u, v = ud / d, vd / d
-    return np.stack([u, v, np.ones_like(u)], axis=1)
 
 
 @dataclass
@@ -171,7 +166,7 @@ class IncrementalMapper:
                 return 0
             local, inv = np.unique(tr.track[obs], return_inverse=True)
             img = tr.image[obs]
-            rays = undistort(self.obs_xy[obs], self._obs_intr(obs))
+            rays = unproject(self.obs_xy[obs], self._obs_intr(obs))
             P = np.concatenate([self.R[img], self.t[img][:, :, None]], axis=2)  # (N, 3, 4)
             rows = np.stack([rays[:, 0:1] * P[:, 2] - P[:, 0], rays[:, 1:2] * P[:, 2] - P[:, 1]], axis=1)
             AtA = np.zeros((len(local), 4, 4))
@@ -293,8 +288,8 @@ class IncrementalMapper:
         for (i, j), g in pairs[:40]:
             self.tried.add((i, j))
             f1, f2 = self.features[i], self.features[j]
-            r1 = undistort(f1.keypoints[g.matches[:, 0]], np.broadcast_to(self.intr[self.camera_of[i]], (len(g.matches), 4)))
-            r2 = undistort(f2.keypoints[g.matches[:, 1]], np.broadcast_to(self.intr[self.camera_of[j]], (len(g.matches), 4)))
+            r1 = unproject(f1.keypoints[g.matches[:, 0]], np.broadcast_to(self.intr[self.camera_of[i]], (len(g.matches), 4)))
+            r2 = unproject(f2.keypoints[g.matches[:, 1]], np.broadcast_to(self.intr[self.camera_of[j]], (len(g.matches), 4)))
             pose = relative_pose(r1, r2, 2.0 / self.intr[self.camera_of[i], 0])
             if pose is None:
                 continue
@@ -341,7 +336,7 @@ class IncrementalMapper:
         for f in focals or [float(self.intr[cam, 0])]:
             intr = self.intr[cam].copy()
             intr[0] = f
-            rays = undistort(self.obs_xy[obs], np.broadcast_to(intr, (len(obs), 4)))
+            rays = unproject(self.obs_xy[obs], np.broadcast_to(intr, (len(obs), 4)))
             ok, rvec, tvec, inliers = cv2.solvePnPRansac(
                 X, rays[:, :2], np.eye(3), None, iterationsCount=2000, reprojectionError=cfg.pnp_max_error / f,
                 confidence=0.9999, flags=cv2.SOLVEPNP_AP3P,
@@ -355,7 +350,7 @@ class IncrementalMapper:
         n_inl, rvec, tvec, inliers, f = best
         intr = self.intr[cam].copy()
         intr[0] = f
-        rays = undistort(self.obs_xy[obs[inliers]], np.broadcast_to(intr, (len(inliers), 4)))
+        rays = unproject(self.obs_xy[obs[inliers]], np.broadcast_to(intr, (len(inliers), 4)))
         rvec, tvec = cv2.solvePnPRefineLM(X[inliers], rays[:, :2], np.eye(3), None, rvec, tvec)
         return np.asarray(cv2.Rodrigues(rvec)[0], np.float64), np.asarray(tvec, np.float64).ravel(), n_inl, inliers, f
 
@@ -622,6 +617,23 @@ def map_hypotheses(
     return models
 
 
+def global_models(
+    features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
+    intrinsics: Array, cfg: MapperConfig,
+) -> tuple[list[Model], dict[str, int]]:  # fmt: skip
+    """The global engine's model (a list of one, or empty): rotation averaging and positioning
+    of the view graph's largest component, then the adjustment rounds of ``adjust_given``; and
+    the view graph's counts."""
+    poses = global_poses(features, tracks, geometries, camera_of, intrinsics, cfg.global_mapper)
+    if poses is None:
+        return [], {}
+    counts = {"view_graph_pairs": poses.pairs_used, "view_graph_pairs_dropped": poses.pairs_dropped,
+              "view_graph_images": int(poses.posed.sum())}  # fmt: skip
+    errors = (*[e for e in cfg.global_mapper.max_errors if e > cfg.max_error], cfg.max_error)
+    mapper = IncrementalMapper(features, tracks, geometries, camera_of, intrinsics, cfg)
+    return [mapper.adjust_given(poses.R, poses.t, poses.posed, errors)], counts
+
+
 def run_own(
     image_dir: Path,
     names: list[str],
@@ -685,12 +697,24 @@ def _solve(
     camera_of = _camera_groups([f.size for f in features], cfg.mapper.camera_mode)
     intrinsics, focal_sources = initial_intrinsics(features, camera_of, geometries, focal_prior)
     hypotheses = [intrinsics]
-    if focal_prior is None and len(names) <= cfg.mapper.focal_search_max_images:
-        hypotheses += focal_hypotheses(features, camera_of, intrinsics)
-    models = map_hypotheses(features, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress)
+    engine: dict[str, Any] = {"engine": cfg.mapper.engine}
+    if cfg.mapper.engine == "global":
+        if focal_prior is None and cfg.mapper.global_mapper.focal_search:
+            intrinsics, residual = search_focal(features, geometries, camera_of, intrinsics, cfg.mapper.global_mapper)
+            focal_sources = ["rotation cycles"] * len(focal_sources)
+            engine["focal_cycle_residual_deg"] = round(residual, 3)
+        models, counts = global_models(features, tracks, geometries, camera_of, intrinsics, cfg.mapper)
+        engine.update(counts)
+    else:
+        if focal_prior is None and len(names) <= cfg.mapper.focal_search_max_images:
+            hypotheses += focal_hypotheses(features, camera_of, intrinsics)
+        models = map_hypotheses(features, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress)
     lap("mapping", t0)
     degenerate = sum(g.degenerate for g in geometries.values())
     rotations = sum(g.rotation_only for g in geometries.values())
+    if not models and cfg.mapper.engine == "global":
+        raise WildsplatError(f"no view graph: none of the {len(geometries)} verified pairs has "
+                             f"{cfg.mapper.global_mapper.min_pair_inliers} essential-matrix inliers and parallax")  # fmt: skip
     if not models:
         raise WildsplatError(
             f"could not start a model: no image pair has {cfg.mapper.init_min_inliers} verified matches seen under "
@@ -708,6 +732,6 @@ def _solve(
         "pairs_matched": len(pairs), "pairs_verified": len(geometries), "pairs_degenerate": degenerate,
         "pairs_rotation_only": rotations,
         "tracks": tracks.num_tracks, "tracks_conflicting": tracks.num_conflicting, "focal_source": focal_sources,
-        "focal_hypotheses": len(hypotheses), "models": [len(m.registered) for m in models],
+        "focal_hypotheses": len(hypotheses), "models": [len(m.registered) for m in models], **engine,
     }  # fmt: skip
     return SolverResult(rec, unregistered, timings, num_models=len(models), details=details)

@@ -1,0 +1,104 @@
+"""Our global SfM: rotation averaging and positioning on constructed view graphs with known
+answers, the whole engine on the synthetic scene and on dtu24 against their reference cameras."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from conftest import dataset
+from scipy.spatial.transform import Rotation
+
+from wildsplat.cli import main
+from wildsplat.geometry import umeyama
+from wildsplat.io.colmap import read_model
+from wildsplat.io.reference import read_reference
+from wildsplat.metrics import pose_metrics, trajectory_diameter
+from wildsplat.sfm.features import Features
+from wildsplat.sfm.global_mapper import GlobalMapperConfig, ViewGraph, average_rotations, position_cameras
+from wildsplat.sfm.tracks import Tracks
+
+
+def _relative_errors_deg(R: np.ndarray, R_true: np.ndarray) -> np.ndarray:
+    """Per image, the rotation left after removing the gauge (image 0's)."""
+    gauge = R[0].T @ R_true[0]
+    return np.degrees(np.linalg.norm(Rotation.from_matrix(np.einsum("nij,jk,nlk->nil", R, gauge, R_true)).as_rotvec(), axis=1))
+
+
+def test_rotation_averaging_recovers_rotations_despite_wrong_pairs() -> None:
+    rng = np.random.default_rng(0)
+    n = 12
+    R_true = Rotation.random(n, random_state=1).as_matrix()
+    pairs, rel, inliers = [], [], []
+    for i in range(n):
+        for j in range(i + 1, n):
+            noise = Rotation.from_rotvec(rng.normal(0, np.radians(0.3), 3)).as_matrix()
+            R_ij = noise @ R_true[j] @ R_true[i].T
+            count = int(rng.integers(100, 400))
+            if rng.random() < 0.25:  # a wrong pair: a random rotation, few inliers (as on fox)
+                R_ij, count = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(), int(rng.integers(30, 80))
+            pairs.append((i, j))
+            rel.append(R_ij)
+            inliers.append(count)
+    graph = ViewGraph(pairs, np.array(rel), np.zeros((len(pairs), 3)), np.array(inliers))
+    R = average_rotations(n, graph, 0, GlobalMapperConfig())
+    assert _relative_errors_deg(R, R_true).max() < 0.5
+
+
+def test_positions_from_track_rays_match_the_true_centres() -> None:
+    """Cameras on a ring around points, rays with 0.3 px of noise: the centres come back up to a
+    similarity."""
+    rng = np.random.default_rng(2)
+    n, m, f, size = 8, 400, 500.0, (640, 480)
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    C_true = np.stack([6 * np.cos(angles), 6 * np.sin(angles), rng.normal(0, 0.5, n)], axis=1)
+    R_true = []
+    for c in C_true:
+        z = -c / np.linalg.norm(c)
+        x = np.cross([0.0, 0.0, 1.0], z)
+        x /= np.linalg.norm(x)
+        R_true.append(np.stack([x, np.cross(z, x), z]))
+    R = np.array(R_true)
+    X = rng.uniform(-1.5, 1.5, (m, 3))
+    images, keypoints, track, kps = [], [], [], [[] for _ in range(n)]
+    for j in range(m):
+        for i in rng.choice(n, 3, replace=False):
+            p = R[i] @ (X[j] - C_true[i])
+            xy = f * p[:2] / p[2] + np.array(size) / 2 + rng.normal(0, 0.3, 2)
+            images.append(i)
+            keypoints.append(len(kps[i]))
+            kps[i].append(xy)
+            track.append(j)
+    features = [Features(np.array(k), np.zeros((len(k), 128), np.float32), np.zeros((len(k), 3), np.uint8), size) for k in kps]
+    start = np.searchsorted(np.array(track), np.arange(m + 1))
+    tracks = Tracks(np.array(images), np.array(keypoints), np.array(track), start, 0)
+    intrinsics = np.array([[f, size[0] / 2, size[1] / 2, 0.0]])
+    C = position_cameras(n, np.arange(n), tracks, features, np.zeros(n, np.int64), intrinsics, R, GlobalMapperConfig())
+    sim = umeyama(C, C_true)
+    assert np.linalg.norm(sim.apply(C) - C_true, axis=1).max() < 0.005 * trajectory_diameter(C_true)
+
+
+def test_global_engine_on_the_synthetic_scene(tmp_path: Path, scene_dir: Path) -> None:
+    """Ten views, no EXIF focal: the focal search, averaging, positioning and adjustment through the CLI."""
+    out = tmp_path / "run"
+    assert main(["sfm", str(scene_dir / "images"), "-o", str(out), "--method", "global", "--threads", "2", "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    cameras = summary["cameras"]
+    assert cameras["engine"] == "global" and cameras["focal_source"] == ["rotation cycles"]
+    assert cameras["view_graph_images"] == 10
+    rec = read_model(out / "cameras")
+    metrics = pose_metrics(rec, read_reference(scene_dir / "transforms.json"))
+    assert len(rec.images) == 10
+    assert metrics.ate_rmse_pct < 0.5 and metrics.rot_error_mean_deg < 0.3
+    assert abs(next(iter(rec.cameras.values())).focal[0] / 420.0 - 1) < 0.02
+
+
+def test_global_engine_on_every_dtu24_view(tmp_path: Path) -> None:
+    image_dir = dataset("dtu24") / "image"
+    out = tmp_path / "run"
+    assert main(["sfm", str(image_dir), "-o", str(out), "--method", "global", "--threads", "2", "--quiet"]) == 0
+    ref = read_reference(image_dir.parent / "cameras.npz", image_dir, (200.0, 0.0), 0.32)
+    metrics = pose_metrics(read_model(out / "cameras"), ref)
+    assert metrics.num_matched == 49
+    assert metrics.ate_rmse_pct < 0.3  # measured 0.123% (our incremental SfM: 0.105-0.114%)
