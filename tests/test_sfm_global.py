@@ -13,10 +13,11 @@ from scipy.spatial.transform import Rotation
 from wildsplat.cli import main
 from wildsplat.geometry import umeyama
 from wildsplat.io.colmap import read_model
-from wildsplat.io.reference import read_reference
+from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import pose_metrics, trajectory_diameter
 from wildsplat.sfm.features import Features
 from wildsplat.sfm.global_mapper import GlobalMapperConfig, ViewGraph, average_rotations, position_cameras
+from wildsplat.sfm.incremental import MapperConfig, OwnSfmConfig, run_own
 from wildsplat.sfm.tracks import Tracks
 
 
@@ -80,13 +81,13 @@ def test_positions_from_track_rays_match_the_true_centres() -> None:
 
 
 def test_global_engine_on_the_synthetic_scene(tmp_path: Path, scene_dir: Path) -> None:
-    """Ten views, no EXIF focal: the focal search, averaging, positioning and adjustment through the CLI."""
+    """Ten views, no EXIF focal (adjusted once per focal hypothesis): averaging, positioning and
+    adjustment through the CLI."""
     out = tmp_path / "run"
     assert main(["sfm", str(scene_dir / "images"), "-o", str(out), "--method", "global", "--threads", "2", "--quiet"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     cameras = summary["cameras"]
-    assert cameras["engine"] == "global" and cameras["focal_source"] == ["rotation cycles"]
-    assert cameras["view_graph_images"] == 10
+    assert cameras["engine"] == "global" and cameras["view_graph_images"] == 10
     rec = read_model(out / "cameras")
     metrics = pose_metrics(rec, read_reference(scene_dir / "transforms.json"))
     assert len(rec.images) == 10
@@ -102,3 +103,15 @@ def test_global_engine_on_every_dtu24_view(tmp_path: Path) -> None:
     metrics = pose_metrics(read_model(out / "cameras"), ref)
     assert metrics.num_matched == 49
     assert metrics.ate_rmse_pct < 0.3  # measured 0.123% (our incremental SfM: 0.105-0.114%)
+
+
+def test_focal_search_by_rotation_cycles_on_the_synthetic_scene(scene_dir: Path) -> None:
+    """The path of sets too large for one adjustment per focal, forced on ten views."""
+    names = sorted_image_names(scene_dir / "images")
+    mapper = MapperConfig(engine="global", focal_search_max_images=0)
+    result = run_own(scene_dir / "images", names, OwnSfmConfig(mapper=mapper, num_threads=2), progress=False)
+    assert result.details["focal_source"] == ["rotation cycles"]
+    rec = result.reconstruction
+    metrics = pose_metrics(rec, read_reference(scene_dir / "transforms.json"))
+    assert len(rec.images) == 10 and metrics.ate_rmse_pct < 0.5
+    assert abs(next(iter(rec.cameras.values())).focal[0] / 420.0 - 1) < 0.02

@@ -4,9 +4,10 @@ Where the incremental mapper grows a model from one seed pair, this engine poses
 of the view graph at once, so it needs no seed pair that meets thresholds:
 
 1. **View graph**: every verified pair that is not a pure rotation gets a relative pose from its
-   essential matrix at the current focal, refined on the Sampson error; the largest connected
-   component is kept. Without an EXIF focal, the focal is the one at which the strongest pairs'
-   relative rotations agree best around the graph's cycles (``search_focal``).
+   essential matrix at the current focal; the largest connected component is kept. Without an
+   EXIF focal, small sets are solved once per focal hypothesis (as the incremental engine
+   does), larger ones at the focal where the strongest pairs' relative rotations agree best
+   around the graph's cycles (``search_focal``).
 2. **Rotation averaging**: a start chained along the spanning tree of the pairs with the most
    inliers, then iteratively reweighted least squares on the rotations' tangent space (L1-like
    weights first, Cauchy weights after); pairs still off by more than ``max_rotation_error``
@@ -35,8 +36,9 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, mini
 from scipy.sparse.linalg import spsolve
 from scipy.spatial.transform import Rotation
 
+from wildsplat.interrupt import thread_map
 from wildsplat.sfm.bundle import unproject
-from wildsplat.sfm.features import Features
+from wildsplat.sfm.features import Features, seed_opencv
 from wildsplat.sfm.tracks import Tracks
 from wildsplat.sfm.verify import TwoView, refine_relative_pose, relative_pose
 
@@ -49,6 +51,12 @@ Array = NDArray[np.float64]
 class GlobalMapperConfig:
     min_pair_inliers: int = 30
     """Essential-matrix inliers (with points in front of both cameras) a pair needs to join the view graph."""
+    refine_pairs: bool = False
+    """Refine every pair's relative pose on the Sampson error (``verify.refine_relative_pose``).
+    Off: it brings the averaged rotations closer (fox: 0.58 degrees median and 2.1 at worst
+    against 1.1 and 2.3 before adjustment) but the adjusted models come out the same (fox 0.138%
+    ATE, dtu24 0.123%, 10 dtu24 views 0.556%, 5 fox views 0.460%), and it takes 44 ms a pair,
+    half of fox's mapping time."""
     l1_iterations: int = 10
     """Rotation averaging: iterations with weights 1 / residual (an L1 fit, forgiving of a poor start)."""
     cauchy_iterations: int = 10
@@ -66,10 +74,13 @@ class GlobalMapperConfig:
     max_positioning_tracks: int = 30_000
     """The longest tracks position the cameras; every track is triangulated afterwards."""
     focal_search: bool = True
-    """Without an EXIF focal: pick the focal (0.5 to 4 times the long side) at which the relative
-    rotations of the strongest pairs agree best around cycles, before averaging them: a wrong
-    focal bends every relative rotation, and no later adjustment repairs rotations averaged from
-    them (dtu24: the fundamental matrices' estimate, 396 px against 925, left 8.7% ATE)."""
+    """Without an EXIF focal, for sets above the mapper's ``focal_search_max_images`` (smaller ones
+    are adjusted once per focal hypothesis, as the incremental engine does): pick the focal (0.5
+    to 4 times the long side) at which the relative rotations of the strongest pairs agree best
+    around cycles, before averaging them: a wrong focal bends every relative rotation, and no
+    later adjustment repairs rotations averaged from them (dtu24: the fundamental matrices'
+    estimate, 396 px against 925, left 8.7% ATE). On 10 dtu24 views it picks 359 px (their
+    pairs are too few and too wide to agree at any focal), hence the hypotheses there."""
     focal_search_pairs: int = 200
     """The pairs with the most verified matches that the focal search uses."""
     max_errors: tuple[float, ...] = (16.0, 8.0)
@@ -85,6 +96,10 @@ class ViewGraph:
     t: Array
     """``(E, 3)`` unit relative translations (x_j = R x_i + t)."""
     inliers: NDArray[np.int64]
+    """Essential-matrix inliers, the pair's weight. Tried and left: less weight for pairs that a homography
+    explains, whose essential matrices are more often wrong (off by more than 5 degrees: fox 48%
+    against 19%, the synthetic scene 50% against 0%): a tenth of it left fox's rotations at
+    33.6 degrees off at worst before adjustment (2.3 without), as some images hang on such pairs."""
 
 
 def _rays(kp: Array, intr: Array) -> Array:
@@ -92,28 +107,30 @@ def _rays(kp: Array, intr: Array) -> Array:
 
 
 def view_graph(features: list[Features], geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-               intrinsics: Array, cfg: GlobalMapperConfig, refine: bool = True) -> ViewGraph:  # fmt: skip
+               intrinsics: Array, cfg: GlobalMapperConfig, refine: bool, threads: int = 1) -> ViewGraph:  # fmt: skip
     """Relative poses of the verified pairs at the given intrinsics, ``refine``d on the Sampson
     error; pure rotations and pairs with fewer than ``min_pair_inliers`` essential-matrix inliers
     are left out."""
-    pairs, Rs, ts, counts = [], [], [], []
-    for (i, j), g in geometries.items():
-        if g.rotation_only or g.num_inliers < cfg.min_pair_inliers:
-            continue
+    candidates = [p for p, g in geometries.items() if not g.rotation_only and g.num_inliers >= cfg.min_pair_inliers]
+
+    def one(p: tuple[int, int]) -> tuple[Array, Array, int] | None:
+        i, j = p
+        g = geometries[p]
+        seed_opencv(i, j)
         ki, kj = intrinsics[camera_of[i]], intrinsics[camera_of[j]]
         r1 = _rays(features[i].keypoints[g.matches[:, 0]], ki)
         r2 = _rays(features[j].keypoints[g.matches[:, 1]], kj)
         pose = relative_pose(r1, r2, 2.0 / ki[0])
         if pose is None or pose[2].sum() < cfg.min_pair_inliers:
-            continue
+            return None
         R, t, inl = pose
         if refine:
             R, t = refine_relative_pose(R, t, r1[inl], r2[inl], 1.0 / ki[0])
-        pairs.append((i, j))
-        Rs.append(R)
-        ts.append(t / np.linalg.norm(t))
-        counts.append(int(inl.sum()))
-    return ViewGraph(pairs, np.array(Rs).reshape(-1, 3, 3), np.array(ts).reshape(-1, 3), np.array(counts, np.int64))
+        return R, t / np.linalg.norm(t), int(inl.sum())
+
+    found = [(p, r) for p, r in zip(candidates, thread_map(one, candidates, threads), strict=True) if r is not None]
+    return ViewGraph([p for p, _ in found], np.array([r[0] for _, r in found]).reshape(-1, 3, 3),
+                     np.array([r[1] for _, r in found]).reshape(-1, 3), np.array([r[2] for _, r in found], np.int64))  # fmt: skip
 
 
 def largest_component(n: int, pairs: list[tuple[int, int]]) -> NDArray[np.int64]:
@@ -198,14 +215,14 @@ def average_rotations(n: int, graph: ViewGraph, root: int, cfg: GlobalMapperConf
 
 
 def _cycle_residual(features: list[Features], geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-                    intrinsics: Array, cfg: GlobalMapperConfig) -> float:  # fmt: skip
+                    intrinsics: Array, cfg: GlobalMapperConfig, threads: int) -> float:  # fmt: skip
     """Mean degrees, each capped at ``max_rotation_error``, by which the averaged rotations miss
     the pairs' relative rotations; a pair that gives no relative pose at these intrinsics or lies
     outside the largest component counts as the cap, so that a focal cannot win by leaving only
     a tree of pairs, whose rotations fit any way."""
     n, cap = len(features), cfg.max_rotation_error
     # Unrefined: the search compares focals, and refining every pair at each would triple its time.
-    graph, images = _largest_subgraph(n, view_graph(features, geometries, camera_of, intrinsics, cfg, refine=False))
+    graph, images = _largest_subgraph(n, view_graph(features, geometries, camera_of, intrinsics, cfg, False, threads))
     if len(images) < 3:
         return cap
     residual = np.minimum(rotation_residuals(average_rotations(n, graph, _root(n, graph), cfg), graph), cap)
@@ -213,7 +230,7 @@ def _cycle_residual(features: list[Features], geometries: dict[tuple[int, int], 
 
 
 def search_focal(features: list[Features], geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-                 intrinsics: Array, cfg: GlobalMapperConfig) -> tuple[Array, float]:  # fmt: skip
+                 intrinsics: Array, cfg: GlobalMapperConfig, threads: int = 1) -> tuple[Array, float]:  # fmt: skip
     """``intrinsics`` with every camera's focal set to the ratio of its long side whose averaged
     rotations best agree with the strongest pairs' (a grid, then a golden-section search around
     its best), and that median residual in degrees."""
@@ -230,7 +247,7 @@ def search_focal(features: list[Features], geometries: dict[tuple[int, int], Two
 
     def cost(log_ratio: float) -> float:
         if log_ratio not in cache:
-            cache[log_ratio] = _cycle_residual(features, subset, camera_of, at(log_ratio), cfg)
+            cache[log_ratio] = _cycle_residual(features, subset, camera_of, at(log_ratio), cfg, threads)
         return cache[log_ratio]
 
     grid = np.log(np.geomspace(0.5, 4.0, 9))
@@ -342,11 +359,12 @@ class GlobalPoses:
 
 
 def global_poses(features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView],
-                 camera_of: NDArray[np.int64], intrinsics: Array, cfg: GlobalMapperConfig) -> GlobalPoses | None:  # fmt: skip
+                 camera_of: NDArray[np.int64], intrinsics: Array, cfg: GlobalMapperConfig,
+                 threads: int = 1) -> GlobalPoses | None:  # fmt: skip
     """Rotation averaging then global positioning of the view graph's largest component; None
     when it has fewer than two images."""
     n = len(features)
-    graph = view_graph(features, geometries, camera_of, intrinsics, cfg)
+    graph = view_graph(features, geometries, camera_of, intrinsics, cfg, cfg.refine_pairs, threads)
     total = len(graph.pairs)
     for attempt in range(3):
         graph, images = _largest_subgraph(n, graph)

@@ -619,19 +619,25 @@ def map_hypotheses(
 
 def global_models(
     features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-    intrinsics: Array, cfg: MapperConfig,
+    hypotheses: list[Array], cfg: MapperConfig, progress: bool, threads: int,
 ) -> tuple[list[Model], dict[str, int]]:  # fmt: skip
-    """The global engine's model (a list of one, or empty): rotation averaging and positioning
-    of the view graph's largest component, then the adjustment rounds of ``adjust_given``; and
-    the view graph's counts."""
-    poses = global_poses(features, tracks, geometries, camera_of, intrinsics, cfg.global_mapper)
-    if poses is None:
-        return [], {}
-    counts = {"view_graph_pairs": poses.pairs_used, "view_graph_pairs_dropped": poses.pairs_dropped,
-              "view_graph_images": int(poses.posed.sum())}  # fmt: skip
+    """The global engine's model (a list of one, or empty) of the intrinsics hypothesis whose
+    model has the most images, then points: rotation averaging and positioning of the view
+    graph's largest component, then the adjustment rounds of ``adjust_given``; and that view
+    graph's counts."""
+    best: tuple[Model, dict[str, int]] | None = None
     errors = (*[e for e in cfg.global_mapper.max_errors if e > cfg.max_error], cfg.max_error)
-    mapper = IncrementalMapper(features, tracks, geometries, camera_of, intrinsics, cfg)
-    return [mapper.adjust_given(poses.R, poses.t, poses.posed, errors)], counts
+    for intr in tqdm(hypotheses, desc="focal hypotheses", disable=not progress or len(hypotheses) == 1, leave=False):
+        poses = global_poses(features, tracks, geometries, camera_of, intr, cfg.global_mapper, threads)
+        if poses is None:
+            continue
+        mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg)
+        model = mapper.adjust_given(poses.R, poses.t, poses.posed, errors)
+        if best is None or _score(model) > _score(best[0]):
+            counts = {"view_graph_pairs": poses.pairs_used, "view_graph_pairs_dropped": poses.pairs_dropped,
+                      "view_graph_images": int(poses.posed.sum())}  # fmt: skip
+            best = model, counts
+    return ([], {}) if best is None else ([best[0]], best[1])
 
 
 def run_own(
@@ -698,16 +704,18 @@ def _solve(
     intrinsics, focal_sources = initial_intrinsics(features, camera_of, geometries, focal_prior)
     hypotheses = [intrinsics]
     engine: dict[str, Any] = {"engine": cfg.mapper.engine}
+    if focal_prior is None and len(names) <= cfg.mapper.focal_search_max_images:
+        hypotheses += focal_hypotheses(features, camera_of, intrinsics)
+    elif focal_prior is None and cfg.mapper.engine == "global" and cfg.mapper.global_mapper.focal_search:
+        # Too many images to adjust once per focal: the rotations' agreement picks one.
+        searched, residual = search_focal(features, geometries, camera_of, intrinsics, cfg.mapper.global_mapper, threads)
+        hypotheses = [searched]
+        focal_sources = ["rotation cycles"] * len(focal_sources)
+        engine["focal_cycle_residual_deg"] = round(residual, 3)
     if cfg.mapper.engine == "global":
-        if focal_prior is None and cfg.mapper.global_mapper.focal_search:
-            intrinsics, residual = search_focal(features, geometries, camera_of, intrinsics, cfg.mapper.global_mapper)
-            focal_sources = ["rotation cycles"] * len(focal_sources)
-            engine["focal_cycle_residual_deg"] = round(residual, 3)
-        models, counts = global_models(features, tracks, geometries, camera_of, intrinsics, cfg.mapper)
+        models, counts = global_models(features, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress, threads)
         engine.update(counts)
     else:
-        if focal_prior is None and len(names) <= cfg.mapper.focal_search_max_images:
-            hypotheses += focal_hypotheses(features, camera_of, intrinsics)
         models = map_hypotheses(features, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress)
     lap("mapping", t0)
     degenerate = sum(g.degenerate for g in geometries.values())
