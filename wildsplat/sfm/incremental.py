@@ -1,4 +1,6 @@
-"""Our own incremental Structure-from-Motion: features -> verified pairs -> tracks -> mapping.
+"""Our own Structure-from-Motion: features -> verified pairs -> tracks -> mapping, the mapping
+incremental (below) or global (``MapperConfig.engine = "global"``: ``global_mapper``, then the
+adjustment rounds of ``IncrementalMapper.adjust_given``).
 
 Mapping follows the incremental scheme of COLMAP (Schoenberger & Frahm 2016): start from a
 well-conditioned pair, then repeatedly register the image that sees the most triangulated
@@ -633,6 +635,10 @@ def global_models(
             continue
         mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg)
         model = mapper.adjust_given(poses.R, poses.t, poses.posed, errors)
+        # A posed image whose observations the adjustment rejected has a pose nothing supports:
+        # it leaves the model, as one that PnP could not register leaves the incremental one.
+        seen = np.bincount(tracks.image[model.usable & model.valid[tracks.track]], minlength=len(features))
+        model.registered = [i for i in model.registered if seen[i] >= cfg.pnp_min_inliers]
         if best is None or _score(model) > _score(best[0]):
             counts = {"view_graph_pairs": poses.pairs_used, "view_graph_pairs_dropped": poses.pairs_dropped,
                       "view_graph_images": int(poses.posed.sum())}  # fmt: skip
