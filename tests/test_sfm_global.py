@@ -42,7 +42,7 @@ def test_rotation_averaging_recovers_rotations_despite_wrong_pairs() -> None:
             pairs.append((i, j))
             rel.append(R_ij)
             inliers.append(count)
-    graph = ViewGraph(pairs, np.array(rel), np.zeros((len(pairs), 3)), np.array(inliers))
+    graph = ViewGraph(pairs, np.array(rel), np.array(inliers))
     R = average_rotations(n, graph, 0, GlobalMapperConfig())
     assert _relative_errors_deg(R, R_true).max() < 0.5
 

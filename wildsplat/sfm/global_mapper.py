@@ -53,8 +53,8 @@ class GlobalMapperConfig:
     """Essential-matrix inliers (with points in front of both cameras) a pair needs to join the view graph."""
     refine_pairs: bool = False
     """Refine every pair's relative pose on the Sampson error (``verify.refine_relative_pose``).
-    Off: it brings the averaged rotations closer (fox: 0.58 degrees median and 2.1 at worst
-    against 1.1 and 2.3 before adjustment) but the adjusted models come out the same (fox 0.138%
+    Off: it brings the averaged rotations closer (fox at the true focal: 0.58 degrees median and
+    2.1 at worst, against 0.89 and 7.8) but the adjusted models come out the same (fox 0.138%
     ATE, dtu24 0.123%, 10 dtu24 views 0.556%, 5 fox views 0.460%), and it takes 44 ms a pair,
     half of fox's mapping time."""
     l1_iterations: int = 10
@@ -93,8 +93,6 @@ class ViewGraph:
     pairs: list[tuple[int, int]]
     R: Array
     """``(E, 3, 3)`` relative rotations: camera j's world-to-camera times camera i's inverse."""
-    t: Array
-    """``(E, 3)`` unit relative translations (x_j = R x_i + t)."""
     inliers: NDArray[np.int64]
     """Essential-matrix inliers, the pair's weight. Tried and left: less weight for pairs that a homography
     explains, whose essential matrices are more often wrong (off by more than 5 degrees: fox 48%
@@ -108,12 +106,12 @@ def _rays(kp: Array, intr: Array) -> Array:
 
 def view_graph(features: list[Features], geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
                intrinsics: Array, cfg: GlobalMapperConfig, refine: bool, threads: int = 1) -> ViewGraph:  # fmt: skip
-    """Relative poses of the verified pairs at the given intrinsics, ``refine``d on the Sampson
-    error; pure rotations and pairs with fewer than ``min_pair_inliers`` essential-matrix inliers
-    are left out."""
+    """Relative rotations of the verified pairs at the given intrinsics (their essential matrices'
+    poses, ``refine``d on the Sampson error); pure rotations and pairs with fewer than
+    ``min_pair_inliers`` essential-matrix inliers are left out."""
     candidates = [p for p, g in geometries.items() if not g.rotation_only and g.num_inliers >= cfg.min_pair_inliers]
 
-    def one(p: tuple[int, int]) -> tuple[Array, Array, int] | None:
+    def one(p: tuple[int, int]) -> tuple[Array, int] | None:
         i, j = p
         g = geometries[p]
         seed_opencv(i, j)
@@ -125,12 +123,12 @@ def view_graph(features: list[Features], geometries: dict[tuple[int, int], TwoVi
             return None
         R, t, inl = pose
         if refine:
-            R, t = refine_relative_pose(R, t, r1[inl], r2[inl], 1.0 / ki[0])
-        return R, t / np.linalg.norm(t), int(inl.sum())
+            R, _ = refine_relative_pose(R, t, r1[inl], r2[inl], 1.0 / ki[0])
+        return R, int(inl.sum())
 
     found = [(p, r) for p, r in zip(candidates, thread_map(one, candidates, threads), strict=True) if r is not None]
     return ViewGraph([p for p, _ in found], np.array([r[0] for _, r in found]).reshape(-1, 3, 3),
-                     np.array([r[1] for _, r in found]).reshape(-1, 3), np.array([r[2] for _, r in found], np.int64))  # fmt: skip
+                     np.array([r[1] for _, r in found], np.int64))  # fmt: skip
 
 
 def largest_component(n: int, pairs: list[tuple[int, int]]) -> NDArray[np.int64]:
@@ -233,7 +231,7 @@ def search_focal(features: list[Features], geometries: dict[tuple[int, int], Two
                  intrinsics: Array, cfg: GlobalMapperConfig, threads: int = 1) -> tuple[Array, float]:  # fmt: skip
     """``intrinsics`` with every camera's focal set to the ratio of its long side whose averaged
     rotations best agree with the strongest pairs' (a grid, then a golden-section search around
-    its best), and that median residual in degrees."""
+    its best), and its residual (``_cycle_residual``, degrees)."""
     strongest = sorted(geometries, key=lambda p: -geometries[p].num_inliers)[: cfg.focal_search_pairs]
     subset = {p: geometries[p] for p in strongest}
     long_side = np.array([max(features[int(np.flatnonzero(camera_of == c)[0])].size) for c in range(len(intrinsics))])
@@ -394,4 +392,4 @@ def _root(n: int, graph: ViewGraph) -> int:
 
 
 def _subgraph(graph: ViewGraph, keep: NDArray[np.bool_]) -> ViewGraph:
-    return ViewGraph([p for p, k in zip(graph.pairs, keep, strict=True) if k], graph.R[keep], graph.t[keep], graph.inliers[keep])
+    return ViewGraph([p for p, k in zip(graph.pairs, keep, strict=True) if k], graph.R[keep], graph.inliers[keep])
