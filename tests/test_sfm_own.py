@@ -88,6 +88,34 @@ def test_synthetic_scene_recovers_true_cameras(scene_dir: Path) -> None:
     assert errors.mean() < 1.0 and errors.max() <= 4.0 + 1e-6
 
 
+def test_photos_turned_sideways_share_their_cameras_focal(tmp_path: Path, scene_dir: Path) -> None:
+    """Three of the ten views turned by 90 degrees, as a phone held sideways takes them: one
+    camera for both orientations, exported as two of the same focal and distortion."""
+    names = sorted_image_names(scene_dir / "images")
+    turned = set(names[1::3])
+    ref = read_reference(scene_dir / "transforms.json")
+    roll = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # np.rot90's image axes
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for im in ref.images.values():
+        rgb = cv2.imread(str(scene_dir / "images" / im.name))
+        cv2.imwrite(str(folder / im.name), np.ascontiguousarray(np.rot90(rgb)) if im.name in turned else rgb)
+        if im.name in turned:
+            ref.images[im.id] = Image.from_Rt(im.id, im.name, im.camera_id, roll @ im.R, roll @ im.tvec)
+    result = run_own(folder, names, OwnSfmConfig(num_threads=2), progress=False)
+    rec = result.reconstruction
+    rec.validate()
+    assert len(rec.images) == 10, result.unregistered
+    assert result.details["images_turned"] == len(turned)
+    metrics = pose_metrics(rec, ref)
+    assert metrics.ate_rmse_pct < 1.0 and metrics.rot_error_mean_deg < 0.5
+    cams = {im.name: rec.cameras[im.camera_id] for im in rec.images.values()}
+    sideways, upright = cams[min(turned)], cams[names[0]]
+    assert (sideways.width, sideways.height) == (384, 512) and sideways.principal_point == (192.0, 256.0)
+    assert sideways.focal == upright.focal and sideways.params[-1] == upright.params[-1]
+    assert abs(upright.focal[0] / 420.0 - 1) < 0.02
+
+
 def test_sparse_dtu_views_register_where_colmap_registers_none() -> None:
     image_dir = dataset("dtu24") / "image"
     names = sorted_image_names(image_dir)

@@ -46,7 +46,8 @@ Array = NDArray[np.float64]
 @dataclass(frozen=True)
 class MapperConfig:
     camera_mode: Literal["single", "per-image"] = "single"
-    """One camera per image size (one device), or one camera per image."""
+    """One camera per device (images of one size, upright or sideways: ``on_camera_centres``),
+    or one camera per image."""
     camera_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE"] = "SIMPLE_RADIAL"
     engine: Literal["incremental", "global"] = "incremental"
     """incremental: grow a model from a seed pair; global: pose every image of the view graph at
@@ -68,11 +69,16 @@ class MapperConfig:
     global_ba_ratio: float = 1.1
     """Global adjustment whenever the number of registered images grew by this factor."""
     max_models: int = 5
+    max_corner_distortion: float = 0.2
+    """A focal hypothesis's model whose radial term moves its image corners by more than this
+    fraction of their distance from the centre ranks below the others: few views let the
+    adjustment trade the focal for distortion (dtu24 and fox at 3-10 views: the models 5-20% off
+    ended at 21-411%, the right ones within 2.3%; COLMAP calls a SIMPLE_RADIAL ``k`` above 1 bogus)."""
     focal_search_max_images: int = 20
     """Without an EXIF focal, sets up to this size are mapped once per focal hypothesis (0.6 to 3.4
-    times the long side, and the estimate from the fundamental matrices) and the model with the
-    most images and points wins: few views rarely pin the focal down from pairs alone, and views
-    that all look at one object are the degenerate case of pairwise self-calibration."""
+    times the long side, and the estimate from the fundamental matrices) and ``_best_hypothesis``
+    picks a model: few views rarely pin the focal down from pairs alone, and views that all look
+    at one object are the degenerate case of pairwise self-calibration."""
     bundle: BundleConfig = field(default_factory=BundleConfig)
 
 
@@ -504,10 +510,29 @@ class IncrementalMapper:
 
 
 def _camera_groups(sizes: list[tuple[int, int]], mode: str) -> NDArray[np.int64]:
+    """Camera of every image: one per image, or one per device, that is per image size in either
+    orientation (a phone held upright or sideways)."""
     if mode == "per-image":
         return np.arange(len(sizes))
-    _, inverse = np.unique(np.array(sizes), axis=0, return_inverse=True)
+    _, inverse = np.unique(np.sort(np.array(sizes), axis=1), axis=0, return_inverse=True)
     return inverse.ravel().astype(np.int64)
+
+
+def on_camera_centres(features: list[Features], camera_of: NDArray[np.int64]) -> list[Features]:
+    """``features`` as their camera sees them: an image turned against its camera's most common
+    size gets that size and keypoints moved by the difference of the two centres. With the
+    principal point at the image centre and square pixels, an upright and a sideways photo of one
+    device are one SIMPLE_RADIAL camera up to that shift, so they share its focal and distortion."""
+    out = list(features)
+    for c in np.unique(camera_of):
+        members = np.flatnonzero(camera_of == c)
+        sizes = [features[i].size for i in members]
+        common = max(sizes, key=sizes.count)
+        for i in members:
+            if features[i].size != common:
+                shift = (np.array(common) - np.array(features[i].size)) / 2
+                out[i] = replace(features[i], keypoints=features[i].keypoints + shift, size=common)
+    return out
 
 
 def initial_intrinsics(
@@ -533,13 +558,20 @@ def initial_intrinsics(
 
 def to_reconstruction(model: Model, features: list[Features], tracks: Tracks, camera_of: NDArray[np.int64],
                       names: list[str], camera_model: str) -> Reconstruction:  # fmt: skip
+    """``model`` as a ``Reconstruction`` with the ``features`` as extracted (``model`` is on
+    ``on_camera_centres``'s): a turned image gets a camera of its own size, numbered after the
+    mapper's, with its camera's focal and distortion."""
     rec = Reconstruction()
-    cams = sorted({int(camera_of[i]) for i in model.registered})
-    for c in cams:
-        w, h = features[int(np.flatnonzero(camera_of == c)[0])].size
+    seen = on_camera_centres(features, camera_of)
+    camera_id = {}
+    for i in model.registered:
+        # A device's two orientations are its only two sizes, so the turned one's number is free.
+        c, turned = int(camera_of[i]), features[i].size != seen[i].size
+        camera_id[i] = c + 1 + len(model.intrinsics) * turned
+        (w, h), (w0, h0) = features[i].size, seen[i].size
         f, cx, cy, k = model.intrinsics[c]
-        params = [f, cx, cy, k] if camera_model == "SIMPLE_RADIAL" else [f, cx, cy]
-        rec.cameras[c + 1] = Camera(c + 1, camera_model, w, h, np.array(params))
+        params = [f, cx + (w - w0) / 2, cy + (h - h0) / 2, k][: 4 if camera_model == "SIMPLE_RADIAL" else 3]
+        rec.cameras[camera_id[i]] = Camera(camera_id[i], camera_model, w, h, np.array(params))
     keep = model.usable & model.valid[tracks.track]
     point_id = -np.ones(tracks.num_tracks, np.int64)
     kept_tracks = np.flatnonzero(model.valid)
@@ -548,7 +580,7 @@ def to_reconstruction(model: Model, features: list[Features], tracks: Tracks, ca
         ids = -np.ones(len(features[i].keypoints), np.int64)
         obs = np.flatnonzero(keep & (tracks.image == i))
         ids[tracks.keypoint[obs]] = point_id[tracks.track[obs]]
-        rec.images[i + 1] = Image.from_Rt(i + 1, names[i], int(camera_of[i]) + 1, model.R[i], model.t[i],
+        rec.images[i + 1] = Image.from_Rt(i + 1, names[i], camera_id[i], model.R[i], model.t[i],
                                           keypoints=features[i].keypoints, point3D_ids=ids)  # fmt: skip
     obs = np.flatnonzero(keep)
     by_track = np.argsort(tracks.track[obs], kind="stable")
@@ -604,30 +636,55 @@ def focal_hypotheses(features: list[Features], camera_of: NDArray[np.int64], int
     return out
 
 
+def corner_distortion(model: Model, features: list[Features], camera_of: NDArray[np.int64]) -> Array:
+    """Per camera of ``model``, how far its radial term moves the image corners, as a fraction of
+    their distance from the principal point."""
+    half = np.array([features[int(np.flatnonzero(camera_of == c)[0])].size for c in range(len(model.intrinsics))]) / 2
+    return np.asarray(model.intrinsics[:, 3] * (half**2).sum(1) / model.intrinsics[:, 0] ** 2)
+
+
+def _best_hypothesis(models: list[Model], features: list[Features], camera_of: NDArray[np.int64], cfg: MapperConfig) -> int:
+    """Index of the hypotheses' model that ranks first: plausible cameras (``max_corner_distortion``),
+    then most images, then most hypotheses reaching it (its images and focals within 1%), then
+    most points. Few views rarely fix the focal: the right model is the one most starts converge to
+    (5 dtu24 views, global engine: two of seven reach the right 4-image model, 0.73% ATE, where a
+    model of 493 points reached from one start is 5.1% off)."""
+
+    def same(a: Model, b: Model) -> bool:
+        focals_agree = np.all(np.abs(a.intrinsics[:, 0] / b.intrinsics[:, 0] - 1) < 0.01)
+        return sorted(a.registered) == sorted(b.registered) and bool(focals_agree)
+
+    def key(m: Model) -> tuple[bool, int, int, int]:
+        plausible = bool(np.all(np.abs(corner_distortion(m, features, camera_of)) <= cfg.max_corner_distortion))
+        return plausible, len(m.registered), sum(same(m, o) for o in models), int(m.valid.sum())
+
+    keys = [key(m) for m in models]
+    return max(range(len(models)), key=lambda i: keys[i])
+
+
 def map_hypotheses(
     features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
     hypotheses: list[Array], cfg: MapperConfig, progress: bool,
 ) -> list[Model]:  # fmt: skip
-    """The models (largest first) of the intrinsics hypothesis whose largest model has the most
-    images, then points; empty when no hypothesis starts a model."""
-    models: list[Model] = []
+    """The models (largest first) of the intrinsics hypothesis whose largest model
+    ``_best_hypothesis`` ranks first; empty when no hypothesis starts a model."""
+    found: list[list[Model]] = []
     for intr in tqdm(hypotheses, desc="focal hypotheses", disable=not progress or len(hypotheses) == 1, leave=False):
         mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg)
-        found = _build_models(mapper, len(features), cfg, progress and len(hypotheses) == 1)
-        if found and (not models or _score(found[0]) > _score(models[0])):
-            models = found
-    return models
+        models = _build_models(mapper, len(features), cfg, progress and len(hypotheses) == 1)
+        if models:
+            found.append(models)
+    return found[_best_hypothesis([m[0] for m in found], features, camera_of, cfg)] if found else []
 
 
 def global_models(
     features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
     hypotheses: list[Array], cfg: MapperConfig, progress: bool, threads: int,
 ) -> tuple[list[Model], dict[str, int]]:  # fmt: skip
-    """The global engine's model (a list of one, or empty) of the intrinsics hypothesis whose
-    model has the most images, then points: rotation averaging and positioning of the view
-    graph's largest component, then the adjustment rounds of ``adjust_given``; and that view
-    graph's counts."""
-    best: tuple[Model, dict[str, int]] | None = None
+    """The global engine's model (a list of one, or empty) of the intrinsics hypothesis that
+    ``_best_hypothesis`` ranks first: rotation averaging and positioning of the view graph's
+    largest component, then the adjustment rounds of ``adjust_given``; and that view graph's counts."""
+    found: list[tuple[Model, dict[str, int]]] = []
     errors = (*[e for e in cfg.global_mapper.max_errors if e > cfg.max_error], cfg.max_error)
     for intr in tqdm(hypotheses, desc="focal hypotheses", disable=not progress or len(hypotheses) == 1, leave=False):
         poses = global_poses(features, tracks, geometries, camera_of, intr, cfg.global_mapper, threads)
@@ -639,11 +696,13 @@ def global_models(
         # it leaves the model, as one that PnP could not register leaves the incremental one.
         seen = np.bincount(tracks.image[model.usable & model.valid[tracks.track]], minlength=len(features))
         model.registered = [i for i in model.registered if seen[i] >= cfg.pnp_min_inliers]
-        if best is None or _score(model) > _score(best[0]):
-            counts = {"view_graph_pairs": poses.pairs_used, "view_graph_pairs_dropped": poses.pairs_dropped,
-                      "view_graph_images": int(poses.posed.sum())}  # fmt: skip
-            best = model, counts
-    return ([], {}) if best is None else ([best[0]], best[1])
+        counts = {"view_graph_pairs": poses.pairs_used, "view_graph_pairs_dropped": poses.pairs_dropped,
+                  "view_graph_images": int(poses.posed.sum())}  # fmt: skip
+        found.append((model, counts))
+    if not found:
+        return [], {}
+    model, counts = found[_best_hypothesis([m for m, _ in found], features, camera_of, cfg)]
+    return [model], counts
 
 
 def run_own(
@@ -707,22 +766,25 @@ def _solve(
         raise WildsplatError(f"no two of the {len(names)} images overlap (no pair has {cfg.verify.min_inliers} verified matches)")
     tracks = build_tracks([len(f.keypoints) for f in features], geometries)
     camera_of = _camera_groups([f.size for f in features], cfg.mapper.camera_mode)
-    intrinsics, focal_sources = initial_intrinsics(features, camera_of, geometries, focal_prior)
+    seen = on_camera_centres(features, camera_of)
+    # Fundamental matrices are in the photos' own pixels: a turned photo's have another centre.
+    upright = {(i, j): g for (i, j), g in geometries.items() if seen[i] is features[i] and seen[j] is features[j]}
+    intrinsics, focal_sources = initial_intrinsics(seen, camera_of, upright, focal_prior)
     hypotheses = [intrinsics]
     engine: dict[str, Any] = {"engine": cfg.mapper.engine}
     if focal_prior is None and len(names) <= cfg.mapper.focal_search_max_images:
-        hypotheses += focal_hypotheses(features, camera_of, intrinsics)
+        hypotheses += focal_hypotheses(seen, camera_of, intrinsics)
     elif focal_prior is None and cfg.mapper.engine == "global" and cfg.mapper.global_mapper.focal_search:
         # Too many images to adjust once per focal: the rotations' agreement picks one.
-        searched, residual = search_focal(features, geometries, camera_of, intrinsics, cfg.mapper.global_mapper, threads)
+        searched, residual = search_focal(seen, geometries, camera_of, intrinsics, cfg.mapper.global_mapper, threads)
         hypotheses = [searched]
         focal_sources = ["rotation cycles"] * len(focal_sources)
         engine["focal_cycle_residual_deg"] = round(residual, 3)
     if cfg.mapper.engine == "global":
-        models, counts = global_models(features, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress, threads)
+        models, counts = global_models(seen, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress, threads)
         engine.update(counts)
     else:
-        models = map_hypotheses(features, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress)
+        models = map_hypotheses(seen, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress)
     lap("mapping", t0)
     degenerate = sum(g.degenerate for g in geometries.values())
     rotations = sum(g.rotation_only for g in geometries.values())
@@ -739,13 +801,18 @@ def _solve(
         log.warning("%d of %d verified pairs fit a homography (a flat scene or a rotating camera): the cameras may be "
                     "poorly constrained", degenerate, len(geometries))  # fmt: skip
     best = models[0]
+    distortion = corner_distortion(best, seen, camera_of)
+    if np.any(np.abs(distortion) > cfg.mapper.max_corner_distortion):
+        log.warning("the camera's distortion moves the image corners by %.0f%%: the views do not pin its focal down and "
+                    "the poses are doubtful", 100 * np.abs(distortion).max())  # fmt: skip
     rec = to_reconstruction(best, features, tracks, camera_of, names, cfg.mapper.camera_model)
     unregistered = sorted(set(names) - {names[i] for i in best.registered})
     details = {
         "features": cfg.features.kind, "keypoints_mean": float(np.mean([len(f.keypoints) for f in features])),
         "pairs_matched": len(pairs), "pairs_verified": len(geometries), "pairs_degenerate": degenerate,
-        "pairs_rotation_only": rotations,
+        "pairs_rotation_only": rotations, "images_turned": sum(s is not f for s, f in zip(seen, features, strict=True)),
         "tracks": tracks.num_tracks, "tracks_conflicting": tracks.num_conflicting, "focal_source": focal_sources,
-        "focal_hypotheses": len(hypotheses), "models": [len(m.registered) for m in models], **engine,
+        "focal_hypotheses": len(hypotheses), "models": [len(m.registered) for m in models],
+        "corner_distortion": [round(float(d), 4) for d in distortion], **engine,
     }  # fmt: skip
     return SolverResult(rec, unregistered, timings, num_models=len(models), details=details)
