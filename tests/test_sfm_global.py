@@ -17,7 +17,7 @@ from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import pose_metrics, trajectory_diameter
 from wildsplat.sfm.features import Features
 from wildsplat.sfm.global_mapper import GlobalMapperConfig, ViewGraph, average_rotations, position_cameras
-from wildsplat.sfm.incremental import MapperConfig, OwnSfmConfig, run_own
+from wildsplat.sfm.incremental import MapperConfig, Model, OwnSfmConfig, _best_hypothesis, corner_distortion, run_own
 from wildsplat.sfm.tracks import Tracks
 
 
@@ -115,3 +115,39 @@ def test_focal_search_by_rotation_cycles_on_the_synthetic_scene(scene_dir: Path)
     metrics = pose_metrics(rec, read_reference(scene_dir / "transforms.json"))
     assert len(rec.images) == 10 and metrics.ate_rmse_pct < 0.5
     assert abs(next(iter(rec.cameras.values())).focal[0] / 420.0 - 1) < 0.02
+
+
+def _model(images: int, focal: float, k: float, points: int) -> Model:
+    n = 6
+    return Model(list(range(images)), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.array([[focal, 192.0, 192.0, k]]),
+                 np.zeros((points, 3)), np.ones(points, bool), np.ones(0, bool))  # fmt: skip
+
+
+def test_focal_hypotheses_rank_plausible_cameras_then_agreement_before_points() -> None:
+    """The models of 5 dtu24 views' seven starts (global engine, measured): two wrong 5-image
+    models whose radial term moves the corners by 22%, a 4-image one reached once (5.1% off) and
+    the right 4-image one that two starts reach (0.73%)."""
+    features = [Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros((0, 3), np.uint8), (384, 384))] * 6
+    camera_of = np.zeros(6, np.int64)
+    models = [_model(5, 386.5, 0.453, 262), _model(4, 546.3, -0.277, 493), _model(4, 882.7, -0.120, 492),
+              _model(4, 882.7, -0.120, 492), _model(5, 2628.6, 20.85, 537)]  # fmt: skip
+    assert abs(corner_distortion(models[0], features, camera_of)[0] - 0.224) < 0.001
+    assert _best_hypothesis(models, features, camera_of, MapperConfig()) == 2
+    # Without the bound on distortion the 5-image models would rank first, as they did.
+    assert _best_hypothesis(models, features, camera_of, MapperConfig(max_corner_distortion=1.0)) == 4
+
+
+def test_global_engine_on_five_dtu24_views(tmp_path: Path) -> None:
+    """5 evenly spaced views: the starts that converge to one model beat a 5-image model 11% off."""
+    image_dir = dataset("dtu24") / "image"
+    names = sorted_image_names(image_dir)
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for n in [names[i] for i in (0, 12, 24, 36, 48)]:
+        (folder / n).symlink_to(image_dir / n)
+    out = tmp_path / "run"
+    assert main(["sfm", str(folder), "-o", str(out), "--method", "global", "--threads", "2", "--quiet"]) == 0
+    ref = read_reference(image_dir.parent / "cameras.npz", image_dir, (200.0, 0.0), 0.32)
+    metrics = pose_metrics(read_model(out / "cameras"), ref)
+    assert metrics.num_matched >= 4
+    assert metrics.ate_rmse_pct < 1.0 and metrics.rot_error_mean_deg < 2.0  # measured 4/5, 0.731%, 1.30 degrees

@@ -643,6 +643,12 @@ def corner_distortion(model: Model, features: list[Features], camera_of: NDArray
     return np.asarray(model.intrinsics[:, 3] * (half**2).sum(1) / model.intrinsics[:, 0] ** 2)
 
 
+def same_model(a: Model, b: Model) -> bool:
+    """The same images, and focals within 1%: two starts that converged to one model."""
+    focals_agree = np.all(np.abs(a.intrinsics[:, 0] / b.intrinsics[:, 0] - 1) < 0.01)
+    return sorted(a.registered) == sorted(b.registered) and bool(focals_agree)
+
+
 def _best_hypothesis(models: list[Model], features: list[Features], camera_of: NDArray[np.int64], cfg: MapperConfig) -> int:
     """Index of the hypotheses' model that ranks first: plausible cameras (``max_corner_distortion``),
     then most images, then most hypotheses reaching it (its images and focals within 1%), then
@@ -650,13 +656,9 @@ def _best_hypothesis(models: list[Model], features: list[Features], camera_of: N
     (5 dtu24 views, global engine: two of seven reach the right 4-image model, 0.73% ATE, where a
     model of 493 points reached from one start is 5.1% off)."""
 
-    def same(a: Model, b: Model) -> bool:
-        focals_agree = np.all(np.abs(a.intrinsics[:, 0] / b.intrinsics[:, 0] - 1) < 0.01)
-        return sorted(a.registered) == sorted(b.registered) and bool(focals_agree)
-
     def key(m: Model) -> tuple[bool, int, int, int]:
         plausible = bool(np.all(np.abs(corner_distortion(m, features, camera_of)) <= cfg.max_corner_distortion))
-        return plausible, len(m.registered), sum(same(m, o) for o in models), int(m.valid.sum())
+        return plausible, len(m.registered), sum(same_model(m, o) for o in models), int(m.valid.sum())
 
     keys = [key(m) for m in models]
     return max(range(len(models)), key=lambda i: keys[i])
