@@ -51,12 +51,12 @@ def main() -> None:
                               VerifyConfig(), 2)  # fmt: skip
     tracks = build_tracks([len(f.keypoints) for f in features], geometries)
     cfg = inc.MapperConfig(engine=args.engine)
-    camera_of = inc._camera_groups([f.size for f in features], cfg.camera_mode)
+    camera_of = inc._camera_groups([f.size for f in features], cfg.camera_mode, np.full(len(names), np.nan))
     seen = inc.on_camera_centres(features, camera_of)
-    intrinsics, _ = inc.initial_intrinsics(seen, camera_of, geometries, None)
+    intrinsics, _ = inc.initial_intrinsics(seen, camera_of, geometries, np.full(len(names), np.nan))
     reference = dataset.reference.load()
     starts, models = [], []
-    for h in [intrinsics, *inc.focal_hypotheses(seen, camera_of, intrinsics)]:
+    for h in [intrinsics, *inc.focal_hypotheses(seen, camera_of, intrinsics, np.ones(len(intrinsics), bool))]:
         if args.engine == "global":
             found = inc.global_models(seen, tracks, geometries, camera_of, [h], cfg, False, 2)[0]
         else:

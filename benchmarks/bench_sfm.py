@@ -38,7 +38,9 @@ def solve(
     t0 = time.perf_counter()
     cfg = CamerasConfig(own=OwnSfmConfig(num_threads=THREADS), colmap=ColmapConfig(num_threads=THREADS))
     try:
-        result = cameras.solve(engine, image_dir, names, cfg, Prior(focal, size=size), progress=False)  # type: ignore[arg-type]
+        result = cameras.solve(
+            engine, image_dir, names, cfg, Prior(focal, {n: focal for n in names} if focal else {}, size=size), progress=False
+        )  # type: ignore[arg-type]
     except WildsplatError:
         return None, time.perf_counter() - t0
     return result, time.perf_counter() - t0

@@ -9,13 +9,16 @@ import cv2
 import numpy as np
 import pytest
 from conftest import dataset
+from PIL import ExifTags
+from PIL import Image as PILImage
 
 from wildsplat.cli import main
 from wildsplat.errors import WildsplatError
 from wildsplat.geometry import look_at, rotation_about_axis
+from wildsplat.io.colmap import read_model
 from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import pose_metrics
-from wildsplat.reconstruction import Image
+from wildsplat.reconstruction import Image, Reconstruction
 from wildsplat.sfm.features import Features, MatchConfig, Matcher, select_pairs
 from wildsplat.sfm.incremental import OwnSfmConfig, run_own
 from wildsplat.sfm.tracks import build_tracks
@@ -114,6 +117,36 @@ def test_photos_turned_sideways_share_their_cameras_focal(tmp_path: Path, scene_
     assert (sideways.width, sideways.height) == (384, 512) and sideways.principal_point == (192.0, 256.0)
     assert sideways.focal == upright.focal and sideways.params[-1] == upright.params[-1]
     assert abs(upright.focal[0] / 420.0 - 1) < 0.02
+
+
+def test_photos_of_two_lenses_get_a_camera_each_from_their_exif(tmp_path: Path) -> None:
+    """Sixteen photos of one size round the synthetic scene, every other one through a longer lens
+    (a phone's wide and tele cameras), each with its EXIF 35 mm focal: one camera per lens, each
+    starting from its photos' EXIF focal."""
+    focals = {420.0: range(0, 16, 2), 560.0: range(1, 16, 2)}
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    ref = Reconstruction()
+    for focal, views in focals.items():
+        scene = SyntheticScene(SceneConfig(num_views=16, focal=focal))
+        ref.cameras[len(ref.cameras) + 1] = cam = scene.reconstruction.cameras[1]
+        exif = PILImage.Exif()
+        mm35 = round(focal / np.hypot(cam.width, cam.height) * np.hypot(36, 24))  # 28 and 38 mm
+        exif.get_ifd(ExifTags.IFD.Exif)[ExifTags.Base.FocalLengthIn35mmFilm] = mm35
+        for v in views:
+            im = scene.reconstruction.images[v + 1]
+            ref.images[v + 1] = Image.from_Rt(v + 1, f"view_{v:03d}.jpg", len(ref.cameras), im.R, im.tvec)
+            PILImage.fromarray(scene.render(v + 1)[0]).save(folder / f"view_{v:03d}.jpg", exif=exif.tobytes(), quality=95)
+    out = tmp_path / "run"
+    assert main(["sfm", str(folder), "-o", str(out), "--method", "own", "--threads", "2", "--quiet"]) == 0
+    rec = read_model(out / "cameras")
+    assert len(rec.images) == 16 and len(rec.cameras) == 2
+    for im in rec.images.values():
+        true = 420.0 if int(im.name[5:8]) % 2 == 0 else 560.0
+        assert abs(rec.cameras[im.camera_id].focal[0] / true - 1) < 0.02, im.name
+    metrics = pose_metrics(rec, ref)
+    assert metrics.ate_rmse_pct < 0.5 and metrics.rot_error_mean_deg < 0.3
+    assert json.loads((out / "summary.json").read_text())["cameras"]["focal_source"] == ["exif", "exif"]
 
 
 def test_sparse_dtu_views_register_where_colmap_registers_none() -> None:

@@ -77,6 +77,9 @@ class Prior:
     """What the ingest knows about the images."""
 
     focal: float | None = None
+    """The median EXIF focal (pixels), for the solvers that take one for every image."""
+    focals: dict[str, float] = field(default_factory=dict)
+    """EXIF focal per image name, in pixels; images without one are left out."""
     video: bool = False
     size: tuple[int, int] | None = None
     """The common size of all images, or None when they differ."""
@@ -132,7 +135,7 @@ def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig 
         return SolverResult(points.reconstruction, unposed, timings, details={"triangulation": points.counts})
     if method in ("own", "global"):
         own = cfg.own if method == "own" else replace(cfg.own, mapper=replace(cfg.own.mapper, engine="global"))
-        return run_own(image_dir, names, own, prior.focal, prior.video, progress, prior.masks)
+        return run_own(image_dir, names, own, prior.focals, prior.video, progress, prior.masks)
     if method in ("colmap", "colmap-global"):
         colmap = replace(cfg.colmap, mapper="global" if method == "colmap-global" else "incremental")
         return run_colmap(image_dir, names, colmap, prior.focal, prior.size, prior.masks)

@@ -263,7 +263,7 @@ def sfm(
         max_size: Long side of the working images (0 keeps the original size).
         fps: Frames per second sampled from a video.
         camera_model: Camera model to estimate (own: SIMPLE_RADIAL or SIMPLE_PINHOLE).
-        camera_mode: One camera for all images (one per image size; our SfM: in either orientation), or one per image.
+        camera_mode: One camera for all images (one per image size; ours: per size, either way up, and lens), or one per image.
         threads: Threads for the camera solver (-1: all cores).
         features: Local features of our SfM (auto: ASIFT up to 12 images, else SIFT).
         masks: Folder of object masks named <image name>.png or <image stem>.png (a model that fails the pose

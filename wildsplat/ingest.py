@@ -98,6 +98,10 @@ class IngestResult:
         duplicates = [(str(a), str(b)) for a, b in data["duplicates"]]
         return cls(imgs, list(data["skipped"]), duplicates, str(data["source"]))
 
+    def focal_priors(self) -> dict[str, float]:
+        """EXIF focal per working image name, of the images that have one."""
+        return {i.name: i.focal_prior for i in self.images if i.focal_prior is not None}
+
     def focal_prior(self) -> float | None:
         """Median EXIF focal over the images that have one (None when none has)."""
         priors = [i.focal_prior for i in self.images if i.focal_prior is not None]

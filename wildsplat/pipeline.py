@@ -139,8 +139,8 @@ def stage_cameras(
             rec.dense = read_cloud(dense_path)
         return rec
     sizes = {i.size for i in ingested.images}
-    prior = Prior(ingested.focal_prior(), Path(ingested.source).suffix.lower() in VIDEO_SUFFIXES,
-                  next(iter(sizes)) if len(sizes) == 1 else None,
+    prior = Prior(ingested.focal_prior(), ingested.focal_priors(),
+                  Path(ingested.source).suffix.lower() in VIDEO_SUFFIXES, next(iter(sizes)) if len(sizes) == 1 else None,
                   run.input_masks if run.input_masks.is_dir() else None)  # fmt: skip
     turning = turntable is not None and prior.masks is None
     choice = solve_checked(cfg.method, run.input, names, cfg, prior, progress, stop_on_two_motions=turning)

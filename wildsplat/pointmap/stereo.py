@@ -153,7 +153,7 @@ class StereoSource:
             camera_of = np.zeros(len(images), np.int64)
             start = np.array([[self.focal, w / 2, h / 2, 0.0]])
             mapper = MapperConfig(camera_model="SIMPLE_PINHOLE")
-            hypotheses = [start, *focal_hypotheses(self.features, camera_of, start)]
+            hypotheses = [start, *focal_hypotheses(self.features, camera_of, start, np.ones(1, bool))]
             models = map_hypotheses(self.features, tracks, self.geometries, camera_of, hypotheses, mapper, progress)
             if models:
                 self.focal, self.focal_source = float(models[0].intrinsics[0, 0]), "focal search"

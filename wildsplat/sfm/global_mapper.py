@@ -228,17 +228,18 @@ def _cycle_residual(features: list[Features], geometries: dict[tuple[int, int], 
 
 
 def search_focal(features: list[Features], geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-                 intrinsics: Array, cfg: GlobalMapperConfig, threads: int = 1) -> tuple[Array, float]:  # fmt: skip
-    """``intrinsics`` with every camera's focal set to the ratio of its long side whose averaged
-    rotations best agree with the strongest pairs' (a grid, then a golden-section search around
-    its best), and its residual (``_cycle_residual``, degrees)."""
+                 intrinsics: Array, free: NDArray[np.bool_], cfg: GlobalMapperConfig,
+                 threads: int = 1) -> tuple[Array, float]:  # fmt: skip
+    """``intrinsics`` with every ``free`` camera's focal set to the ratio of its long side whose
+    averaged rotations best agree with the strongest pairs' (a grid, then a golden-section search
+    around its best), and its residual (``_cycle_residual``, degrees)."""
     strongest = sorted(geometries, key=lambda p: -geometries[p].num_inliers)[: cfg.focal_search_pairs]
     subset = {p: geometries[p] for p in strongest}
     long_side = np.array([max(features[int(np.flatnonzero(camera_of == c)[0])].size) for c in range(len(intrinsics))])
 
     def at(log_ratio: float) -> Array:
         h = intrinsics.copy()
-        h[:, 0] = np.exp(log_ratio) * long_side
+        h[free, 0] = np.exp(log_ratio) * long_side[free]
         return h
 
     cache: dict[float, float] = {}

@@ -46,8 +46,8 @@ Array = NDArray[np.float64]
 @dataclass(frozen=True)
 class MapperConfig:
     camera_mode: Literal["single", "per-image"] = "single"
-    """One camera per device (images of one size, upright or sideways: ``on_camera_centres``),
-    or one camera per image."""
+    """One camera per device and lens (images of one size, upright or sideways:
+    ``on_camera_centres``, and one EXIF focal: ``_camera_groups``), or one camera per image."""
     camera_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE"] = "SIMPLE_RADIAL"
     engine: Literal["incremental", "global"] = "incremental"
     """incremental: grow a model from a seed pair; global: pose every image of the view graph at
@@ -509,13 +509,21 @@ class IncrementalMapper:
                      self._usable())  # fmt: skip
 
 
-def _camera_groups(sizes: list[tuple[int, int]], mode: str) -> NDArray[np.int64]:
-    """Camera of every image: one per image, or one per device, that is per image size in either
-    orientation (a phone held upright or sideways)."""
+def _camera_groups(sizes: list[tuple[int, int]], mode: str, priors: Array) -> NDArray[np.int64]:
+    """Camera of every image: one per image, or one per device and lens: per image size in either
+    orientation (a phone held upright or sideways) and EXIF focal ``priors`` (NaN: none; a phone's
+    wide and tele lenses give photos of one size). A photo without EXIF joins the photos of its
+    size with the most common focal, since stripped EXIF rarely means another camera."""
     if mode == "per-image":
         return np.arange(len(sizes))
-    _, inverse = np.unique(np.sort(np.array(sizes), axis=1), axis=0, return_inverse=True)
-    return inverse.ravel().astype(np.int64)
+    device = [(max(s), min(s)) for s in sizes]
+    lens = [None if np.isnan(f) else round(float(f), 1) for f in priors]
+    for i, d in enumerate(device):
+        if lens[i] is None:
+            known = [lens[j] for j in range(len(sizes)) if device[j] == d and lens[j] is not None]
+            lens[i] = max(known, key=known.count) if known else None
+    keys = sorted(set(zip(device, lens, strict=True)), key=str)
+    return np.array([keys.index(k) for k in zip(device, lens, strict=True)], np.int64)
 
 
 def on_camera_centres(features: list[Features], camera_of: NDArray[np.int64]) -> list[Features]:
@@ -536,15 +544,17 @@ def on_camera_centres(features: list[Features], camera_of: NDArray[np.int64]) ->
 
 
 def initial_intrinsics(
-    features: list[Features], camera_of: NDArray[np.int64], geometries: dict[tuple[int, int], TwoView], focal_prior: float | None
+    features: list[Features], camera_of: NDArray[np.int64], geometries: dict[tuple[int, int], TwoView], priors: Array
 ) -> tuple[Array, list[str]]:
-    """SIMPLE_RADIAL parameters per camera, and where each focal came from."""
+    """SIMPLE_RADIAL parameters per camera (the median of its images' EXIF focal ``priors`` where
+    they have one), and where each focal came from."""
     intr, sources = [], []
     for c in range(int(camera_of.max()) + 1):
         members = np.flatnonzero(camera_of == c)
         w, h = features[members[0]].size
         guess = default_focal(w, h)
-        focal, source = focal_prior, "exif"
+        known = priors[members][~np.isnan(priors[members])]
+        focal, source = (float(np.median(known)) if len(known) else None), "exif"
         if focal is None:
             group = {int(k) for k in members} if len(members) > 1 else None
             same = [g for (i, j), g in geometries.items() if group is None or (i in group and j in group)]
@@ -625,13 +635,14 @@ def _build_models(mapper: IncrementalMapper, num_images: int, cfg: MapperConfig,
     return sorted(models, key=_score, reverse=True)
 
 
-def focal_hypotheses(features: list[Features], camera_of: NDArray[np.int64], intrinsics: Array) -> list[Array]:
-    """``intrinsics`` with every focal set to 0.6 to 3.4 times its camera's long side."""
+def focal_hypotheses(features: list[Features], camera_of: NDArray[np.int64], intrinsics: Array,
+                     free: NDArray[np.bool_]) -> list[Array]:  # fmt: skip
+    """``intrinsics`` with the focal of every ``free`` camera set to 0.6 to 3.4 times its long side."""
     sizes = np.array([features[int(np.flatnonzero(camera_of == c)[0])].size for c in range(len(intrinsics))])
     out = []
     for ratio in (0.6, 0.85, 1.2, 1.7, 2.4, 3.4):
         h = intrinsics.copy()
-        h[:, 0] = ratio * sizes.max(axis=1)
+        h[free, 0] = ratio * sizes[free].max(axis=1)
         out.append(h)
     return out
 
@@ -711,12 +722,13 @@ def run_own(
     image_dir: Path,
     names: list[str],
     cfg: OwnSfmConfig = OwnSfmConfig(),
-    focal_prior: float | None = None,
+    focal_priors: dict[str, float] | None = None,
     video: bool = False,
     progress: bool = True,
     mask_dir: Path | None = None,
 ) -> SolverResult:
     """Solve cameras for ``names`` in ``image_dir`` with our own pipeline; keeps the largest model.
+    ``focal_priors``: EXIF focal in pixels per image name (images without one are left out).
     ``mask_dir``: features only inside ``<name>.png`` (object masks of a turntable capture).
 
     With ``features.kind == "auto"`` SIFT runs first; when it leaves images out of a set of at
@@ -733,7 +745,7 @@ def run_own(
         if kind == "asift" and (len(names) > cfg.features.asift_max_images or (best is not None and not best.unregistered)):
             break
         try:
-            result = _solve(image_dir, names, replace(cfg, features=replace(cfg.features, kind=kind)), focal_prior, video,
+            result = _solve(image_dir, names, replace(cfg, features=replace(cfg.features, kind=kind)), focal_priors or {}, video,
                             threads, progress, timings, mask_dir)  # fmt: skip
         except WildsplatError as exc:
             error = exc
@@ -748,7 +760,7 @@ def run_own(
 
 
 def _solve(
-    image_dir: Path, names: list[str], cfg: OwnSfmConfig, focal_prior: float | None, video: bool, threads: int,
+    image_dir: Path, names: list[str], cfg: OwnSfmConfig, focal_priors: dict[str, float], video: bool, threads: int,
     progress: bool, timings: dict[str, float], mask_dir: Path | None,
 ) -> SolverResult:  # fmt: skip
     def lap(stage: str, t0: float) -> float:
@@ -767,20 +779,22 @@ def _solve(
     if not geometries:
         raise WildsplatError(f"no two of the {len(names)} images overlap (no pair has {cfg.verify.min_inliers} verified matches)")
     tracks = build_tracks([len(f.keypoints) for f in features], geometries)
-    camera_of = _camera_groups([f.size for f in features], cfg.mapper.camera_mode)
+    priors = np.array([focal_priors.get(n, np.nan) for n in names])
+    camera_of = _camera_groups([f.size for f in features], cfg.mapper.camera_mode, priors)
     seen = on_camera_centres(features, camera_of)
     # Fundamental matrices are in the photos' own pixels: a turned photo's have another centre.
     upright = {(i, j): g for (i, j), g in geometries.items() if seen[i] is features[i] and seen[j] is features[j]}
-    intrinsics, focal_sources = initial_intrinsics(seen, camera_of, upright, focal_prior)
+    intrinsics, focal_sources = initial_intrinsics(seen, camera_of, upright, priors)
+    free = np.array([s != "exif" for s in focal_sources])
     hypotheses = [intrinsics]
     engine: dict[str, Any] = {"engine": cfg.mapper.engine}
-    if focal_prior is None and len(names) <= cfg.mapper.focal_search_max_images:
-        hypotheses += focal_hypotheses(seen, camera_of, intrinsics)
-    elif focal_prior is None and cfg.mapper.engine == "global" and cfg.mapper.global_mapper.focal_search:
+    if free.any() and len(names) <= cfg.mapper.focal_search_max_images:
+        hypotheses += focal_hypotheses(seen, camera_of, intrinsics, free)
+    elif free.any() and cfg.mapper.engine == "global" and cfg.mapper.global_mapper.focal_search:
         # Too many images to adjust once per focal: the rotations' agreement picks one.
-        searched, residual = search_focal(seen, geometries, camera_of, intrinsics, cfg.mapper.global_mapper, threads)
+        searched, residual = search_focal(seen, geometries, camera_of, intrinsics, free, cfg.mapper.global_mapper, threads)
         hypotheses = [searched]
-        focal_sources = ["rotation cycles"] * len(focal_sources)
+        focal_sources = ["rotation cycles" if f else s for s, f in zip(focal_sources, free, strict=True)]
         engine["focal_cycle_residual_deg"] = round(residual, 3)
     if cfg.mapper.engine == "global":
         models, counts = global_models(seen, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress, threads)
