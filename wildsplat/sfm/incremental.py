@@ -72,8 +72,9 @@ class MapperConfig:
     max_corner_distortion: float = 0.2
     """A focal hypothesis's model whose radial term moves its image corners by more than this
     fraction of their distance from the centre ranks below the others: few views let the
-    adjustment trade the focal for distortion (dtu24 and fox at 3-10 views: the models 5-20% off
-    ended at 21-411%, the right ones within 2.3%; COLMAP calls a SIMPLE_RADIAL ``k`` above 1 bogus)."""
+    adjustment trade the focal for distortion (dtu24 at 3 and 5 views: the wrong models that won
+    before moved them by 22-26%, the right ones of dtu24 and fox by at most 2.3%; COLMAP calls a
+    SIMPLE_RADIAL ``k`` above 1 bogus). Only ranks: a kept model above it comes with a warning."""
     focal_search_max_images: int = 20
     """Without an EXIF focal, sets up to this size are mapped once per focal hypothesis (0.6 to 3.4
     times the long side, and the estimate from the fundamental matrices) and ``_best_hypothesis``
