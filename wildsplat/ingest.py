@@ -104,7 +104,7 @@ class IngestResult:
 
     def focal_prior(self) -> float | None:
         """Median EXIF focal over the images that have one (None when none has)."""
-        priors = [i.focal_prior for i in self.images if i.focal_prior is not None]
+        priors = list(self.focal_priors().values())
         return float(np.median(priors)) if priors else None
 
 

@@ -518,11 +518,12 @@ def _camera_groups(sizes: list[tuple[int, int]], mode: str, priors: Array) -> ND
     if mode == "per-image":
         return np.arange(len(sizes))
     device = [(max(s), min(s)) for s in sizes]
-    lens = [None if np.isnan(f) else round(float(f), 1) for f in priors]
-    for i, d in enumerate(device):
-        if lens[i] is None:
-            known = [lens[j] for j in range(len(sizes)) if device[j] == d and lens[j] is not None]
-            lens[i] = max(known, key=known.count) if known else None
+    exif = [None if np.isnan(f) else round(float(f), 1) for f in priors]
+    common = {}
+    for d in set(device):
+        known = [f for dd, f in zip(device, exif, strict=True) if dd == d and f is not None]
+        common[d] = max(known, key=known.count) if known else None
+    lens = [common[d] if f is None else f for d, f in zip(device, exif, strict=True)]
     keys = sorted(set(zip(device, lens, strict=True)), key=str)
     return np.array([keys.index(k) for k in zip(device, lens, strict=True)], np.int64)
 
