@@ -39,7 +39,7 @@ def solve(
     cfg = CamerasConfig(own=OwnSfmConfig(num_threads=THREADS), colmap=ColmapConfig(num_threads=THREADS))
     try:
         result = cameras.solve(
-            engine, image_dir, names, cfg, Prior(focal, {n: focal for n in names} if focal else {}, size=size), progress=False
+            engine, image_dir, names, cfg, Prior({n: focal for n in names} if focal else {}, size=size), progress=False
         )  # type: ignore[arg-type]
     except WildsplatError:
         return None, time.perf_counter() - t0

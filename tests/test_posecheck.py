@@ -133,9 +133,7 @@ def _solved(name: str, images: str, method: str, tmp_path):
     result = ingest(dataset(name) / images, work, IngestConfig(), progress=False)
     names = [i.name for i in result.images]
     cfg = CamerasConfig(own=OwnSfmConfig(num_threads=2), colmap=ColmapConfig(num_threads=2))
-    solved = solve(
-        method, work, names, cfg, Prior(result.focal_prior(), result.focal_priors(), size=result.images[0].size), progress=False
-    )  # type: ignore[arg-type]
+    solved = solve(method, work, names, cfg, Prior(result.focal_priors(), size=result.images[0].size), progress=False)  # type: ignore[arg-type]
     return work, names, solved.reconstruction
 
 

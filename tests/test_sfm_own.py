@@ -15,6 +15,7 @@ from PIL import Image as PILImage
 from wildsplat.cli import main
 from wildsplat.errors import WildsplatError
 from wildsplat.geometry import look_at, rotation_about_axis
+from wildsplat.ingest import load_ingest
 from wildsplat.io.colmap import read_model
 from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import pose_metrics
@@ -147,6 +148,33 @@ def test_photos_of_two_lenses_get_a_camera_each_from_their_exif(tmp_path: Path) 
     metrics = pose_metrics(rec, ref)
     assert metrics.ate_rmse_pct < 0.5 and metrics.rot_error_mean_deg < 0.3
     assert json.loads((out / "summary.json").read_text())["cameras"]["focal_source"] == ["exif", "exif"]
+
+
+def test_features_from_larger_copies_are_scaled_to_the_working_images(tmp_path: Path) -> None:
+    """Photos of the synthetic scene at 1024 px (EXIF 28 mm), worked on at 512 px, SIFT features
+    from 1024 px copies: the cameras come out in working pixels at the true poses and focal."""
+    scene = SyntheticScene(SceneConfig(num_views=16, width=1024, height=768, focal=840.0))
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    exif = PILImage.Exif()
+    exif.get_ifd(ExifTags.IFD.Exif)[ExifTags.Base.FocalLengthIn35mmFilm] = 28
+    ref = Reconstruction()
+    for im in scene.reconstruction.images.values():
+        ref.images[im.id] = Image.from_Rt(im.id, f"view_{im.id:03d}.jpg", 1, im.R, im.tvec)
+        PILImage.fromarray(scene.render(im.id)[0]).save(folder / f"view_{im.id:03d}.jpg", exif=exif.tobytes(), quality=95)
+    out = tmp_path / "run"
+    args = ["--max-size", "512", "--feature-size", "1024", "--features", "sift", "--threads", "2", "--quiet"]
+    assert main(["sfm", str(folder), "-o", str(out), "--method", "own", *args]) == 0
+    ingested = load_ingest(out / "input")
+    assert {(i.size, i.feature_size) for i in ingested.images} == {((512, 384), (1024, 768))}
+    assert {cv2.imread(str(p)).shape for p in (out / "input" / "features").iterdir()} == {(768, 1024, 3)}
+    rec = read_model(out / "cameras")
+    assert len(rec.images) == 16
+    assert {(c.width, c.height) for c in rec.cameras.values()} == {(512, 384)}
+    assert abs(next(iter(rec.cameras.values())).focal[0] / 420.0 - 1) < 0.01
+    metrics = pose_metrics(rec, ref)
+    assert metrics.ate_rmse_pct < 0.5 and metrics.rot_error_mean_deg < 0.3
+    assert rec.reprojection_errors().mean() < 0.5
 
 
 def test_sparse_dtu_views_register_where_colmap_registers_none() -> None:

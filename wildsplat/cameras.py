@@ -20,6 +20,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
 from wildsplat.posecheck import (
@@ -76,8 +78,6 @@ class CamerasConfig:
 class Prior:
     """What the ingest knows about the images."""
 
-    focal: float | None = None
-    """The median EXIF focal (pixels), for the solvers that take one for every image."""
     focals: dict[str, float] = field(default_factory=dict)
     """EXIF focal per image name, in pixels; images without one are left out."""
     video: bool = False
@@ -86,6 +86,13 @@ class Prior:
     masks: Path | None = None
     """Object masks ``<name>.png`` at the images' size: features (for the solvers and the check)
     only inside them."""
+    large: Path | None = None
+    """Larger copies of the images that our SfM detects its features in (``IngestConfig.feature_size``)."""
+
+    @property
+    def focal(self) -> float | None:
+        """The median EXIF focal, for the solvers that take one for every image."""
+        return float(np.median(list(self.focals.values()))) if self.focals else None
 
 
 @dataclass
@@ -135,7 +142,7 @@ def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig 
         return SolverResult(points.reconstruction, unposed, timings, details={"triangulation": points.counts})
     if method in ("own", "global"):
         own = cfg.own if method == "own" else replace(cfg.own, mapper=replace(cfg.own.mapper, engine="global"))
-        return run_own(image_dir, names, own, prior.focals, prior.video, progress, prior.masks)
+        return run_own(image_dir, names, own, prior.focals, prior.video, progress, prior.masks, prior.large)
     if method in ("colmap", "colmap-global"):
         colmap = replace(cfg.colmap, mapper="global" if method == "colmap-global" else "incremental")
         return run_colmap(image_dir, names, colmap, prior.focal, prior.size, prior.masks)

@@ -79,7 +79,7 @@ Features = Literal["auto", "sift", "asift", "orb"]
 def _run_config(
     method: MethodChoice, max_size: int, fps: float, camera_model: str, camera_mode: CameraMode, threads: int,
     features: Features, colmap_text: bool = False, until: Stage = "export", pointmap: PointmapConfig | None = None,
-    poses: Path | None = None, triangulate: TriangulateConfig | None = None,
+    poses: Path | None = None, triangulate: TriangulateConfig | None = None, feature_size: int = 0,
 ) -> RunConfig:  # fmt: skip
     _check_threads(threads)
     if poses is not None and not poses.exists():
@@ -101,7 +101,7 @@ def _run_config(
     )
     return RunConfig(
         until=until,
-        ingest=IngestConfig(max_size=max_size, fps=fps),
+        ingest=IngestConfig(max_size=max_size, feature_size=feature_size, fps=fps),
         cameras=cameras,
         export=ExportConfig(colmap_text=colmap_text),
         dense=DenseConfig(threads=cores(threads), stereo=StereoConfig(threads=cores(threads))),
@@ -183,6 +183,7 @@ def run(
     camera_mode: CameraMode = "single",
     threads: int = -1,
     features: Features = "auto",
+    feature_size: int = 0,
     reference: Path | None = None,
     reference_images: Path | None = None,
     reference_crop: tuple[float, float] = (0.0, 0.0),
@@ -217,6 +218,9 @@ def run(
         camera_mode: One camera for all images, or one per image.
         threads: Threads for every stage (-1: all cores).
         features: Local features of our SfM (auto: ASIFT up to 12 images, else SIFT).
+        feature_size: Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
+            above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
+            keypoints are scaled to the working images). 0: the working images.
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
@@ -226,7 +230,8 @@ def run(
         quiet: No progress bars.
     """
     cameras: MethodChoice = "pointmap" if method == "hybrid" else method
-    cfg = _run_config(cameras, max_size, fps, camera_model, camera_mode, threads, features, colmap_text, until)
+    cfg = _run_config(cameras, max_size, fps, camera_model, camera_mode, threads, features, colmap_text, until,
+                      feature_size=feature_size)  # fmt: skip
     if method == "hybrid":
         cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate))
     mask_dir, clean_masks = _masks_option(masks)
@@ -248,6 +253,7 @@ def sfm(
     camera_mode: CameraMode = "single",
     threads: int = -1,
     features: Features = "auto",
+    feature_size: int = 0,
     masks: Path | None = None,
     force: bool = False,
     quiet: bool = False,
@@ -266,12 +272,15 @@ def sfm(
         camera_mode: One camera for all images (one per image size; ours: per size, either way up, and lens), or one per image.
         threads: Threads for the camera solver (-1: all cores).
         features: Local features of our SfM (auto: ASIFT up to 12 images, else SIFT).
+        feature_size: Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
+            above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
+            keypoints are scaled to the working images). 0: the working images.
         masks: Folder of object masks named <image name>.png or <image stem>.png (a model that fails the pose
             check is solved again with features inside them).
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
-    cfg = _run_config(method, max_size, fps, camera_model, camera_mode, threads, features)
+    cfg = _run_config(method, max_size, fps, camera_model, camera_mode, threads, features, feature_size=feature_size)
     summary = run_pipeline(input, out, cfg, masks=masks, progress=not quiet, force=force, command="sfm")
     _print_summary(summary, out)
 
@@ -675,6 +684,7 @@ def bench(
     train: bool = False,
     timeout: float = 1800.0,
     threads: int = -1,
+    feature_size: int = 0,
     config: Path | None = None,
 ) -> None:
     """Every camera method on every dataset and view count, side by side: images registered, pose
@@ -692,10 +702,11 @@ def bench(
         train: Also train (the CPU preset) and report the held-out PSNR and SSIM.
         timeout: Seconds one method run may take; a run stopped is a row with its time.
         threads: Threads of every run (-1: all cores); 1 makes COLMAP's mappers repeat their results exactly.
+        feature_size: Long side of the copies our SfM detects features in (wildsplat run --feature-size; 0: none).
         config: Dataset descriptions (TOML); default: the project's benchmarks/datasets.toml.
     """
     cfg = BenchConfig(parse_views(views), tuple(m.strip() for m in methods.split(",") if m.strip()),
-                      "train" if train else until, timeout, threads)  # fmt: skip
+                      "train" if train else until, timeout, threads, feature_size)  # fmt: skip
     if config is None and PROJECT_DATASETS.exists():
         config = PROJECT_DATASETS
     found = find_datasets(datasets, config)

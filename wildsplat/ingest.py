@@ -4,7 +4,8 @@ Images are read with EXIF orientation applied, converted to 8-bit RGB from any m
 reads (16-bit and float greyscale scaled to their range, alpha composited over black, palette
 and CMYK through Pillow), resized so the long side is ``max_size`` (Lanczos, never enlarged), and
 written to ``OUT/input/`` with ``ingest.json`` that maps every working image back to its source
-file and original resolution. A JPEG or PNG keeps its name; other formats become
+file and original resolution. With a ``feature_size`` above ``max_size``, a second copy at that
+long side goes to ``OUT/input/features/`` for our SfM to detect features in. A JPEG or PNG keeps its name; other formats become
 ``<stem>.png`` (``<name>.png`` when that is taken). Video frames are sampled at ``fps`` per
 second, turned upright by the stream's display matrix, keeping the sharpest frame (variance of
 the Laplacian) of each window and dropping windows whose best frame is still blurry.
@@ -33,12 +34,18 @@ from wildsplat.io.atomic import atomic_dir
 log = logging.getLogger(__name__)
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
+FEATURE_DIR = "features"
+"""The folder, inside the working images', of their copies at ``IngestConfig.feature_size``."""
 
 
 @dataclass(frozen=True)
 class IngestConfig:
     max_size: int = 512
     """Long side of the working images in pixels; 0 keeps the original size."""
+    feature_size: int = 0
+    """Long side of the copies our SfM detects features in (``FEATURE_DIR``; keypoints are scaled
+    to the working images), since photos taken apart often match only at a higher resolution. A
+    copy is written only where it is larger than the working image (never enlarged); 0: none."""
     fps: float = 2.0
     """Video frames kept per second; faster sampling gives near-identical frames."""
     blur_ratio: float = 0.35
@@ -52,6 +59,7 @@ class IngestConfig:
 
     def __post_init__(self) -> None:
         check_range("max_size", self.max_size, 0)
+        check_range("feature_size", self.feature_size, 0)
         check_range("fps", self.fps, 0, low_open=True)
         check_range("blur_ratio", self.blur_ratio, 0, 1)
         check_range("max_frames", self.max_frames, 1)
@@ -70,6 +78,8 @@ class IngestedImage:
     """Focal length in working pixels from EXIF, or None when EXIF has none."""
     focal_source: str
     sharpness: float | None = None
+    feature_size: tuple[int, int] | None = None
+    """Size of the copy in ``FEATURE_DIR`` that features are detected in, or None: the working image."""
 
 
 @dataclass
@@ -90,10 +100,10 @@ class IngestResult:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> IngestResult:
-        tuples = ("original_size", "size", "scale")
+        tuples = ("original_size", "size", "scale", "feature_size")
         imgs = []
         for d in data["images"]:
-            fields: dict[str, Any] = {k: tuple(v) if k in tuples else v for k, v in d.items()}
+            fields: dict[str, Any] = {k: tuple(v) if k in tuples and v is not None else v for k, v in d.items()}
             imgs.append(IngestedImage(**fields))
         duplicates = [(str(a), str(b)) for a, b in data["duplicates"]]
         return cls(imgs, list(data["skipped"]), duplicates, str(data["source"]))
@@ -169,10 +179,15 @@ def _working_image(
 ) -> IngestedImage:  # fmt: skip
     """``original_size``: the size before a reduced decode (JPEG draft), when there was one."""
     ow, oh = original_size or img.size
-    small = _resize(to_rgb(img), cfg.max_size)
+    rgb = to_rgb(img)
+    small = _resize(rgb, cfg.max_size)
     w, h = small.size
     sx, sy = w / ow, h / oh
-    small.save(out / name, quality=95) if name.lower().endswith((".jpg", ".jpeg")) else small.save(out / name)
+    _save(small, out / name)
+    large = _resize(rgb, cfg.feature_size) if cfg.feature_size > max(w, h) and max(rgb.size) > max(w, h) else None
+    if large is not None:
+        (out / FEATURE_DIR).mkdir(exist_ok=True)
+        _save(large, out / FEATURE_DIR / name)
     return IngestedImage(
         name=name,
         source=source,
@@ -181,7 +196,12 @@ def _working_image(
         scale=(sx, sy),
         focal_prior=None if f_exif is None else f_exif * sx,
         focal_source="exif" if f_exif is not None else "none",
+        feature_size=None if large is None else large.size,
     )
+
+
+def _save(img: PILImage.Image, path: Path) -> None:
+    img.save(path, quality=95) if path.suffix.lower() in (".jpg", ".jpeg") else img.save(path)
 
 
 def working_names(files: list[Path]) -> dict[Path, str]:
@@ -205,11 +225,11 @@ def working_names(files: list[Path]) -> dict[Path, str]:
 
 def _open_reduced(raw: PILImage.Image, cfg: IngestConfig) -> tuple[int, int]:
     """Returns the full size. A JPEG over ``max_pixels`` is decoded at the smallest scale its
-    decoder offers that still gives ``max_size`` (Pillow's draft mode); any other image over
-    ``max_pixels`` raises ``WildsplatError``, before anything is decoded."""
+    decoder offers that still gives ``max_size`` and ``feature_size`` (Pillow's draft mode); any
+    other image over ``max_pixels`` raises ``WildsplatError``, before anything is decoded."""
     full = raw.size
     if full[0] * full[1] > cfg.max_pixels and raw.format == "JPEG" and cfg.max_size > 0:
-        scale = cfg.max_size / max(full)
+        scale = max(cfg.max_size, cfg.feature_size) / max(full)
         raw.draft("RGB", (max(1, math.ceil(full[0] * scale)), max(1, math.ceil(full[1] * scale))))
     w, h = raw.size
     if w * h > cfg.max_pixels:

@@ -10,7 +10,6 @@ and an exact brute-force search through one BLAS matrix product, which is faster
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -18,6 +17,7 @@ from typing import Literal
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from PIL import Image as PILImage
 
 from wildsplat.errors import WildsplatError
 from wildsplat.interrupt import thread_map
@@ -110,12 +110,39 @@ def _detect(rgb: NDArray[np.uint8], kind: str, cfg: FeatureConfig, mask: NDArray
 
 def extract_features(
     image_dir: Path, names: list[str], cfg: FeatureConfig = FeatureConfig(), threads: int = 1, progress: bool = True,
-    mask_dir: Path | None = None,
+    mask_dir: Path | None = None, large_dir: Path | None = None,
 ) -> list[Features]:  # fmt: skip
     """Features of the images ``image_dir / name``, each read in the worker that detects on it;
-    only inside ``mask_dir / <name>.png`` (COLMAP's convention, non-zero = keep) where it exists."""
-    return _detect_all(lambda k: read_image(image_dir / names[k]), len(names), cfg, threads, progress,
-                       None if mask_dir is None else lambda k: read_mask(mask_dir / f"{names[k]}.png"))  # fmt: skip
+    only inside ``mask_dir / <name>.png`` (COLMAP's convention, non-zero = keep) where it exists.
+
+    ``large_dir``: where it holds a larger copy of an image (``IngestConfig.feature_size``), the
+    features are detected in that copy (the mask scaled up to it) and their keypoints scaled to
+    the image in ``image_dir``."""
+
+    def load(k: int) -> tuple[NDArray[np.uint8], NDArray[np.uint8] | None, tuple[int, int] | None]:
+        mask = None if mask_dir is None else read_mask(mask_dir / f"{names[k]}.png")
+        large = None if large_dir is None else large_dir / names[k]
+        if large is None or not large.exists():
+            return read_image(image_dir / names[k]), mask, None
+        with PILImage.open(image_dir / names[k]) as working:
+            size = working.size
+        rgb = read_image(large)
+        if mask is not None:
+            mask = np.asarray(cv2.resize(mask, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST), np.uint8)
+        return rgb, mask, size
+
+    kind = _kind(cfg, len(names))
+
+    def one(k: int) -> Features:
+        rgb, mask, size = load(k)
+        found = _detect(rgb, kind, cfg, mask)
+        if size is None:
+            return found
+        # COLMAP pixels have their origin at the image corner, so a resize scales them.
+        scale = np.array(size, dtype=np.float64) / found.size
+        return Features(found.keypoints * scale, found.descriptors, found.colors, size)
+
+    return thread_map(one, range(len(names)), threads, "features", progress)
 
 
 def read_mask(path: Path) -> NDArray[np.uint8] | None:
@@ -132,21 +159,15 @@ def detect_features(
     images: list[NDArray[np.uint8]], cfg: FeatureConfig = FeatureConfig(), threads: int = 1, progress: bool = True
 ) -> list[Features]:
     """Features of RGB images already in memory."""
-    return _detect_all(lambda k: images[k], len(images), cfg, threads, progress)
+    kind = _kind(cfg, len(images))
+    return thread_map(lambda k: _detect(images[k], kind, cfg), range(len(images)), threads, "features", progress)
 
 
-def _detect_all(
-    load: Callable[[int], NDArray[np.uint8]], n: int, cfg: FeatureConfig, threads: int, progress: bool,
-    load_mask: Callable[[int], NDArray[np.uint8] | None] | None = None,
-) -> list[Features]:  # fmt: skip
-    kind = cfg.kind
-    if kind == "auto":
-        kind = "asift" if n <= cfg.asift_max_images else "sift"
-
-    def one(k: int) -> Features:
-        return _detect(load(k), kind, cfg, None if load_mask is None else load_mask(k))
-
-    return thread_map(one, range(n), threads, "features", progress)
+def _kind(cfg: FeatureConfig, n: int) -> str:
+    """The detector for a set of ``n`` images."""
+    if cfg.kind == "auto":
+        return "asift" if n <= cfg.asift_max_images else "sift"
+    return cfg.kind
 
 
 def _ratio_mutual_brute(d1: NDArray[np.float32], d2: NDArray[np.float32], cfg: MatchConfig) -> NDArray[np.int64]:

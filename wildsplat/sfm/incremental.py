@@ -728,10 +728,12 @@ def run_own(
     video: bool = False,
     progress: bool = True,
     mask_dir: Path | None = None,
+    large_dir: Path | None = None,
 ) -> SolverResult:
     """Solve cameras for ``names`` in ``image_dir`` with our own pipeline; keeps the largest model.
     ``focal_priors``: EXIF focal in pixels per image name (images without one are left out).
     ``mask_dir``: features only inside ``<name>.png`` (object masks of a turntable capture).
+    ``large_dir``: larger copies of the images to detect features in (``extract_features``).
 
     With ``features.kind == "auto"`` SIFT runs first; when it leaves images out of a set of at
     most ``asift_max_images``, the set is solved again with ASIFT and the better model is kept
@@ -748,7 +750,7 @@ def run_own(
             break
         try:
             result = _solve(image_dir, names, replace(cfg, features=replace(cfg.features, kind=kind)), focal_priors or {}, video,
-                            threads, progress, timings, mask_dir)  # fmt: skip
+                            threads, progress, timings, mask_dir, large_dir)  # fmt: skip
         except WildsplatError as exc:
             error = exc
             continue
@@ -763,7 +765,7 @@ def run_own(
 
 def _solve(
     image_dir: Path, names: list[str], cfg: OwnSfmConfig, focal_priors: dict[str, float], video: bool, threads: int,
-    progress: bool, timings: dict[str, float], mask_dir: Path | None,
+    progress: bool, timings: dict[str, float], mask_dir: Path | None, large_dir: Path | None,
 ) -> SolverResult:  # fmt: skip
     def lap(stage: str, t0: float) -> float:
         now = time.perf_counter()
@@ -771,7 +773,7 @@ def _solve(
         return now
 
     t0 = time.perf_counter()
-    features = extract_features(image_dir, names, cfg.features, threads, progress, mask_dir)
+    features = extract_features(image_dir, names, cfg.features, threads, progress, mask_dir, large_dir)
     t0 = lap("features", t0)
     pairs = select_pairs(features, cfg.matching, video)
     matches = match_pairs(features, pairs, cfg.matching, threads, progress)
