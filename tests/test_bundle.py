@@ -97,3 +97,31 @@ def test_robust_loss_survives_gross_outliers() -> None:
     good = np.setdiff1d(np.arange(len(start.obs_xy)), bad)
     assert np.median(report.residuals[good]) < 0.5
     assert abs(out.intrinsics[0, 0] / 500.0 - 1) < 0.01
+
+
+def test_a_focal_prior_holds_a_weakly_observed_camera() -> None:
+    """Three narrow views (a 1500 px focal at 20 times the object's size): the focal barely moves
+    the reprojection error, so an adjustment started 25% off ends 12% off with the same error; with
+    the true focal as prior it ends at it, at the same error, in both solvers."""
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-1, 1, (200, 3)) * [1, 1, 0.3]
+    poses = [look_at(np.array([20 * np.sin(a), 0.5 * k, -20 * np.cos(a)]), np.zeros(3), np.array([0, -1.0, 0]))
+             for k, a in enumerate([-0.08, 0.0, 0.08])]  # fmt: skip
+    R, t = np.array([p[0] for p in poses]), np.array([p[1] for p in poses])
+    obs_image, obs_point = np.repeat(np.arange(3), 200), np.tile(np.arange(200), 3)
+    true = BundleProblem(R, t, np.zeros(3, np.int64), np.array([[1500.0, 512, 384, 0]]), points, obs_image, obs_point,
+                         np.zeros((600, 2)))  # fmt: skip
+    xy = residuals(true) + rng.normal(0, 0.5, (600, 2))
+    noisy = points + rng.normal(0, 0.01, points.shape)
+
+    def adjusted(prior: float, solver: str) -> tuple[float, float]:
+        start = BundleProblem(R.copy(), t.copy(), true.camera, np.array([[1875.0, 512, 384, 0]]), noisy, obs_image,
+                              obs_point, xy, np.array([True, False, False]), focal_prior=np.array([prior]))  # fmt: skip
+        out, report = bundle_adjust(start, BundleConfig(solver=solver, loss="linear", max_iterations=100))  # type: ignore[arg-type]
+        return float(out.intrinsics[0, 0] / 1500.0), float(report.residuals.mean())
+
+    free, free_error = adjusted(np.nan, "schur")
+    assert abs(free - 1) > 0.05
+    for solver in ("schur", "scipy"):
+        held, error = adjusted(1500.0, solver)
+        assert abs(held - 1) < 0.01 and error == pytest.approx(free_error, rel=0.01), solver

@@ -10,7 +10,10 @@ Two solvers minimise the same robust reprojection cost:
   differences): the reference the Schur solver is checked against and benchmarked with.
 
 Residuals are in COLMAP pixels; the robust loss (Cauchy or Huber with scale ``loss_scale`` px)
-enters the Schur solver by iteratively reweighted least squares. Images marked fixed fix the
+enters the Schur solver by iteratively reweighted least squares. A camera with a focal prior
+(EXIF) adds one residual, its relative focal deviation in units of ``focal_prior_sigma``: it
+holds a camera that its observations barely constrain near the prior and moves a well-observed
+one by a negligible amount. Images marked fixed fix the
 gauge (the first image of a model); the remaining scale freedom is held by the damping.
 """
 
@@ -43,6 +46,10 @@ class BundleConfig:
     """Stop when an accepted step lowers the cost by less than this fraction."""
     refine: tuple[str, ...] = ("f", "k")
     """Intrinsics refined (of f, cx, cy, k); empty to keep the cameras fixed."""
+    focal_prior_sigma: float = 0.1
+    """Relative deviation from a camera's focal prior that costs as much as one observation off by
+    one pixel (unweighted by the loss). EXIF focals are within a few percent of the truth: a
+    looser prior lets a weakly observed camera wander, a tighter one overrides the photos."""
 
 
 @dataclass
@@ -62,12 +69,16 @@ class BundleProblem:
     obs_xy: Array
     image_fixed: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
     camera_fixed: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
+    focal_prior: Array = field(default_factory=lambda: np.zeros(0))
+    """``(C,)`` prior focal of every camera in pixels, NaN where it has none."""
 
     def __post_init__(self) -> None:
         if len(self.image_fixed) != len(self.R):
             self.image_fixed = np.zeros(len(self.R), bool)
         if len(self.camera_fixed) != len(self.intrinsics):
             self.camera_fixed = np.zeros(len(self.intrinsics), bool)
+        if len(self.focal_prior) != len(self.intrinsics):
+            self.focal_prior = np.full(len(self.intrinsics), np.nan)
 
 
 @dataclass
@@ -105,6 +116,13 @@ def residuals(p: BundleProblem) -> Array:
     """``(N, 2)`` projected minus observed pixels."""
     i = p.obs_image
     return project(p.R[i], p.t[i], p.intrinsics[p.camera[i]], p.points[p.obs_point])[0] - p.obs_xy
+
+
+def _prior_residuals(p: BundleProblem, cfg: BundleConfig) -> tuple[NDArray[np.int64], Array, Array]:
+    """The cameras with a focal prior, their prior residuals and the residuals' derivative by the focal."""
+    has = np.flatnonzero(np.isfinite(p.focal_prior))
+    scale = 1.0 / (cfg.focal_prior_sigma * p.focal_prior[has])
+    return has, (p.intrinsics[has, 0] - p.focal_prior[has]) * scale, scale
 
 
 def _robust(s: Array, cfg: BundleConfig) -> tuple[Array, Array]:
@@ -180,12 +198,12 @@ def _apply(p: BundleProblem, pose_col: NDArray[np.int64], intr_col: NDArray[np.i
     has = intr_col >= 0
     intr[has] += dc[intr_col[has]]
     return BundleProblem(R, t, p.camera, intr, p.points + dp.reshape(-1, 3), p.obs_image, p.obs_point, p.obs_xy,
-                         p.image_fixed, p.camera_fixed)  # fmt: skip
+                         p.image_fixed, p.camera_fixed, p.focal_prior)  # fmt: skip
 
 
 def _cost(p: BundleProblem, cfg: BundleConfig) -> float:
     res = residuals(p)
-    return float(_robust((res**2).sum(1), cfg)[0].sum())
+    return float(_robust((res**2).sum(1), cfg)[0].sum() + (_prior_residuals(p, cfg)[1] ** 2).sum())
 
 
 def _solve_schur(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, float, int]:
@@ -221,6 +239,11 @@ def _solve_schur(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, fl
         W_obs = JcT @ J_pt
         W = sparse_w(W_obs)
         gc = np.bincount(cols.ravel(), (JcT @ res[:, :, None]).ravel(), m)[:nc]
+        cams, prior_res, prior_jac = _prior_residuals(p, cfg)
+        free = intr_col[cams, 0] >= 0
+        f_cols = intr_col[cams[free], 0]
+        U[f_cols, f_cols] += prior_jac[free] ** 2
+        gc[f_cols] += prior_jac[free] * prior_res[free]
         V = np.stack([np.bincount(p.obs_point, x, n_pts) for x in (JpT @ J_pt).reshape(-1, 9).T], 1).reshape(-1, 3, 3)
         gp = np.stack([np.bincount(p.obs_point, x, n_pts) for x in (JpT @ res[:, :, None]).reshape(-1, 3).T], 1)
         while True:
@@ -260,8 +283,13 @@ def _solve_scipy(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, fl
     def unpack(x: Array) -> BundleProblem:
         return _apply(p, pose_col, intr_col, x[:nc], x[nc:])
 
+    # The focal priors' rows go through scipy's loss like the observations' (the Schur solver's
+    # do not): the same minimum while they stay under loss_scale.
+    cams = np.flatnonzero(np.isfinite(p.focal_prior))
+
     def fun(x: Array) -> Array:
-        return residuals(unpack(x)).ravel()
+        q = unpack(x)
+        return np.concatenate([residuals(q).ravel(), _prior_residuals(q, cfg)[1]])
 
     cols = np.concatenate(
         [pose_col[p.obs_image], intr_col[p.camera[p.obs_image]], nc + 3 * p.obs_point[:, None] + np.arange(3)], 1
@@ -270,6 +298,10 @@ def _solve_scipy(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, fl
     keep = cols.ravel() >= 0
     pattern = sp.coo_matrix((np.ones(keep.sum()), (rows[keep], cols.ravel()[keep])), shape=(n_obs, nc + 3 * n_pts)).tocsr()
     sparsity = sp.vstack([pattern, pattern]).tocsr()[np.argsort(np.concatenate([2 * np.arange(n_obs), 2 * np.arange(n_obs) + 1]))]
+    f_cols = intr_col[cams, 0]
+    prior_rows = sp.coo_matrix((np.ones(int((f_cols >= 0).sum())), (np.flatnonzero(f_cols >= 0), f_cols[f_cols >= 0])),
+                               shape=(len(cams), nc + 3 * n_pts))  # fmt: skip
+    sparsity = sp.vstack([sparsity, prior_rows]).tocsr()
     loss = "linear" if cfg.loss == "linear" else cfg.loss
     x0 = np.zeros(nc + 3 * n_pts)
     sol = least_squares(fun, x0, jac_sparsity=sparsity, method="trf", loss=loss, f_scale=cfg.loss_scale, x_scale="jac",

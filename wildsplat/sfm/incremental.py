@@ -118,11 +118,13 @@ class IncrementalMapper:
 
     def __init__(
         self, features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-        intrinsics: Array, cfg: MapperConfig,
+        intrinsics: Array, cfg: MapperConfig, focal_prior: Array | None = None,
     ) -> None:  # fmt: skip
+        """``focal_prior``: per camera, the focal (EXIF) its adjustments hold it near, NaN where none."""
         self.features, self.tracks, self.geometries, self.cfg = features, tracks, geometries, cfg
         self.camera_of = camera_of
         self.intrinsics0 = intrinsics
+        self.focal_prior = np.full(len(intrinsics), np.nan) if focal_prior is None else focal_prior
         self.tried: set[tuple[int, int]] = set()
         n = len(features)
         self.obs_xy = np.zeros((len(tracks.image), 2))
@@ -266,7 +268,7 @@ class IncrementalMapper:
         if self.cfg.camera_model == "SIMPLE_PINHOLE":
             bcfg = replace(bcfg, refine=tuple(p for p in bcfg.refine if p != "k"))
         problem = BundleProblem(self.R[imgs], self.t[imgs], img_cam, self.intr[cams], self.X[pts], obs_img, obs_pt,
-                                self.obs_xy[obs], fixed, cam_fixed)  # fmt: skip
+                                self.obs_xy[obs], fixed, cam_fixed, self.focal_prior[cams])  # fmt: skip
         out, _ = bundle_adjust(problem, replace(bcfg, max_iterations=max_iterations))
         self.R[imgs], self.t[imgs], self.intr[cams], self.X[pts] = out.R, out.t, out.intrinsics, out.points
 
@@ -369,7 +371,9 @@ class IncrementalMapper:
         if len(obs) < cfg.pnp_min_inliers:
             return False
         cam = self.camera_of[i]
-        camera_known = self.registered[self.camera_of == cam].any()
+        # A new camera without a prior takes the focal (0.5 to 2 times its start) that PnP explains
+        # best; one with a prior keeps it, for its adjustments to refine.
+        camera_known = self.registered[self.camera_of == cam].any() or np.isfinite(self.focal_prior[cam])
         focals = None if camera_known else list(self.intr[cam, 0] * np.exp(np.linspace(-0.7, 0.7, 9)))
         found = self._pnp(i, obs, focals)
         if found is None:
@@ -679,13 +683,14 @@ def _best_hypothesis(models: list[Model], features: list[Features], camera_of: N
 
 def map_hypotheses(
     features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-    hypotheses: list[Array], cfg: MapperConfig, progress: bool,
+    hypotheses: list[Array], cfg: MapperConfig, progress: bool, focal_prior: Array | None = None,
 ) -> list[Model]:  # fmt: skip
     """The models (largest first) of the intrinsics hypothesis whose largest model
-    ``_best_hypothesis`` ranks first; empty when no hypothesis starts a model."""
+    ``_best_hypothesis`` ranks first; empty when no hypothesis starts a model. ``focal_prior``:
+    per camera, NaN where none (``IncrementalMapper``)."""
     found: list[list[Model]] = []
     for intr in tqdm(hypotheses, desc="focal hypotheses", disable=not progress or len(hypotheses) == 1, leave=False):
-        mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg)
+        mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg, focal_prior)
         models = _build_models(mapper, len(features), cfg, progress and len(hypotheses) == 1)
         if models:
             found.append(models)
@@ -694,7 +699,7 @@ def map_hypotheses(
 
 def global_models(
     features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-    hypotheses: list[Array], cfg: MapperConfig, progress: bool, threads: int,
+    hypotheses: list[Array], cfg: MapperConfig, progress: bool, threads: int, focal_prior: Array | None = None,
 ) -> tuple[list[Model], dict[str, int]]:  # fmt: skip
     """The global engine's model (a list of one, or empty) of the intrinsics hypothesis that
     ``_best_hypothesis`` ranks first: rotation averaging and positioning of the view graph's
@@ -705,7 +710,7 @@ def global_models(
         poses = global_poses(features, tracks, geometries, camera_of, intr, cfg.global_mapper, threads)
         if poses is None:
             continue
-        mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg)
+        mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg, focal_prior)
         model = mapper.adjust_given(poses.R, poses.t, poses.posed, errors)
         # A posed image whose observations the adjustment rejected has a pose nothing supports:
         # it leaves the model, as one that PnP could not register leaves the incremental one.
@@ -790,6 +795,7 @@ def _solve(
     upright = {(i, j): g for (i, j), g in geometries.items() if seen[i] is features[i] and seen[j] is features[j]}
     intrinsics, focal_sources = initial_intrinsics(seen, camera_of, upright, priors)
     free = np.array([s != "exif" for s in focal_sources])
+    focal_prior = np.where(free, np.nan, intrinsics[:, 0])
     hypotheses = [intrinsics]
     engine: dict[str, Any] = {"engine": cfg.mapper.engine}
     if free.any() and len(names) <= cfg.mapper.focal_search_max_images:
@@ -801,10 +807,11 @@ def _solve(
         focal_sources = ["rotation cycles" if f else s for s, f in zip(focal_sources, free, strict=True)]
         engine["focal_cycle_residual_deg"] = round(residual, 3)
     if cfg.mapper.engine == "global":
-        models, counts = global_models(seen, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress, threads)
+        models, counts = global_models(seen, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress, threads,
+                                       focal_prior)  # fmt: skip
         engine.update(counts)
     else:
-        models = map_hypotheses(seen, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress)
+        models = map_hypotheses(seen, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress, focal_prior)
     lap("mapping", t0)
     degenerate = sum(g.degenerate for g in geometries.values())
     rotations = sum(g.rotation_only for g in geometries.values())
