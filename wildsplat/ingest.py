@@ -5,10 +5,11 @@ reads (16-bit and float greyscale scaled to their range, alpha composited over b
 and CMYK through Pillow), resized so the long side is ``max_size`` (Lanczos, never enlarged), and
 written to ``OUT/input/`` with ``ingest.json`` that maps every working image back to its source
 file and original resolution. With a ``feature_size`` above ``max_size``, a second copy at that
-long side goes to ``OUT/input/features/`` for our SfM to detect features in. A JPEG or PNG keeps its name; other formats become
-``<stem>.png`` (``<name>.png`` when that is taken). Video frames are sampled at ``fps`` per
-second, turned upright by the stream's display matrix, keeping the sharpest frame (variance of
-the Laplacian) of each window and dropping windows whose best frame is still blurry.
+long side goes to ``OUT/input/features/`` for our SfM to detect features in. A JPEG or PNG keeps
+its name; other formats become ``<stem>.png`` (``<name>.png`` when that is taken). Video frames
+are sampled at ``fps`` per second, turned upright by the stream's display matrix, keeping the
+sharpest frame (variance of the Laplacian) of each window and dropping windows whose best frame
+is still blurry.
 """
 
 from __future__ import annotations

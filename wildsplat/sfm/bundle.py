@@ -13,8 +13,8 @@ Residuals are in COLMAP pixels; the robust loss (Cauchy or Huber with scale ``lo
 enters the Schur solver by iteratively reweighted least squares. A camera with a focal prior
 (EXIF) adds one residual, its relative focal deviation in units of ``focal_prior_sigma``: it
 holds a camera that its observations barely constrain near the prior and moves a well-observed
-one by a negligible amount. Images marked fixed fix the
-gauge (the first image of a model); the remaining scale freedom is held by the damping.
+one by a negligible amount. Images marked fixed fix the gauge (the first image of a model); the
+remaining scale freedom is held by the damping.
 """
 
 from __future__ import annotations
