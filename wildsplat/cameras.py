@@ -20,9 +20,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
-
 from wildsplat.errors import WildsplatError, check_range
+from wildsplat.ingest import median_focal
 from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
 from wildsplat.posecheck import (
     ModelComparison,
@@ -92,7 +91,7 @@ class Prior:
     @property
     def focal(self) -> float | None:
         """The median EXIF focal, for the solvers that take one for every image."""
-        return float(np.median(list(self.focals.values()))) if self.focals else None
+        return median_focal(self.focals)
 
 
 @dataclass

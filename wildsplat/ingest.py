@@ -115,8 +115,12 @@ class IngestResult:
 
     def focal_prior(self) -> float | None:
         """Median EXIF focal over the images that have one (None when none has)."""
-        priors = list(self.focal_priors().values())
-        return float(np.median(priors)) if priors else None
+        return median_focal(self.focal_priors())
+
+
+def median_focal(focals: dict[str, float]) -> float | None:
+    """The median of per-image focals, for the solvers that take one for every image; None when empty."""
+    return float(np.median(list(focals.values()))) if focals else None
 
 
 def default_focal(width: int, height: int) -> float:

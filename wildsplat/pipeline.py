@@ -29,7 +29,7 @@ from wildsplat.dense import DenseConfig, DenseResult, dense_cloud
 from wildsplat.errors import ResultKept, WildsplatError
 from wildsplat.export import ExportConfig, export, splat_init_cloud, write_init_cloud
 from wildsplat.hybrid import HybridConfig, agreement, hybrid_cloud, into_frame
-from wildsplat.ingest import FEATURE_DIR, VIDEO_SUFFIXES, IngestConfig, IngestResult, ingest, load_ingest
+from wildsplat.ingest import VIDEO_SUFFIXES, IngestConfig, IngestResult, ingest, load_ingest
 from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import find_model, read_model, write_model
 from wildsplat.io.ply import read_cloud, write_cloud
@@ -141,7 +141,7 @@ def stage_cameras(
     sizes = {i.size for i in ingested.images}
     prior = Prior(ingested.focal_priors(), Path(ingested.source).suffix.lower() in VIDEO_SUFFIXES,
                   next(iter(sizes)) if len(sizes) == 1 else None, run.input_masks if run.input_masks.is_dir() else None,
-                  run.input / FEATURE_DIR if any(i.feature_size for i in ingested.images) else None)  # fmt: skip
+                  run.input_features if any(i.feature_size for i in ingested.images) else None)  # fmt: skip
     turning = turntable is not None and prior.masks is None
     choice = solve_checked(cfg.method, run.input, names, cfg, prior, progress, stop_on_two_motions=turning)
     if turning and choice.check is not None and choice.check.two_motions and choice.photos is not None:

@@ -48,6 +48,7 @@ from typing import Any
 
 from wildsplat import interrupt
 from wildsplat.errors import ResultKept, WildsplatError
+from wildsplat.ingest import FEATURE_DIR
 from wildsplat.io.atomic import file_mode, is_temporary, write_text
 
 log = logging.getLogger(__name__)
@@ -108,6 +109,7 @@ class RunFolder:
     cameras = property(lambda self: self.root / "cameras")
     images = property(lambda self: self.root / "images")
     input_masks = property(lambda self: self.root / "input_masks")
+    input_features = property(lambda self: self.input / FEATURE_DIR)
     masks = property(lambda self: self.root / "masks")
     masks_auto = property(lambda self: self.root / "masks_auto")
     failed_cameras = property(lambda self: self.root / "cameras-failed-check")

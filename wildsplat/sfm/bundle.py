@@ -285,7 +285,7 @@ def _solve_scipy(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, fl
 
     # The focal priors' rows go through scipy's loss like the observations' (the Schur solver's
     # do not): the same minimum while they stay under loss_scale.
-    cams = np.flatnonzero(np.isfinite(p.focal_prior))
+    cams = _prior_residuals(p, cfg)[0]
 
     def fun(x: Array) -> Array:
         q = unpack(x)
