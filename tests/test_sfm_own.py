@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -14,14 +15,15 @@ from PIL import Image as PILImage
 
 from wildsplat.cli import main
 from wildsplat.errors import WildsplatError
-from wildsplat.geometry import look_at, rotation_about_axis
+from wildsplat.geometry import look_at, rotation_about_axis, umeyama
 from wildsplat.ingest import load_ingest
 from wildsplat.io.colmap import read_model
 from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import pose_metrics
 from wildsplat.reconstruction import Image, Reconstruction
+from wildsplat.sfm.bundle import BundleConfig
 from wildsplat.sfm.features import Features, MatchConfig, Matcher, select_pairs
-from wildsplat.sfm.incremental import OwnSfmConfig, run_own
+from wildsplat.sfm.incremental import MapperConfig, Model, OwnSfmConfig, map_hypotheses, run_own
 from wildsplat.sfm.tracks import build_tracks
 from wildsplat.sfm.verify import TwoView, estimate_focal, refine_relative_pose, relative_pose
 from wildsplat.synthetic import SceneConfig, SyntheticScene, write_scene
@@ -177,6 +179,71 @@ def test_features_from_larger_copies_are_scaled_to_the_working_images(tmp_path: 
     assert rec.reprojection_errors().mean() < 0.5
 
 
+def _three_views(points: dict[tuple[int, ...], int]) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[Features],
+                                                                dict[tuple[int, int], TwoView]]:  # fmt: skip
+    """Three cameras 40 degrees apart (f = 500 px, 640 x 480) around a cube of points: per entry of
+    ``points``, that many points seen (0.3 px noise) and matched by exactly those images. Returns
+    the true poses (world to camera), the features and the verified pairs."""
+    rng = np.random.default_rng(3)
+    poses = [look_at(4 * np.array([np.sin(a), 0.3, np.cos(a)]), np.zeros(3), np.array([0, -1.0, 0]))
+             for a in np.radians([-40, 0, 40])]  # fmt: skip
+    keypoints: list[list[np.ndarray]] = [[], [], []]
+    matches: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    for images, n in points.items():
+        X = rng.uniform(-1, 1, (n, 3))
+        first = {i: sum(len(k) for k in keypoints[i]) for i in images}
+        for i in images:
+            R, t = poses[i]
+            x = X @ R.T + t
+            keypoints[i].append(500 * x[:, :2] / x[:, 2:] + [320, 240] + rng.normal(0, 0.3, (n, 2)))
+        for a, b in ((a, b) for a in images for b in images if a < b):
+            matches.setdefault((a, b), []).extend((first[a] + k, first[b] + k) for k in range(n))
+    features = [Features(np.concatenate(k), np.zeros((0, 128), np.float32), np.zeros((len(np.concatenate(k)), 3), np.uint8),
+                         (640, 480)) for k in keypoints]  # fmt: skip
+    return poses, features, {p: two_view(m) for p, m in matches.items()}
+
+
+def _map_three(points: dict[tuple[int, ...], int], cfg: MapperConfig) -> Model:
+    """The model that the incremental mapper makes of ``_three_views(points)`` with the true focal,
+    checked against the true poses, or None."""
+    poses, features, geometries = _three_views(points)
+    tracks = build_tracks([len(f.keypoints) for f in features], geometries)
+    intrinsics = np.array([[500.0, 320, 240, 0]])
+    models = map_hypotheses(features, tracks, geometries, np.zeros(3, np.int64), [intrinsics], cfg, False, intrinsics[:, 0])
+    assert len(models) <= 1
+    model = models[0] if models else None
+    if model is not None:
+        centres = np.array([-model.R[i].T @ model.t[i] for i in range(3)])
+        true = np.array([-R.T @ t for R, t in poses])
+        sim3 = umeyama(centres, true)
+        assert np.linalg.norm(sim3.apply(centres) - true, axis=1).max() < 0.01 * 4
+        for i, j in ((0, 1), (1, 2), (0, 2)):
+            error = model.R[i] @ model.R[j].T @ poses[j][0] @ poses[i][0].T
+            assert np.degrees(np.arccos(np.clip((np.trace(error) - 1) / 2, -1, 1))) < 0.5  # measured 0.07-0.25
+    return model
+
+
+def test_an_image_that_shares_no_track_registers_from_its_pairs() -> None:
+    """Three views whose pairs see different points (as 3 widely spaced views of dtu24 or
+    nle_tower do: 0 to 8 tracks of three): PnP has nothing to work with, the pairs pose the third
+    image."""
+    points = {(0, 1): 150, (1, 2): 150, (0, 2): 40}
+    fixed = MapperConfig(bundle=BundleConfig(refine=()))
+    model = _map_three(points, fixed)
+    assert model is not None and len(model.registered) == 3 and model.from_pairs == [2]
+    assert _map_three(points, replace(fixed, pair_min_inliers=1000)) is None  # PnP alone stops at two images
+
+
+def test_a_model_starts_from_a_weaker_pair_when_no_pair_meets_the_thresholds() -> None:
+    """40 points seen by all three views: fewer matches than a pair needs to start a model
+    (``init_min_inliers``, 50), enough for the relaxed start, and enough for PnP."""
+    model = _map_three({(0, 1, 2): 40}, MapperConfig(bundle=BundleConfig(refine=())))
+    assert model is not None and len(model.registered) == 3 and model.relaxed_start and not model.from_pairs
+    assert _map_three({(0, 1, 2): 40}, MapperConfig(relaxed_init_min_inliers=50)) is None
+    strict = _map_three({(0, 1, 2): 60}, MapperConfig(bundle=BundleConfig(refine=())))
+    assert strict is not None and not strict.relaxed_start
+
+
 def test_sparse_dtu_views_register_where_colmap_registers_none() -> None:
     image_dir = dataset("dtu24") / "image"
     names = sorted_image_names(image_dir)
@@ -186,6 +253,26 @@ def test_sparse_dtu_views_register_where_colmap_registers_none() -> None:
     metrics = pose_metrics(result.reconstruction, ref)
     assert len(result.reconstruction.images) >= 9
     assert metrics.ate_rmse_pct < 2.0  # the issue's target; measured 0.2-0.4%
+
+
+def test_asift_images_that_fail_the_pose_check_lose_to_sifts(tmp_path: Path) -> None:
+    """5 evenly spaced fox frames: SIFT registers 4, ASIFT all 5 in a model 26% off that the pose
+    check fails; more images must not win then."""
+    fox = dataset("fox")
+    names = sorted_image_names(fox / "images")
+    folder = tmp_path / "fox5"
+    folder.mkdir()
+    for k in np.linspace(0, len(names) - 1, 5).round().astype(int):
+        (folder / names[k]).symlink_to(fox / "images" / names[k])
+    out = tmp_path / "run"
+    args = ["run", str(folder), "-o", str(out), "--method", "own", "--until", "cameras", "--quiet"]
+    assert main([*args, "--reference", str(fox / "transforms.json")]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    attempts = summary["cameras"]["feature_attempts"]
+    assert [(a["features"], a["registered"]) for a in attempts] == [("sift", 4), ("asift", 5)]
+    assert "disagree" in attempts[1]["check"]
+    assert summary["counts"]["images_registered"] == 4
+    assert summary["metrics"]["poses"]["ate_rmse_pct"] < 1.0  # measured 0.274%
 
 
 def _write(folder: Path, images: list[np.ndarray]) -> Path:

@@ -141,7 +141,8 @@ def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig 
         return SolverResult(points.reconstruction, unposed, timings, details={"triangulation": points.counts})
     if method in ("own", "global"):
         own = cfg.own if method == "own" else replace(cfg.own, mapper=replace(cfg.own.mapper, engine="global"))
-        return run_own(image_dir, names, own, prior.focals, prior.video, progress, prior.masks, prior.large)
+        return run_own(image_dir, names, own, prior.focals, prior.video, progress, prior.masks, prior.large,
+                       cfg.check if cfg.run_check else None)  # fmt: skip
     if method in ("colmap", "colmap-global"):
         colmap = replace(cfg.colmap, mapper="global" if method == "colmap-global" else "incremental")
         return run_colmap(image_dir, names, colmap, prior.focal, prior.size, prior.masks)

@@ -30,13 +30,14 @@ from tqdm import tqdm
 
 from wildsplat.errors import WildsplatError
 from wildsplat.ingest import default_focal
+from wildsplat.posecheck import PoseCheckConfig, check_poses, match_photos
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
 from wildsplat.sfm.bundle import BundleConfig, BundleProblem, bundle_adjust, project, unproject
 from wildsplat.sfm.colmap import SolverResult
 from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, extract_features, match_pairs, select_pairs
 from wildsplat.sfm.global_mapper import GlobalMapperConfig, global_poses, search_focal
 from wildsplat.sfm.tracks import Tracks, build_tracks
-from wildsplat.sfm.verify import TwoView, VerifyConfig, estimate_focal, relative_pose, verify_pairs
+from wildsplat.sfm.verify import TwoView, VerifyConfig, estimate_focal, relative_pose, sampson_distances, verify_pairs
 
 log = logging.getLogger(__name__)
 
@@ -57,10 +58,26 @@ class MapperConfig:
     init_min_inliers: int = 50
     init_min_angle: float = 4.0
     """Median triangulation angle (degrees) the initial pair needs."""
+    relaxed_init_min_inliers: int = 25
+    relaxed_init_min_angle: float = 2.0
+    """What the initial pair needs when no pair meets ``init_min_inliers`` and ``init_min_angle``:
+    such a model says so (``Model.relaxed_start``)."""
     pnp_max_error: float = 6.0
     """PnP RANSAC inlier threshold in pixels."""
     pnp_min_inliers: int = 25
     pnp_min_inlier_ratio: float = 0.25
+    pair_min_inliers: int = 12
+    """When no image sees enough triangulated tracks for PnP, one is registered from its verified pair
+    with a registered image (``_register_from_pair``) if the pair's relative pose has this many
+    inliers,"""
+    pair_min_support: int = 8
+    """and this many observations of tracks or matches of its other pairs fix its distance,"""
+    pair_min_support_ratio: float = 0.5
+    """being at least this fraction of them: most of a right pose's verified matches agree with it
+    (5 dtu24 views: the one wrong pose of 000036 from its pair with 000024 had 13 to 17 of 46)."""
+    pair_max_bend: float = 2.0
+    """Images registered from pairs are left out again when, after a global adjustment, they have
+    turned two of the images that PnP registered against each other by more than this (degrees)."""
     min_angle: float = 1.5
     """Tracks seen under a smaller triangulation angle (degrees) are not kept."""
     max_error: float = 4.0
@@ -105,6 +122,10 @@ class Model:
     valid: NDArray[np.bool_]
     usable: NDArray[np.bool_]
     """Per observation of ``Tracks``: in the model and not rejected as an outlier."""
+    from_pairs: list[int] = field(default_factory=list)
+    """The images ``IncrementalMapper._register_from_pair`` registered."""
+    relaxed_start: bool = False
+    """Started from a pair that met only the relaxed thresholds (``MapperConfig.relaxed_init_min_inliers``)."""
 
 
 class IncrementalMapper:
@@ -148,6 +169,9 @@ class IncrementalMapper:
         self.valid = np.zeros(t, bool)
         self.bad = np.zeros(len(self.obs_xy), bool)
         self.failed = np.zeros(n, np.int64)
+        self.from_pairs: list[int] = []
+        self.last_global = 2
+        self.relaxed = False
 
     def _usable(self) -> NDArray[np.bool_]:
         return self.registered[self.tracks.image] & ~self.bad
@@ -279,16 +303,15 @@ class IncrementalMapper:
         self._complete_tracks()
 
     # ---- initialisation ----
-    def _init_pair(self, allowed: NDArray[np.bool_]) -> tuple[int, int, Array, Array] | None:
+    def _init_pair(self, allowed: NDArray[np.bool_], relaxed: bool) -> tuple[int, int, Array, Array] | None:
         cfg = self.cfg
+        min_inliers, min_angle = (
+            (cfg.relaxed_init_min_inliers, cfg.relaxed_init_min_angle) if relaxed else (cfg.init_min_inliers, cfg.init_min_angle)
+        )
         pairs = [
             (p, g)
             for p, g in self.geometries.items()
-            if allowed[p[0]]
-            and allowed[p[1]]
-            and g.num_inliers >= cfg.init_min_inliers
-            and p not in self.tried
-            and not g.rotation_only
+            if allowed[p[0]] and allowed[p[1]] and g.num_inliers >= min_inliers and p not in self.tried and not g.rotation_only
         ]
         degree = np.zeros(len(self.features), np.int64)
         for i, j in self.geometries:
@@ -305,7 +328,7 @@ class IncrementalMapper:
             if pose is None:
                 continue
             R, t, inl = pose
-            if inl.sum() < cfg.init_min_inliers:
+            if inl.sum() < min_inliers:
                 continue
             X = cv2.triangulatePoints(np.eye(3, 4), np.hstack([R, t[:, None]]), r1[inl, :2].T, r2[inl, :2].T)
             X = (X[:3] / X[3]).T
@@ -313,7 +336,7 @@ class IncrementalMapper:
             c2 = -R.T @ t
             d2 = (X - c2) / np.linalg.norm(X - c2, axis=1, keepdims=True)
             angle = np.degrees(np.median(np.arccos(np.clip((d1 * d2).sum(1), -1, 1))))
-            if angle >= cfg.init_min_angle:
+            if angle >= min_angle:
                 log.debug("initial pair %d-%d: %d inliers, median angle %.1f deg", i, j, inl.sum(), angle)
                 return i, j, R, t
         return None
@@ -389,6 +412,79 @@ class IncrementalMapper:
         self.bad[obs[outliers]] = True
         return True
 
+    def _register_from_pair(self, candidates: NDArray[np.int64]) -> int | None:
+        """Register one of ``candidates`` from the relative pose of its best verified pair with a
+        registered image ``j`` (its rotation, and its centre on the ray from ``j``'s), at the distance
+        along that ray that the most of its observations of triangulated tracks and of its verified
+        pairs' matches with the other registered images agree with; the image registered, or None.
+
+        Few, widely spaced views (3 of dtu24 or of nle_tower) rarely share a track between three
+        images: PnP has 0 to 8 correspondences while every pair has 15 to 200 verified matches."""
+        cfg = self.cfg
+        best: dict[int, tuple[int, int]] = {}  # per unregistered image: verified matches, registered partner
+        for (a, b), g in self.geometries.items():
+            if self.registered[a] != self.registered[b] and not g.rotation_only:
+                i, j = (b, a) if self.registered[a] else (a, b)
+                best[i] = max(best.get(i, (0, -1)), (g.num_inliers, j))
+        for i in sorted((int(i) for i in candidates if i in best), key=lambda i: -best[i][0]):
+            j = best[i][1]
+            ray_i, ray_j = self._pair_rays(i, j)
+            pose = relative_pose(ray_j, ray_i, 2.0 / self.intr[self.camera_of[i], 0])
+            if pose is None or pose[2].sum() < cfg.pair_min_inliers:
+                continue
+            R_ji, t_ji, _ = pose  # camera i from camera j: x_i = R_ji x_j + t_ji, |t_ji| = 1
+            others = [(int(k), *self._pair_rays(i, int(k))) for k in np.flatnonzero(self.registered)
+                      if k != j and ((i, k) in self.geometries or (k, i) in self.geometries)]  # fmt: skip
+            centres = -np.einsum("nji,nj->ni", self.R[self.registered], self.t[self.registered])
+            baselines = np.linalg.norm(centres + self.R[j].T @ self.t[j], axis=1)
+            R = R_ji @ self.R[j]
+            distances = np.median(baselines[baselines > 0]) * np.geomspace(0.02, 50, 121)
+            support = [self._support(i, R, R_ji @ self.t[j] + d * t_ji, others)[0] for d in distances]
+            k = int(np.argmax(support))
+            # A distance the observations do not pin down (a peak at the ends, or none) is a guess.
+            available = len(self._correspondences(i)) + sum(len(r) for _, r, _ in others)
+            if (support[k] < max(cfg.pair_min_support, cfg.pair_min_support_ratio * available)
+                    or support[k] < 2 * np.median(support) or k in (0, len(distances) - 1)):  # fmt: skip
+                continue
+            t = R_ji @ self.t[j] + distances[k] * t_ji
+            n, outliers = self._support(i, R, t, others)
+            self.R[i], self.t[i] = R, t
+            self.registered[i] = True
+            self.order.append(i)
+            self.from_pairs.append(i)
+            self.bad[outliers] = True
+            log.debug("image %d registered from its pair with %d: %d observations agree", i, j, n)
+            return i
+        return None
+
+    def _pair_rays(self, i: int, j: int) -> tuple[Array, Array]:
+        """The normalised rays (z = 1) of the verified matches of images ``i`` and ``j``."""
+        g = self.geometries[(i, j)] if (i, j) in self.geometries else self.geometries[(j, i)]
+        m = g.matches if (i, j) in self.geometries else g.matches[:, ::-1]
+        rays = []
+        for k, col in ((i, 0), (j, 1)):
+            intr = np.broadcast_to(self.intr[self.camera_of[k]], (len(m), 4))
+            rays.append(unproject(self.features[k].keypoints[m[:, col]], intr))
+        return rays[0], rays[1]
+
+    def _support(self, i: int, R: Array, t: Array, pairs: list[tuple[int, Array, Array]]) -> tuple[int, NDArray[np.int64]]:
+        """How many observations agree with image ``i`` at pose ``R``, ``t``: its observations of
+        triangulated tracks within ``max_error`` (in front of it), and the matches of its ``pairs``
+        (registered image, rays of ``i``, rays of that image) within ``max_error`` of their
+        epipolar lines; and the observations of tracks that do not."""
+        cfg = self.cfg
+        obs = self._correspondences(i)
+        n_obs = len(obs)
+        xy, z = project(np.broadcast_to(R, (n_obs, 3, 3)), np.broadcast_to(t, (n_obs, 3)),
+                        np.broadcast_to(self.intr[self.camera_of[i]], (n_obs, 4)), self.X[self.tracks.track[obs]])  # fmt: skip
+        fits = (np.linalg.norm(xy - self.obs_xy[obs], axis=1) <= cfg.max_error) & (z > 0)
+        n = int(fits.sum())
+        f = self.intr[self.camera_of[i], 0]
+        for k, ray_i, ray_k in pairs:
+            R_ik = self.R[k] @ R.T
+            n += int((np.abs(sampson_distances(R_ik, self.t[k] - R_ik @ t, ray_i, ray_k)) * f <= cfg.max_error).sum())
+        return n, obs[~fits]
+
     def _local_adjust(self, i: int) -> None:
         tr = self.tracks
         obs = self._correspondences(i)
@@ -399,40 +495,82 @@ class IncrementalMapper:
         self._adjust(np.array([i, *neighbours]), refine, 25)
         self._filter(np.array([i, *neighbours]))
 
-    def build(self, allowed: NDArray[np.bool_], progress: bool) -> Model | None:
+    def build(self, allowed: NDArray[np.bool_], progress: bool, relaxed: bool = False) -> Model | None:
+        """A model of ``allowed`` images, None when no pair starts one (with the relaxed thresholds
+        of the initial pair if ``relaxed``)."""
         self._reset()
-        init = self._init_pair(allowed)
+        init = self._init_pair(allowed, relaxed)
         if init is None:
             return None
+        self.relaxed = relaxed
         self._register_pair(*init)
-        last_global = 2
         with tqdm(total=int(allowed.sum()), initial=2, desc="mapping", disable=not progress, leave=False) as bar:
-            while True:
-                candidates = np.flatnonzero(allowed & ~self.registered)
-                counts = np.array([len(self._correspondences(int(i))) for i in candidates])
-                order = candidates[np.argsort(-counts, kind="stable")]
-                added = None
-                for i in order[: 2 + len(order) // 4]:  # the best-seen candidates; the rest wait for more points
-                    if self.failed[i] and len(self._correspondences(int(i))) <= self.failed[i]:
-                        continue  # nothing changed since it last failed
-                    if self._register(int(i)):
-                        added = int(i)
-                        break
-                    self.failed[i] = len(self._correspondences(int(i)))
-                if added is None:
-                    break
-                bar.update(1)
-                tr = self.tracks
-                new = self.obs_by_image[added]
-                self._triangulate(np.unique(tr.track[new][~self.valid[tr.track[new]]]))
-                self._local_adjust(added)
-                self._complete_tracks()
-                if len(self.order) >= self.cfg.global_ba_ratio * last_global:
-                    self._global_adjust()
-                    last_global = len(self.order)
+            self._grow(allowed, False, bar)
         self._global_adjust()
         self._global_adjust()  # the retriangulated points join the final adjustment
         return self._model()
+
+    def extend(self, model: Model, allowed: NDArray[np.bool_]) -> Model:
+        """``model`` with the ``allowed`` images that ``_register_from_pair`` (and PnP after it) can
+        add; ``model`` itself when none joins or when, after a global adjustment, they turn two of
+        its images against each other by more than ``pair_max_bend``."""
+        self._reset()
+        self.registered[model.registered] = True
+        self.order = list(model.registered)
+        self.R, self.t, self.intr = model.R.copy(), model.t.copy(), model.intrinsics.copy()
+        self.X, self.valid = model.X.copy(), model.valid.copy()
+        self.bad = self.registered[self.tracks.image] & ~model.usable
+        self.last_global, self.relaxed = len(self.order), model.relaxed_start
+        if not self._grow(allowed, True):
+            return model
+        self._global_adjust()
+        bend = self._bend(model.R, np.array(model.registered))
+        if bend > self.cfg.pair_max_bend:
+            log.debug("images %s from their pairs turn the model by %.1f deg: left out", self.from_pairs, bend)
+            return model
+        self._global_adjust()
+        self._global_adjust()
+        return self._model()
+
+    def _grow(self, allowed: NDArray[np.bool_], from_pairs: bool, bar: tqdm | None = None) -> int:
+        """Register images while one can be (by PnP; with ``from_pairs`` also by
+        ``_register_from_pair`` where PnP cannot), each followed by triangulation and adjustment;
+        returns how many were added."""
+        added_total = 0
+        while True:
+            candidates = np.flatnonzero(allowed & ~self.registered)
+            counts = np.array([len(self._correspondences(int(i))) for i in candidates])
+            order = candidates[np.argsort(-counts, kind="stable")]
+            added = None
+            for i in order[: 2 + len(order) // 4]:  # the best-seen candidates; the rest wait for more points
+                if self.failed[i] and len(self._correspondences(int(i))) <= self.failed[i]:
+                    continue  # nothing changed since it last failed
+                if self._register(int(i)):
+                    added = int(i)
+                    break
+                self.failed[i] = len(self._correspondences(int(i)))
+            if added is None and from_pairs:
+                added = self._register_from_pair(order)
+            if added is None:
+                return added_total
+            added_total += 1
+            if bar is not None:
+                bar.update(1)
+            tr = self.tracks
+            new = self.obs_by_image[added]
+            self._triangulate(np.unique(tr.track[new][~self.valid[tr.track[new]]]))
+            self._local_adjust(added)
+            self._complete_tracks()
+            if len(self.order) >= self.cfg.global_ba_ratio * self.last_global:
+                self._global_adjust()
+                self.last_global = len(self.order)
+
+    def _bend(self, R_before: Array, images: NDArray[np.int64]) -> float:
+        """The largest change (degrees) of the relative rotation of two of ``images`` from
+        ``R_before`` to now."""
+        change = np.einsum("nji,njk->nik", R_before[images], self.R[images])
+        traces = np.einsum("nij,mij->nm", change, change)
+        return float(np.degrees(np.arccos(np.clip((traces.min() - 1) / 2, -1, 1))))
 
     def adjust_given(self, R: Array, t: Array, posed: NDArray[np.bool_], max_errors: tuple[float, ...]) -> Model:
         """The ``posed`` images registered at the given poses (world to camera), then
@@ -511,7 +649,7 @@ class IncrementalMapper:
 
     def _model(self) -> Model:
         return Model(list(self.order), self.R.copy(), self.t.copy(), self.intr.copy(), self.X.copy(), self.valid.copy(),
-                     self._usable())  # fmt: skip
+                     self._usable(), list(self.from_pairs), self.relaxed)  # fmt: skip
 
 
 def _camera_groups(sizes: list[tuple[int, int]], mode: str, priors: Array) -> NDArray[np.int64]:
@@ -624,21 +762,28 @@ def _score(model: Model) -> tuple[int, int]:
     return len(model.registered), int(model.valid.sum())
 
 
-def _build_models(mapper: IncrementalMapper, num_images: int, cfg: MapperConfig, progress: bool) -> list[Model]:
-    """Models, largest first, each from the images that earlier ones left out."""
+def _build_models(
+    mapper: IncrementalMapper, num_images: int, cfg: MapperConfig, progress: bool, relaxed: bool
+) -> tuple[list[Model], Model | None]:
+    """Models, largest first, each from the images that earlier ones left out (started from pairs
+    that meet the ``relaxed`` thresholds if so); and the first pair that no image joined by PnP (a
+    model of two images), None when none."""
     models: list[Model] = []
+    seed: Model | None = None
     allowed = np.ones(num_images, bool)
     for _ in range(3 * cfg.max_models):
         if len(models) == cfg.max_models or allowed.sum() < 2:
             break
-        model = mapper.build(allowed, progress)
+        model = mapper.build(allowed, progress, relaxed)
         if model is None:
             break
         # A model of two images is a pair that could not grow; its images may join another model.
         if len(model.registered) >= 3 or num_images == 2:
             models.append(model)
             allowed[model.registered] = False
-    return sorted(models, key=_score, reverse=True)
+        elif seed is None:
+            seed = model
+    return sorted(models, key=_score, reverse=True), seed
 
 
 def focal_hypotheses(features: list[Features], camera_of: NDArray[np.int64], intrinsics: Array,
@@ -686,15 +831,31 @@ def map_hypotheses(
     hypotheses: list[Array], cfg: MapperConfig, progress: bool, focal_prior: Array | None = None,
 ) -> list[Model]:  # fmt: skip
     """The models (largest first) of the intrinsics hypothesis whose largest model
-    ``_best_hypothesis`` ranks first; empty when no hypothesis starts a model. ``focal_prior``:
-    per camera, NaN where none (``IncrementalMapper``)."""
-    found: list[list[Model]] = []
-    for intr in tqdm(hypotheses, desc="focal hypotheses", disable=not progress or len(hypotheses) == 1, leave=False):
-        mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg, focal_prior)
-        models = _build_models(mapper, len(features), cfg, progress and len(hypotheses) == 1)
-        if models:
-            found.append(models)
-    return found[_best_hypothesis([m[0] for m in found], features, camera_of, cfg)] if found else []
+    ``_best_hypothesis`` ranks first, that largest model extended by ``IncrementalMapper.extend``;
+    empty when no hypothesis makes a model. ``focal_prior``: per camera, NaN where none
+    (``IncrementalMapper``).
+
+    The models of PnP alone pick the hypothesis: counted with the images registered from pairs, a
+    wrong model outranks right ones (10 ethiopian_head views: 4 images 7.7% off beat 3 at 0.27%).
+    Only where no hypothesis grew beyond a pair do the pairs' extensions compete. Pairs that meet
+    only the relaxed thresholds start models when no pair of any hypothesis meets the strict ones."""
+    for relaxed in (False, True):
+        found: list[tuple[IncrementalMapper, list[Model], Model | None]] = []
+        for intr in tqdm(hypotheses, desc="focal hypotheses", disable=not progress or len(hypotheses) == 1, leave=False):
+            mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg, focal_prior)
+            found.append((mapper, *_build_models(mapper, len(features), cfg, progress and len(hypotheses) == 1, relaxed)))
+        if any(models or seed is not None for _, models, seed in found):
+            break
+    grown = [(mapper, models) for mapper, models, _ in found if models]
+    if grown:
+        mapper, models = grown[_best_hypothesis([m[0] for _, m in grown], features, camera_of, cfg)]
+        allowed = np.ones(len(features), bool)
+        for other in models[1:]:
+            allowed[other.registered] = False
+        return sorted([mapper.extend(models[0], allowed), *models[1:]], key=_score, reverse=True)
+    extended = [mapper.extend(seed, np.ones(len(features), bool)) for mapper, _, seed in found if seed is not None]
+    extended = [m for m in extended if len(m.registered) >= 3]
+    return [extended[_best_hypothesis(extended, features, camera_of, cfg)]] if extended else []
 
 
 def global_models(
@@ -734,6 +895,7 @@ def run_own(
     progress: bool = True,
     mask_dir: Path | None = None,
     large_dir: Path | None = None,
+    check: PoseCheckConfig | None = PoseCheckConfig(),
 ) -> SolverResult:
     """Solve cameras for ``names`` in ``image_dir`` with our own pipeline; keeps the largest model.
     ``focal_priors``: EXIF focal in pixels per image name (images without one are left out).
@@ -741,8 +903,10 @@ def run_own(
     ``large_dir``: larger copies of the images to detect features in (``extract_features``).
 
     With ``features.kind == "auto"`` SIFT runs first; when it leaves images out of a set of at
-    most ``asift_max_images``, the set is solved again with ASIFT and the better model is kept
-    (timings add up both attempts).
+    most ``asift_max_images``, the set is solved again with ASIFT and the model with more images
+    is kept, unless the pose ``check`` (None: none) fails it and not the other: on 5 fox views
+    ASIFT's 5 images are 26% off and fail it, SIFT's 4 pass at 0.27% (timings add up both
+    attempts; ``details["feature_attempts"]`` has both verdicts).
     """
     threads = (os.cpu_count() or 1) if cfg.num_threads < 0 else cfg.num_threads
     cv2.setNumThreads(threads)
@@ -759,13 +923,44 @@ def run_own(
         except WildsplatError as exc:
             error = exc
             continue
-        if best is None or len(result.reconstruction.images) > len(best.reconstruction.images):
-            best = result
+        best = result if best is None else _checked_better(best, result, image_dir, names, check, progress, mask_dir, timings)
     if best is None:
         assert error is not None
         raise error
     best.timings = timings
     return best
+
+
+def _checked_better(first: SolverResult, second: SolverResult, image_dir: Path, names: list[str],
+                    check: PoseCheckConfig | None, progress: bool, mask_dir: Path | None,
+                    timings: dict[str, float]) -> SolverResult:  # fmt: skip
+    """Of two attempts' models, the one with more images (of as many, more registered by PnP:
+    nle_tower's 7 photos give SIFT 4 images, 2 of them from their pairs, and ASIFT the same 4 by
+    PnP with 5 times the points), unless the pose ``check`` fails it and not the other; both
+    verdicts go into the kept one's ``details["feature_attempts"]``."""
+
+    def size(r: SolverResult) -> tuple[int, int]:
+        return len(r.reconstruction.images), len(r.reconstruction.images) - len(r.details["registered_from_pairs"])
+
+    if size(second) <= size(first):
+        return first
+    if check is None:
+        return second
+    t0 = time.perf_counter()
+    photos = match_photos(image_dir, names, check, progress, mask_dir)
+    verdicts = [check_poses(r.reconstruction, photos, check) for r in (first, second)]
+    timings["feature_check"] = time.perf_counter() - t0
+    fails = [v.judged and not v.passed for v in verdicts]
+    kept = first if fails[1] and not fails[0] else second
+    kept.details["feature_attempts"] = [
+        {"features": r.details["features"], "registered": len(r.reconstruction.images), "check": v.reason}
+        for r, v in zip((first, second), verdicts, strict=True)
+    ]
+    if kept is first:
+        log.info("own SfM: kept the %d images of %s, as the %d of %s fail the pose check (%s)",
+                 len(first.reconstruction.images), first.details["features"], len(second.reconstruction.images),
+                 second.details["features"], verdicts[1].reason)  # fmt: skip
+    return kept
 
 
 def _solve(
@@ -819,15 +1014,23 @@ def _solve(
         raise WildsplatError(f"no view graph: none of the {len(geometries)} verified pairs has "
                              f"{cfg.mapper.global_mapper.min_pair_inliers} essential-matrix inliers and parallax")  # fmt: skip
     if not models:
+        # A pair that no third image joins is no model (``_build_models``): say which of the two failed.
+        what, joins = (
+            ("start a model", "") if len(names) == 2 else ("build a model of three images", ", or no third image joins one")
+        )
         raise WildsplatError(
-            f"could not start a model: no image pair has {cfg.mapper.init_min_inliers} verified matches seen under "
-            f"{cfg.mapper.init_min_angle} degrees of parallax ({degenerate} of {len(geometries)} verified pairs fit a "
+            f"could not {what}: no image pair has {cfg.mapper.init_min_inliers} verified matches seen under "
+            f"{cfg.mapper.init_min_angle} degrees of parallax{joins} ({degenerate} of {len(geometries)} verified pairs fit a "
             f"homography, {rotations} of them a pure rotation: identical views, a camera turning on the spot, or a flat scene)"
         )
     if degenerate > len(geometries) / 2:
         log.warning("%d of %d verified pairs fit a homography (a flat scene or a rotating camera): the cameras may be "
                     "poorly constrained", degenerate, len(geometries))  # fmt: skip
     best = models[0]
+    if best.relaxed_start:
+        log.warning("no image pair has %d verified matches seen under %.1f degrees of parallax: the model starts from one "
+                    "with %d and %.1f, so its poses are less certain", cfg.mapper.init_min_inliers, cfg.mapper.init_min_angle,
+                    cfg.mapper.relaxed_init_min_inliers, cfg.mapper.relaxed_init_min_angle)  # fmt: skip
     distortion = corner_distortion(best, seen, camera_of)
     if np.any(np.abs(distortion) > cfg.mapper.max_corner_distortion):
         log.warning("the camera's distortion moves the image corners by %.0f%%: the views do not pin its focal down and "
@@ -840,6 +1043,7 @@ def _solve(
         "pairs_rotation_only": rotations, "images_turned": sum(s is not f for s, f in zip(seen, features, strict=True)),
         "tracks": tracks.num_tracks, "tracks_conflicting": tracks.num_conflicting, "focal_source": focal_sources,
         "focal_hypotheses": len(hypotheses), "models": [len(m.registered) for m in models],
-        "corner_distortion": [round(float(d), 4) for d in distortion], **engine,
+        "corner_distortion": [round(float(d), 4) for d in distortion], "relaxed_start": best.relaxed_start,
+        "registered_from_pairs": [names[i] for i in best.from_pairs], **engine,
     }  # fmt: skip
     return SolverResult(rec, unregistered, timings, num_models=len(models), details=details)
