@@ -58,10 +58,12 @@ class MapperConfig:
     init_min_inliers: int = 50
     init_min_angle: float = 4.0
     """Median triangulation angle (degrees) the initial pair needs."""
+    relaxed_start: bool = True
+    """When no pair meets ``init_min_inliers`` and ``init_min_angle``, start from pairs that meet
+    ``relaxed_init_min_inliers`` and ``relaxed_init_min_angle``: such a model says so
+    (``Model.relaxed_start``)."""
     relaxed_init_min_inliers: int = 25
     relaxed_init_min_angle: float = 2.0
-    """What the initial pair needs when no pair meets ``init_min_inliers`` and ``init_min_angle``:
-    such a model says so (``Model.relaxed_start``)."""
     pnp_max_error: float = 6.0
     """PnP RANSAC inlier threshold in pixels."""
     pnp_min_inliers: int = 25
@@ -839,7 +841,7 @@ def map_hypotheses(
     wrong model outranks right ones (10 ethiopian_head views: 4 images 7.7% off beat 3 at 0.27%).
     Only where no hypothesis grew beyond a pair do the pairs' extensions compete. Pairs that meet
     only the relaxed thresholds start models when no pair of any hypothesis meets the strict ones."""
-    for relaxed in (False, True):
+    for relaxed in (False, True) if cfg.relaxed_start else (False,):
         found: list[tuple[IncrementalMapper, list[Model], Model | None]] = []
         for intr in tqdm(hypotheses, desc="focal hypotheses", disable=not progress or len(hypotheses) == 1, leave=False):
             mapper = IncrementalMapper(features, tracks, geometries, camera_of, intr, cfg, focal_prior)
@@ -917,9 +919,13 @@ def run_own(
     for kind in kinds:
         if kind == "asift" and (len(names) > cfg.features.asift_max_images or (best is not None and not best.unregistered)):
             break
+        # Where ASIFT follows SIFT, SIFT's pairs that meet the thresholds only when relaxed wait for
+        # ASIFT's (5 dtu24 views: mapping 4.3 -> 6.5-9.1 s, ASIFT's model kept all the same).
+        asift_next = kind == "sift" and kinds == ["sift", "asift"] and len(names) <= cfg.features.asift_max_images
+        mapper = replace(cfg.mapper, relaxed_start=cfg.mapper.relaxed_start and not asift_next)
         try:
-            result = _solve(image_dir, names, replace(cfg, features=replace(cfg.features, kind=kind)), focal_priors or {}, video,
-                            threads, progress, timings, mask_dir, large_dir)  # fmt: skip
+            result = _solve(image_dir, names, replace(cfg, features=replace(cfg.features, kind=kind), mapper=mapper),
+                            focal_priors or {}, video, threads, progress, timings, mask_dir, large_dir)  # fmt: skip
         except WildsplatError as exc:
             error = exc
             continue
