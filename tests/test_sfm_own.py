@@ -203,7 +203,7 @@ def _three_views(points: dict[tuple[int, ...], int]) -> tuple[list[tuple[np.ndar
     return poses, features, {p: two_view(m) for p, m in matches.items()}
 
 
-def _map_three(points: dict[tuple[int, ...], int], cfg: MapperConfig) -> Model:
+def _map_three(points: dict[tuple[int, ...], int], cfg: MapperConfig) -> Model | None:
     """The model that the incremental mapper makes of ``_three_views(points)`` with the true focal,
     checked against the true poses, or None."""
     poses, features, geometries = _three_views(points)
@@ -227,7 +227,7 @@ def test_an_image_that_shares_no_track_registers_from_its_pairs() -> None:
     """Three views whose pairs see different points (as 3 widely spaced views of dtu24 or
     nle_tower do: 0 to 8 tracks of three): PnP has nothing to work with, the pairs pose the third
     image."""
-    points = {(0, 1): 150, (1, 2): 150, (0, 2): 40}
+    points: dict[tuple[int, ...], int] = {(0, 1): 150, (1, 2): 150, (0, 2): 40}
     fixed = MapperConfig(bundle=BundleConfig(refine=()))
     model = _map_three(points, fixed)
     assert model is not None and len(model.registered) == 3 and model.from_pairs == [2]
