@@ -15,7 +15,7 @@ from PIL import Image as PILImage
 
 from wildsplat.cli import main
 from wildsplat.errors import WildsplatError
-from wildsplat.geometry import look_at, rotation_about_axis, umeyama
+from wildsplat.geometry import look_at, rotation_about_axis, rotation_angle_deg, umeyama
 from wildsplat.ingest import load_ingest
 from wildsplat.io.colmap import read_model
 from wildsplat.io.reference import read_reference, sorted_image_names
@@ -219,7 +219,7 @@ def _map_three(points: dict[tuple[int, ...], int], cfg: MapperConfig) -> Model |
         assert np.linalg.norm(sim3.apply(centres) - true, axis=1).max() < 0.01 * 4
         for i, j in ((0, 1), (1, 2), (0, 2)):
             error = model.R[i] @ model.R[j].T @ poses[j][0] @ poses[i][0].T
-            assert np.degrees(np.arccos(np.clip((np.trace(error) - 1) / 2, -1, 1))) < 0.5  # measured 0.07-0.25
+            assert rotation_angle_deg(error) < 0.5  # measured 0.07-0.25
     return model
 
 

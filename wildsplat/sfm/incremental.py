@@ -321,11 +321,9 @@ class IncrementalMapper:
         # Non-degenerate pairs first, then pairs of well-connected images (a model started on an
         # island stays small), then by inliers; planar pairs serve only when nothing else can.
         pairs.sort(key=lambda pg: (pg[1].degenerate, min(degree[list(pg[0])]) < 3, -pg[1].num_inliers))
-        for (i, j), g in pairs[:40]:
+        for (i, j), _ in pairs[:40]:
             self.tried.add((i, j))
-            f1, f2 = self.features[i], self.features[j]
-            r1 = unproject(f1.keypoints[g.matches[:, 0]], np.broadcast_to(self.intr[self.camera_of[i]], (len(g.matches), 4)))
-            r2 = unproject(f2.keypoints[g.matches[:, 1]], np.broadcast_to(self.intr[self.camera_of[j]], (len(g.matches), 4)))
+            r1, r2 = self._pair_rays(i, j)
             pose = relative_pose(r1, r2, 2.0 / self.intr[self.camera_of[i], 0])
             if pose is None:
                 continue
@@ -441,15 +439,16 @@ class IncrementalMapper:
             baselines = np.linalg.norm(centres + self.R[j].T @ self.t[j], axis=1)
             R = R_ji @ self.R[j]
             distances = np.median(baselines[baselines > 0]) * np.geomspace(0.02, 50, 121)
-            support = [self._support(i, R, R_ji @ self.t[j] + d * t_ji, others)[0] for d in distances]
+            obs = self._correspondences(i)
+            support = [self._support(i, obs, R, R_ji @ self.t[j] + d * t_ji, others)[0] for d in distances]
             k = int(np.argmax(support))
             # A distance the observations do not pin down (a peak at the ends, or none) is a guess.
-            available = len(self._correspondences(i)) + sum(len(r) for _, r, _ in others)
+            available = len(obs) + sum(len(r) for _, r, _ in others)
             if (support[k] < max(cfg.pair_min_support, cfg.pair_min_support_ratio * available)
                     or support[k] < 2 * np.median(support) or k in (0, len(distances) - 1)):  # fmt: skip
                 continue
             t = R_ji @ self.t[j] + distances[k] * t_ji
-            n, outliers = self._support(i, R, t, others)
+            n, outliers = self._support(i, obs, R, t, others)
             self.R[i], self.t[i] = R, t
             self.registered[i] = True
             self.order.append(i)
@@ -469,13 +468,13 @@ class IncrementalMapper:
             rays.append(unproject(self.features[k].keypoints[m[:, col]], intr))
         return rays[0], rays[1]
 
-    def _support(self, i: int, R: Array, t: Array, pairs: list[tuple[int, Array, Array]]) -> tuple[int, NDArray[np.int64]]:
-        """How many observations agree with image ``i`` at pose ``R``, ``t``: its observations of
-        triangulated tracks within ``max_error`` (in front of it), and the matches of its ``pairs``
-        (registered image, rays of ``i``, rays of that image) within ``max_error`` of their
-        epipolar lines; and the observations of tracks that do not."""
+    def _support(self, i: int, obs: NDArray[np.int64], R: Array, t: Array,
+                 pairs: list[tuple[int, Array, Array]]) -> tuple[int, NDArray[np.int64]]:  # fmt: skip
+        """How many observations agree with image ``i`` at pose ``R``, ``t``: its observations
+        ``obs`` of triangulated tracks within ``max_error`` (in front of it), and the matches of its
+        ``pairs`` (registered image, rays of ``i``, rays of that image) within ``max_error`` of their
+        epipolar lines; and those of ``obs`` that do not."""
         cfg = self.cfg
-        obs = self._correspondences(i)
         n_obs = len(obs)
         xy, z = project(np.broadcast_to(R, (n_obs, 3, 3)), np.broadcast_to(t, (n_obs, 3)),
                         np.broadcast_to(self.intr[self.camera_of[i]], (n_obs, 4)), self.X[self.tracks.track[obs]])  # fmt: skip
