@@ -23,7 +23,7 @@ from wildsplat.metrics import pose_metrics
 from wildsplat.reconstruction import Image, Reconstruction
 from wildsplat.sfm.bundle import BundleConfig
 from wildsplat.sfm.features import Features, MatchConfig, Matcher, select_pairs
-from wildsplat.sfm.incremental import MapperConfig, Model, OwnSfmConfig, map_hypotheses, run_own
+from wildsplat.sfm.incremental import MapperConfig, Model, OwnSfmConfig, map_hypotheses, run_own, why_unregistered
 from wildsplat.sfm.tracks import build_tracks
 from wildsplat.sfm.verify import TwoView, estimate_focal, refine_relative_pose, relative_pose
 from wildsplat.synthetic import SceneConfig, SyntheticScene, write_scene
@@ -244,6 +244,39 @@ def test_a_model_starts_from_a_weaker_pair_when_no_pair_meets_the_thresholds() -
     assert strict is not None and not strict.relaxed_start
 
 
+def test_each_unregistered_image_gets_the_reason_it_is_not_in_the_model() -> None:
+    """A view graph with one of each case: images 0-2 are the model; 3 and 4 pair only with each
+    other; 5's pair with 0 is a pure rotation; 6 pairs with 1 and sees 40 of the model's points
+    (``valid`` says which); 7 pairs only with 6; 8 pairs with none."""
+
+    def pair(k: int, rotation: bool = False) -> TwoView:
+        return TwoView(np.stack([np.arange(k), np.arange(k)], 1), np.eye(3), 0, rotation, rotation)
+
+    geometries = {(0, 1): pair(60), (1, 2): pair(60), (0, 2): pair(60), (3, 4): pair(30), (0, 5): pair(30, True),
+                  (1, 6): pair(40), (6, 7): pair(20)}  # fmt: skip
+    tracks = build_tracks([60] * 9, geometries)
+    names = [f"img_{k}.png" for k in range(9)]
+
+    def reasons(points_seen_by_6: int) -> dict[str, str]:
+        with_6 = np.unique(tracks.track[tracks.image == 6])
+        valid = np.ones(tracks.num_tracks, bool)
+        valid[with_6[points_seen_by_6:]] = False
+        model = Model([0, 1, 2], np.zeros((9, 3, 3)), np.zeros((9, 3)), np.zeros((1, 4)), np.zeros((tracks.num_tracks, 3)),
+                      valid, np.ones(len(tracks.image), bool))  # fmt: skip
+        return why_unregistered(model, tracks, geometries, names, OwnSfmConfig())
+
+    why = reasons(40)
+    assert sorted(why) == names[3:]
+    assert why["img_3.png"].startswith("the photos form separate groups: its group of 2, img_3.png, img_4.png,")
+    assert why["img_4.png"] == why["img_3.png"]
+    assert why["img_5.png"].startswith("its pairs with the model's photos are pure rotations")
+    assert why["img_6.png"].startswith("it sees 40 of the model's points, but no pose of it agrees with 25 of them, "
+                                       "though its best pair with the model, img_1.png, has 40 verified matches")  # fmt: skip
+    assert why["img_7.png"] == "its verified pairs are only with photos outside the model: img_6.png"
+    assert why["img_8.png"].startswith("it overlaps no other photo")
+    assert reasons(10)["img_6.png"].startswith("it sees 10 of the model's points, fewer than the 25 a pose needs")
+
+
 def test_sparse_dtu_views_register_where_colmap_registers_none() -> None:
     image_dir = dataset("dtu24") / "image"
     names = sorted_image_names(image_dir)
@@ -299,6 +332,7 @@ def test_cli_partial_registration_names_the_rest_and_succeeds(tmp_path: Path) ->
     assert main(["sfm", str(folder), "-o", str(out), "--quiet", "--features", "sift"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["unregistered"] == ["zz_noise.png"]
+    assert summary["unregistered_why"]["zz_noise.png"].startswith("it overlaps no other photo")
     assert summary["counts"]["images_registered"] == 16
     assert summary["cameras"]["features"] == "sift"
     assert (out / "sparse" / "0" / "images.bin").exists()

@@ -138,7 +138,8 @@ def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig 
         points = triangulate(given, image_dir, cfg.triangulate, progress)
         timings = {**points.timings, "total": time.perf_counter() - t0}
         unposed = sorted(set(names) - {im.name for im in given.images.values()})
-        return SolverResult(points.reconstruction, unposed, timings, details={"triangulation": points.counts})
+        return SolverResult(points.reconstruction, unposed, timings, details={"triangulation": points.counts},
+                            unregistered_why=dict.fromkeys(unposed, f"{cfg.poses.name} has no pose for it"))  # fmt: skip
     if method in ("own", "global"):
         own = cfg.own if method == "own" else replace(cfg.own, mapper=replace(cfg.own.mapper, engine="global"))
         return run_own(image_dir, names, own, prior.focals, prior.video, progress, prior.masks, prior.large,
@@ -149,7 +150,8 @@ def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig 
     images = [read_image(image_dir / n) for n in names]
     result = run_pointmaps(images, names, cfg.pointmap, prior.focal, progress)
     details = {**result.details, "counts": result.counts, "dropped_pairs": result.dropped}
-    return SolverResult(result.reconstruction, result.unconnected, result.timings, details=details)
+    why = dict.fromkeys(result.unconnected, "no chain of usable pointmap pairs joins it to the largest group of images")
+    return SolverResult(result.reconstruction, result.unconnected, result.timings, details=details, unregistered_why=why)
 
 
 @dataclass
@@ -233,8 +235,10 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
             return result
         log.warning("cameras: %s left out %d image(s) whose poses most of their photo pairs contradict: %s", trial.label,
                     len(check.contradicted), ", ".join(check.contradicted))  # fmt: skip
+        left_out = dict.fromkeys(check.contradicted, "left out by the pose check: most of its photo pairs contradict its pose")
         return replace(result, reconstruction=result.reconstruction.without_images(check.contradicted),
-                       unregistered=sorted(result.unregistered + check.contradicted))  # fmt: skip
+                       unregistered=sorted(result.unregistered + check.contradicted),
+                       unregistered_why={**result.unregistered_why, **left_out})  # fmt: skip
 
     wanted = cfg.auto_min_registered * len(names) if method == "auto" else 0
     trials: list[Trial] = []

@@ -40,6 +40,7 @@ from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
 from wildsplat.reconstruction import DenseCloud, Reconstruction
 from wildsplat.report import write_report
 from wildsplat.runfolder import RunFolder, open_run
+from wildsplat.sfm.colmap import SolverResult
 from wildsplat.sfm.features import read_image
 from wildsplat.splat.config import TrainConfig, resolve_config
 
@@ -174,6 +175,7 @@ def stage_cameras(
         "timings": {f"cameras.{k}": v for k, v in result.timings.items()},
         "parameters": {"cameras": cfg},
         "unregistered": result.unregistered,
+        "unregistered_why": result.unregistered_why,
         "cameras": {**result.details, "method": choice.method, "why": choice.why,
                     "check": None if choice.check is None else choice.check.as_dict(),
                     "unconfirmed_images": choice.unconfirmed, "tried": [t.as_dict() for t in choice.trials]},
@@ -186,7 +188,7 @@ def stage_cameras(
     if not passed and cfg.method == "auto":
         raise ResultKept(f"{choice.why}; the best model is kept in {folder} (it failed the check)")
     if result.unregistered:
-        log.warning("%d image(s) not registered: %s", len(result.unregistered), ", ".join(result.unregistered))
+        log.warning("%d image(s) not registered: %s", len(result.unregistered), _unregistered_lines(result))
     hints = _registration_hints(len(rec.images), len(names), choice.method)
     unconfirmed = choice.unconfirmed
     if passed and choice.check is not None and unconfirmed:
@@ -204,6 +206,15 @@ def stage_cameras(
     run.update_summary(hints=hints)
     run.mark_done("cameras", params, after)
     return rec
+
+
+def _unregistered_lines(result: SolverResult, most: int = 10) -> str:
+    """The unregistered images with the solver's reason for each, where it has one (``most`` of them;
+    summary.json has all)."""
+    lines = [f"{name} ({result.unregistered_why[name]})" if name in result.unregistered_why else name
+             for name in result.unregistered[:most]]  # fmt: skip
+    more = len(result.unregistered) - most
+    return "; ".join(lines) + (f"; and {more} more (summary.json: unregistered_why)" if more > 0 else "")
 
 
 def _cameras_params(cfg: CamerasConfig) -> dict[str, Any]:

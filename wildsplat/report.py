@@ -122,7 +122,8 @@ def plot_masks(images: Path, masks: Path, path: Path, shown: int = 4, height: in
 
 
 def input_gallery(root: Path, summary: dict[str, Any], est: Reconstruction, long_side: int = 84) -> str:
-    """Every working image as a thumbnail, marked registered, left out by the pose check, or not registered."""
+    """Every working image as a thumbnail, marked registered, left out by the pose check, or not registered
+    (with the solver's reason in its tooltip)."""
     from PIL import Image as PILImage
 
     ingest = root / "input" / "ingest.json"
@@ -132,6 +133,7 @@ def input_gallery(root: Path, summary: dict[str, Any], est: Reconstruction, long
     names = [im["name"] for im in ingested["images"]]
     registered = {im.name for im in est.images.values()}
     left_out = set((summary.get("cameras", {}).get("check") or {}).get("contradicted_images") or [])
+    why = summary.get("unregistered_why") or {}
     cells = []
     for name in names:
         path = root / "input" / name
@@ -144,7 +146,8 @@ def input_gallery(root: Path, summary: dict[str, Any], est: Reconstruction, long
         im.save(buf, format="JPEG", quality=80)
         mark, colour = (("registered", "#2a2") if name in registered else
                         ("left out by the pose check", "#e80") if name in left_out else ("not registered", "#d22"))  # fmt: skip
-        cells.append(f"<figure style='margin:2px;border:3px solid {colour}' title='{html.escape(name)}: {mark}'>"
+        title = f"{name}: {mark}" + (f": {why[name]}" if name in why and name not in left_out else "")
+        cells.append(f"<figure style='margin:2px;border:3px solid {colour}' title='{html.escape(title)}'>"
                      f"<img alt='{html.escape(name)}' src='data:image/jpeg;base64,{base64.b64encode(buf.getvalue()).decode()}'>"
                      f"<figcaption style='font-size:10px;max-width:{long_side}px;overflow:hidden'>{html.escape(name)}"
                      f"{'' if name in registered else ': ' + mark}</figcaption></figure>")  # fmt: skip

@@ -43,6 +43,8 @@ class SolverResult:
     num_models: int = 1
     details: dict[str, Any] = field(default_factory=dict)
     """Solver-specific counts for summary.json."""
+    unregistered_why: dict[str, str] = field(default_factory=dict)
+    """Why an unregistered image is not in the model, where the solver can tell."""
 
 
 def run_colmap(

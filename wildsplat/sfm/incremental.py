@@ -26,6 +26,8 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
 from wildsplat.errors import WildsplatError
@@ -876,7 +878,7 @@ def global_models(
         model = mapper.adjust_given(poses.R, poses.t, poses.posed, errors)
         # A posed image whose observations the adjustment rejected has a pose nothing supports:
         # it leaves the model, as one that PnP could not register leaves the incremental one.
-        seen = np.bincount(tracks.image[model.usable & model.valid[tracks.track]], minlength=len(features))
+        seen = _points_seen(model, tracks, len(features), supported=True)
         model.registered = [i for i in model.registered if seen[i] >= cfg.pnp_min_inliers]
         counts = {"view_graph_pairs": poses.pairs_used, "view_graph_pairs_dropped": poses.pairs_dropped,
                   "view_graph_images": int(poses.posed.sum())}  # fmt: skip
@@ -885,6 +887,57 @@ def global_models(
         return [], {}
     model, counts = found[_best_hypothesis([m for m, _ in found], features, camera_of, cfg)]
     return [model], counts
+
+
+def _points_seen(model: Model, tracks: Tracks, n: int, supported: bool) -> NDArray[np.int64]:
+    """Per image, its observations of the model's points (``supported``: only those the model
+    kept, not rejected as outliers)."""
+    kept = model.valid[tracks.track] & (model.usable if supported else True)
+    return np.bincount(tracks.image[kept], minlength=n)
+
+
+def why_unregistered(model: Model, tracks: Tracks, geometries: dict[tuple[int, int], TwoView], names: list[str],
+                     cfg: OwnSfmConfig) -> dict[str, str]:  # fmt: skip
+    """Why each image outside ``model`` is not in it, in the terms a photographer can act on: the
+    photo overlaps no other, its group of photos overlaps none of the model's (the view graph is
+    split: the group is named), its overlap with the model's photos is a pure rotation, or it sees
+    too few of the model's points for a pose (PnP needs ``pnp_min_inliers``)."""
+    n = len(names)
+    registered = np.zeros(n, bool)
+    registered[model.registered] = True
+    partners: list[list[tuple[int, int, bool]]] = [[] for _ in range(n)]  # verified matches, other image, pure rotation
+    for (i, j), g in geometries.items():
+        partners[i].append((g.num_inliers, j, g.rotation_only))
+        partners[j].append((g.num_inliers, i, g.rotation_only))
+    pairs = np.array(list(geometries), np.int64).reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, component = connected_components(graph, directed=False)
+    seen = _points_seen(model, tracks, n, supported=False)
+
+    def listed(images: list[int]) -> str:
+        return ", ".join(names[k] for k in images[:5]) + (" ..." if len(images) > 5 else "")
+
+    reasons = {}
+    for i in (int(k) for k in np.flatnonzero(~registered)):
+        mine = partners[i]
+        with_model = [(m, j, rotation) for m, j, rotation in mine if registered[j]]
+        group = [int(k) for k in np.flatnonzero(component == component[i])]
+        if not mine:
+            why = f"it overlaps no other photo: no pair with it has {cfg.verify.min_inliers} verified matches"
+        elif not registered[group].any():
+            why = (f"the photos form separate groups: its group of {len(group)}, {listed(group)}, has no verified pair "
+                   "with the model's photos")  # fmt: skip
+        elif not with_model:
+            why = f"its verified pairs are only with photos outside the model: {listed(sorted(j for _, j, _ in mine))}"
+        elif all(rotation for _, _, rotation in with_model):
+            why = "its pairs with the model's photos are pure rotations: there is no parallax to place it by"
+        else:
+            matches, j, _ = max(m for m in with_model if not m[2])
+            why = (f"it sees {seen[i]} of the model's points, " + (f"fewer than the {cfg.mapper.pnp_min_inliers} a pose needs"
+                   if seen[i] < cfg.mapper.pnp_min_inliers else f"but no pose of it agrees with {cfg.mapper.pnp_min_inliers} "
+                   "of them") + f", though its best pair with the model, {names[j]}, has {matches} verified matches")  # fmt: skip
+        reasons[names[i]] = why
+    return reasons
 
 
 def run_own(
@@ -1051,4 +1104,5 @@ def _solve(
         "corner_distortion": [round(float(d), 4) for d in distortion], "relaxed_start": best.relaxed_start,
         "registered_from_pairs": [names[i] for i in best.from_pairs], **engine,
     }  # fmt: skip
-    return SolverResult(rec, unregistered, timings, num_models=len(models), details=details)
+    return SolverResult(rec, unregistered, timings, num_models=len(models), details=details,
+                        unregistered_why=why_unregistered(best, tracks, geometries, names, cfg))  # fmt: skip
