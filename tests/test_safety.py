@@ -329,7 +329,8 @@ def test_eval_of_a_plain_colmap_folder_writes_nothing(solved: Path, tmp_path: Pa
     assert checksums(tmp_path / "user") == before
 
 
-def test_few_registered_images_give_a_hint(scene_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_few_registered_images_give_a_hint(scene_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                           caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
     """2 of 7 nle_tower photos registered and the run said nothing."""
     images = tmp_path / "mixed"
     images.mkdir()
@@ -348,6 +349,10 @@ def test_few_registered_images_give_a_hint(scene_dir: Path, tmp_path: Path, caps
     assert 2 <= registered <= 4  # the noise never registers
     assert summary["hints"] and f"only {registered} of 7 images registered ({100 * registered / 7:.0f}%)" in summary["hints"][0]
     assert f"hint: only {registered} of 7" in printed and "--method colmap-global" in printed
+    for k in range(3):  # each left-out photo with its reason, in the log, summary.json and the report's gallery
+        assert f"noise_{k}.png (it overlaps no other photo: no pair with it has 15 verified matches)" in caplog.text
+        assert summary["unregistered_why"][f"noise_{k}.png"].startswith("it overlaps no other photo")
+    assert "noise_0.png: not registered: it overlaps no other photo" in (out / "report.html").read_text()
 
 
 def test_no_temporaries_are_left_after_a_run(solved: Path) -> None:

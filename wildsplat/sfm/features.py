@@ -75,6 +75,12 @@ class Features:
     size: tuple[int, int]
 
 
+def camera_sizes(features: list[Features], camera_of: NDArray[np.int64]) -> NDArray[np.int64]:
+    """``(cameras, 2)`` width and height of each camera: its first image's (on the features of
+    ``incremental.on_camera_centres``, every image's)."""
+    return np.array([features[int(np.flatnonzero(camera_of == c)[0])].size for c in range(int(camera_of.max()) + 1)])
+
+
 def read_image(path: Path) -> NDArray[np.uint8]:
     """RGB image; a one-line error when the file is not an image."""
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)

@@ -38,7 +38,7 @@ from scipy.spatial.transform import Rotation
 
 from wildsplat.interrupt import thread_map
 from wildsplat.sfm.bundle import unproject
-from wildsplat.sfm.features import Features, seed_opencv
+from wildsplat.sfm.features import Features, camera_sizes, seed_opencv
 from wildsplat.sfm.tracks import Tracks
 from wildsplat.sfm.verify import TwoView, refine_relative_pose, relative_pose
 
@@ -235,7 +235,7 @@ def search_focal(features: list[Features], geometries: dict[tuple[int, int], Two
     around its best), and its residual (``_cycle_residual``, degrees)."""
     strongest = sorted(geometries, key=lambda p: -geometries[p].num_inliers)[: cfg.focal_search_pairs]
     subset = {p: geometries[p] for p in strongest}
-    long_side = np.array([max(features[int(np.flatnonzero(camera_of == c)[0])].size) for c in range(len(intrinsics))])
+    long_side = camera_sizes(features, camera_of).max(axis=1)
 
     def at(log_ratio: float) -> Array:
         h = intrinsics.copy()

@@ -36,7 +36,15 @@ from wildsplat.posecheck import PoseCheckConfig, check_poses, match_photos
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
 from wildsplat.sfm.bundle import BundleConfig, BundleProblem, bundle_adjust, project, unproject
 from wildsplat.sfm.colmap import SolverResult
-from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, extract_features, match_pairs, select_pairs
+from wildsplat.sfm.features import (
+    FeatureConfig,
+    Features,
+    MatchConfig,
+    camera_sizes,
+    extract_features,
+    match_pairs,
+    select_pairs,
+)
 from wildsplat.sfm.global_mapper import GlobalMapperConfig, global_poses, search_focal
 from wildsplat.sfm.tracks import Tracks, build_tracks
 from wildsplat.sfm.verify import TwoView, VerifyConfig, estimate_focal, relative_pose, sampson_distances, verify_pairs
@@ -696,9 +704,8 @@ def initial_intrinsics(
     """SIMPLE_RADIAL parameters per camera (the median of its images' EXIF focal ``priors`` where
     they have one), and where each focal came from."""
     intr, sources = [], []
-    for c in range(int(camera_of.max()) + 1):
+    for c, (w, h) in enumerate(camera_sizes(features, camera_of).tolist()):
         members = np.flatnonzero(camera_of == c)
-        w, h = features[members[0]].size
         guess = default_focal(w, h)
         known = priors[members][~np.isnan(priors[members])]
         focal, source = (float(np.median(known)) if len(known) else None), "exif"
@@ -792,7 +799,7 @@ def _build_models(
 def focal_hypotheses(features: list[Features], camera_of: NDArray[np.int64], intrinsics: Array,
                      free: NDArray[np.bool_]) -> list[Array]:  # fmt: skip
     """``intrinsics`` with the focal of every ``free`` camera set to 0.6 to 3.4 times its long side."""
-    sizes = np.array([features[int(np.flatnonzero(camera_of == c)[0])].size for c in range(len(intrinsics))])
+    sizes = camera_sizes(features, camera_of)
     out = []
     for ratio in (0.6, 0.85, 1.2, 1.7, 2.4, 3.4):
         h = intrinsics.copy()
@@ -804,7 +811,7 @@ def focal_hypotheses(features: list[Features], camera_of: NDArray[np.int64], int
 def corner_distortion(model: Model, features: list[Features], camera_of: NDArray[np.int64]) -> Array:
     """Per camera of ``model``, how far its radial term moves the image corners, as a fraction of
     their distance from the principal point."""
-    half = np.array([features[int(np.flatnonzero(camera_of == c)[0])].size for c in range(len(model.intrinsics))]) / 2
+    half = camera_sizes(features, camera_of) / 2
     return np.asarray(model.intrinsics[:, 3] * (half**2).sum(1) / model.intrinsics[:, 0] ** 2)
 
 
