@@ -76,8 +76,12 @@ def test_positions_from_track_rays_match_the_true_centres() -> None:
     tracks = Tracks(np.array(images), np.array(keypoints), np.array(track), start, 0)
     intrinsics = np.array([[f, size[0] / 2, size[1] / 2, 0.0]])
     C = position_cameras(n, np.arange(n), tracks, features, np.zeros(n, np.int64), intrinsics, R, GlobalMapperConfig())
+    assert C is not None
     sim = umeyama(C, C_true)
     assert np.linalg.norm(sim.apply(C) - C_true, axis=1).max() < 0.005 * trajectory_diameter(C_true)
+    # No track spans 361 degrees: nothing fixes a distance, so no positions (and no crash).
+    assert position_cameras(n, np.arange(n), tracks, features, np.zeros(n, np.int64), intrinsics, R,
+                            GlobalMapperConfig(min_track_angle=361.0)) is None  # fmt: skip
 
 
 def test_global_engine_on_the_synthetic_scene(tmp_path: Path, scene_dir: Path) -> None:

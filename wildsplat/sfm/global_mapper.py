@@ -273,8 +273,9 @@ def _world_rays(tracks: Tracks, obs: NDArray[np.int64], features: list[Features]
 def position_cameras(
     n: int, images: NDArray[np.int64], tracks: Tracks, features: list[Features], camera_of: NDArray[np.int64],
     intrinsics: Array, R: Array, cfg: GlobalMapperConfig,
-) -> Array:  # fmt: skip
-    """Camera centres ``(n, 3)`` of ``images`` from the track rays at known rotations ``R``."""
+) -> Array | None:  # fmt: skip
+    """Camera centres ``(n, 3)`` of ``images`` from the track rays at known rotations ``R``; None
+    when no track is seen from directions ``min_track_angle`` apart (nothing fixes a distance)."""
     in_set = np.zeros(n, bool)
     in_set[images] = True
     obs = np.flatnonzero(in_set[tracks.image])
@@ -292,6 +293,8 @@ def position_cameras(
     length = np.bincount(trk, minlength=tracks.num_tracks) * good
     chosen = np.argsort(-length, kind="stable")[: cfg.max_positioning_tracks]
     chosen = chosen[length[chosen] >= 2]
+    if len(chosen) == 0:
+        return None
     keep = np.isin(trk, chosen)
     obs, v, trk = obs[keep], v[keep], trk[keep]
     point_of = -np.ones(tracks.num_tracks, np.int64)
@@ -361,7 +364,7 @@ def global_poses(features: list[Features], tracks: Tracks, geometries: dict[tupl
                  camera_of: NDArray[np.int64], intrinsics: Array, cfg: GlobalMapperConfig,
                  threads: int = 1) -> GlobalPoses | None:  # fmt: skip
     """Rotation averaging then global positioning of the view graph's largest component; None
-    when it has fewer than two images."""
+    when it has fewer than two images or no track to position them by."""
     n = len(features)
     graph = view_graph(features, geometries, camera_of, intrinsics, cfg, cfg.refine_pairs, threads)
     total = len(graph.pairs)
@@ -375,6 +378,8 @@ def global_poses(features: list[Features], tracks: Tracks, geometries: dict[tupl
             break
         graph = _subgraph(graph, ~bad)
     C = position_cameras(n, images, tracks, features, camera_of, intrinsics, R, cfg)
+    if C is None:
+        return None
     posed = np.zeros(n, bool)
     posed[images] = True
     t = -np.einsum("nij,nj->ni", R, C)
