@@ -355,6 +355,26 @@ def test_few_registered_images_give_a_hint(scene_dir: Path, tmp_path: Path, caps
     assert "noise_0.png: not registered: it overlaps no other photo" in (out / "report.html").read_text()
 
 
+def test_features_inside_masks_of_downsized_photos_suggest_larger_copies() -> None:
+    """The masks keep few features of photos worked on smaller than they are (ethiopian_head: 570 a
+    photo at 512 px of 1600 px photos); the hint names a feature size twice the working one, never
+    above the photos' own, and says nothing without masks or larger photos."""
+    from wildsplat.ingest import IngestedImage, IngestResult
+    from wildsplat.pipeline import _larger_features
+
+    def photos(original: int) -> IngestResult:
+        return IngestResult([IngestedImage(f"{k}.jpg", f"{k}.jpg", (original, original), (512, 512), (1.0, 1.0), None, "none")
+                             for k in range(3)])  # fmt: skip
+
+    details = {"keypoints_mean": 570.0}
+    hint = _larger_features(photos(1600), True, details)
+    assert hint is not None and "570 features a photo at 512 px: --feature-size 1024" in hint
+    assert "--feature-size 800" in str(_larger_features(photos(800), True, details))
+    assert _larger_features(photos(1600), False, details) is None  # whole photos
+    assert _larger_features(photos(512), True, details) is None  # nothing larger to detect in
+    assert _larger_features(photos(1600), True, {}) is None  # COLMAP's features: it takes no copies
+
+
 def test_no_temporaries_are_left_after_a_run(solved: Path) -> None:
     out = solved
     assert not [p for p in out.rglob("*") if is_temporary(p.name)]

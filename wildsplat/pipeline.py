@@ -190,6 +190,9 @@ def stage_cameras(
     if result.unregistered:
         log.warning("%d image(s) not registered: %s", len(result.unregistered), _unregistered_lines(result))
     hints = _registration_hints(len(rec.images), len(names), choice.method)
+    larger = _larger_features(ingested, choice.trial.masked and prior.large is None, result.details)
+    if hints and larger:
+        hints.append(larger)
     unconfirmed = choice.unconfirmed
     if passed and choice.check is not None and unconfirmed:
         what = "could not judge" if not choice.check.judged else "is not conclusive about"
@@ -248,6 +251,21 @@ def _registration_hints(registered: int, used: int, method: str) -> list[str]:
     others = ALTERNATIVES[method] + ("" if method == "pointmap" else ", or --method pointmap for few or sparse views")
     return [f"only {registered} of {used} images registered ({100 * registered / used:.0f}%): try {others}; "
             f"photos that overlap more (each part of the object in 3 or more) help every method"]  # fmt: skip
+
+
+def _larger_features(ingested: IngestResult, masked: bool, details: dict[str, Any]) -> str | None:
+    """With features inside the masks of the working images (``masked``, no larger copies), where
+    the photos are larger: the suggestion to detect them in copies twice the size. On
+    ethiopian_head's 66 photos (1600 px, the object a quarter of each) our SfM has 570 keypoints a
+    photo inside the masks at 512 px and registers 42; with --feature-size 1024, 66 at 0.84% ATE."""
+    working = max(max(i.size) for i in ingested.images)
+    size = min(2 * working, min(max(i.original_size) for i in ingested.images))
+    if not masked or "keypoints_mean" not in details or size <= working:
+        return None
+    return (
+        f"the masks leave {details['keypoints_mean']:.0f} features a photo at {working} px: --feature-size {size} "
+        "detects our SfM's features in larger copies of the photos (slower; see docs/BENCHMARKS.md)"
+    )
 
 
 @contextmanager
