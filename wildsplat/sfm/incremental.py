@@ -1076,10 +1076,10 @@ def _solve(
     degenerate = sum(g.degenerate for g in geometries.values())
     rotations = sum(g.rotation_only for g in geometries.values())
     if not models and cfg.mapper.engine == "global":
-        graph = cfg.mapper.global_mapper
-        raise WildsplatError(f"no view graph: none of the {len(geometries)} verified pairs has {graph.min_pair_inliers} "
+        glob = cfg.mapper.global_mapper
+        raise WildsplatError(f"no view graph: none of the {len(geometries)} verified pairs has {glob.min_pair_inliers} "
                              f"essential-matrix inliers and parallax, or no track is seen from directions "
-                             f"{graph.min_track_angle} degrees apart")  # fmt: skip
+                             f"{glob.min_track_angle} degrees apart")  # fmt: skip
     if not models:
         # A pair that no third image joins is no model (``_build_models``): say which of the two failed.
         what, joins = (
