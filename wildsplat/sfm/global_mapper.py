@@ -131,13 +131,20 @@ def view_graph(features: list[Features], geometries: dict[tuple[int, int], TwoVi
                      np.array([r[1] for _, r in found], np.int64))  # fmt: skip
 
 
+def components(n: int, pairs: list[tuple[int, int]]) -> NDArray[np.int64]:
+    """The connected component of each of ``n`` images in the view graph of ``pairs`` (an image
+    in no pair is a component of its own)."""
+    a, b = np.array(pairs, np.int64).reshape(-1, 2).T
+    _, label = connected_components(sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False)
+    return np.asarray(label, np.int64)
+
+
 def largest_component(n: int, pairs: list[tuple[int, int]]) -> NDArray[np.int64]:
     """The images of the view graph's largest connected component (empty without pairs)."""
     if not pairs:
         return np.zeros(0, np.int64)
     a, b = np.array(pairs).T
-    graph = sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
-    _, label = connected_components(graph, directed=False)
+    label = components(n, pairs)
     in_graph = np.zeros(n, bool)
     in_graph[a] = in_graph[b] = True
     sizes = np.bincount(label[in_graph], minlength=label.max() + 1)

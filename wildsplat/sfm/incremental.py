@@ -26,8 +26,6 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
 from wildsplat.errors import WildsplatError
@@ -45,7 +43,7 @@ from wildsplat.sfm.features import (
     match_pairs,
     select_pairs,
 )
-from wildsplat.sfm.global_mapper import GlobalMapperConfig, global_poses, search_focal
+from wildsplat.sfm.global_mapper import GlobalMapperConfig, components, global_poses, search_focal
 from wildsplat.sfm.tracks import Tracks, build_tracks
 from wildsplat.sfm.verify import TwoView, VerifyConfig, estimate_focal, relative_pose, sampson_distances, verify_pairs
 
@@ -916,9 +914,7 @@ def why_unregistered(model: Model, tracks: Tracks, geometries: dict[tuple[int, i
     for (i, j), g in geometries.items():
         partners[i].append((g.num_inliers, j, g.rotation_only))
         partners[j].append((g.num_inliers, i, g.rotation_only))
-    pairs = np.array(list(geometries), np.int64).reshape(-1, 2)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, component = connected_components(graph, directed=False)
+    component = components(n, list(geometries))
     seen = _points_seen(model, tracks, n, supported=False)
 
     def listed(images: list[int]) -> str:
