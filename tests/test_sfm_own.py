@@ -179,6 +179,25 @@ def test_features_from_larger_copies_are_scaled_to_the_working_images(tmp_path: 
     assert rec.reprojection_errors().mean() < 0.5
 
 
+def test_with_masks_features_are_detected_again_in_larger_copies_when_too_few_images_register(tmp_path: Path) -> None:
+    """The synthetic scene's 16 photos at 512 px, worked on at 160 px with their masks given: the
+    ingest writes copies at twice the working size, our SfM detects in the working images first
+    (measured: 3 of 16 registered) and, as that is under 80%, again in the copies, and keeps
+    that model: all 16 at the true poses."""
+    scene = write_scene(tmp_path / "scene", SceneConfig(num_views=16), progress=False)
+    out = tmp_path / "run"
+    args = ["--masks", str(tmp_path / "scene" / "masks"), "--method", "own", "--max-size", "160", "--features", "sift"]
+    assert main(["sfm", str(tmp_path / "scene" / "images"), "-o", str(out), *args, "--threads", "2", "--quiet"]) == 0
+    assert {(i.size, i.feature_size) for i in load_ingest(out / "input").images} == {((160, 120), (320, 240))}
+    summary = json.loads((out / "summary.json").read_text())
+    attempts = [(a["larger_copies"], a["registered"]) for a in summary["cameras"]["feature_attempts"]]
+    assert len(attempts) == 2 and attempts[0][0] is False and attempts[0][1] < 13 and attempts[1] == (True, 16)
+    rec = read_model(out / "cameras")
+    assert len(rec.images) == 16 and {(c.width, c.height) for c in rec.cameras.values()} == {(160, 120)}
+    metrics = pose_metrics(rec, scene.reconstruction)
+    assert metrics.ate_rmse_pct < 1.0 and metrics.rot_error_mean_deg < 0.5
+
+
 def _three_views(points: dict[tuple[int, ...], int]) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[Features],
                                                                 dict[tuple[int, int], TwoView]]:  # fmt: skip
     """Three cameras 40 degrees apart (f = 500 px, 640 x 480) around a cube of points: per entry of

@@ -168,8 +168,8 @@ class BenchConfig:
     """Threads of every run (-1: all cores). COLMAP's mappers repeat their results exactly only on
     one thread (measured: 10 dtu24 views, COLMAP global, 3 and 6 registered in two runs on two
     threads, 6 and 6 at the same ATE on one)."""
-    feature_size: int = 0
-    """``wildsplat run --feature-size`` of every run (0: features from the working images)."""
+    feature_size: int | None = None
+    """``wildsplat run --feature-size`` of every run (None: the run's default)."""
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.methods) - set(METHODS))
@@ -178,7 +178,8 @@ class BenchConfig:
         for v in self.views:
             check_range("views", v, 1)
         check_range("timeout", self.timeout, 0, low_open=True)
-        check_range("feature_size", self.feature_size, 0)
+        if self.feature_size is not None:
+            check_range("feature_size", self.feature_size, 0)
         if self.threads == 0 or self.threads < -1:
             raise WildsplatError(f"--threads must be -1 (all cores) or at least 1, not {self.threads}")
 
@@ -191,7 +192,7 @@ class Case:
     method: str
     until: str
     threads: int = -1
-    feature_size: int = 0
+    feature_size: int | None = None
 
     @property
     def label(self) -> str:
@@ -399,7 +400,7 @@ class Bench:
 def _case_args(case: Case, input_path: Path, run_dir: Path, reference: list[str]) -> list[str]:
     masks = ["--masks", str(case.dataset.masks)] if case.dataset.masks is not None else []
     threads = ["--threads", str(case.threads)] if case.threads != -1 else []
-    large = ["--feature-size", str(case.feature_size)] if case.feature_size else []
+    large = [] if case.feature_size is None else ["--feature-size", str(case.feature_size)]
     return ["run", str(input_path), "-o", str(run_dir), "--method", case.method, "--until", case.until, "--quiet",
             *masks, *threads, *large, *reference]  # fmt: skip
 

@@ -79,7 +79,7 @@ Features = Literal["auto", "sift", "asift", "orb"]
 def _run_config(
     method: MethodChoice, max_size: int, fps: float, camera_model: str, camera_mode: CameraMode, threads: int,
     features: Features, colmap_text: bool = False, until: Stage = "export", pointmap: PointmapConfig | None = None,
-    poses: Path | None = None, triangulate: TriangulateConfig | None = None, feature_size: int = 0,
+    poses: Path | None = None, triangulate: TriangulateConfig | None = None, feature_size: int | None = None,
 ) -> RunConfig:  # fmt: skip
     _check_threads(threads)
     if poses is not None and not poses.exists():
@@ -95,7 +95,12 @@ def _run_config(
         poses=poses,
         triangulate=replace(triangulate or TriangulateConfig(), num_threads=threads),
         colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=threads),
-        own=OwnSfmConfig(features=FeatureConfig(kind=features), mapper=mapper, num_threads=threads),
+        own=OwnSfmConfig(
+            features=FeatureConfig(kind=features),
+            mapper=mapper,
+            num_threads=threads,
+            larger_features="retry" if feature_size is None else "first",
+        ),
         pointmap=pointmap or PointmapConfig(stereo=StereoConfig(threads=cores(threads))),
         check=PoseCheckConfig(threads=threads),
     )
@@ -183,7 +188,7 @@ def run(
     camera_mode: CameraMode = "single",
     threads: int = -1,
     features: Features = "auto",
-    feature_size: int = 0,
+    feature_size: int | None = None,
     reference: Path | None = None,
     reference_images: Path | None = None,
     reference_crop: tuple[float, float] = (0.0, 0.0),
@@ -220,7 +225,8 @@ def run(
         features: Local features of our SfM (auto: ASIFT up to 12 images, else SIFT).
         feature_size: Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
             above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
-            keypoints are scaled to the working images). 0: the working images.
+            keypoints are scaled to the working images). 0: the working images. Default: with --masks DIR, copies at
+            twice max_size, used when the features inside the masks register under 80% of the images.
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
@@ -253,7 +259,7 @@ def sfm(
     camera_mode: CameraMode = "single",
     threads: int = -1,
     features: Features = "auto",
-    feature_size: int = 0,
+    feature_size: int | None = None,
     masks: Path | None = None,
     force: bool = False,
     quiet: bool = False,
@@ -274,7 +280,8 @@ def sfm(
         features: Local features of our SfM (auto: ASIFT up to 12 images, else SIFT).
         feature_size: Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
             above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
-            keypoints are scaled to the working images). 0: the working images.
+            keypoints are scaled to the working images). 0: the working images. Default: with --masks DIR, copies at
+            twice max_size, used when the features inside the masks register under 80% of the images.
         masks: Folder of object masks named <image name>.png or <image stem>.png (a model that fails the pose
             check is solved again with features inside them).
         force: Replace the outputs of a run folder that holds a run of another input.
@@ -684,7 +691,7 @@ def bench(
     train: bool = False,
     timeout: float = 1800.0,
     threads: int = -1,
-    feature_size: int = 0,
+    feature_size: int | None = None,
     config: Path | None = None,
 ) -> None:
     """Every camera method on every dataset and view count, side by side: images registered, pose
@@ -702,7 +709,7 @@ def bench(
         train: Also train (the CPU preset) and report the held-out PSNR and SSIM.
         timeout: Seconds one method run may take; a run stopped is a row with its time.
         threads: Threads of every run (-1: all cores); 1 makes COLMAP's mappers repeat their results exactly.
-        feature_size: Long side of the copies our SfM detects features in (wildsplat run --feature-size; 0: none).
+        feature_size: Long side of the copies our SfM detects features in (wildsplat run --feature-size; default: the run's).
         config: Dataset descriptions (TOML); default: the project's benchmarks/datasets.toml.
     """
     cfg = BenchConfig(parse_views(views), tuple(m.strip() for m in methods.split(",") if m.strip()),

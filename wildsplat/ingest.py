@@ -18,7 +18,7 @@ import hashlib
 import json
 import logging
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -43,10 +43,12 @@ FEATURE_DIR = "features"
 class IngestConfig:
     max_size: int = 512
     """Long side of the working images in pixels; 0 keeps the original size."""
-    feature_size: int = 0
+    feature_size: int | None = None
     """Long side of the copies our SfM detects features in (``FEATURE_DIR``; keypoints are scaled
     to the working images), since photos taken apart often match only at a higher resolution. A
-    copy is written only where it is larger than the working image (never enlarged); 0: none."""
+    copy is written only where it is larger than the working image (never enlarged); 0: none;
+    None: twice ``max_size`` where object masks are given (``with_masks``), as the masks leave few
+    features at the working size (ethiopian_head: 570 a photo at 512 px), else none."""
     fps: float = 2.0
     """Video frames kept per second; faster sampling gives near-identical frames."""
     blur_ratio: float = 0.35
@@ -60,11 +62,18 @@ class IngestConfig:
 
     def __post_init__(self) -> None:
         check_range("max_size", self.max_size, 0)
-        check_range("feature_size", self.feature_size, 0)
+        if self.feature_size is not None:
+            check_range("feature_size", self.feature_size, 0)
         check_range("fps", self.fps, 0, low_open=True)
         check_range("blur_ratio", self.blur_ratio, 0, 1)
         check_range("max_frames", self.max_frames, 1)
         check_range("max_pixels", self.max_pixels, 1)
+
+    def with_masks(self, masked: bool) -> IngestConfig:
+        """The config with its ``feature_size`` decided, for a capture with object masks or without."""
+        if self.feature_size is not None:
+            return self
+        return replace(self, feature_size=2 * self.max_size if masked and self.max_size > 0 else 0)
 
 
 @dataclass
@@ -189,7 +198,8 @@ def _working_image(
     w, h = small.size
     sx, sy = w / ow, h / oh
     _save(small, out / name)
-    large = _resize(rgb, cfg.feature_size) if cfg.feature_size > max(w, h) and max(rgb.size) > max(w, h) else None
+    size = cfg.feature_size or 0
+    large = _resize(rgb, size) if size > max(w, h) and max(rgb.size) > max(w, h) else None
     if large is not None:
         (out / FEATURE_DIR).mkdir(exist_ok=True)
         _save(large, out / FEATURE_DIR / name)
@@ -234,7 +244,7 @@ def _open_reduced(raw: PILImage.Image, cfg: IngestConfig) -> tuple[int, int]:
     other image over ``max_pixels`` raises ``WildsplatError``, before anything is decoded."""
     full = raw.size
     if full[0] * full[1] > cfg.max_pixels and raw.format == "JPEG" and cfg.max_size > 0:
-        scale = max(cfg.max_size, cfg.feature_size) / max(full)
+        scale = max(cfg.max_size, cfg.feature_size or 0) / max(full)
         raw.draft("RGB", (max(1, math.ceil(full[0] * scale)), max(1, math.ceil(full[1] * scale))))
     w, h = raw.size
     if w * h > cfg.max_pixels:

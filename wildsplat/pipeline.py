@@ -254,10 +254,11 @@ def _registration_hints(registered: int, used: int, method: str) -> list[str]:
 
 
 def _larger_features(ingested: IngestResult, masked: bool, details: dict[str, Any]) -> str | None:
-    """With features inside the masks of the working images (``masked``, no larger copies), where
-    the photos are larger: the suggestion to detect them in copies twice the size. On
-    ethiopian_head's 66 photos (1600 px, the object a quarter of each) our SfM has 570 keypoints a
-    photo inside the masks at 512 px and registers 42; with --feature-size 1024, 66 at 0.84% ATE."""
+    """With features inside the masks of the working images (``masked``, no larger copies: masks
+    drawn by the run, or ``--feature-size 0``), where the photos are larger: the suggestion to
+    detect them in copies twice the size. On ethiopian_head's 66 photos (1600 px, the object a
+    quarter of each) our SfM has 570 keypoints a photo inside the masks at 512 px and registers
+    42; from copies at 1024 px, 66 at 0.84% ATE."""
     working = max(max(i.size) for i in ingested.images)
     size = min(2 * working, min(max(i.original_size) for i in ingested.images))
     if not masked or "keypoints_mean" not in details or size <= working:
@@ -656,7 +657,7 @@ def run_pipeline(
         log.info("plan: %s", cfg.plan(masks is not None, reference is not None))
         run.update_summary(input=str(input_path), command=command, until=cfg.until)
         with recording_warnings(run, "ingest"):
-            ingested = stage_ingest(run, input_path, cfg.ingest, progress)
+            ingested = stage_ingest(run, input_path, cfg.ingest.with_masks(masks is not None), progress)
         if masks is not None:
             with recording_warnings(run, "masks"):
                 stage_masks(run, masks, ingested)

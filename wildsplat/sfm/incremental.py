@@ -16,9 +16,11 @@ the focal starts from EXIF, else from a self-calibration over the fundamental ma
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -28,9 +30,9 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from wildsplat.errors import WildsplatError
+from wildsplat.errors import WildsplatError, check_range
 from wildsplat.ingest import default_focal
-from wildsplat.posecheck import PoseCheckConfig, check_poses, match_photos
+from wildsplat.posecheck import PairMatches, PoseCheckConfig, check_poses, match_photos
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
 from wildsplat.sfm.bundle import BundleConfig, BundleProblem, bundle_adjust, project, unproject
 from wildsplat.sfm.colmap import SolverResult
@@ -118,6 +120,15 @@ class OwnSfmConfig:
     mapper: MapperConfig = field(default_factory=MapperConfig)
     num_threads: int = -1
     """Threads for features, matching and verification; -1 uses every core."""
+    larger_features: Literal["retry", "first"] = "retry"
+    """Where larger copies of the photos exist (``run_own``'s ``large_dir``): retry: features from the
+    working images first, and from the copies when those register under ``larger_retry_below`` of the
+    images (ethiopian_head inside its masks: 42 of 66 at 512 px, 66 at 1024); first: from the copies
+    only."""
+    larger_retry_below: float = 0.8
+
+    def __post_init__(self) -> None:
+        check_range("larger_retry_below", self.larger_retry_below, 0, 1)
 
 
 @dataclass
@@ -960,68 +971,89 @@ def run_own(
     ``large_dir``: larger copies of the images to detect features in (``extract_features``).
 
     With ``features.kind == "auto"`` SIFT runs first; when it leaves images out of a set of at
-    most ``asift_max_images``, the set is solved again with ASIFT and the model with more images
-    is kept, unless the pose ``check`` (None: none) fails it and not the other: on 5 fox views
-    ASIFT's 5 images are 26% off and fail it, SIFT's 4 pass at 0.27% (timings add up both
-    attempts; ``details["feature_attempts"]`` has both verdicts).
+    most ``asift_max_images``, the set is solved again with ASIFT; with larger copies to retry
+    in (``cfg.larger_features``), both again from those when the best model so far registers too
+    few. Of the attempts' models the one with more images is kept, unless the pose ``check``
+    (None: none) fails it and not the other: on 5 fox views ASIFT's 5 images are 26% off and
+    fail it, SIFT's 4 pass at 0.27% (timings add up every attempt; ``details["feature_attempts"]``
+    has their verdicts).
     """
     threads = (os.cpu_count() or 1) if cfg.num_threads < 0 else cfg.num_threads
     cv2.setNumThreads(threads)
     timings: dict[str, float] = {}
     kinds: list[Literal["sift", "asift", "orb"]] = ["sift", "asift"] if cfg.features.kind == "auto" else [cfg.features.kind]
+    sources = [None] if large_dir is None else [large_dir] if cfg.larger_features == "first" else [None, large_dir]
     best: SolverResult | None = None
     error: WildsplatError | None = None
-    for kind in kinds:
-        if kind == "asift" and (len(names) > cfg.features.asift_max_images or (best is not None and not best.unregistered)):
-            break
-        # Where ASIFT follows SIFT, SIFT's pairs that meet the thresholds only when relaxed wait for
-        # ASIFT's (5 dtu24 views: mapping 4.3 -> 6.5-9.1 s, ASIFT's model kept all the same).
-        asift_next = kind == "sift" and kinds == ["sift", "asift"] and len(names) <= cfg.features.asift_max_images
-        mapper = replace(cfg.mapper, relaxed_start=cfg.mapper.relaxed_start and not asift_next)
-        try:
-            result = _solve(image_dir, names, replace(cfg, features=replace(cfg.features, kind=kind), mapper=mapper),
-                            focal_priors or {}, video, threads, progress, timings, mask_dir, large_dir)  # fmt: skip
-        except WildsplatError as exc:
-            error = exc
-            continue
-        best = result if best is None else _checked_better(best, result, image_dir, names, check, progress, mask_dir, timings)
+    attempts: list[SolverResult] = []
+    verdicts: dict[int, str] = {}
+    photos = functools.cache(lambda: match_photos(image_dir, names, check, progress, mask_dir) if check else None)
+    for large in sources:
+        if large is not None and len(sources) > 1 and best is not None:
+            if len(best.reconstruction.images) >= cfg.larger_retry_below * len(names):
+                break
+            log.info("own SfM: %d of %d images registered; features again from the larger copies",
+                     len(best.reconstruction.images), len(names))  # fmt: skip
+        for kind in kinds:
+            if kind == "asift" and (len(names) > cfg.features.asift_max_images or (best is not None and not best.unregistered)):
+                break
+            # Where ASIFT follows SIFT, SIFT's pairs that meet the thresholds only when relaxed wait for
+            # ASIFT's (5 dtu24 views: mapping 4.3 -> 6.5-9.1 s, ASIFT's model kept all the same).
+            asift_next = kind == "sift" and kinds == ["sift", "asift"] and len(names) <= cfg.features.asift_max_images
+            mapper = replace(cfg.mapper, relaxed_start=cfg.mapper.relaxed_start and not asift_next)
+            try:
+                result = _solve(image_dir, names, replace(cfg, features=replace(cfg.features, kind=kind), mapper=mapper),
+                                focal_priors or {}, video, threads, progress, timings, mask_dir, large)  # fmt: skip
+            except WildsplatError as exc:
+                error = exc
+                continue
+            attempts.append(result)
+            best = result if best is None else _checked_better(best, result, photos, check, timings, verdicts)
     if best is None:
         assert error is not None
         raise error
+    if verdicts:
+        best.details["feature_attempts"] = [
+            {"features": r.details["features"], "larger_copies": r.details["larger_copies"],
+             "registered": len(r.reconstruction.images), "check": verdicts.get(id(r))}
+            for r in attempts
+        ]  # fmt: skip
     best.timings = timings
     return best
 
 
-def _checked_better(first: SolverResult, second: SolverResult, image_dir: Path, names: list[str],
-                    check: PoseCheckConfig | None, progress: bool, mask_dir: Path | None,
-                    timings: dict[str, float]) -> SolverResult:  # fmt: skip
+def _checked_better(
+    first: SolverResult, second: SolverResult, photos: Callable[[], PairMatches | None], check: PoseCheckConfig | None,
+    timings: dict[str, float], verdicts: dict[int, str],
+) -> SolverResult:  # fmt: skip
     """Of two attempts' models, the one with more images (of as many, more registered by PnP:
     nle_tower's 7 photos give SIFT 4 images, 2 of them from their pairs, and ASIFT the same 4 by
-    PnP with 5 times the points), unless the pose ``check`` fails it and not the other; both
-    verdicts go into the kept one's ``details["feature_attempts"]``."""
+    PnP with 5 times the points), unless the pose ``check`` fails it and not the other
+    (``photos``: the check's matches, made once; each verdict into ``verdicts`` by ``id``)."""
 
     def size(r: SolverResult) -> tuple[int, int]:
         return len(r.reconstruction.images), len(r.reconstruction.images) - len(r.details["registered_from_pairs"])
 
     if size(second) <= size(first):
         return first
-    if check is None:
+    matches = photos()
+    if check is None or matches is None:
         return second
     t0 = time.perf_counter()
-    photos = match_photos(image_dir, names, check, progress, mask_dir)
-    verdicts = [check_poses(r.reconstruction, photos, check) for r in (first, second)]
-    timings["feature_check"] = time.perf_counter() - t0
-    fails = [v.judged and not v.passed for v in verdicts]
-    kept = first if fails[1] and not fails[0] else second
-    kept.details["feature_attempts"] = [
-        {"features": r.details["features"], "registered": len(r.reconstruction.images), "check": v.reason}
-        for r, v in zip((first, second), verdicts, strict=True)
-    ]
-    if kept is first:
+    checks = [check_poses(r.reconstruction, matches, check) for r in (first, second)]
+    timings["feature_check"] = timings.get("feature_check", 0.0) + time.perf_counter() - t0
+    verdicts.update({id(r): v.reason for r, v in zip((first, second), checks, strict=True)})
+    fails = [v.judged and not v.passed for v in checks]
+    if fails[1] and not fails[0]:
         log.info("own SfM: kept the %d images of %s, as the %d of %s fail the pose check (%s)",
-                 len(first.reconstruction.images), first.details["features"], len(second.reconstruction.images),
-                 second.details["features"], verdicts[1].reason)  # fmt: skip
-    return kept
+                 len(first.reconstruction.images), _features_label(first), len(second.reconstruction.images),
+                 _features_label(second), checks[1].reason)  # fmt: skip
+        return first
+    return second
+
+
+def _features_label(r: SolverResult) -> str:
+    return r.details["features"] + (" from the larger copies" if r.details["larger_copies"] else "")
 
 
 def _solve(
@@ -1101,7 +1133,8 @@ def _solve(
     rec = to_reconstruction(best, features, tracks, camera_of, names, cfg.mapper.camera_model)
     unregistered = sorted(set(names) - {names[i] for i in best.registered})
     details = {
-        "features": cfg.features.kind, "keypoints_mean": float(np.mean([len(f.keypoints) for f in features])),
+        "features": cfg.features.kind, "larger_copies": large_dir is not None,
+        "keypoints_mean": float(np.mean([len(f.keypoints) for f in features])),
         "pairs_matched": len(pairs), "pairs_verified": len(geometries), "pairs_degenerate": degenerate,
         "pairs_rotation_only": rotations, "images_turned": sum(s is not f for s, f in zip(seen, features, strict=True)),
         "tracks": tracks.num_tracks, "tracks_conflicting": tracks.num_conflicting, "focal_source": focal_sources,
