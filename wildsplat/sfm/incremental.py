@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.ingest import default_focal
-from wildsplat.posecheck import PairMatches, PoseCheckConfig, check_poses, match_photos
+from wildsplat.posecheck import PairMatches, PoseCheck, PoseCheckConfig, check_poses, match_photos
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
 from wildsplat.sfm.bundle import BundleConfig, BundleProblem, bundle_adjust, project, unproject
 from wildsplat.sfm.colmap import SolverResult
@@ -123,8 +123,10 @@ class OwnSfmConfig:
     larger_features: Literal["retry", "first"] = "retry"
     """Where larger copies of the photos exist (``run_own``'s ``large_dir``): retry: features from the
     working images first, and from the copies when those register under ``larger_retry_below`` of the
-    images (ethiopian_head inside its masks: 42 of 66 at 512 px, 66 at 1024); first: from the copies
-    only."""
+    images (ethiopian_head inside its masks: 42 of 66 at 512 px, 66 at 1024), by the incremental
+    engine only (the global engine's positions came out worse from the copies' features: fox 3 and
+    5 views 0.22 -> 5.5% and 0.46 -> 10.4% ATE, sceaux 3 views 0.16 -> 0.92%, ethiopian_head
+    inside its masks 46 of 66 at 0.19% -> 66 at 4.7%); first: from the copies only, both engines."""
     larger_retry_below: float = 0.8
 
     def __post_init__(self) -> None:
@@ -982,11 +984,15 @@ def run_own(
     cv2.setNumThreads(threads)
     timings: dict[str, float] = {}
     kinds: list[Literal["sift", "asift", "orb"]] = ["sift", "asift"] if cfg.features.kind == "auto" else [cfg.features.kind]
-    sources = [None] if large_dir is None else [large_dir] if cfg.larger_features == "first" else [None, large_dir]
+    sources: list[Path | None] = [None]
+    if large_dir is not None and cfg.larger_features == "first":
+        sources = [large_dir]
+    elif large_dir is not None and cfg.mapper.engine == "incremental":
+        sources = [None, large_dir]
     best: SolverResult | None = None
     error: WildsplatError | None = None
     attempts: list[SolverResult] = []
-    verdicts: dict[int, str] = {}
+    verdicts: dict[int, PoseCheck] = {}
     photos = functools.cache(lambda: match_photos(image_dir, names, check, progress, mask_dir) if check else None)
     for large in sources:
         if large is not None and len(sources) > 1 and best is not None:
@@ -1015,7 +1021,7 @@ def run_own(
     if verdicts:
         best.details["feature_attempts"] = [
             {"features": r.details["features"], "larger_copies": r.details["larger_copies"],
-             "registered": len(r.reconstruction.images), "check": verdicts.get(id(r))}
+             "registered": len(r.reconstruction.images), "check": verdicts[id(r)].reason if id(r) in verdicts else None}
             for r in attempts
         ]  # fmt: skip
     best.timings = timings
@@ -1024,7 +1030,7 @@ def run_own(
 
 def _checked_better(
     first: SolverResult, second: SolverResult, photos: Callable[[], PairMatches | None], check: PoseCheckConfig | None,
-    timings: dict[str, float], verdicts: dict[int, str],
+    timings: dict[str, float], verdicts: dict[int, PoseCheck],
 ) -> SolverResult:  # fmt: skip
     """Of two attempts' models, the one with more images (of as many, more registered by PnP:
     nle_tower's 7 photos give SIFT 4 images, 2 of them from their pairs, and ASIFT the same 4 by
@@ -1036,13 +1042,15 @@ def _checked_better(
 
     if size(second) <= size(first):
         return first
+    t0 = time.perf_counter()
     matches = photos()
     if check is None or matches is None:
         return second
-    t0 = time.perf_counter()
-    checks = [check_poses(r.reconstruction, matches, check) for r in (first, second)]
+    for r in (first, second):
+        if id(r) not in verdicts:
+            verdicts[id(r)] = check_poses(r.reconstruction, matches, check)
     timings["feature_check"] = timings.get("feature_check", 0.0) + time.perf_counter() - t0
-    verdicts.update({id(r): v.reason for r, v in zip((first, second), checks, strict=True)})
+    checks = [verdicts[id(first)], verdicts[id(second)]]
     fails = [v.judged and not v.passed for v in checks]
     if fails[1] and not fails[0]:
         log.info("own SfM: kept the %d images of %s, as the %d of %s fail the pose check (%s)",
