@@ -1,11 +1,14 @@
 """What the splats start from, on dtu24 (all 49 views): `run`'s cameras and dense cloud, against the
-reference cameras with the same cloud, and against our cameras with the sparse SfM points.
+reference cameras with the same cloud, and against our cameras with the sparse SfM points; on
+ethiopian_head (66 photos, with its masks) the dense against the sparse start.
 
-    .venv/bin/python benchmarks/bench_start.py [--out /tmp/wildsplat-start] [--iterations 1000]
+    .venv/bin/python benchmarks/bench_start.py [--dataset dtu24|ethiopian_head] [--out /tmp/wildsplat-start]
+        [--iterations 1000] [--run FINISHED_RUN]
 
-1. ``wildsplat run dtu24/image --until clean``: our cameras, the dense cloud, cleaned.
-2. The reference cameras with that cloud moved into their frame (Sim(3) from our camera centres).
-3. Our cameras with the sparse points of our SfM instead of the dense cloud.
+1. ``wildsplat run IMAGES --until clean`` (ethiopian_head: ``--masks``): our cameras, the dense
+   cloud, cleaned; or ``--run``, a run folder of the dataset that has finished its cleaning.
+2. dtu24: the reference cameras with that cloud moved into their frame (Sim(3) from our camera centres).
+3. Our cameras with the sparse points of our SfM instead of the dense cloud (and the masks).
 Each is trained with the CPU preset at ``--iterations`` (the same settings, seed and held-out
 views: every 8th by name) and its held-out PSNR printed as a Markdown table.
 """
@@ -54,27 +57,42 @@ def sparse_start(ours: Path, out: Path) -> Path:
     rec = read_model(ours / "sparse" / "0")
     with open_run(out) as run, run.writing(run.images, run.sparse, run.ply):
         shutil.copytree(ours / "images", run.images)
+        if (ours / "masks").is_dir():
+            with run.writing(run.masks):
+                shutil.copytree(ours / "masks", run.masks)
         write_model(rec, run.sparse)
         write_cloud(run.ply, DenseCloud(rec.points_xyz().astype(np.float32), rec.points_rgb()))
     return out
 
 
+RUNS = {
+    "dtu24": ["dtu24/image"],
+    "ethiopian_head": ["ethiopian_head/images", "--masks", "ethiopian_head/masks"],
+}
+"""The dataset's ``wildsplat run`` input and options, relative to the data root."""
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
+    parser.add_argument("--dataset", choices=sorted(RUNS), default="dtu24")
     parser.add_argument("--out", type=Path, default=Path("/tmp/wildsplat-start"))
     parser.add_argument("--iterations", type=int, default=1000)
+    parser.add_argument("--run", type=Path, help="a run folder of the dataset that has finished its cleaning (trained again)")
     args = parser.parse_args()
-    ours = args.out / "run"
-    wildsplat = str(ROOT / ".venv" / "bin" / "wildsplat")
-    subprocess.run([wildsplat, "run", str(DATA / "dtu24" / "image"), "-o", str(ours), "--until", "clean", "--quiet"], check=True)
+    ours = args.run or args.out / "run"
+    if args.run is None:
+        inputs = [str(DATA / a) if "/" in a else a for a in RUNS[args.dataset]]
+        wildsplat = str(ROOT / ".venv" / "bin" / "wildsplat")
+        subprocess.run([wildsplat, "run", *inputs, "-o", str(ours), "--until", "clean", "--quiet"], check=True)
     cfg = replace(resolve_config(TrainConfig(), "cpu", iterations=args.iterations), evaluations=0)
-    print(f"dtu24, 49 views, CPU preset at {args.iterations} iterations\n")
+    print(f"{args.dataset}, CPU preset at {args.iterations} iterations\n")
     print("| cameras | start | points | Gaussians | held-out PSNR (dB) | SSIM | time (s) |\n|---|---|---|---|---|---|---|")
-    for label, start, run in [
-        ("ours", "dense, cleaned", ours),
-        ("reference", "the same dense cloud", reference_start(ours, args.out / "reference")),
-        ("ours", "sparse SfM points", sparse_start(ours, args.out / "sparse")),
-    ]:
+    starts = [("ours", "dense, cleaned", lambda: ours)]
+    if args.dataset == "dtu24":
+        starts.append(("reference", "the same dense cloud", lambda: reference_start(ours, args.out / "reference")))
+    starts.append(("ours", "sparse SfM points", lambda: sparse_start(ours, args.out / "sparse")))
+    for label, start, make in starts:
+        run = make()
         t0 = time.perf_counter()
         result = train(run, cfg, progress=False)
         test = result.metrics["test"]
