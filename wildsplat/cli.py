@@ -226,7 +226,7 @@ def run(
         feature_size: Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
             above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
             keypoints are scaled to the working images). 0: the working images. Default: with --masks DIR, copies at
-            twice max_size, used when the features inside the masks register under 80% of the images.
+            twice max_size, which our incremental SfM detects in again when the working images register under 80%.
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
@@ -281,7 +281,7 @@ def sfm(
         feature_size: Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
             above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
             keypoints are scaled to the working images). 0: the working images. Default: with --masks DIR, copies at
-            twice max_size, used when the features inside the masks register under 80% of the images.
+            twice max_size, which our incremental SfM detects in again when the working images register under 80%.
         masks: Folder of object masks named <image name>.png or <image stem>.png (a model that fails the pose
             check is solved again with features inside them).
         force: Replace the outputs of a run folder that holds a run of another input.
