@@ -37,7 +37,7 @@ def fake_solvers(monkeypatch, scene):
     passing: set[str] = set()
     contradicted: list[str] = []
 
-    def solve(method, image_dir, names, cfg, prior, progress):
+    def solve(method, image_dir, names, cfg, prior, progress, photos=None):
         tried.append(method + (" masked" if prior.masks else ""))
         return SolverResult(scene.reconstruction, [])
 
@@ -85,7 +85,7 @@ def test_models_the_check_cannot_judge_give_the_one_with_the_most_images(scene, 
     tried, _, _ = fake_solvers
     registered = {"own": 9, "colmap-global": 10, "pointmap": 8}
 
-    def solve(method, image_dir, names, cfg, prior, progress):
+    def solve(method, image_dir, names, cfg, prior, progress, photos=None):
         tried.append(method)
         left_out = names[registered[method] :]
         return SolverResult(scene.reconstruction.without_images(left_out), left_out)
@@ -117,7 +117,7 @@ def test_a_pass_on_too_few_pairs_needs_another_method_to_agree(scene, scene_dir,
         wrong.images[iid] = Image.from_Rt(im.id, im.name, im.camera_id, R, im.tvec)
     models = {"own": wrong, "colmap-global": truth, "pointmap": truth}
 
-    def solve(method, image_dir, names, cfg, prior, progress):
+    def solve(method, image_dir, names, cfg, prior, progress, photos=None):
         tried.append(method)
         return SolverResult(models[method], [])
 

@@ -14,8 +14,10 @@ loses the images the check contradicts.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -129,8 +131,10 @@ class Trial:
 
 
 def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig = CamerasConfig(),
-          prior: Prior = Prior(), progress: bool = True) -> SolverResult:  # fmt: skip
-    """Cameras for ``names`` in ``image_dir`` by one ``method``."""
+          prior: Prior = Prior(), progress: bool = True,
+          photos: Callable[[], PairMatches] | None = None) -> SolverResult:  # fmt: skip
+    """Cameras for ``names`` in ``image_dir`` by one ``method``; ``photos``: the pose check's
+    matches of these photos (inside ``prior.masks``), for our SfM's check between its attempts."""
     if method == "given":
         assert cfg.poses is not None
         t0 = time.perf_counter()
@@ -143,7 +147,7 @@ def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig 
     if method in ("own", "global"):
         own = cfg.own if method == "own" else replace(cfg.own, mapper=replace(cfg.own.mapper, engine="global"))
         return run_own(image_dir, names, own, prior.focals, prior.video, progress, prior.masks, prior.large,
-                       cfg.check if cfg.run_check else None)  # fmt: skip
+                       cfg.check if cfg.run_check else None, photos)  # fmt: skip
     if method in ("colmap", "colmap-global"):
         colmap = replace(cfg.colmap, mapper="global" if method == "colmap-global" else "incremental")
         return run_colmap(image_dir, names, colmap, prior.focal, prior.size, prior.masks)
@@ -248,7 +252,8 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
         trial = Trial(m, masked, 0.0, 0)
         log.info("cameras: trying %s", trial.label)
         try:
-            result = solve(m, image_dir, names, cfg, replace(prior, masks=prior.masks if masked else None), progress)
+            result = solve(m, image_dir, names, cfg, replace(prior, masks=prior.masks if masked else None), progress,
+                           functools.partial(matched, masked))  # fmt: skip
         except WildsplatError as exc:
             trial.seconds, trial.error = time.perf_counter() - t0, str(exc)
             trials.append(trial)

@@ -966,11 +966,14 @@ def run_own(
     mask_dir: Path | None = None,
     large_dir: Path | None = None,
     check: PoseCheckConfig | None = PoseCheckConfig(),
+    photos: Callable[[], PairMatches] | None = None,
 ) -> SolverResult:
     """Solve cameras for ``names`` in ``image_dir`` with our own pipeline; keeps the largest model.
     ``focal_priors``: EXIF focal in pixels per image name (images without one are left out).
     ``mask_dir``: features only inside ``<name>.png`` (object masks of a turntable capture).
     ``large_dir``: larger copies of the images to detect features in (``extract_features``).
+    ``photos``: the ``check``'s matches of these photos (inside ``mask_dir``), made when first
+    called: a caller that checks the model afterwards passes its own, so that they are made once.
 
     With ``features.kind == "auto"`` SIFT runs first; when it leaves images out of a set of at
     most ``asift_max_images``, the set is solved again with ASIFT; with larger copies to retry
@@ -993,9 +996,18 @@ def run_own(
     error: WildsplatError | None = None
     attempts: list[SolverResult] = []
     verdicts: dict[int, PoseCheck] = {}
-    photos = functools.cache(lambda: match_photos(image_dir, names, check, progress, mask_dir) if check else None)
+    judge: Callable[[SolverResult], PoseCheck] | None = None
+    if check is not None:
+        pose_cfg = check
+        matched = photos or functools.cache(lambda: match_photos(image_dir, names, pose_cfg, progress, mask_dir))
+
+        def judge(r: SolverResult) -> PoseCheck:
+            if id(r) not in verdicts:
+                verdicts[id(r)] = check_poses(r.reconstruction, matched(), pose_cfg)
+            return verdicts[id(r)]
+
     for large in sources:
-        if large is not None and len(sources) > 1 and best is not None:
+        if large is not None and best is not None:
             if len(best.reconstruction.images) >= cfg.larger_retry_below * len(names):
                 break
             log.info("own SfM: %d of %d images registered; features again from the larger copies",
@@ -1014,7 +1026,7 @@ def run_own(
                 error = exc
                 continue
             attempts.append(result)
-            best = result if best is None else _checked_better(best, result, photos, check, timings, verdicts)
+            best = result if best is None else _checked_better(best, result, judge, timings)
     if best is None:
         assert error is not None
         raise error
@@ -1028,29 +1040,23 @@ def run_own(
     return best
 
 
-def _checked_better(
-    first: SolverResult, second: SolverResult, photos: Callable[[], PairMatches | None], check: PoseCheckConfig | None,
-    timings: dict[str, float], verdicts: dict[int, PoseCheck],
-) -> SolverResult:  # fmt: skip
+def _checked_better(first: SolverResult, second: SolverResult, judge: Callable[[SolverResult], PoseCheck] | None,
+                    timings: dict[str, float]) -> SolverResult:  # fmt: skip
     """Of two attempts' models, the one with more images (of as many, more registered by PnP:
     nle_tower's 7 photos give SIFT 4 images, 2 of them from their pairs, and ASIFT the same 4 by
-    PnP with 5 times the points), unless the pose ``check`` fails it and not the other
-    (``photos``: the check's matches, made once; each verdict into ``verdicts`` by ``id``)."""
+    PnP with 5 times the points), unless the pose check (``judge``; None: none) fails it and not
+    the other."""
 
     def size(r: SolverResult) -> tuple[int, int]:
         return len(r.reconstruction.images), len(r.reconstruction.images) - len(r.details["registered_from_pairs"])
 
     if size(second) <= size(first):
         return first
-    t0 = time.perf_counter()
-    matches = photos()
-    if check is None or matches is None:
+    if judge is None:
         return second
-    for r in (first, second):
-        if id(r) not in verdicts:
-            verdicts[id(r)] = check_poses(r.reconstruction, matches, check)
+    t0 = time.perf_counter()
+    checks = [judge(first), judge(second)]
     timings["feature_check"] = timings.get("feature_check", 0.0) + time.perf_counter() - t0
-    checks = [verdicts[id(first)], verdicts[id(second)]]
     fails = [v.judged and not v.passed for v in checks]
     if fails[1] and not fails[0]:
         log.info("own SfM: kept the %d images of %s, as the %d of %s fail the pose check (%s)",
