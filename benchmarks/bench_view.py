@@ -3,10 +3,11 @@
     .venv/bin/python benchmarks/bench_view.py RUN_DIR [RUN_DIR ...] [--splats 300000] [--shots DIR]
 
 For each run folder: the size of report.html (rewritten first), the time until it has loaded offline
-in Chromium, and the time until its 3D view has drawn (after its button is pressed). Then the first
-run folder's dense cloud (else its splat start) becomes ``--splats`` untrained Gaussians in a copy
-(RUN_DIR-view-bench beside it), and `wildsplat view` on it is timed: until it serves, and until the
-first frame is visible in Chromium (5% of the page differs from viser's white background).
+in Chromium, and the times until its 3D view has drawn and has settled (after its button is pressed;
+settled: the splats' sorted order has been drawn). Then the first run folder's dense cloud (else its
+splat start) becomes ``--splats`` untrained Gaussians in a copy (RUN_DIR-view-bench beside it), and
+`wildsplat view` on it is timed: until it serves, and until the first frame is visible in Chromium
+(5% of the page differs from viser's white background), with the time each screenshot took.
 Screenshots go to ``--shots``; ``--splats 0`` times the reports only.
 """
 
@@ -31,16 +32,34 @@ from wildsplat.view import ViewConfig, start_viewer, stop
 ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update"]
 
 
-def drawn(page: Page, selector: str | None, t0: float, limit: float = 300.0) -> float:
+def drawn(page: Page, selector: str | None, t0: float, limit: float = 300.0, shots: list[float] | None = None) -> float:
     """Seconds from ``t0`` until 5% of the element (or page) differs from white (a masked object on
-    viser's white background covers little more), counted where viser draws no controls."""
+    viser's white background covers little more), counted where viser draws no controls. ``shots``
+    gets the seconds each screenshot took (each one makes software WebGL draw a frame)."""
     target = page if selector is None else page.locator(selector)
     while time.perf_counter() - t0 < limit:
+        start = time.perf_counter()
         picture = np.asarray(Image.open(io.BytesIO(target.screenshot(timeout=300_000))).convert("RGB")).astype(np.int16)
+        if shots is not None:
+            shots.append(time.perf_counter() - start)
         scene = picture[160:, :700]  # below viser's software-WebGL notice, left of its control panel
         if np.mean(np.abs(scene - 255).max(-1) > 24) > 0.05:
             return time.perf_counter() - t0
         page.wait_for_timeout(1_000)  # every screenshot makes software WebGL draw the splats again
+    return float("nan")
+
+
+def settled(page: Page, selector: str, t0: float, limit: float = 300.0) -> float:
+    """Seconds from ``t0`` until two screenshots a second apart differ in under 0.5% of the pixels: the
+    splats' sorted order has arrived from viser's worker and been drawn."""
+    target = page.locator(selector)
+    last = None
+    while time.perf_counter() - t0 < limit:
+        picture = np.asarray(Image.open(io.BytesIO(target.screenshot(timeout=300_000))).convert("RGB")).astype(np.int16)
+        if last is not None and np.mean(np.abs(picture - last).max(-1) > 24) < 0.005:
+            return time.perf_counter() - t0
+        last = picture
+        page.wait_for_timeout(1_000)
     return float("nan")
 
 
@@ -67,7 +86,7 @@ def main() -> None:
     parser.add_argument("--shots", type=Path, default=Path("/tmp/wildsplat-view-shots"))
     args = parser.parse_args()
     args.shots.mkdir(parents=True, exist_ok=True)
-    print("| run folder | report.html (MB) | loaded offline (s) | 3D view drawn (s) |\n|---|---|---|---|")
+    print("| run folder | report.html (MB) | loaded offline (s) | 3D view drawn (s) | settled (s) |\n|---|---|---|---|---|")
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=shutil.which("chromium") or "/usr/bin/chromium", args=ARGS)
         for run in args.runs:
@@ -82,10 +101,11 @@ def main() -> None:
             page.click("#scene-open")
             t0 = time.perf_counter()
             scene = drawn(page, "#scene", t0)
+            still = settled(page, "#scene", t0)
             page.locator("#scene").screenshot(path=str(args.shots / f"report-3d-{run.name}.png"), timeout=300_000)
             context.close()
             size = (run / "report.html").stat().st_size / 1e6
-            print(f"| {run.name} | {size:.1f} | {loaded:.2f} | {scene:.1f} |", flush=True)
+            print(f"| {run.name} | {size:.1f} | {loaded:.2f} | {scene:.1f} | {still:.1f} |", flush=True)
 
         if not args.splats:
             return
@@ -97,12 +117,14 @@ def main() -> None:
             page = browser.new_page(viewport={"width": 1100, "height": 800})
             t0 = time.perf_counter()
             page.goto(f"http://127.0.0.1:{server.get_port()}")
-            first = drawn(page, None, t0)
+            shots: list[float] = []
+            first = drawn(page, None, t0, shots=shots)
             page.screenshot(path=str(args.shots / f"viewer-{bench.name}.png"), timeout=300_000)
         finally:
             stop(server)
         print(f"\n`wildsplat view` on {bench.name} ({args.splats} Gaussians): serving after {serving:.1f} s, "
-              f"first frame visible {first:.1f} s after the page was opened")  # fmt: skip
+              f"first frame visible {first:.1f} s after the page was opened; the screenshots took "
+              f"{', '.join(f'{t:.1f}' for t in shots)} s")  # fmt: skip
         browser.close()
 
 

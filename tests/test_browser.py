@@ -121,7 +121,9 @@ def test_the_viewer_opens_through_a_camera_draws_the_splats_and_flies_to_another
         stop(server)
 
 
-def test_the_report_opens_offline_and_its_3d_view_draws(browser: Any, run: Path) -> None:
+def open_report_view(browser: Any, run: Path, until: Any) -> tuple[np.ndarray, list[str], list[str]]:
+    """The report of ``run`` opened from the disk with the network off, its 3D view opened: the view's
+    picture once ``until(picture)`` holds, the console errors and the URLs requested."""
     with open_run(run) as r, r.writing(run / "report.md", run / "report.html", run / "report"):
         write_report(run, {"input": "synthetic"}, read_model(run / "sparse" / "0"), None)
     context = browser.new_context(offline=True, viewport={"width": 900, "height": 900})
@@ -131,9 +133,56 @@ def test_the_report_opens_offline_and_its_3d_view_draws(browser: Any, run: Path)
     page.on("request", lambda r: requests.append(r.url))
     page.goto((run / "report.html").as_uri())
     page.click("#scene-open")
-    # The cameras' photos and the cloud (the splats stay in the live viewer) on viser's white.
-    scene = settled(page, lambda p: changed(p, WHITE) > 0.2, "#scene")
+    scene = settled(page, until, "#scene")
+    context.close()
+    return scene, errors, requests
+
+
+def test_the_report_opens_offline_and_its_3d_view_draws(browser: Any, run: Path) -> None:
+    # The cameras' photos and the splats on viser's white.
+    scene, errors, requests = open_report_view(browser, run, lambda p: changed(p, WHITE) > 0.2)
     assert changed(scene, WHITE) > 0.2
     assert [u for u in requests if not u.startswith(("file:", "data:", "blob:", "about:"))] == []
     assert errors == []
-    context.close()
+
+
+@pytest.mark.parametrize("surfels", [False, True], ids=["3dgs", "2dgs"])
+def test_the_report_view_sorts_its_splats_so_the_nearer_ones_hide_the_farther(
+    browser: Any, tmp_path: Path, surfels: bool
+) -> None:
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    from wildsplat.splat.model import Gaussians
+    from wildsplat.view import camera_views, read_run
+
+    run = splat_run(tmp_path / "run")
+    first = camera_views(read_run(run, splats=False))[0]
+    # Two opaque squares across the first camera's view, the near red one first in the file: drawn
+    # in file order (no sorting) the far blue one would cover it.
+    distance = float(np.linalg.norm(first.look_at - first.position))
+    u = np.linspace(-1, 1, 40)
+    grid = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
+    squares, colours = [], []
+    for fraction, colour in ((0.5, (230, 20, 20)), (0.7, (20, 20, 230))):
+        depth = fraction * distance
+        half = 0.4 * depth * np.tan(first.fov / 2)
+        squares.append(first.position + first.rotation @ np.array([0, 0, depth]) + half * grid @ first.rotation[:, :2].T)
+        colours.append(np.tile(np.array(colour, np.uint8), (len(grid), 1)))
+    g = Gaussians.from_points(np.concatenate(squares), np.concatenate(colours), degree=0, opacity=0.99, surfels=surfels)
+    if surfels:  # 2DGS surfels facing the camera (their normal, the third axis, along its view)
+        x, y, z, w = Rotation.from_matrix(first.rotation).as_quat()
+        g.quats = torch.tensor([w, x, y, z], dtype=torch.float32).repeat(len(g.quats), 1)
+    with open_run(run, existing=True) as r, r.writing(r.splats):
+        shutil.rmtree(r.splats)
+        r.splats.mkdir()
+        g.write_ply(r.splats / "point_cloud.ply")
+
+    def middle(picture: np.ndarray) -> np.ndarray:
+        h, w = picture.shape[:2]
+        return picture[h * 2 // 5 : h * 3 // 5, w * 2 // 5 : w * 3 // 5].reshape(-1, 3).mean(0)
+
+    red = lambda p: middle(p)[0] > middle(p)[2] + 100  # noqa: E731
+    scene, errors, _ = open_report_view(browser, run, red)
+    assert red(scene), f"the middle of the view is {middle(scene).round()} (RGB), not the near red square"
+    assert errors == []

@@ -332,6 +332,9 @@ def test_a_reference_sharing_too_few_images_costs_the_metrics_not_the_run(demo_r
     assert summary["metrics"]["poses"] is None and summary["counts"]["images_registered"] == 16
     report = (run / "report.md").read_text()
     assert "No pose metrics against the reference: only 2 image names" in report and "ATE RMSE" not in report
+    assert summary["warnings"]["evaluation"] == [f"no pose metrics against the reference: {summary['evaluation']['skipped']}"]
+    assert "- evaluation: no pose metrics against the reference: only 2 image names" in report
     assert main([*args[:-3], "--reference", str(scene / "transforms.json"), "--quiet"]) == 0  # the whole reference again
     summary = json.loads((run / "summary.json").read_text())
     assert summary["evaluation"]["skipped"] is None and summary["metrics"]["poses"]["num_matched"] == 16
+    assert summary["warnings"]["evaluation"] == []

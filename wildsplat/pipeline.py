@@ -624,9 +624,10 @@ class _Recorder(logging.Handler):
 
 
 @contextmanager
-def recording_warnings(run: RunFolder, stage: str) -> Iterator[None]:
+def recording_warnings(run: RunFolder, stage: str, every_run: bool = False) -> Iterator[None]:
     """Keep the warnings logged while ``stage`` runs in ``summary.json`` (``warnings.<stage>``), for the
-    report; a stage that was reused keeps those of the run that made it."""
+    report; a stage that was reused keeps those of the run that made it. ``every_run``: a step that
+    runs every time (the evaluation), whose warnings are always those of this run."""
     recorder = _Recorder()
     logger = logging.getLogger("wildsplat")
     before = run.stamp(stage)
@@ -635,7 +636,7 @@ def recording_warnings(run: RunFolder, stage: str) -> Iterator[None]:
         yield
     finally:
         logger.removeHandler(recorder)
-    if run.stamp(stage) != before:
+    if every_run or run.stamp(stage) != before:
         run.update_summary(warnings={stage: recorder.messages})
 
 
@@ -685,12 +686,13 @@ def run_pipeline(
             with recording_warnings(run, "train"):
                 stage_train(run, cfg.train, cloud_stage, progress)
         if reference is not None:
-            try:
-                evaluate(run, ideal, reference)
-                run.update_summary(evaluation={"skipped": None})
-            except WildsplatError as exc:  # the reference was read at the start: what fails is the model's overlap with it
-                log.warning("no pose metrics against the reference: %s", exc)
-                run.update_summary(evaluation={"skipped": str(exc)}, metrics={"poses": None})
+            with recording_warnings(run, "evaluation", every_run=True):
+                try:
+                    evaluate(run, ideal, reference)
+                    run.update_summary(evaluation={"skipped": None})
+                except WildsplatError as exc:  # the reference was read at the start: what fails is the model's overlap
+                    log.warning("no pose metrics against the reference: %s", exc)
+                    run.update_summary(evaluation={"skipped": str(exc)}, metrics={"poses": None})
         write_run_report(run, ideal)
         return run.summary()
 

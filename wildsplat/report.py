@@ -267,9 +267,9 @@ def scene_section(root: Path) -> str:
     # A JSON string inside <script>: only "</" and "<!--" could end or confuse the script element.
     literal = json.dumps(page).replace("</", "<\\/").replace("<!--", "<\\!--")
     return (
-        "<h2>3D view</h2><p>The cameras with their photos and the clouds; drag to orbit, scroll to zoom. It opens"
-        " looking through the first camera. The trained splats are in <code>wildsplat view</code>: a page opened from"
-        " the disk cannot sort them.</p>"
+        "<h2>3D view</h2><p>The cameras with their photos, the clouds and the trained splats (the"
+        f" {REPORT_VIEW.max_splats:,} most opaque; <code>wildsplat view</code> shows every one); drag to orbit, scroll"
+        " to zoom. It opens looking through the first camera.</p>"
         "<button id='scene-open' type='button'>Open the 3D view</button>"
         "<iframe id='scene' title='3D view' hidden style='width:100%;height:600px;border:1px solid #ccc'></iframe>"
         f"<script>const SCENE = {literal};"

@@ -53,9 +53,7 @@ class ViewConfig:
     thumbnail: int = 256
     """Long side in pixels of the photo shown in each camera frustum and in the compare panel."""
     splats: bool = True
-    """Read and draw the trained splats. A page opened from the disk cannot run viser's sorting worker
-    (Chromium 156: the splats stay in file order, back showing through front), so the report's
-    view leaves them to ``wildsplat view``."""
+    """Read and draw the trained splats."""
 
     def __post_init__(self) -> None:
         check_range("port", self.port, 1, 65535)
@@ -64,8 +62,12 @@ class ViewConfig:
         check_range("thumbnail", self.thumbnail, 16)
 
 
-REPORT_VIEW = ViewConfig(max_points=100_000, thumbnail=128, splats=False)
-"""The report's 3D view: the cameras and the clouds, fewer points, so that a report stays small."""
+REPORT_VIEW = ViewConfig(max_points=100_000, max_splats=100_000, thumbnail=128)
+"""The report's 3D view: fewer points, splats and pixels, so that a report stays small and software
+WebGL draws it in seconds."""
+
+STATIC_WORKER = Path(__file__).with_name("static_worker.js")
+"""Script that lets viser's splat-sorting worker start in a page opened from the disk (why: in the file)."""
 
 
 @dataclass
@@ -411,9 +413,11 @@ def scene_html(root: Path, cfg: ViewConfig = ViewConfig()) -> str:
     server = _server("127.0.0.1", 0)
     try:
         add_scene(server, contents, cfg)
-        return str(server.scene.as_html())
+        page = str(server.scene.as_html())
     finally:
         stop(server)
+    head = page.index("<head>") + len("<head>")
+    return f"{page[:head]}<script>{STATIC_WORKER.read_text()}</script>{page[head:]}"
 
 
 def stop(server: viser.ViserServer) -> None:
