@@ -43,7 +43,7 @@ from wildsplat.runfolder import open_run
 from wildsplat.splat.config import PRESETS, TrainConfig
 from wildsplat.splat.mesh import MeshConfig, extract_mesh
 from wildsplat.splat.model import Gaussians
-from wildsplat.splat.render import project
+from wildsplat.splat.render import project_torch
 from wildsplat.splat.torch_raster import rasterize_torch
 from wildsplat.splat.train import (
     Trainer,
@@ -77,7 +77,7 @@ def torch_step(trainer: Trainer) -> None:
     """The same step with autograd through PyTorch projection and the PyTorch rasterizer."""
     p, view = trainer.params, trainer.train[0]
     sh = torch.cat([p["sh_dc"], p["sh_rest"]], 1)
-    proj = project(view.camera, p["means"], p["log_scales"], p["quats"], p["logit_opacities"], sh, 3)
+    proj = project_torch(view.camera, p["means"], p["log_scales"], p["quats"], p["logit_opacities"], sh, 3)
     image = rasterize_torch(proj, view.camera.width, view.camera.height, trainer.background)
     lam = trainer.cfg.lambda_dssim
     loss = (1 - lam) * (image - view.image).abs().mean() + lam * (1 - ssim_torch(image, view.image))

@@ -11,6 +11,17 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("WILDSPLAT_DATA", ROOT.parent / "shared" / "data"))
 
 
+SLOW_FIXTURES = {"demo_run", "solved", "orbit"}
+"""Module fixtures that make a whole run (the demo, an SfM, the demo's views checked): a test that
+uses one is slow however quick its own part."""
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 def dataset(name: str) -> Path:
     """A real dataset of ../shared/data, or a skip that says why."""
     path = DATA / name

@@ -89,6 +89,7 @@ def test_the_project_file_describes_the_shared_datasets() -> None:
     assert found["sceaux"].reference is None and len(found["fox"].image_names()) == 50  # K.txt is no image
 
 
+@pytest.mark.slow
 def test_bench_on_the_synthetic_scene_measures_and_resumes(scene_dir: Path, tmp_path: Path) -> None:
     before = _listing(scene_dir)
     [scene] = find_datasets([scene_dir], None)
@@ -117,6 +118,7 @@ def test_bench_on_the_synthetic_scene_measures_and_resumes(scene_dir: Path, tmp_
     assert _listing(scene_dir) == before  # the dataset is read, never written
 
 
+@pytest.mark.slow
 def test_a_run_out_of_time_is_a_row_and_the_bench_goes_on(scene_dir: Path, tmp_path: Path) -> None:
     [scene] = find_datasets([scene_dir], None)
     cfg = BenchConfig(views=(3, 5), methods=("colmap",), until="cameras", timeout=2.0, threads=1)

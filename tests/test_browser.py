@@ -79,6 +79,7 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+@pytest.mark.slow
 def test_the_viewer_opens_through_a_camera_draws_the_splats_and_flies_to_another(browser: Any, run: Path) -> None:
     import viser.transforms as vtf
 
@@ -138,6 +139,7 @@ def open_report_view(browser: Any, run: Path, until: Any) -> tuple[np.ndarray, l
     return scene, errors, requests
 
 
+@pytest.mark.slow
 def test_the_report_opens_offline_and_its_3d_view_draws(browser: Any, run: Path) -> None:
     # The cameras' photos and the splats on viser's white.
     scene, errors, requests = open_report_view(browser, run, lambda p: changed(p, WHITE) > 0.2)
@@ -147,6 +149,7 @@ def test_the_report_opens_offline_and_its_3d_view_draws(browser: Any, run: Path)
 
 
 @pytest.mark.parametrize("surfels", [False, True], ids=["3dgs", "2dgs"])
+@pytest.mark.slow
 def test_the_report_view_sorts_its_splats_so_the_nearer_ones_hide_the_farther(
     browser: Any, tmp_path: Path, surfels: bool
 ) -> None:

@@ -104,6 +104,7 @@ def test_models_the_check_cannot_judge_give_the_one_with_the_most_images(scene, 
     assert (out / "cameras" / "images.bin").exists() and not (out / "cameras-failed-check").exists()
 
 
+@pytest.mark.slow
 def test_a_pass_on_too_few_pairs_needs_another_method_to_agree(scene, scene_dir, tmp_path, fake_solvers, monkeypatch):
     """Sparse views (measured on 5 fox views: our SfM's 4 images once passed on 3 pairs, 41 degrees
     off): a pass that is not conclusive counts an image only where another method's model agrees.

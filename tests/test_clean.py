@@ -41,6 +41,7 @@ def test_sor_matches_brute_force_reference():
     assert not expected.all()
 
 
+@pytest.mark.slow
 def test_cleaning_with_true_masks_meets_the_targets(scene, masks):
     cloud, labels = _labelled(*noisy_dense_cloud(scene, 60_000, 30_000, floater_fraction=0.10, seed=2))
     result = clean_cloud(cloud, scene.reconstruction, masks, CleanConfig())

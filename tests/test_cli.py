@@ -20,6 +20,7 @@ def demo_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_demo_writes_a_usable_run_folder_and_report(demo_run):
     summary = json.loads((demo_run / "summary.json").read_text())
     html = (demo_run / "report.html").read_text()
@@ -74,6 +75,7 @@ def test_rerun_reuses_finished_stages(demo_run, caplog):
     assert (demo_run / "cameras" / "images.bin").stat().st_mtime_ns == before
 
 
+@pytest.mark.slow
 def test_a_changed_setting_redoes_its_stage_and_those_after_it_only(demo_run, caplog, capsys):
     splats = demo_run / "splats" / "point_cloud.ply"
     dense = (demo_run / "dense" / "points.ply").stat().st_mtime_ns
@@ -158,6 +160,7 @@ def test_unrelated_images_register_nothing_and_leave_no_output(tmp_path, capsys,
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_clean_starts_from_the_dense_cloud_and_counts_stages(demo_run, capsys, monkeypatch):
     from wildsplat import masks as masks_module
     from wildsplat.io.ply import read_cloud
@@ -202,6 +205,7 @@ def test_clean_starts_from_the_dense_cloud_and_counts_stages(demo_run, capsys, m
     assert json.loads((demo_run / "summary.json").read_text())["clean"]["counts"]["raw"] == raw
 
 
+@pytest.mark.slow
 def test_pointmap_cli_writes_a_run_and_reuses_it(scene_dir, tmp_path, caplog):
     """``wildsplat pointmap`` (stereo source) on four neighbouring synthetic views: cameras, the
     dense cloud cleaned, per-stage counts and times in summary.json, the stage reused on a rerun."""
@@ -265,6 +269,7 @@ def test_triangulate_cli_gives_points_at_the_given_poses(scene, scene_dir, tmp_p
     assert len(read_model(out / "cameras").points3D) == len(got.points3D)
 
 
+@pytest.mark.slow
 def test_hybrid_cli_merges_the_pointmap_cloud_and_falls_back_when_too_few_points_triangulate(scene_dir, tmp_path):
     """``wildsplat hybrid`` on four synthetic views: pointmap poses, points triangulated by both
     triangulators, stereo, the pointmap cloud merged; with an unreachable --min-points, the
@@ -317,6 +322,7 @@ def test_a_bench_row_carries_the_runs_figures(demo_run):
     assert "| all 16 | auto: own | 16/16 | pass |" in md and "no other method has an ATE" in md
 
 
+@pytest.mark.slow
 def test_a_reference_sharing_too_few_images_costs_the_metrics_not_the_run(demo_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(demo_run, run)

@@ -49,6 +49,7 @@ def test_source_views_are_neighbours_on_the_orbit(small):
         assert steps <= {1, 2} and 1 in steps  # 22.5 and 45 degrees along the orbit; never the far side
 
 
+@pytest.mark.slow
 def test_plane_sweep_on_true_cameras_reaches_the_true_surface(small, small_images):
     """Measured at 256x192: 135k points, their median distance to the surface 0.43% of the object's
     size near the object (93% within 2%), 0.86% over the whole scene (at 512x384: 0.21% and 0.43%;
@@ -70,6 +71,7 @@ def test_plane_sweep_on_true_cameras_reaches_the_true_surface(small, small_image
     assert all(0.3 < s["valid"] <= 1 and 0.2 < s["agreement"] <= 1 for s in result.images.values())
 
 
+@pytest.mark.slow
 def test_masks_restrict_the_depth_maps(small, small_images):
     _, rec = small
     folder, masks = small_images
@@ -105,6 +107,7 @@ def test_memory_estimate_refuses_before_starting(small, small_images):
         dense_cloud(rec, small_images[0], DenseConfig(max_memory_gb=0.001), progress=False)
 
 
+@pytest.mark.slow
 def test_dense_command_and_the_fallback_to_the_sparse_points(small, small_images, tmp_path, capsys, caplog):
     """``wildsplat dense`` on an exported run writes depth maps, the cloud and the report; a dense
     stage that fuses too few points says so and leaves the sparse points as the splats' start."""
@@ -134,6 +137,7 @@ def test_dense_command_and_the_fallback_to_the_sparse_points(small, small_images
     assert capsys.readouterr().err.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_sgbm_depth_maps_and_the_plane_sweep_for_what_they_miss(small, small_images, caplog):
     """The default: rectified-pair SGBM through the same fusion; at 256x192 seven images find no
     pair with enough verified matches and take the plane sweep (measured: 74k points, median

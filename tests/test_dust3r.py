@@ -44,6 +44,7 @@ def images(n: int = 2, h: int = 48, w: int = 64) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("layout", ["pth", "hf"])
+@pytest.mark.slow
 def test_official_layouts_load_with_every_key(tmp_path, layout):
     pytest.importorskip("safetensors")
     net = tiny_net()
@@ -59,6 +60,7 @@ def test_official_layouts_load_with_every_key(tmp_path, layout):
     assert (a[1] >= 1).all()  # confidences are 1 + exp(.)
 
 
+@pytest.mark.slow
 def test_wrong_architecture_and_corrupt_files_are_one_line_errors(tmp_path):
     save_pth(tiny_net(), tmp_path / "ok.pth")
     ckpt = torch.load(tmp_path / "ok.pth", weights_only=False)
@@ -132,6 +134,7 @@ def test_cached_two_direction_inference_equals_separate_forward_passes():
 
 
 @pytest.mark.parametrize("head", ["dpt", "linear"])
+@pytest.mark.slow
 def test_parity_with_the_reference_implementation(tmp_path, head):
     pytest.importorskip("mini_dust3r", reason="mini-dust3r (test-only oracle) is not installed")
     from mini_dust3r.model import AsymmetricCroCo3DStereo, load_model
@@ -155,6 +158,7 @@ def test_parity_with_the_reference_implementation(tmp_path, head):
     assert set(back.state_dict()) - set(ours.state_dict()) == {"mask_token"}
 
 
+@pytest.mark.slow
 def test_pipeline_runs_the_network_source_end_to_end(tmp_path):
     """The pipeline's DUSt3R branch on a tiny random network: cameras at the input size and a
     dense cloud from every image (the poses mean nothing with random weights), no refinement."""

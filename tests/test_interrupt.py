@@ -81,6 +81,7 @@ def uninterrupted(photos: Path, tmp_path_factory: pytest.TempPathFactory) -> Pat
 @pytest.mark.parametrize(
     ("marker", "finished"), [("read images", []), ("features", ["ingest"]), ("focal hypotheses", ["ingest"])]
 )
+@pytest.mark.slow
 def test_sfm_interrupted_anywhere_resumes_to_the_same_cameras(photos: Path, uninterrupted: Path, tmp_path: Path, marker: str,
                                                              finished: list[str]) -> None:  # fmt: skip
     out = tmp_path / "run"
@@ -105,6 +106,7 @@ def training_curve(run: Path) -> list[list[float]]:
     return json.loads((run / "summary.json").read_text())["train"]["curve"]
 
 
+@pytest.mark.slow
 def test_training_interrupted_inside_the_kernels_resumes_to_the_same_splats(tmp_path: Path) -> None:
     """SIGINT lands in the middle of the numba kernels of a step: the step finishes, a checkpoint
     is written, and ``--resume`` ends with the splats an uninterrupted run gives."""
@@ -128,6 +130,7 @@ def test_training_interrupted_inside_the_kernels_resumes_to_the_same_splats(tmp_
     assert training_curve(interrupted) == training_curve(whole) and len(training_curve(whole)) == 40  # every 10 iterations
 
 
+@pytest.mark.slow
 def test_run_interrupted_in_training_continues_from_its_checkpoint(photos: Path, tmp_path: Path) -> None:
     """The whole chain, Ctrl-C during its training, then the same command: every stage before is
     reused, the training resumes from its checkpoint and ends with the splats of an uninterrupted

@@ -17,6 +17,7 @@ def _iou(a, b):
     return (a & b).sum() / (a | b).sum()
 
 
+@pytest.mark.slow
 def test_masks_from_a_cloud_with_floor_wall_and_floaters_match_the_true_masks(scene, scene_dir):
     cloud, labels = noisy_dense_cloud(scene, 150_000, 75_000, floater_fraction=0.10, seed=3)
     auto = geometric_masks(scene.reconstruction, scene_dir / "images", cloud.xyz, progress=False)

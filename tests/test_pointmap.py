@@ -38,6 +38,7 @@ def small_scene() -> SyntheticScene:
     return SyntheticScene(SceneConfig(num_views=6, width=64, height=48, focal=52.5))
 
 
+@pytest.mark.slow
 def test_global_alignment_recovers_poses_and_focal(small_scene: SyntheticScene) -> None:
     pairs, images = synthetic_pointmaps(small_scene, make_pairs(6), noise=0.01)
     for p in pairs:  # image 0's top rows are never trusted: they must stay out of the cloud
@@ -70,6 +71,7 @@ def arc_views() -> tuple[SyntheticScene, list[np.ndarray]]:
     return scene, [scene.render(i)[0] for i in sorted(scene.reconstruction.images)]
 
 
+@pytest.mark.slow
 def test_stereo_source_gives_true_depths_in_the_first_camera(arc_views):
     scene, rgbs = arc_views
     src = StereoSource(StereoConfig(), focal_prior=scene.config.focal)
@@ -95,6 +97,7 @@ def test_stereo_source_gives_true_depths_in_the_first_camera(arc_views):
     assert src.predict(rgbs, [(0, 5), (5, 0)], progress=False) == [] and (0, 5) in src.dropped
 
 
+@pytest.mark.slow
 def test_pointmap_pipeline_with_stereo_recovers_the_cameras(arc_views):
     scene, rgbs = arc_views
     rec = scene.reconstruction
@@ -124,6 +127,7 @@ def _true_poses(scene: SyntheticScene) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([im.R for im in ims]), np.stack([im.tvec for im in ims])
 
 
+@pytest.mark.slow
 def test_stereo_along_given_poses_and_refined_poses(arc_views):
     """Stereo along given poses gives true depths; the bundle adjustment pulls a camera started
     20 degrees and a fifth of the trajectory off back onto the truth (plain adjustment from that
@@ -157,6 +161,7 @@ def test_stereo_along_given_poses_and_refined_poses(arc_views):
     assert refined.stats["reprojection_px_median"] < 0.5
 
 
+@pytest.mark.slow
 def test_stereo_focal_search_calibrates_the_camera(arc_views):
     scene, rgbs = arc_views
     src = StereoSource(StereoConfig(threads=2))
@@ -165,6 +170,7 @@ def test_stereo_focal_search_calibrates_the_camera(arc_views):
     assert src.focal == pytest.approx(scene.config.focal, rel=0.02)
 
 
+@pytest.mark.slow
 def test_stereo_pipeline_poses_ten_sparse_dtu_views():
     """The issue's target: 10 evenly spaced dtu24 views, every one posed, ATE < 3% of the
     trajectory diameter, at least 200k dense points (measured 10/10, 0.52%, 690k points)."""
@@ -202,6 +208,7 @@ def test_images_posed_only_by_the_refinement_are_carried_into_the_aligned_frame(
     assert np.allclose(Rc, R[-1], atol=1e-9) and np.allclose(tc, t[-1], atol=1e-9)
 
 
+@pytest.mark.slow
 def test_graph_by_matches_picks_the_overlapping_views(arc_views):
     """Shuffled views of an arc: each image's best-matched partners are its arc neighbours, and
     the spanning tree joins a weakly matched image that no one ranks first."""

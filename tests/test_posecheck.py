@@ -41,6 +41,7 @@ def _turned(truth, views):
     return wrong
 
 
+@pytest.mark.slow
 def test_the_true_cameras_pass_and_views_turned_by_20_degrees_are_found(orbit):
     truth, synthetic_photos = orbit
     good = check_poses(truth, synthetic_photos)
@@ -95,6 +96,7 @@ def test_models_agree_image_by_image_in_any_world_frame_and_the_photos_settle_th
     assert compare_models(truth, one, "one image", synthetic_photos) is None
 
 
+@pytest.mark.slow
 def test_our_wrong_model_of_8_views_passes_thin_and_the_photos_side_with_the_truth(tmp_path):
     """8 synthetic views, 45 degrees apart: our SfM places views 4-6 111-122 degrees off (43.9%
     ATE) and its model passes the check on 5 pairs, not conclusively; against the true model
@@ -137,6 +139,7 @@ def _solved(name: str, images: str, method: str, tmp_path):
     return work, names, solved.reconstruction
 
 
+@pytest.mark.slow
 def test_fox_colmap_global_models_are_judged_right_and_ours_passes(tmp_path):
     """COLMAP's global mapper on fox is a coin flip: of 20 runs measured, 11 posed all 50 frames at
     0.15-0.28% ATE, the others at 7-39% of the trajectory diameter, with a reprojection error of
@@ -159,6 +162,7 @@ def test_fox_colmap_global_models_are_judged_right_and_ours_passes(tmp_path):
 
 
 @pytest.mark.parametrize(("name", "images"), [("sceaux", "images"), ("dtu24", "image")])
+@pytest.mark.slow
 def test_our_models_pass(name, images, tmp_path):
     work, names, ours = _solved(name, images, "own", tmp_path)
     verdict = check_poses(ours, match_photos(work, names, progress=False))

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from wildsplat.geometry import rotation_about_axis
-from wildsplat.splat.render import Camera, project, rasterize, render, sh_basis
+from wildsplat.splat.render import RenderCamera, project_torch, rasterize, render, sh_basis
 from wildsplat.splat.torch_raster import rasterize_torch
 
 
@@ -23,13 +23,15 @@ def tiny_scene(n: int = 60, seed: int = 0, dtype: torch.dtype = torch.float64) -
     }
 
 
-def camera(dtype: torch.dtype = torch.float64, width: int = 40, height: int = 30) -> Camera:
-    return Camera(torch.eye(3, dtype=dtype), torch.zeros(3, dtype=dtype), 30.0, 30.0, 20.0, 15.0, width, height)
+def camera(dtype: torch.dtype = torch.float64, width: int = 40, height: int = 30) -> RenderCamera:
+    return RenderCamera(torch.eye(3, dtype=dtype), torch.zeros(3, dtype=dtype), 30.0, 30.0, 20.0, 15.0, width, height)
 
 
-def render_both(params: dict[str, torch.Tensor], cam: Camera, degree: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+def render_both(params: dict[str, torch.Tensor], cam: RenderCamera, degree: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
     bg = torch.tensor([0.2, 0.3, 0.4], dtype=params["means"].dtype)
-    p = project(cam, params["means"], params["log_scales"], params["quats"], params["logit_opacities"], params["sh"], degree)
+    p = project_torch(
+        cam, params["means"], params["log_scales"], params["quats"], params["logit_opacities"], params["sh"], degree
+    )
     ours, _ = rasterize(p, cam.width, cam.height, bg)
     ref = rasterize_torch(p, cam.width, cam.height, bg)
     return ours, ref
@@ -82,7 +84,7 @@ def test_fused_projection_matches_autograd(degree: int) -> None:
         if fused:
             img, _ = render(cam, *args, bg)
         else:
-            img = rasterize_torch(project(cam, *args), cam.width, cam.height, bg)
+            img = rasterize_torch(project_torch(cam, *args), cam.width, cam.height, bg)
         (img * weights).sum().backward()
         images.append(img.detach())
         grads.append({k: v.grad for k, v in params.items()})

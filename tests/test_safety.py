@@ -69,6 +69,7 @@ def run_dir(solved: Path, tmp_path: Path) -> Path:
 
 
 @pytest.mark.parametrize("layout", ["images", "input"])
+@pytest.mark.slow
 def test_the_readme_layouts_never_touch_the_photos(scene_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                                    layout: str) -> None:  # fmt: skip
     """``run scene/images -o scene`` (COLMAP / 3DGS) and ``run scene/input -o scene`` (3DGS
@@ -90,6 +91,7 @@ def test_the_readme_layouts_never_touch_the_photos(scene_dir: Path, tmp_path: Pa
     assert (scene / "wildsplat" / "sparse" / "0" / "images.bin").exists()
 
 
+@pytest.mark.slow
 def test_existing_folders_with_user_files_are_refused(photos: Path, run_dir: Path, tmp_path: Path,
                                                       capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
     mine = tmp_path / "mine"
@@ -140,6 +142,7 @@ def test_a_mask_folder_inside_the_run_folder_is_never_written(
     assert checksums(masks) == before
 
 
+@pytest.mark.slow
 def test_another_input_needs_force(scene_dir: Path, run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = run_dir
     others = tmp_path / "others"
@@ -177,6 +180,7 @@ def test_a_live_lock_refuses_and_a_stale_one_is_taken_over(photos: Path, run_dir
     assert not (out / ".wildsplat.lock").exists()
 
 
+@pytest.mark.slow
 def test_a_changed_ingest_parameter_redoes_every_later_stage(
     photos: Path, run_dir: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -329,6 +333,7 @@ def test_eval_of_a_plain_colmap_folder_writes_nothing(solved: Path, tmp_path: Pa
     assert checksums(tmp_path / "user") == before
 
 
+@pytest.mark.slow
 def test_few_registered_images_give_a_hint(scene_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                            caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
     """2 of 7 nle_tower photos registered and the run said nothing."""

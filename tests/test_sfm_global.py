@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 from conftest import dataset
 from scipy.spatial.transform import Rotation
 
@@ -84,6 +85,7 @@ def test_positions_from_track_rays_match_the_true_centres() -> None:
                             GlobalMapperConfig(min_track_angle=361.0)) is None  # fmt: skip
 
 
+@pytest.mark.slow
 def test_global_engine_on_the_synthetic_scene(tmp_path: Path, scene_dir: Path) -> None:
     """Ten views, no EXIF focal (adjusted once per focal hypothesis): averaging, positioning and
     adjustment through the CLI."""
@@ -99,6 +101,7 @@ def test_global_engine_on_the_synthetic_scene(tmp_path: Path, scene_dir: Path) -
     assert abs(next(iter(rec.cameras.values())).focal[0] / 420.0 - 1) < 0.02
 
 
+@pytest.mark.slow
 def test_global_engine_on_every_dtu24_view(tmp_path: Path) -> None:
     image_dir = dataset("dtu24") / "image"
     out = tmp_path / "run"
@@ -109,6 +112,7 @@ def test_global_engine_on_every_dtu24_view(tmp_path: Path) -> None:
     assert metrics.ate_rmse_pct < 0.3  # measured 0.123% (our incremental SfM: 0.105-0.114%)
 
 
+@pytest.mark.slow
 def test_focal_search_by_rotation_cycles_on_the_synthetic_scene(scene_dir: Path) -> None:
     """The path of sets too large for one adjustment per focal, forced on ten views."""
     names = sorted_image_names(scene_dir / "images")
@@ -141,6 +145,7 @@ def test_focal_hypotheses_rank_plausible_cameras_then_agreement_before_points() 
     assert _best_hypothesis(models, features, camera_of, MapperConfig(max_corner_distortion=1.0)) == 4
 
 
+@pytest.mark.slow
 def test_global_engine_on_five_dtu24_views(tmp_path: Path) -> None:
     """5 evenly spaced views: the starts that converge to one model beat a 5-image model 11% off."""
     image_dir = dataset("dtu24") / "image"

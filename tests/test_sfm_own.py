@@ -79,6 +79,7 @@ def test_focal_from_fundamental_matrices() -> None:
     assert est is not None and abs(est / f - 1) < 0.01
 
 
+@pytest.mark.slow
 def test_synthetic_scene_recovers_true_cameras(scene_dir: Path) -> None:
     """Ten views of the synthetic scene, where COLMAP registers 4 (bench_foundation.py)."""
     names = sorted_image_names(scene_dir / "images")
@@ -94,6 +95,7 @@ def test_synthetic_scene_recovers_true_cameras(scene_dir: Path) -> None:
     assert errors.mean() < 1.0 and errors.max() <= 4.0 + 1e-6
 
 
+@pytest.mark.slow
 def test_photos_turned_sideways_share_their_cameras_focal(tmp_path: Path, scene_dir: Path) -> None:
     """Three of the ten views turned by 90 degrees, as a phone held sideways takes them: one
     camera for both orientations, exported as two of the same focal and distortion."""
@@ -122,6 +124,7 @@ def test_photos_turned_sideways_share_their_cameras_focal(tmp_path: Path, scene_
     assert abs(upright.focal[0] / 420.0 - 1) < 0.02
 
 
+@pytest.mark.slow
 def test_photos_of_two_lenses_get_a_camera_each_from_their_exif(tmp_path: Path) -> None:
     """Sixteen photos of one size round the synthetic scene, every other one through a longer lens
     (a phone's wide and tele cameras), each with its EXIF 35 mm focal: one camera per lens, each
@@ -152,6 +155,7 @@ def test_photos_of_two_lenses_get_a_camera_each_from_their_exif(tmp_path: Path) 
     assert json.loads((out / "summary.json").read_text())["cameras"]["focal_source"] == ["exif", "exif"]
 
 
+@pytest.mark.slow
 def test_features_from_larger_copies_are_scaled_to_the_working_images(tmp_path: Path) -> None:
     """Photos of the synthetic scene at 1024 px (EXIF 28 mm), worked on at 512 px, SIFT features
     from 1024 px copies: the cameras come out in working pixels at the true poses and focal."""
@@ -179,6 +183,7 @@ def test_features_from_larger_copies_are_scaled_to_the_working_images(tmp_path: 
     assert rec.reprojection_errors().mean() < 0.5
 
 
+@pytest.mark.slow
 def test_with_masks_features_are_detected_again_in_larger_copies_when_too_few_images_register(tmp_path: Path) -> None:
     """The synthetic scene's 16 photos at 512 px, worked on at 160 px with their masks given: the
     ingest writes copies at twice the working size, our SfM detects in the working images first
@@ -296,6 +301,7 @@ def test_each_unregistered_image_gets_the_reason_it_is_not_in_the_model() -> Non
     assert reasons(10)["img_6.png"].startswith("it sees 10 of the model's points, fewer than the 25 a pose needs")
 
 
+@pytest.mark.slow
 def test_sparse_dtu_views_register_where_colmap_registers_none() -> None:
     image_dir = dataset("dtu24") / "image"
     names = sorted_image_names(image_dir)
@@ -307,6 +313,7 @@ def test_sparse_dtu_views_register_where_colmap_registers_none() -> None:
     assert metrics.ate_rmse_pct < 2.0  # the issue's target; measured 0.2-0.4%
 
 
+@pytest.mark.slow
 def test_asift_images_that_fail_the_pose_check_lose_to_sifts(tmp_path: Path) -> None:
     """5 evenly spaced fox frames: SIFT registers 4, ASIFT all 5 in a model 26% off that the pose
     check fails; more images must not win then."""
@@ -334,6 +341,7 @@ def _write(folder: Path, images: list[np.ndarray]) -> Path:
     return folder
 
 
+@pytest.mark.slow
 def test_identical_images_are_reported_not_reconstructed(tmp_path: Path, scene_dir: Path) -> None:
     img = cv2.imread(str(scene_dir / "images" / "view_000.png"))
     folder = _write(tmp_path / "same", [img, img.copy(), img.copy()])
@@ -341,6 +349,7 @@ def test_identical_images_are_reported_not_reconstructed(tmp_path: Path, scene_d
         run_own(folder, sorted_image_names(folder), OwnSfmConfig(num_threads=1), progress=False)
 
 
+@pytest.mark.slow
 def test_cli_partial_registration_names_the_rest_and_succeeds(tmp_path: Path) -> None:
     scene = tmp_path / "scene"
     write_scene(scene, SceneConfig(num_views=16), progress=False)  # 16 views: close enough for plain SIFT
@@ -357,6 +366,7 @@ def test_cli_partial_registration_names_the_rest_and_succeeds(tmp_path: Path) ->
     assert (out / "sparse" / "0" / "images.bin").exists()
 
 
+@pytest.mark.slow
 def test_pure_rotation_is_reported_not_reconstructed(tmp_path: Path) -> None:
     scene = SyntheticScene(SceneConfig(num_views=1))
     base = scene.reconstruction.images[1]

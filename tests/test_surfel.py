@@ -12,7 +12,7 @@ from surfel_reference import rasterize_surfels_torch
 from test_rasterize import camera, tiny_scene
 
 from wildsplat.geometry import rotation_about_axis
-from wildsplat.splat.render import Camera, RenderInfo
+from wildsplat.splat.render import RenderCamera, RenderInfo
 from wildsplat.splat.surfel import depth_to_normal, project_surfels, rasterize_surfels, render_surfels
 
 
@@ -22,7 +22,7 @@ def surfel_scene(seed: int = 0, n: int = 150) -> dict[str, torch.Tensor]:
     return s
 
 
-def both(params: dict[str, torch.Tensor], cam: Camera) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
+def both(params: dict[str, torch.Tensor], cam: RenderCamera) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
     bg = torch.tensor([0.2, 0.3, 0.4], dtype=params["means"].dtype)
     p = project_surfels(cam, params["means"], params["log_scales"], params["quats"], params["logit_opacities"],
                         params["sh"], 3)  # fmt: skip
@@ -30,6 +30,7 @@ def both(params: dict[str, torch.Tensor], cam: Camera) -> tuple[tuple[torch.Tens
     return (maps, alpha), rasterize_surfels_torch(p, cam.width, cam.height, bg)
 
 
+@pytest.mark.slow
 def test_forward_matches_reference() -> None:
     (maps, alpha), (ref_maps, ref_alpha) = both(surfel_scene(), camera())
     assert maps.shape == (30, 40, 9)
@@ -39,6 +40,7 @@ def test_forward_matches_reference() -> None:
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.slow
 def test_gradients_match_autograd_reference(seed: int) -> None:
     cam = camera()
     g = torch.Generator().manual_seed(seed + 10)
@@ -57,6 +59,7 @@ def test_gradients_match_autograd_reference(seed: int) -> None:
         assert rel < 1e-4, (name, float(rel))
 
 
+@pytest.mark.slow
 def test_a_plane_renders_its_depth_and_normal() -> None:
     """Small surfels tiling the plane z = 4 + 0.25 x, seen head on: the expected and median
     depth are the plane's, the rendered normal and the depth map's normal are its normal, and
@@ -87,6 +90,7 @@ def test_a_plane_renders_its_depth_and_normal() -> None:
     assert float(out.distortion[inner].max()) < 1e-5
 
 
+@pytest.mark.slow
 def test_screen_gradient_is_reported_for_densification() -> None:
     params = {k: v.clone().float().requires_grad_(True) for k, v in surfel_scene().items()}
     info = RenderInfo()

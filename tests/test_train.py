@@ -23,9 +23,9 @@ from wildsplat.runfolder import open_run
 from wildsplat.splat.config import TrainConfig, resolve_config
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import Gaussians
-from wildsplat.splat.render import Camera
+from wildsplat.splat.render import RenderCamera
 from wildsplat.splat.surfel import render_surfels
-from wildsplat.splat.train import Trainer, View, load_views, resolve_device, schedule, train
+from wildsplat.splat.train import Trainer, View, load_views, resolve_device, schedule, ssim_torch, train
 from wildsplat.synthetic import SceneConfig, write_training_run
 
 SMALL = SceneConfig(num_views=9, width=128, height=96, focal=105.0)
@@ -38,6 +38,7 @@ def small_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_training_raises_held_out_psnr(small_run: Path) -> None:
     cfg = TrainConfig(iterations=300, init_gaussians=8_000, max_gaussians=30_000, sh_degree=1, evaluations=0, threads=1)
     views = load_views(small_run, 0)
@@ -68,6 +69,7 @@ def test_ply_has_the_3dgs_layout_and_round_trips(tmp_path: Path) -> None:
     assert np.allclose(read_vertices(tmp_path / "p.ply")["f_rest_1"], g.sh_rest[:, 1, 0].numpy())
 
 
+@pytest.mark.slow
 def test_resume_continues_the_checkpoint_with_its_own_settings(small_run: Path, tmp_path: Path) -> None:
     cfg = TrainConfig(iterations=20, init_gaussians=3_000, sh_degree=0, evaluations=0, threads=1)
     train(small_run, cfg, progress=False)
@@ -112,6 +114,7 @@ def test_a_preset_sets_defaults_that_options_override(small_run: Path) -> None:
     )
 
 
+@pytest.mark.slow
 def test_cli_trains_and_reports(small_run: Path) -> None:
     assert main(["train", str(small_run), "--iterations", "30", "--init-gaussians", "3000", "--sh-degree", "0", "--quiet"]) == 0
     summary = json.loads((small_run / "summary.json").read_text())
@@ -131,6 +134,26 @@ def test_schedule_scales_with_the_run_length() -> None:
     assert events(TrainConfig(iterations=3_000, opacity_reset_every=0))[1] == []
 
 
+def test_the_ssim_loss_is_the_gaussian_window_ssim_with_zero_padding() -> None:
+    from scipy import ndimage
+
+    rng = np.random.default_rng(3)
+    ref = rng.uniform(0, 1, (40, 56, 3))
+    img = np.clip(ref + rng.normal(0, 0.1, ref.shape), 0, 1)
+
+    def blur(a: np.ndarray) -> np.ndarray:  # 3DGS's window, zero outside the image
+        return ndimage.gaussian_filter(a, 1.5, truncate=5 / 1.5, mode="constant")
+
+    values = []
+    for ch in range(3):
+        a, b = img[..., ch], ref[..., ch]
+        mu_a, mu_b = blur(a), blur(b)
+        cov, var_a, var_b = blur(a * b) - mu_a * mu_b, blur(a * a) - mu_a**2, blur(b * b) - mu_b**2
+        values.append(((2 * mu_a * mu_b + 1e-4) * (2 * cov + 9e-4)) / ((mu_a**2 + mu_b**2 + 1e-4) * (var_a + var_b + 9e-4)))
+    expected = float(np.mean(values))
+    assert abs(float(ssim_torch(torch.tensor(img), torch.tensor(ref))) - expected) < 1e-9 and 0.5 < expected < 0.99
+
+
 def densify_trainer(max_gaussians: int = 1_000) -> Trainer:
     """A trainer over ten Gaussians set up for one densification (extent 1, so "small" is a largest
     scale <= 0.01): 0-3 hot and small (cloned), 4-6 hot and large (split; 5 the hottest of all), 7 hot,
@@ -147,7 +170,7 @@ def densify_trainer(max_gaussians: int = 1_000) -> Trainer:
         torch.zeros((n, 1, 3)),
         torch.zeros((n, 0, 3)),
     )
-    camera = Camera(torch.eye(3), torch.zeros(3), 10.0, 10.0, 4.0, 4.0, 8, 8)
+    camera = RenderCamera(torch.eye(3), torch.zeros(3), 10.0, 10.0, 4.0, 4.0, 8, 8)
     views = [View("v", camera, torch.zeros((8, 8, 3)))]
     trainer = Trainer(views, g, TrainConfig(test_every=0, device="cpu", sh_degree=0, max_gaussians=max_gaussians), 1.0)
     trainer.grad_accum = torch.tensor([1, 2, 3, 4, 5, 8, 6, 7, 0.01, 0.01]) * 1e-3  # row 5 the hottest
@@ -201,6 +224,7 @@ def copy_run(run: Path, dest: Path) -> Path:
     return dest
 
 
+@pytest.mark.slow
 def test_2dgs_training_raises_held_out_psnr_and_writes_the_2dgs_layout(small_run: Path, tmp_path: Path) -> None:
     run = copy_run(small_run, tmp_path / "run")
     cfg = TrainConfig(model="2dgs", iterations=300, init_gaussians=8_000, max_gaussians=30_000, sh_degree=1, evaluations=0,
@@ -224,6 +248,7 @@ def test_2dgs_training_raises_held_out_psnr_and_writes_the_2dgs_layout(small_run
         train(run, replace(cfg, model="3dgs", iterations=310), resume=True, progress=False)
 
 
+@pytest.mark.slow
 def test_tsdf_mesh_of_a_rendered_plane_lies_on_the_plane() -> None:
     """Surfels tiling the plane z = 4 + 0.25 x, fused from three cameras: every mesh vertex lies
     on the plane to within a voxel (a half-pixel slip in the intrinsics would show up here)."""
@@ -236,13 +261,13 @@ def test_tsdf_mesh_of_a_rendered_plane_lies_on_the_plane() -> None:
     quats = torch.tensor(np.tile([np.cos(-angle / 2), 0, np.sin(-angle / 2), 0], (n, 1)), dtype=torch.float32)
     params = (means, torch.full((n, 2), float(np.log(0.12))), quats, torch.full((n, 1), 4.0), torch.zeros(n, 1, 3))
 
-    def rgbd(cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    def rgbd(cam: RenderCamera) -> tuple[np.ndarray, np.ndarray]:
         out = render_surfels(cam, *params, 0, torch.zeros(3))
         return np.full((cam.height, cam.width, 3), 128, np.uint8), out.median_depth.numpy()
 
     cams = []
     for shift in (-0.3, 0.0, 0.3):
-        cams.append(Camera(torch.eye(3), torch.tensor([shift, 0.0, 0.0]), 60.0, 60.0, 40.0, 30.0, 80, 60))
+        cams.append(RenderCamera(torch.eye(3), torch.tensor([shift, 0.0, 0.0]), 60.0, 60.0, 40.0, 30.0, 80, 60))
     mesh = extract_mesh(rgbd, cams, extent=5.0, cfg=MeshConfig(voxels=1000), progress=False)
     assert len(mesh.faces) > 1000
     v = mesh.vertices.astype(np.float64)
@@ -251,6 +276,7 @@ def test_tsdf_mesh_of_a_rendered_plane_lies_on_the_plane() -> None:
     assert v[:, 0].max() - v[:, 0].min() > 4  # the mesh covers the view, not a sliver
 
 
+@pytest.mark.slow
 def test_cli_trains_2dgs_with_a_mesh_and_refuses_a_3dgs_mesh(small_run: Path, tmp_path: Path,
                                                             capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
     open3d_or_skip()

@@ -126,6 +126,7 @@ def test_read_poses_scales_a_full_size_model_to_the_working_images(scene: Synthe
         read_poses(tmp_path / "squashed", scene_dir / "images", names)
 
 
+@pytest.mark.slow
 def test_icp_recovers_a_similarity_between_two_copies_of_a_surface(scene: SyntheticScene) -> None:
     open3d_or_skip()
     xyz = scene.sample_surface(40_000).astype(np.float32)
@@ -164,6 +165,7 @@ def test_hybrid_falls_back_to_the_pointmap_cloud_and_says_why(scene: SyntheticSc
         hybrid_cloud(rec, scene_dir / "images", None, cfg, progress=False)
 
 
+@pytest.mark.slow
 def test_hybrid_at_poses_a_degree_off_falls_back_because_the_stereo_disagrees(scene: SyntheticScene, scene_dir: Path):
     """Each pose turned by a degree: points still triangulate (12 px threshold), but the stereo's
     views, which must agree within a pixel, no longer do: the pointmap cloud is kept alone."""

@@ -428,7 +428,7 @@ def fuse(
     return DenseCloud(xyz.astype(np.float32), rgb, score.astype(np.float32), nrm.astype(np.float32), views), agreement
 
 
-def estimate_memory(rec: Reconstruction, cfg: DenseConfig) -> float:
+def estimate_dense_memory(rec: Reconstruction, cfg: DenseConfig) -> float:
     """Peak memory estimate in GB: every image in colour, grey and depth, the fusion's per-pixel
     arrays of one image, and each running depth map's working arrays."""
     pixels = [rec.cameras[im.camera_id].width * rec.cameras[im.camera_id].height for im in rec.images.values()]
@@ -446,7 +446,7 @@ def dense_cloud(rec: Reconstruction, image_dir: Path, cfg: DenseConfig = DenseCo
     t0 = time.perf_counter()
     if any(c.has_distortion for c in rec.cameras.values()):
         raise WildsplatError("dense stereo needs undistorted cameras: give it the exported model (sparse/0)")
-    need = estimate_memory(rec, cfg)
+    need = estimate_dense_memory(rec, cfg)
     if need > cfg.max_memory_gb:
         raise WildsplatError(f"dense stereo of {len(rec.images)} images would need about {need:.1f} GB "
                              f"(at most {cfg.max_memory_gb:g}): use fewer threads or smaller images")  # fmt: skip

@@ -101,7 +101,7 @@ def parse_graph(spec: str, n: int) -> list[tuple[int, int]]:
     return make_pairs(n, kind, k=arg or 3)
 
 
-def estimate_memory(num_pairs: int, source_hw: tuple[int, int], align_hw: tuple[int, int]) -> float:
+def estimate_pointmap_memory(num_pairs: int, source_hw: tuple[int, int], align_hw: tuple[int, int]) -> float:
     """Bytes: the full-resolution pointmaps and confidences of every pair (float32, both images)
     plus the alignment's tensors (about 12 float32 values per pair pixel: points, weights, the
     gathered world points, the mapped points and their gradients)."""
@@ -253,7 +253,7 @@ def run_pointmaps(
     scale, (x0, y0), (sh, sw) = frame.scale, frame.corner, frame.size
     factor = max(1, math.ceil(max(sh, sw) / cfg.align_size))
     ah, aw = len(range(factor // 2, sh, factor)), len(range(factor // 2, sw, factor))
-    need = estimate_memory(len(pairs), (sh, sw), (ah, aw))
+    need = estimate_pointmap_memory(len(pairs), (sh, sw), (ah, aw))
     if need > cfg.max_memory_gb * 2**30:
         raise WildsplatError(
             f"{len(pairs)} pairs would need about {need / 2**30:.1f} GB (limit {cfg.max_memory_gb:g} GB): "

@@ -19,7 +19,7 @@ from wildsplat.errors import WildsplatError
 from wildsplat.splat.project import LOW_PASS, NEAR
 
 if TYPE_CHECKING:
-    from wildsplat.splat.render import Camera, RenderInfo
+    from wildsplat.splat.render import RenderCamera, RenderInfo
     from wildsplat.splat.surfel import SurfelRender
 
 
@@ -42,7 +42,7 @@ def available() -> bool:
     return True
 
 
-def _view(cam: Camera, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+def _view(cam: RenderCamera, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     viewmat = torch.eye(4, device=device)
     viewmat[:3, :3], viewmat[:3, 3] = cam.R.to(device), cam.t.to(device)
     K = torch.tensor([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]], device=device)
@@ -61,7 +61,7 @@ def _track(info: RenderInfo, meta: dict[str, Any], means2d: torch.Tensor) -> Non
 
 
 def render_gsplat(
-    cam: Camera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
+    cam: RenderCamera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
     sh: torch.Tensor, sh_degree: int, background: torch.Tensor, info: RenderInfo,
 ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     viewmats, Ks = _view(cam, means.device)
@@ -75,7 +75,7 @@ def render_gsplat(
 
 
 def render_surfels_gsplat(
-    cam: Camera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
+    cam: RenderCamera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
     sh: torch.Tensor, sh_degree: int, background: torch.Tensor, info: RenderInfo,
 ) -> SurfelRender:  # fmt: skip
     from wildsplat.splat.surfel import SurfelRender

@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from wildsplat.errors import WildsplatError
 from wildsplat.io.ply import write_vertices
-from wildsplat.splat.render import Camera
+from wildsplat.splat.render import RenderCamera
 
 
 @dataclass(frozen=True)
@@ -68,9 +68,12 @@ def open3d(purpose: str = "mesh extraction") -> Any:
 
 
 def extract_mesh(
-    render: Callable[[Camera], tuple[NDArray[np.uint8], NDArray[np.float32]]], cameras: Sequence[Camera], extent: float,
-    cfg: MeshConfig = MeshConfig(), progress: bool = True,
-) -> Mesh:  # fmt: skip
+    render: Callable[[RenderCamera], tuple[NDArray[np.uint8], NDArray[np.float32]]],
+    cameras: Sequence[RenderCamera],
+    extent: float,
+    cfg: MeshConfig = MeshConfig(),
+    progress: bool = True,
+) -> Mesh:
     """Fuse ``render(camera) -> (rgb, depth)`` (depth 0: none) over ``cameras`` into a mesh."""
     o3d = open3d()
     depth_range = cfg.depth_range or 2.0 * extent

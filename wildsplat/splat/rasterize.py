@@ -119,6 +119,14 @@ def _footprint(means2d, conics, opacity, g, x_lo, x_hi, y_lo, y_hi):  # type: ig
     return x0, x1, y0, y1
 
 
+@numba.njit(cache=True, inline="always")
+def power_floor(opacity):  # type: ignore[no-untyped-def]
+    """A Gaussian exponent below which ``opacity * exp(power)`` is surely under 1/255, so the pixel
+    is skipped without its ``exp`` (a fifth of a footprint's box lies outside its ellipse). The
+    margin keeps the exact test, after the ``exp``, the one that decides at the border."""
+    return np.log(ALPHA_MIN / max(opacity, ALPHA_MIN)) - 1e-4
+
+
 @numba.njit(parallel=True, cache=True, fastmath=True)
 def _forward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opacities, background):  # type: ignore[no-untyped-def]
     image = np.zeros((height, width, 3), np.float32)
@@ -138,6 +146,7 @@ def _forward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opaci
             g = ids[k]
             op = opacities[g]
             x0, x1, y0, y1 = _footprint(means2d, conics, op, g, X0, X1, Y0, Y1)
+            floor = power_floor(op)
             for py in range(y0, y1 + 1):
                 for px in range(x0, x1 + 1):
                     i = (py - Y0) * TILE + (px - X0)
@@ -145,7 +154,7 @@ def _forward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opaci
                         continue
                     dx, dy = means2d[g, 0] - (px + 0.5), means2d[g, 1] - (py + 0.5)
                     power = -0.5 * (conics[g, 0] * dx * dx + conics[g, 2] * dy * dy) - conics[g, 1] * dx * dy
-                    if power > 0.0:
+                    if power > 0.0 or power < floor:
                         continue
                     alpha = min(ALPHA_MAX, op * np.exp(power))
                     if alpha < ALPHA_MIN:
@@ -202,6 +211,7 @@ def _backward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opac
             g = ids[k]
             op = opacities[g]
             x0, x1, y0, y1 = _footprint(means2d, conics, op, g, X0, X1, Y0, Y1)
+            floor = power_floor(op)
             gm0 = gm1 = gc0 = gc1 = gc2 = gr = gg = gb = go = 0.0
             for py in range(y0, y1 + 1):
                 for px in range(x0, x1 + 1):
@@ -210,7 +220,7 @@ def _backward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opac
                         continue
                     dx, dy = means2d[g, 0] - (px + 0.5), means2d[g, 1] - (py + 0.5)
                     power = -0.5 * (conics[g, 0] * dx * dx + conics[g, 2] * dy * dy) - conics[g, 1] * dx * dy
-                    if power > 0.0:
+                    if power > 0.0 or power < floor:
                         continue
                     G = np.exp(power)
                     raw = op * G

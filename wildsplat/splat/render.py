@@ -1,7 +1,7 @@
 """Rendering of Gaussian splats as PyTorch autograd functions over the compiled CPU kernels.
 
 ``render`` (training): projection (``project.py``) and compositing (``rasterize.py``) both in
-numba kernels with hand-written backward passes. ``project`` is the same projection in PyTorch
+numba kernels with hand-written backward passes. ``project_torch`` is the same projection in PyTorch
 ops, differentiated by autograd; with ``rasterize`` (the compiled rasterizer over its output) or
 ``torch_raster.rasterize_torch`` it is the reference the kernels are tested against. The split
 into a per-Gaussian and a per-pixel stage follows gsplat, which ``render`` calls on CUDA tensors.
@@ -21,7 +21,7 @@ from wildsplat.splat.rasterize import Binning, rasterize_backward, rasterize_for
 
 
 @dataclass
-class Camera:
+class RenderCamera:
     """A pinhole camera for rendering: world-to-camera ``R``, ``t``; COLMAP pixel convention."""
 
     R: torch.Tensor
@@ -84,8 +84,8 @@ class Projected:
     """Integer pixel radius (3 sigma); 0 for culled Gaussians."""
 
 
-def project(
-    cam: Camera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
+def project_torch(
+    cam: RenderCamera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
     sh: torch.Tensor, sh_degree: int,
 ) -> Projected:  # fmt: skip
     """EWA splatting (Zwicker et al. 2001) of world-space Gaussians into ``cam``."""
@@ -207,7 +207,7 @@ class _Render(torch.autograd.Function):
 
 
 def render(
-    cam: Camera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
+    cam: RenderCamera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
     sh: torch.Tensor, sh_degree: int, background: torch.Tensor, info: RenderInfo | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """Image ``(H, W, 3)`` and alpha of float32 Gaussians, projection and compositing both in the

@@ -25,7 +25,7 @@ from wildsplat.splat.project import NEAR
 from wildsplat.splat.project_surfel import pixel_boxes, project_surfels_backward, project_surfels_forward
 from wildsplat.splat.rasterize import ALPHA_MIN
 from wildsplat.splat.rasterize_surfel import FEATS, rasterize_surfels_backward, rasterize_surfels_forward
-from wildsplat.splat.render import Camera, RenderInfo, eval_sh, quat_to_rotmat
+from wildsplat.splat.render import RenderCamera, RenderInfo, eval_sh, quat_to_rotmat
 
 
 @dataclass
@@ -44,7 +44,7 @@ class ProjectedSurfels:
 
 
 def project_surfels(
-    cam: Camera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
+    cam: RenderCamera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
     sh: torch.Tensor, sh_degree: int,
 ) -> ProjectedSurfels:  # fmt: skip
     """The per-surfel quantities the rasterizer composites, in PyTorch ops (differentiated by
@@ -151,7 +151,7 @@ class SurfelRender:
 
 
 def render_surfels(
-    cam: Camera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
+    cam: RenderCamera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
     sh: torch.Tensor, sh_degree: int, background: torch.Tensor, info: RenderInfo | None = None,
 ) -> SurfelRender:  # fmt: skip
     """The maps of float32 surfels, projection and compositing both in the compiled kernels
@@ -172,7 +172,7 @@ def surfel_maps(maps: torch.Tensor, alpha: torch.Tensor, median: torch.Tensor) -
     return SurfelRender(maps[..., :3], alpha, maps[..., 3:6], depth, median, distortion)
 
 
-def depth_to_normal(cam: Camera, depth: torch.Tensor) -> torch.Tensor:
+def depth_to_normal(cam: RenderCamera, depth: torch.Tensor) -> torch.Tensor:
     """Camera-frame unit normals ``(H, W, 3)``, facing the camera, of the surface a depth map
     describes (central differences of the back-projected points, as 2DGS); zero on the border."""
     h, w = depth.shape
@@ -185,7 +185,7 @@ def depth_to_normal(cam: Camera, depth: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.pad(n.permute(2, 0, 1), (1, 1, 1, 1)).permute(1, 2, 0)
 
 
-def normal_consistency(cam: Camera, r: SurfelRender) -> torch.Tensor:
+def normal_consistency(cam: RenderCamera, r: SurfelRender) -> torch.Tensor:
     """2DGS's normal loss: ``mean(1 - n . N)`` between the rendered normals and the normals of the
     rendered depth (weighted by the detached alpha, so empty pixels do not count)."""
     surf = depth_to_normal(cam, r.depth) * r.alpha.detach()[..., None]

@@ -38,7 +38,7 @@ from wildsplat.splat.gsplat_backend import available as gsplat_available
 from wildsplat.splat.gsplat_backend import gsplat
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import PARAMS, Gaussians
-from wildsplat.splat.render import Camera, RenderInfo, quat_to_rotmat, render
+from wildsplat.splat.render import RenderCamera, RenderInfo, quat_to_rotmat, render
 from wildsplat.splat.surfel import SurfelRender, normal_consistency, render_surfels
 
 log = logging.getLogger(__name__)
@@ -50,19 +50,19 @@ CURVE_EVERY = 10
 @dataclass
 class View:
     name: str
-    camera: Camera
+    camera: RenderCamera
     image: torch.Tensor
     """``(H, W, 3)`` float in [0, 1]."""
 
 
-def view_camera(rec: Reconstruction, image_id: int, width: int, height: int) -> Camera:
+def view_camera(rec: Reconstruction, image_id: int, width: int, height: int) -> RenderCamera:
     """The rendering camera of an image of ``rec``, its intrinsics scaled to ``width x height``."""
     im = rec.images[image_id]
     cam = rec.cameras[im.camera_id]
     (fx, fy), (cx, cy) = cam.focal, cam.principal_point
     sx, sy = width / cam.width, height / cam.height
     f32 = torch.float32
-    return Camera(
+    return RenderCamera(
         torch.tensor(im.R, dtype=f32), torch.tensor(im.tvec, dtype=f32), fx * sx, fy * sy, cx * sx, cy * sy, width, height
     )
 
@@ -209,7 +209,7 @@ class Trainer:
     def gaussians(self) -> Gaussians:
         return Gaussians.from_tensors({k: v.detach().cpu() for k, v in self.params.items()})
 
-    def render(self, cam: Camera, sh_degree: int | None = None) -> tuple[torch.Tensor, RenderInfo, SurfelRender | None]:
+    def render(self, cam: RenderCamera, sh_degree: int | None = None) -> tuple[torch.Tensor, RenderInfo, SurfelRender | None]:
         """Image, what densification needs, and for 2DGS the depth, normal and distortion maps."""
         p = self.params
         degree = self.sh_active if sh_degree is None else sh_degree
@@ -223,7 +223,7 @@ class Trainer:
         return image, info, None
 
     @torch.no_grad()
-    def render_rgbd(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    def render_rgbd(self, cam: RenderCamera) -> tuple[np.ndarray, np.ndarray]:
         """Colour (uint8) and median depth (2DGS's choice for meshing bounded scenes; 0 where the
         transmittance never falls below 1/2) of a surfel model."""
         image, _, surf = self.render(cam, self.sh_active)
@@ -386,7 +386,7 @@ def render_orbit(trainer: Trainer, views: list[View], path: Path, frames: int = 
         k, f = int(s), s - int(s)
         R = slerp([s]).as_matrix()[0]
         center = (1 - f) * loop[k] + f * loop[k + 1]
-        cam = Camera(torch.tensor(R, dtype=torch.float32), torch.tensor(-R @ center, dtype=torch.float32), ref.fx, ref.fy,
+        cam = RenderCamera(torch.tensor(R, dtype=torch.float32), torch.tensor(-R @ center, dtype=torch.float32), ref.fx, ref.fy,
                      ref.cx, ref.cy, ref.width, ref.height)  # fmt: skip
         image, _, _ = trainer.render(cam)
         images.append(PILImage.fromarray((image.clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)))
@@ -395,7 +395,7 @@ def render_orbit(trainer: Trainer, views: list[View], path: Path, frames: int = 
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=80, loop=0)
 
 
-def estimate_memory(num_gaussians: int, width: int, height: int, sh_degree: int, model: str = "3dgs") -> int:
+def estimate_training_memory(num_gaussians: int, width: int, height: int, sh_degree: int, model: str = "3dgs") -> int:
     """Bytes a training step needs at most, roughly: parameters with gradients and both Adam
     moments, the projection's per-Gaussian scratch, and the rasterizer's per-entry buffers (about
     8 tiles per Gaussian); 2DGS has twice the per-entry gradients and three times the channels."""
@@ -469,7 +469,7 @@ def _train(run_dir: Path, cfg: TrainConfig, state: dict[str, Any] | None, progre
     views = load_views(run_dir, cfg.resolution, cfg.background)
     cloud = read_cloud(cloud_path)
     w, h = views[0].camera.width, views[0].camera.height
-    need = estimate_memory(cfg.max_gaussians, w, h, cfg.sh_degree, cfg.model)
+    need = estimate_training_memory(cfg.max_gaussians, w, h, cfg.sh_degree, cfg.model)
     available = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     if need > 0.8 * available:
         raise WildsplatError(
