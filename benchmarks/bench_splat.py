@@ -1,7 +1,7 @@
 """CPU splatting: step time against a pure-PyTorch rasterizer, peak memory, and training quality.
 
     NUMBA_NUM_THREADS=1 taskset -c 0 .venv/bin/python benchmarks/bench_splat.py [--only step,memory,synthetic,dtu24]
-        [--model 3dgs|2dgs]
+        [--model 3dgs|2dgs] [--threads N]
 
 step:      one training step (render + L1/D-SSIM loss + backward + Adam) at 512x384 with 100k
            Gaussians on the synthetic scene: ours, and the same step with PyTorch's projection and
@@ -11,6 +11,9 @@ synthetic: the CPU preset on the synthetic scene (24 views, true cameras, every 
            256x192, 3,000 iterations.
 dtu24:     the CPU preset on dtu24 with its ground-truth cameras; the initial cloud is our own SfM's
            sparse cloud, Sim(3)-aligned to the ground-truth frame.
+
+``--threads N`` (default 1) gives numba and PyTorch N threads (run it without the taskset and with
+NUMBA_NUM_THREADS unset or at least N): the step on N cores.
 
 With ``--model 2dgs`` the same for surfels (the step without the PyTorch baseline: a pure-PyTorch
 surfel rasterizer, tests/surfel_reference.py, is brute force and only fits tiny scenes), and on
@@ -30,6 +33,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numba
 import numpy as np
 import torch
 
@@ -87,8 +91,7 @@ def torch_step(trainer: Trainer) -> None:
     trainer.adam.step(p, trainer.lrs())
 
 
-def bench_step(model: str) -> None:
-    torch.set_num_threads(1)
+def bench_step(model: str, threads: int) -> None:
     trainer = synthetic_trainer(100_000, model)
     for _ in range(2):
         trainer.step()  # compile / warm caches
@@ -98,7 +101,7 @@ def bench_step(model: str) -> None:
         trainer.step()
         ours.append(time.perf_counter() - t0)
     if model == "2dgs":
-        print(f"| 2DGS step (with normal and distortion losses), 512x384, 100k surfels, one core | ours "
+        print(f"| 2DGS step (with normal and distortion losses), 512x384, 100k surfels, {threads} thread(s) | ours "
               f"{float(np.median(ours)):.3f} s (median of 10) |", flush=True)  # fmt: skip
         return
     ref = []
@@ -107,7 +110,7 @@ def bench_step(model: str) -> None:
         torch_step(trainer)
         ref.append(time.perf_counter() - t0)
     a, b = float(np.median(ours)), float(np.median(ref))
-    print(f"| step, 512x384, 100k Gaussians, one core | ours {a:.3f} s (median of 10) | PyTorch autograd {b:.2f} s "
+    print(f"| step, 512x384, 100k Gaussians, {threads} thread(s) | ours {a:.3f} s (median of 10) | PyTorch autograd {b:.2f} s "
           f"(median of 2) | ratio {b / a:.1f}x |", flush=True)  # fmt: skip
 
 
@@ -216,14 +219,16 @@ def main() -> None:
     parser.add_argument("--only", default="step,memory,synthetic,dtu24")
     parser.add_argument("--model", default="3dgs", choices=["3dgs", "2dgs"])
     parser.add_argument("--memory-child", action="store_true")
+    parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     if args.memory_child:
         bench_memory_child(args.model)
         return
     only = args.only.split(",")
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
+    numba.set_num_threads(args.threads)
     if "step" in only:
-        bench_step(args.model)
+        bench_step(args.model, args.threads)
     if "memory" in only:
         bench_memory(args.model)
     print("| scene | resolution | iterations | Gaussians | train / test views | test PSNR | test SSIM | time | PSNR history |")
