@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from playwright.sync_api import Page, sync_playwright
+from playwright.sync_api import Locator, Page, sync_playwright
 
 from wildsplat.io.ply import read_cloud
 from wildsplat.pipeline import load_run_model, write_run_report
@@ -32,6 +32,11 @@ from wildsplat.view import ViewConfig, start_viewer, stop
 ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update"]
 
 
+def picture(target: Page | Locator) -> np.ndarray:
+    """A screenshot of the page or element as an ``(H, W, 3)`` int16 array (differences go negative)."""
+    return np.asarray(Image.open(io.BytesIO(target.screenshot(timeout=300_000))).convert("RGB")).astype(np.int16)
+
+
 def drawn(page: Page, selector: str | None, t0: float, limit: float = 300.0, shots: list[float] | None = None) -> float:
     """Seconds from ``t0`` until 5% of the element (or page) differs from white (a masked object on
     viser's white background covers little more), counted where viser draws no controls. ``shots``
@@ -39,10 +44,10 @@ def drawn(page: Page, selector: str | None, t0: float, limit: float = 300.0, sho
     target = page if selector is None else page.locator(selector)
     while time.perf_counter() - t0 < limit:
         start = time.perf_counter()
-        picture = np.asarray(Image.open(io.BytesIO(target.screenshot(timeout=300_000))).convert("RGB")).astype(np.int16)
+        shot = picture(target)
         if shots is not None:
             shots.append(time.perf_counter() - start)
-        scene = picture[160:, :700]  # below viser's software-WebGL notice, left of its control panel
+        scene = shot[160:, :700]  # below viser's software-WebGL notice, left of its control panel
         if np.mean(np.abs(scene - 255).max(-1) > 24) > 0.05:
             return time.perf_counter() - t0
         page.wait_for_timeout(1_000)  # every screenshot makes software WebGL draw the splats again
@@ -55,10 +60,10 @@ def settled(page: Page, selector: str, t0: float, limit: float = 300.0) -> float
     target = page.locator(selector)
     last = None
     while time.perf_counter() - t0 < limit:
-        picture = np.asarray(Image.open(io.BytesIO(target.screenshot(timeout=300_000))).convert("RGB")).astype(np.int16)
-        if last is not None and np.mean(np.abs(picture - last).max(-1) > 24) < 0.005:
+        shot = picture(target)
+        if last is not None and np.mean(np.abs(shot - last).max(-1) > 24) < 0.005:
             return time.perf_counter() - t0
-        last = picture
+        last = shot
         page.wait_for_timeout(1_000)
     return float("nan")
 

@@ -13,6 +13,12 @@
     if (object instanceof Blob) blobs.set(url, object);
     return url;
   };
+  // Forget a blob with its URL, so that the page keeps no more than viser does.
+  const revokeObjectURL = URL.revokeObjectURL.bind(URL);
+  URL.revokeObjectURL = (url) => {
+    blobs.delete(String(url));
+    revokeObjectURL(url);
+  };
   const NativeWorker = window.Worker;
 
   class DataUrlWorker extends EventTarget {

@@ -102,13 +102,16 @@ def tile_box(t, tiles_x, width, height):  # type: ignore[no-untyped-def]
 
 @numba.njit(cache=True, inline="always", fastmath=True)
 def _footprint(means2d, conics, opacity, g, x_lo, x_hi, y_lo, y_hi):  # type: ignore[no-untyped-def]
-    """Pixel box (inclusive) of the tile where splat ``g`` can reach alpha >= 1/255; empty when
-    ``x0 > x1``. Outside the ellipse ``d^T S^-1 d = 2 ln(255 opacity)`` alpha is below 1/255,
-    so visiting only this box changes nothing but the work."""
+    """Pixel box (inclusive) of the tile where splat ``g`` can reach alpha >= 1/255, empty when
+    ``x0 > x1``, and the exponent below which it surely does not. Outside the ellipse
+    ``d^T S^-1 d = 2 ln(255 opacity)`` alpha is below 1/255, so visiting only this box changes
+    nothing but the work; the box is the ellipse's bounding box, so about a fifth of it lies
+    outside, where a pixel whose exponent is under the floor is skipped before its ``exp``. The
+    floor's margin of 1e-4 leaves the exact test after the ``exp`` the one that decides at the border."""
     a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
     det = a * c - b * b
     if opacity * 255.0 <= 1.0 or det <= 0.0:
-        return 1, 0, 1, 0
+        return 1, 0, 1, 0, 0.0
     r2 = 2.0 * np.log(opacity * 255.0)
     hx, hy = np.sqrt(r2 * c / det), np.sqrt(r2 * a / det)
     mx, my = means2d[g, 0], means2d[g, 1]
@@ -116,15 +119,7 @@ def _footprint(means2d, conics, opacity, g, x_lo, x_hi, y_lo, y_hi):  # type: ig
     x1 = min(x_hi, int(np.floor(mx + hx - 0.5)))
     y0 = max(y_lo, int(np.ceil(my - hy - 0.5)))
     y1 = min(y_hi, int(np.floor(my + hy - 0.5)))
-    return x0, x1, y0, y1
-
-
-@numba.njit(cache=True, inline="always")
-def power_floor(opacity):  # type: ignore[no-untyped-def]
-    """A Gaussian exponent below which ``opacity * exp(power)`` is surely under 1/255, so the pixel
-    is skipped without its ``exp`` (a fifth of a footprint's box lies outside its ellipse). The
-    margin keeps the exact test, after the ``exp``, the one that decides at the border."""
-    return np.log(ALPHA_MIN / max(opacity, ALPHA_MIN)) - 1e-4
+    return x0, x1, y0, y1, -0.5 * r2 - 1e-4
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
@@ -145,8 +140,7 @@ def _forward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opaci
         for k in range(start, end):
             g = ids[k]
             op = opacities[g]
-            x0, x1, y0, y1 = _footprint(means2d, conics, op, g, X0, X1, Y0, Y1)
-            floor = power_floor(op)
+            x0, x1, y0, y1, floor = _footprint(means2d, conics, op, g, X0, X1, Y0, Y1)
             for py in range(y0, y1 + 1):
                 for px in range(x0, x1 + 1):
                     i = (py - Y0) * TILE + (px - X0)
@@ -210,8 +204,7 @@ def _backward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opac
         for k in range(end - 1, start - 1, -1):
             g = ids[k]
             op = opacities[g]
-            x0, x1, y0, y1 = _footprint(means2d, conics, op, g, X0, X1, Y0, Y1)
-            floor = power_floor(op)
+            x0, x1, y0, y1, floor = _footprint(means2d, conics, op, g, X0, X1, Y0, Y1)
             gm0 = gm1 = gc0 = gc1 = gc2 = gr = gg = gb = go = 0.0
             for py in range(y0, y1 + 1):
                 for px in range(x0, x1 + 1):
