@@ -126,7 +126,7 @@ def test_a_run_out_of_time_is_a_row_and_the_bench_goes_on(scene_dir: Path, tmp_p
     assert [(r["views"], r["method"]) for r in report["cases"]] == [(3, "colmap"), (5, "colmap")]
     for r in report["cases"]:
         assert r["error"].startswith("stopped after") and r["exit"] != 0 and r["seconds"] < 30
-        assert r["args"][r["args"].index("--threads") + 1] == "1"
+        assert r["args"][r["args"].index("--workers") + 1] == "1"
     assert sorted(p.name for p in (tmp_path / "bench" / "inputs" / "scene-3").iterdir()) == [
         "view_000.png", "view_004.png", "view_009.png"]  # fmt: skip
     assert "stopped after" in (tmp_path / "bench" / "bench.md").read_text()
@@ -143,7 +143,7 @@ def test_bench_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtu
         (["bench", str(tmp_path), "--views", "3,x"], "--views: 'x' is neither"),
         (["bench", str(tmp_path), "--methods", "own,foo"], "--methods: foo is not one of"),
         (["bench", str(tmp_path), "--timeout", "0"], "--timeout must be above 0"),
-        (["bench", str(tmp_path), "--threads", "0"], "--threads must be -1 (all cores) or at least 1"),
+        (["bench", str(tmp_path), "--workers", "0"], "--workers must be -1 (every core) or at least 1"),
         (["bench", str(tmp_path)], "holds no images"),
     ]:
         assert main(args) == 2

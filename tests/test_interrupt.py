@@ -25,7 +25,7 @@ from wildsplat.io.colmap import read_model
 from wildsplat.runfolder import RunFolder
 from wildsplat.synthetic import SceneConfig, write_training_run
 
-SFM = ["--method", "own", "--threads", "1", "--max-size", "256"]
+SFM = ["--method", "own", "--workers", "1", "--max-size", "256"]
 
 
 def interrupt_when(args: list[str], marker: str, delay: float = 0.0, timeout: float = 300.0) -> tuple[int, str]:
@@ -98,7 +98,7 @@ def test_sfm_interrupted_anywhere_resumes_to_the_same_cameras(photos: Path, unin
         assert np.allclose(im.qvec, b.images[iid].qvec, atol=1e-9) and np.allclose(im.tvec, b.images[iid].tvec, atol=1e-9)
 
 
-TRAIN = ["--iterations", "400", "--init-gaussians", "3000", "--sh-degree", "0", "--threads", "1", "--test-every", "4"]
+TRAIN = ["--iterations", "400", "--init-gaussians", "3000", "--sh-degree", "0", "--workers", "1", "--test-every", "4"]
 
 
 def training_curve(run: Path) -> list[list[float]]:
@@ -122,7 +122,7 @@ def test_training_interrupted_inside_the_kernels_resumes_to_the_same_splats(tmp_
     state = torch.load(interrupted / "splats" / "checkpoint.pt", weights_only=False)
     assert 0 < state["iteration"] < 400, state["iteration"]
     assert not (interrupted / "splats" / "point_cloud.ply").exists()
-    assert main(["train", str(interrupted), "--resume", "--quiet", "--threads", "1"]) == 0
+    assert main(["train", str(interrupted), "--resume", "--quiet", "--workers", "1"]) == 0
     a = (whole / "splats" / "point_cloud.ply").read_bytes()
     b = (interrupted / "splats" / "point_cloud.ply").read_bytes()
     assert a == b
@@ -137,7 +137,7 @@ def test_run_interrupted_in_training_continues_from_its_checkpoint(photos: Path,
     run, byte for byte."""
     # 200 iterations: about 8 s of training here, so that the interrupt 2 s into it lands inside it
     # on an idle machine too (60 iterations from the multi-view cloud ended within the 3 s).
-    args = ["--method", "own", "--threads", "1", "--max-size", "256", "--iterations", "200"]
+    args = ["--method", "own", "--workers", "1", "--max-size", "256", "--iterations", "200"]
     whole, interrupted = tmp_path / "whole", tmp_path / "interrupted"
     assert main(["run", str(photos), "-o", str(whole), "--quiet", *args]) == 0
     code, err = interrupt_when(["run", str(photos), "-o", str(interrupted), *args], "train:", delay=2.0)

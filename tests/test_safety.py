@@ -264,7 +264,7 @@ def test_outputs_get_the_users_umask(solved: Path) -> None:
     [
         (["run", "IN", "-o", "OUT", "--max-size", "-1"], "--max-size"),
         (["run", "IN", "-o", "OUT", "--fps", "0"], "--fps"),
-        (["run", "IN", "-o", "OUT", "--threads", "0"], "--threads"),
+        (["run", "IN", "-o", "OUT", "--workers", "0"], "--workers"),
         (["run", "IN", "-o", "OUT", "--reference", "r.json", "--reference-scale", "0"], "--reference-scale"),
         (["sfm", "IN", "-o", "OUT", "--max-size", "-5"], "--max-size"),
         (["pointmap", "IN", "-o", "OUT", "--align-size", "8"], "--align-size"),

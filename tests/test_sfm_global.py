@@ -90,7 +90,7 @@ def test_global_engine_on_the_synthetic_scene(tmp_path: Path, scene_dir: Path) -
     """Ten views, no EXIF focal (adjusted once per focal hypothesis): averaging, positioning and
     adjustment through the CLI."""
     out = tmp_path / "run"
-    assert main(["sfm", str(scene_dir / "images"), "-o", str(out), "--method", "global", "--threads", "2", "--quiet"]) == 0
+    assert main(["sfm", str(scene_dir / "images"), "-o", str(out), "--method", "global", "--workers", "2", "--quiet"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     cameras = summary["cameras"]
     assert cameras["engine"] == "global" and cameras["view_graph_images"] == 10
@@ -105,7 +105,7 @@ def test_global_engine_on_the_synthetic_scene(tmp_path: Path, scene_dir: Path) -
 def test_global_engine_on_every_dtu24_view(tmp_path: Path) -> None:
     image_dir = dataset("dtu24") / "image"
     out = tmp_path / "run"
-    assert main(["sfm", str(image_dir), "-o", str(out), "--method", "global", "--threads", "2", "--quiet"]) == 0
+    assert main(["sfm", str(image_dir), "-o", str(out), "--method", "global", "--workers", "2", "--quiet"]) == 0
     ref = read_reference(image_dir.parent / "cameras.npz", image_dir, (200.0, 0.0), 0.32)
     metrics = pose_metrics(read_model(out / "cameras"), ref)
     assert metrics.num_matched == 49
@@ -155,7 +155,7 @@ def test_global_engine_on_five_dtu24_views(tmp_path: Path) -> None:
     for n in [names[i] for i in (0, 12, 24, 36, 48)]:
         (folder / n).symlink_to(image_dir / n)
     out = tmp_path / "run"
-    assert main(["sfm", str(folder), "-o", str(out), "--method", "global", "--threads", "2", "--quiet"]) == 0
+    assert main(["sfm", str(folder), "-o", str(out), "--method", "global", "--workers", "2", "--quiet"]) == 0
     ref = read_reference(image_dir.parent / "cameras.npz", image_dir, (200.0, 0.0), 0.32)
     metrics = pose_metrics(read_model(out / "cameras"), ref)
     assert metrics.num_matched >= 4

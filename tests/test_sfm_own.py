@@ -144,7 +144,7 @@ def test_photos_of_two_lenses_get_a_camera_each_from_their_exif(tmp_path: Path) 
             ref.images[v + 1] = Image.from_Rt(v + 1, f"view_{v:03d}.jpg", len(ref.cameras), im.R, im.tvec)
             PILImage.fromarray(scene.render(v + 1)[0]).save(folder / f"view_{v:03d}.jpg", exif=exif.tobytes(), quality=95)
     out = tmp_path / "run"
-    assert main(["sfm", str(folder), "-o", str(out), "--method", "own", "--threads", "2", "--quiet"]) == 0
+    assert main(["sfm", str(folder), "-o", str(out), "--method", "own", "--workers", "2", "--quiet"]) == 0
     rec = read_model(out / "cameras")
     assert len(rec.images) == 16 and len(rec.cameras) == 2
     for im in rec.images.values():
@@ -169,7 +169,7 @@ def test_features_from_larger_copies_are_scaled_to_the_working_images(tmp_path: 
         ref.images[im.id] = Image.from_Rt(im.id, f"view_{im.id:03d}.jpg", 1, im.R, im.tvec)
         PILImage.fromarray(scene.render(im.id)[0]).save(folder / f"view_{im.id:03d}.jpg", exif=exif.tobytes(), quality=95)
     out = tmp_path / "run"
-    args = ["--max-size", "512", "--feature-size", "1024", "--features", "sift", "--threads", "2", "--quiet"]
+    args = ["--max-size", "512", "--feature-size", "1024", "--features", "sift", "--workers", "2", "--quiet"]
     assert main(["sfm", str(folder), "-o", str(out), "--method", "own", *args]) == 0
     ingested = load_ingest(out / "input")
     assert {(i.size, i.feature_size) for i in ingested.images} == {((512, 384), (1024, 768))}
@@ -192,7 +192,7 @@ def test_with_masks_features_are_detected_again_in_larger_copies_when_too_few_im
     scene = write_scene(tmp_path / "scene", SceneConfig(num_views=16), progress=False)
     out = tmp_path / "run"
     args = ["--masks", str(tmp_path / "scene" / "masks"), "--method", "own", "--max-size", "160", "--features", "sift"]
-    assert main(["sfm", str(tmp_path / "scene" / "images"), "-o", str(out), *args, "--threads", "2", "--quiet"]) == 0
+    assert main(["sfm", str(tmp_path / "scene" / "images"), "-o", str(out), *args, "--workers", "2", "--quiet"]) == 0
     assert {(i.size, i.feature_size) for i in load_ingest(out / "input").images} == {((160, 120), (320, 240))}
     summary = json.loads((out / "summary.json").read_text())
     attempts = [(a["larger_copies"], a["registered"]) for a in summary["cameras"]["feature_attempts"]]

@@ -181,7 +181,7 @@ class BenchConfig:
         if self.feature_size is not None:
             check_range("feature_size", self.feature_size, 0)
         if self.threads == 0 or self.threads < -1:
-            raise WildsplatError(f"--threads must be -1 (all cores) or at least 1, not {self.threads}")
+            raise WildsplatError(f"--workers must be -1 (every core) or at least 1, not {self.threads}")
 
 
 @dataclass(frozen=True)
@@ -399,7 +399,7 @@ class Bench:
 
 def _case_args(case: Case, input_path: Path, run_dir: Path, reference: list[str]) -> list[str]:
     masks = ["--masks", str(case.dataset.masks)] if case.dataset.masks is not None else []
-    threads = ["--threads", str(case.threads)] if case.threads != -1 else []
+    threads = ["--workers", str(case.threads)] if case.threads != -1 else []
     large = [] if case.feature_size is None else ["--feature-size", str(case.feature_size)]
     return ["run", str(input_path), "-o", str(run_dir), "--method", case.method, "--until", case.until, "--quiet",
             *masks, *threads, *large, *reference]  # fmt: skip

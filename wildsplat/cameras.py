@@ -23,7 +23,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from wildsplat.errors import WildsplatError, check_range
+from wildsplat.executor import Executor
 from wildsplat.ingest import median_focal
+from wildsplat.interrupt import cores
 from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
 from wildsplat.posecheck import (
     ModelComparison,
@@ -221,7 +223,8 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
     def matched(masked: bool) -> PairMatches:
         if masked not in photos:
             t0 = time.perf_counter()
-            photos[masked] = match_photos(image_dir, names, cfg.check, progress, prior.masks if masked else None)
+            photos[masked] = match_photos(image_dir, names, cfg.check, progress, prior.masks if masked else None,
+                                          Executor(cfg.own.executor, cores(cfg.check.threads)))  # fmt: skip
             log.info("pose check: %d image pairs matched in %.1f s", len(photos[masked].matches), time.perf_counter() - t0)
         return photos[masked]
 

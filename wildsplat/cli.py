@@ -24,6 +24,7 @@ from wildsplat.cameras import CamerasConfig, Method, MethodChoice
 from wildsplat.clean import CleanConfig, removal_table
 from wildsplat.dense import DenseConfig, DepthMethod
 from wildsplat.errors import WildsplatError, check_range
+from wildsplat.executor import ExecutorConfig, ExecutorKind, check_executor
 from wildsplat.export import ExportConfig
 from wildsplat.hybrid import HybridConfig
 from wildsplat.ingest import IngestConfig
@@ -61,15 +62,24 @@ log = logging.getLogger("wildsplat")
 
 Out = Annotated[Path, tyro.conf.arg(aliases=("-o",))]
 Input = tyro.conf.Positional[Path]
+Workers = Annotated[int, tyro.conf.arg(aliases=("--threads",))]
+"""``--workers``; ``--threads``, its name before, keeps the commands in the docs' older tables working."""
 
 
 def _reference(path: Path | None, images: Path | None, crop: tuple[float, float], scale: float) -> ReferenceSpec | None:
     return None if path is None else ReferenceSpec(path, images, crop, scale)
 
 
-def _check_threads(threads: int) -> None:
-    if threads == 0 or threads < -1:
-        raise WildsplatError(f"--threads must be -1 (all cores) or a positive count, not {threads}")
+def _workers(workers: int) -> int:
+    """``--workers`` checked: -1 (every core) or a count, clamped to the cores with a warning
+    (threads beyond them only take turns)."""
+    if workers == 0 or workers < -1:
+        raise WildsplatError(f"--workers must be -1 (every core) or a positive count, not {workers}")
+    available = os.cpu_count() or 1
+    if workers > available:
+        log.warning("--workers %d is more than this machine's %d cores: %d workers", workers, available, available)
+        return available
+    return workers
 
 
 CameraMode = Literal["single", "per-image"]
@@ -77,11 +87,13 @@ Features = Literal["auto", "sift", "asift", "orb"]
 
 
 def _run_config(
-    method: MethodChoice, max_size: int, fps: float, camera_model: str, camera_mode: CameraMode, threads: int,
+    method: MethodChoice, max_size: int, fps: float, camera_model: str, camera_mode: CameraMode, workers: int,
     features: Features, colmap_text: bool = False, until: Stage = "export", pointmap: PointmapConfig | None = None,
     poses: Path | None = None, triangulate: TriangulateConfig | None = None, feature_size: int | None = None,
+    executor: ExecutorConfig = ExecutorConfig(),
 ) -> RunConfig:  # fmt: skip
-    _check_threads(threads)
+    workers = _workers(workers)
+    check_executor(executor)
     if poses is not None and not poses.exists():
         raise WildsplatError(f"poses {poses} do not exist")
     if method in ("own", "global", "auto") and camera_model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
@@ -93,23 +105,24 @@ def _run_config(
     cameras = CamerasConfig(
         method=method,
         poses=poses,
-        triangulate=replace(triangulate or TriangulateConfig(), num_threads=threads),
-        colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=threads),
+        triangulate=replace(triangulate or TriangulateConfig(), num_threads=workers),
+        colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=workers),
         own=OwnSfmConfig(
             features=FeatureConfig(kind=features),
             mapper=mapper,
-            num_threads=threads,
+            num_threads=workers,
+            executor=executor,
             larger_features="retry" if feature_size is None else "first",
         ),
-        pointmap=pointmap or PointmapConfig(stereo=StereoConfig(threads=cores(threads))),
-        check=PoseCheckConfig(threads=threads),
+        pointmap=pointmap or PointmapConfig(stereo=StereoConfig(threads=cores(workers))),
+        check=PoseCheckConfig(threads=workers),
     )
     return RunConfig(
         until=until,
         ingest=IngestConfig(max_size=max_size, feature_size=feature_size, fps=fps),
         cameras=cameras,
         export=ExportConfig(colmap_text=colmap_text),
-        dense=DenseConfig(threads=cores(threads), stereo=StereoConfig(threads=cores(threads))),
+        dense=DenseConfig(threads=cores(workers), stereo=StereoConfig(threads=cores(workers))),
     )
 
 
@@ -186,7 +199,9 @@ def run(
     fps: float = 2.0,
     camera_model: str = "SIMPLE_RADIAL",
     camera_mode: CameraMode = "single",
-    threads: int = -1,
+    workers: Workers = -1,
+    executor: ExecutorKind = "local",
+    ray_address: str | None = None,
     features: Features = "auto",
     feature_size: int | None = None,
     reference: Path | None = None,
@@ -221,7 +236,11 @@ def run(
         fps: Frames per second sampled from a video.
         camera_model: COLMAP camera model to estimate (our SfM: SIMPLE_RADIAL or SIMPLE_PINHOLE).
         camera_mode: One camera for all images, or one per image.
-        threads: Threads for every stage (-1: all cores).
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for every stage.
+        executor: Where our SfM's features, matching and verification run: local (threads of this process) or ray
+            (Ray tasks, the [distributed] extra: a cluster on this machine with --workers CPUs, or --ray-address).
+        ray_address: The Ray cluster to join, HOST:PORT as 'ray start --head' prints it (its workers must see the run
+            folder under the same path), or auto.
         features: Local features of our SfM (auto: ASIFT up to 12 images, else SIFT).
         feature_size: Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
             above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
@@ -236,12 +255,12 @@ def run(
         quiet: No progress bars.
     """
     cameras: MethodChoice = "pointmap" if method == "hybrid" else method
-    cfg = _run_config(cameras, max_size, fps, camera_model, camera_mode, threads, features, colmap_text, until,
-                      feature_size=feature_size)  # fmt: skip
+    cfg = _run_config(cameras, max_size, fps, camera_model, camera_mode, workers, features, colmap_text, until,
+                      feature_size=feature_size, executor=ExecutorConfig(executor, ray_address))  # fmt: skip
     if method == "hybrid":
         cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate))
     mask_dir, clean_masks = _masks_option(masks)
-    train_cfg = resolve_config(TrainConfig(model=model, threads=threads), preset,
+    train_cfg = resolve_config(TrainConfig(model=model, threads=workers), preset,
                                **({} if iterations is None else {"iterations": iterations}))  # fmt: skip
     cfg = replace(cfg, clean_masks=clean_masks, train=train_cfg)
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
@@ -257,7 +276,9 @@ def sfm(
     fps: float = 2.0,
     camera_model: str = "SIMPLE_RADIAL",
     camera_mode: CameraMode = "single",
-    threads: int = -1,
+    workers: Workers = -1,
+    executor: ExecutorKind = "local",
+    ray_address: str | None = None,
     features: Features = "auto",
     feature_size: int | None = None,
     masks: Path | None = None,
@@ -276,7 +297,11 @@ def sfm(
         fps: Frames per second sampled from a video.
         camera_model: Camera model to estimate (own: SIMPLE_RADIAL or SIMPLE_PINHOLE).
         camera_mode: One camera for all images (one per image size; ours: per size, either way up, and lens), or one per image.
-        threads: Threads for the camera solver (-1: all cores).
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for the camera solver.
+        executor: Where our SfM's features, matching and verification run: local (threads of this process) or ray
+            (Ray tasks, the [distributed] extra: a cluster on this machine with --workers CPUs, or --ray-address).
+        ray_address: The Ray cluster to join, HOST:PORT as 'ray start --head' prints it (its workers must see the run
+            folder under the same path), or auto.
         features: Local features of our SfM (auto: ASIFT up to 12 images, else SIFT).
         feature_size: Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
             above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
@@ -287,7 +312,8 @@ def sfm(
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
-    cfg = _run_config(method, max_size, fps, camera_model, camera_mode, threads, features, feature_size=feature_size)
+    cfg = _run_config(method, max_size, fps, camera_model, camera_mode, workers, features, feature_size=feature_size,
+                      executor=ExecutorConfig(executor, ray_address))  # fmt: skip
     summary = run_pipeline(input, out, cfg, masks=masks, progress=not quiet, force=force, command="sfm")
     _print_summary(summary, out)
 
@@ -313,7 +339,7 @@ def pointmap(
     reference_images: Path | None = None,
     reference_crop: tuple[float, float] = (0.0, 0.0),
     reference_scale: float = 1.0,
-    threads: int = -1,
+    workers: Workers = -1,
     force: bool = False,
     quiet: bool = False,
 ) -> None:
@@ -344,7 +370,8 @@ def pointmap(
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
         reference_scale: For cameras.npz: scale from original to reference_images.
-        threads: Threads for stereo matching and PyTorch (-1: all cores).
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for stereo matching
+            and PyTorch.
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
@@ -352,17 +379,17 @@ def pointmap(
         from wildsplat.pointmap.dust3r import resolve_checkpoint
 
         checkpoint = str(resolve_checkpoint(checkpoint))
-    _check_threads(threads)
+    workers = _workers(workers)
     check_range("align_size", align_size, 16)
     check_range("focal", focal, 0, low_open=True)
     check_range("iterations", iterations, 1)
     check_range("min_confidence", min_confidence, 0)
-    cfg = PointmapConfig(source=source, graph=graph, align=AlignConfig(iterations=iterations, threads=threads),
+    cfg = PointmapConfig(source=source, graph=graph, align=AlignConfig(iterations=iterations, threads=workers),
                          align_size=align_size, min_confidence=min_confidence, checkpoint=checkpoint, device=device,
-                         precision=precision, stereo=StereoConfig(threads=cores(threads)), focal=focal,
+                         precision=precision, stereo=StereoConfig(threads=cores(workers)), focal=focal,
                          refine=RefineConfig(enabled=not no_refine))  # fmt: skip
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
-    run_cfg = _run_config("pointmap", max_size, fps, "SIMPLE_RADIAL", "single", threads, "auto",
+    run_cfg = _run_config("pointmap", max_size, fps, "SIMPLE_RADIAL", "single", workers, "auto",
                           until="export" if no_clean else "clean", pointmap=cfg)  # fmt: skip
     summary = run_pipeline(input, out, run_cfg, ref, masks, progress=not quiet, force=force, command="pointmap")
     _print_summary(summary, out)
@@ -389,7 +416,7 @@ def hybrid(
     reference_images: Path | None = None,
     reference_crop: tuple[float, float] = (0.0, 0.0),
     reference_scale: float = 1.0,
-    threads: int = -1,
+    workers: Workers = -1,
     force: bool = False,
     quiet: bool = False,
 ) -> None:
@@ -421,15 +448,15 @@ def hybrid(
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
         reference_scale: For cameras.npz: scale from original to reference_images.
-        threads: Threads for every stage (-1: all cores).
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for every stage.
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
     check_range("focal", focal, 0, low_open=True)
     method: MethodChoice = poses if poses in ("pointmap", "own") else "given"  # type: ignore[assignment]
     tri = TriangulateConfig(triangulator=triangulator, matching=matching, refine_poses=refine_poses, features=features)
-    pm = PointmapConfig(focal=focal, stereo=StereoConfig(threads=cores(threads)))
-    cfg = _run_config(method, max_size, fps, "SIMPLE_RADIAL", "single", threads, "auto", until=until, pointmap=pm,
+    pm = PointmapConfig(focal=focal, stereo=StereoConfig(threads=cores(workers)))
+    cfg = _run_config(method, max_size, fps, "SIMPLE_RADIAL", "single", workers, "auto", until=until, pointmap=pm,
                       poses=None if method != "given" else Path(poses), triangulate=tri)  # fmt: skip
     cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate, min_points=min_points))
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
@@ -446,7 +473,7 @@ def triangulate(
     refine_poses: bool = False,
     features: Literal["auto", "sift", "asift"] = "auto",
     max_size: int = 512,
-    threads: int = -1,
+    workers: Workers = -1,
     colmap_text: bool = False,
     force: bool = False,
     quiet: bool = False,
@@ -465,13 +492,13 @@ def triangulate(
             off, --matching verified).
         features: Features to match (auto: ASIFT up to 12 images, else SIFT).
         max_size: Long side of the working images (the model's cameras are scaled to them).
-        threads: Threads (-1: all cores).
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them).
         colmap_text: Also write sparse/0 as text.
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
     tri = TriangulateConfig(triangulator=triangulator, matching=matching, refine_poses=refine_poses, features=features)
-    cfg = _run_config("given", max_size, 2.0, "SIMPLE_RADIAL", "single", threads, "auto", colmap_text, poses=poses,
+    cfg = _run_config("given", max_size, 2.0, "SIMPLE_RADIAL", "single", workers, "auto", colmap_text, poses=poses,
                       triangulate=tri)  # fmt: skip
     summary = run_pipeline(input, out, cfg, progress=not quiet, force=force, command="triangulate")
     _print_summary(summary, out)
@@ -571,7 +598,7 @@ def dense(
     sources: int = 4,
     planes: int = 192,
     min_views: int = 2,
-    threads: int = -1,
+    workers: Workers = -1,
     quiet: bool = False,
 ) -> None:
     """Multi-view stereo along a run's exported cameras: a depth map per image (dense/depth/) and
@@ -583,12 +610,12 @@ def dense(
         sources: Source views per image.
         planes: Depth hypotheses of the plane sweep.
         min_views: Other views that must agree with a depth for it to enter the cloud.
-        threads: Depth maps computed at once (-1: all cores).
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): depth maps computed at once.
         quiet: No progress bars.
     """
-    _check_threads(threads)
-    cfg = DenseConfig(method=method, sources=sources, planes=planes, min_views=min_views, threads=cores(threads),
-                      stereo=StereoConfig(threads=cores(threads)))  # fmt: skip
+    workers = _workers(workers)
+    cfg = DenseConfig(method=method, sources=sources, planes=planes, min_views=min_views, threads=cores(workers),
+                      stereo=StereoConfig(threads=cores(workers)))  # fmt: skip
     with open_run(run_dir, existing=True) as run:
         rec = load_run_model(run_dir)
         with recording_warnings(run, "dense"):
@@ -613,7 +640,7 @@ def train(
     mesh_voxels: int = 512,
     resume: bool = False,
     device: Literal["auto", "cpu", "cuda"] = "auto",
-    threads: int = -1,
+    workers: Workers = -1,
     quiet: bool = False,
 ) -> None:
     """Train Gaussian splats on a run folder (its undistorted cameras, images and points3D.ply).
@@ -638,18 +665,18 @@ def train(
         mesh: 2dgs: fuse the rendered depths of the training views into a mesh (TSDF, needs wildsplat[mesh]).
         mesh_voxels: TSDF voxels across the fused depth range (twice the scene extent).
         resume: Continue the run in splats/checkpoint.pt with its own settings (iterations, schedule, resolution,
-            budgets); only --threads and --device apply.
+            budgets); only --workers and --device apply.
         device: auto: CUDA through gsplat when PyTorch sees a GPU and gsplat is installed, else the CPU kernels.
-        threads: Threads for the rasterizer and PyTorch (-1: all cores).
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for the rasterizer and PyTorch.
         quiet: No progress bar.
     """
     from wildsplat.splat.mesh import MeshConfig
 
-    _check_threads(threads)
+    workers = _workers(workers)
     check_range("mesh_voxels", mesh_voxels, 16)
     given = {"iterations": iterations, "resolution": resolution, "init_gaussians": init_gaussians,
              "max_gaussians": max_gaussians}  # fmt: skip
-    cfg = TrainConfig(model=model, sh_degree=sh_degree, test_every=test_every, threads=threads, device=device)
+    cfg = TrainConfig(model=model, sh_degree=sh_degree, test_every=test_every, threads=workers, device=device)
     cfg = resolve_config(cfg, None if preset == "none" else preset, **{k: v for k, v in given.items() if v is not None})
     with open_run(run_dir, existing=True) as run:
         with recording_warnings(run, "train"):
@@ -690,7 +717,7 @@ def bench(
     until: Literal["cameras", "dense"] = "dense",
     train: bool = False,
     timeout: float = 1800.0,
-    threads: int = -1,
+    workers: Workers = -1,
     feature_size: int | None = None,
     config: Path | None = None,
 ) -> None:
@@ -708,12 +735,13 @@ def bench(
         until: The last stage of every run: cameras, or dense (the dense cloud's points).
         train: Also train (the CPU preset) and report the held-out PSNR and SSIM.
         timeout: Seconds one method run may take; a run stopped is a row with its time.
-        threads: Threads of every run (-1: all cores); 1 makes COLMAP's mappers repeat their results exactly.
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for every run; 1
+            makes COLMAP's mappers repeat their results exactly.
         feature_size: Long side of the copies our SfM detects features in (wildsplat run --feature-size; default: the run's).
         config: Dataset descriptions (TOML); default: the project's benchmarks/datasets.toml.
     """
     cfg = BenchConfig(parse_views(views), tuple(m.strip() for m in methods.split(",") if m.strip()),
-                      "train" if train else until, timeout, threads, feature_size)  # fmt: skip
+                      "train" if train else until, timeout, workers, feature_size)  # fmt: skip
     if config is None and PROJECT_DATASETS.exists():
         config = PROJECT_DATASETS
     found = find_datasets(datasets, config)

@@ -16,6 +16,7 @@ from contextlib import contextmanager
 from types import FrameType
 from typing import TypeVar
 
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 T = TypeVar("T")
@@ -80,7 +81,7 @@ def is_interrupt(exc: BaseException) -> bool:
 
 
 def cores(threads: int) -> int:
-    """The thread count of a ``--threads`` value: the count itself, or every core for -1."""
+    """The thread count of a ``--workers`` value: the count itself, or every core for -1."""
     return threads if threads > 0 else (os.cpu_count() or 1)
 
 
@@ -88,7 +89,17 @@ def thread_map(fn: Callable[[T], R], items: Sequence[T], threads: int, desc: str
                progress: bool = False) -> list[R]:  # fmt: skip
     """``[fn(x) for x in items]`` over ``threads`` threads, in order, with a progress bar when
     ``desc`` is given. On an interrupt the queued items never start (a plain executor would run
-    them all before the interrupt could end the command)."""
+    them all before the interrupt could end the command). With more than one thread, BLAS runs
+    one thread per call: its own threads and ours on the same cores only get in each other's way
+    (the brute-force matching of fox's 1,225 pairs on two cores: 17.0 s, 10.7 s with one BLAS
+    thread per call, 20.3 s on one core)."""
+    if threads > 1:
+        with threadpool_limits(limits=1, user_api="blas"):
+            return _thread_map(fn, items, threads, desc, progress)
+    return _thread_map(fn, items, threads, desc, progress)
+
+
+def _thread_map(fn: Callable[[T], R], items: Sequence[T], threads: int, desc: str | None, progress: bool) -> list[R]:
     pool = ThreadPoolExecutor(max(threads, 1))
     try:
         results: Iterable[R] = pool.map(fn, items)

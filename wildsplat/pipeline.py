@@ -27,6 +27,7 @@ from wildsplat.cameras import CamerasConfig, Prior, solve_checked
 from wildsplat.clean import CleanConfig, CleanResult, Mask, clean_cloud, load_masks, read_masks, write_masks
 from wildsplat.dense import DenseConfig, DenseResult, dense_cloud
 from wildsplat.errors import ResultKept, WildsplatError
+from wildsplat.executor import ExecutorConfig
 from wildsplat.export import ExportConfig, export, splat_init_cloud, write_init_cloud
 from wildsplat.hybrid import HybridConfig, agreement, hybrid_cloud, into_frame
 from wildsplat.ingest import VIDEO_SUFFIXES, IngestConfig, IngestResult, ingest, load_ingest
@@ -222,7 +223,8 @@ def _unregistered_lines(result: SolverResult, most: int = 10) -> str:
 
 def _cameras_params(cfg: CamerasConfig) -> dict[str, Any]:
     """What the camera stage's result depends on: a chosen method's settings (and the check's),
-    all of them for ``auto``."""
+    all of them for ``auto``; not where our SfM's jobs run (Ray's workers compute what threads here do)."""
+    cfg = replace(cfg, own=replace(cfg.own, executor=ExecutorConfig()))
     check = cfg.check if cfg.run_check else None
     if cfg.method == "auto":
         return {"method": "auto", "config": cfg}

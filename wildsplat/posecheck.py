@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wildsplat.errors import check_range
+from wildsplat.executor import Executor
 from wildsplat.geometry import rotation_angle_deg
 from wildsplat.interrupt import cores, thread_map
 from wildsplat.metrics import relative_pose_errors
@@ -138,17 +139,18 @@ class PoseCheck:
 
 
 def match_photos(image_dir: Path, names: list[str], cfg: PoseCheckConfig = PoseCheckConfig(), progress: bool = True,
-                 mask_dir: Path | None = None) -> PairMatches:  # fmt: skip
+                 mask_dir: Path | None = None, executor: Executor | None = None) -> PairMatches:  # fmt: skip
     """SIFT features (inside the masks of ``mask_dir``, when given) and ratio-test matches of
-    ``names`` (all pairs, or ``cfg.max_pairs`` of them)."""
-    threads = cores(cfg.threads)
-    features = extract_features(image_dir, names, FeatureConfig(kind="sift"), threads, progress, mask_dir)
+    ``names`` (all pairs, or ``cfg.max_pairs`` of them), on ``executor`` (None: ``cfg.threads`` here)."""
+    executor = executor or Executor(workers=cores(cfg.threads))
+    features = extract_features(image_dir, names, FeatureConfig(kind="sift"), progress=progress, mask_dir=mask_dir,
+                                executor=executor)  # fmt: skip
     n = len(names)
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     if len(pairs) > cfg.max_pairs:
         rng = np.random.default_rng(cfg.seed)
         pairs = sorted(pairs[k] for k in rng.choice(len(pairs), cfg.max_pairs, replace=False))
-    return PairMatches(names, features, match_pairs(features, pairs, MatchConfig(), threads, progress))
+    return PairMatches(names, features, match_pairs(features, pairs, MatchConfig(), progress=progress, executor=executor))
 
 
 def _pair_rays(rec: Reconstruction, by_name: dict[str, Image], photos: PairMatches, p: tuple[int, int],

@@ -10,6 +10,7 @@ and an exact brute-force search through one BLAS matrix product, which is faster
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -20,6 +21,7 @@ from numpy.typing import NDArray
 from PIL import Image as PILImage
 
 from wildsplat.errors import WildsplatError
+from wildsplat.executor import Executor
 from wildsplat.interrupt import thread_map
 from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL
 
@@ -116,39 +118,35 @@ def _detect(rgb: NDArray[np.uint8], kind: str, cfg: FeatureConfig, mask: NDArray
 
 def extract_features(
     image_dir: Path, names: list[str], cfg: FeatureConfig = FeatureConfig(), threads: int = 1, progress: bool = True,
-    mask_dir: Path | None = None, large_dir: Path | None = None,
+    mask_dir: Path | None = None, large_dir: Path | None = None, executor: Executor | None = None,
 ) -> list[Features]:  # fmt: skip
-    """Features of the images ``image_dir / name``, each read in the worker that detects on it;
+    """Features of the images ``image_dir / name``, each read in the job that detects on it;
     only inside ``mask_dir / <name>.png`` (COLMAP's convention, non-zero = keep) where it exists.
 
     ``large_dir``: where it holds a larger copy of an image (``IngestConfig.feature_size``), the
     features are detected in that copy (the mask scaled up to it) and their keypoints scaled to
-    the image in ``image_dir``."""
-
-    def load(k: int) -> tuple[NDArray[np.uint8], NDArray[np.uint8] | None, tuple[int, int] | None]:
-        mask = None if mask_dir is None else read_mask(mask_dir / f"{names[k]}.png")
-        large = None if large_dir is None else large_dir / names[k]
-        if large is None or not large.exists():
-            return read_image(image_dir / names[k]), mask, None
-        with PILImage.open(image_dir / names[k]) as working:
-            size = working.size
-        rgb = read_image(large)
-        if mask is not None:
-            mask = np.asarray(cv2.resize(mask, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST), np.uint8)
-        return rgb, mask, size
-
+    the image in ``image_dir``. ``executor``: where the jobs run (None: ``threads`` threads here;
+    a Ray cluster's workers must see these folders under the same paths)."""
     kind = _kind(cfg, len(names))
+    jobs = [(image_dir, name, kind, cfg, mask_dir, large_dir) for name in names]
+    return (executor or Executor(workers=threads)).map(_features_job, jobs, "features", progress)
 
-    def one(k: int) -> Features:
-        rgb, mask, size = load(k)
-        found = _detect(rgb, kind, cfg, mask)
-        if size is None:
-            return found
-        # COLMAP pixels have their origin at the image corner, so a resize scales them.
-        scale = np.array(size, dtype=np.float64) / found.size
-        return Features(found.keypoints * scale, found.descriptors, found.colors, size)
 
-    return thread_map(one, range(len(names)), threads, "features", progress)
+def _features_job(image_dir: Path, name: str, kind: str, cfg: FeatureConfig, mask_dir: Path | None,
+                  large_dir: Path | None) -> Features:  # fmt: skip
+    mask = None if mask_dir is None else read_mask(mask_dir / f"{name}.png")
+    large = None if large_dir is None else large_dir / name
+    if large is None or not large.exists():
+        return _detect(read_image(image_dir / name), kind, cfg, mask)
+    with PILImage.open(image_dir / name) as working:
+        size = working.size
+    rgb = read_image(large)
+    if mask is not None:
+        mask = np.asarray(cv2.resize(mask, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST), np.uint8)
+    found = _detect(rgb, kind, cfg, mask)
+    # COLMAP pixels have their origin at the image corner, so a resize scales them.
+    scale = np.array(size, dtype=np.float64) / found.size
+    return Features(found.keypoints * scale, found.descriptors, found.colors, size)
 
 
 def read_mask(path: Path) -> NDArray[np.uint8] | None:
@@ -194,7 +192,7 @@ def _ratio_mutual_brute(d1: NDArray[np.float32], d2: NDArray[np.float32], cfg: M
 class Matcher:
     """Matches pairs of images; FLANN indices are built once per image and reused."""
 
-    def __init__(self, features: list[Features], cfg: MatchConfig) -> None:
+    def __init__(self, features: Mapping[int, Features] | Sequence[Features], cfg: MatchConfig) -> None:
         self.features = features
         self.cfg = cfg
         self._index: dict[int, cv2.flann.Index] = {}
@@ -296,12 +294,48 @@ def _match(matcher: Matcher, p: Pair) -> NDArray[np.int64]:
 
 
 def match_pairs(
-    features: list[Features], pairs: list[Pair], cfg: MatchConfig = MatchConfig(), threads: int = 1, progress: bool = True
-) -> dict[Pair, NDArray[np.int64]]:
-    """Putative matches of every pair with at least ``cfg.min_matches``."""
+    features: list[Features], pairs: list[Pair], cfg: MatchConfig = MatchConfig(), threads: int = 1, progress: bool = True,
+    executor: Executor | None = None,
+) -> dict[Pair, NDArray[np.int64]]:  # fmt: skip
+    """Putative matches of every pair with at least ``cfg.min_matches``; on ``executor`` (None:
+    ``threads`` threads here)."""
+    executor = executor or Executor(workers=threads)
+    if executor.distributed:
+        chunks = pair_chunks(pairs)
+        shared = [executor.put(f) for f in features]
+        jobs = [(cfg, chunk, *(shared[k] for k in chunk_images(chunk))) for chunk in chunks]
+        found = executor.map(_match_chunk, jobs, "matching", progress)
+        by_pair = {p: m for chunk, ms in zip(chunks, found, strict=True) for p, m in zip(chunk, ms, strict=True)}
+        results = [by_pair[p] for p in pairs]
+    else:
+        matcher = _matcher(features, pairs, cfg)
+        results = thread_map(lambda p: _match(matcher, p), pairs, executor.workers, "matching", progress)
+    return {p: m for p, m in zip(pairs, results, strict=True) if len(m) >= cfg.min_matches}
+
+
+def _matcher(features: Mapping[int, Features] | Sequence[Features], pairs: list[Pair], cfg: MatchConfig) -> Matcher:
     matcher = Matcher(features, cfg)
     for i in sorted({k for p in pairs if matcher.uses_flann(*p) for k in p}):
         seed_opencv(i)
         matcher.flann(i)  # built up front: building indices from several threads is not safe
-    results = thread_map(lambda p: _match(matcher, p), pairs, threads, "matching", progress)
-    return {p: m for p, m in zip(pairs, results, strict=True) if len(m) >= cfg.min_matches}
+    return matcher
+
+
+def _match_chunk(cfg: MatchConfig, pairs: list[Pair], *features: Features) -> list[NDArray[np.int64]]:
+    matcher = _matcher(dict(zip(chunk_images(pairs), features, strict=True)), pairs, cfg)
+    return [_match(matcher, p) for p in pairs]
+
+
+def chunk_images(pairs: list[Pair]) -> list[int]:
+    """The images a chunk of pairs touches, in order: the features its job receives."""
+    return sorted({k for p in pairs for k in p})
+
+
+def pair_chunks(pairs: list[Pair], block: int = 8) -> list[list[Pair]]:
+    """Pairs grouped by the blocks of ``block`` consecutive images their two images fall in: a
+    job per group sends each image's features once per block of partners instead of once per
+    pair (exhaustive pairs of 50 images: 28 jobs of 28-64 pairs)."""
+    groups: dict[tuple[int, int], list[Pair]] = {}
+    for i, j in pairs:
+        groups.setdefault((i // block, j // block), []).append((i, j))
+    return [groups[key] for key in sorted(groups)]

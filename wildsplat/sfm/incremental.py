@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from wildsplat.errors import WildsplatError, check_range
+from wildsplat.executor import Executor, ExecutorConfig
 from wildsplat.ingest import default_focal
 from wildsplat.posecheck import PairMatches, PoseCheck, PoseCheckConfig, check_poses, match_photos
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
@@ -120,6 +121,9 @@ class OwnSfmConfig:
     mapper: MapperConfig = field(default_factory=MapperConfig)
     num_threads: int = -1
     """Threads for features, matching and verification; -1 uses every core."""
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    """Where the features, matching and verification jobs run (Ray: with ``num_threads`` CPUs on
+    a cluster this process starts)."""
     larger_features: Literal["retry", "first"] = "retry"
     """Where larger copies of the photos exist (``run_own``'s ``large_dir``): retry: features from the
     working images first, and from the copies when those register under ``larger_retry_below`` of the
@@ -985,6 +989,7 @@ def run_own(
     """
     threads = (os.cpu_count() or 1) if cfg.num_threads < 0 else cfg.num_threads
     cv2.setNumThreads(threads)
+    executor = Executor(cfg.executor, threads)
     timings: dict[str, float] = {}
     kinds: list[Literal["sift", "asift", "orb"]] = ["sift", "asift"] if cfg.features.kind == "auto" else [cfg.features.kind]
     sources: list[Path | None] = [None]
@@ -999,7 +1004,7 @@ def run_own(
     judge: Callable[[SolverResult], PoseCheck] | None = None
     if check is not None:
         pose_cfg = check
-        matched = photos or functools.cache(lambda: match_photos(image_dir, names, pose_cfg, progress, mask_dir))
+        matched = photos or functools.cache(lambda: match_photos(image_dir, names, pose_cfg, progress, mask_dir, executor))
 
         def judge(r: SolverResult) -> PoseCheck:
             if id(r) not in verdicts:
@@ -1021,7 +1026,7 @@ def run_own(
             mapper = replace(cfg.mapper, relaxed_start=cfg.mapper.relaxed_start and not asift_next)
             try:
                 result = _solve(image_dir, names, replace(cfg, features=replace(cfg.features, kind=kind), mapper=mapper),
-                                focal_priors or {}, video, threads, progress, timings, mask_dir, large)  # fmt: skip
+                                focal_priors or {}, video, executor, progress, timings, mask_dir, large)  # fmt: skip
             except WildsplatError as exc:
                 error = exc
                 continue
@@ -1071,8 +1076,8 @@ def _features_label(r: SolverResult) -> str:
 
 
 def _solve(
-    image_dir: Path, names: list[str], cfg: OwnSfmConfig, focal_priors: dict[str, float], video: bool, threads: int,
-    progress: bool, timings: dict[str, float], mask_dir: Path | None, large_dir: Path | None,
+    image_dir: Path, names: list[str], cfg: OwnSfmConfig, focal_priors: dict[str, float], video: bool,
+    executor: Executor, progress: bool, timings: dict[str, float], mask_dir: Path | None, large_dir: Path | None,
 ) -> SolverResult:  # fmt: skip
     def lap(stage: str, t0: float) -> float:
         now = time.perf_counter()
@@ -1080,13 +1085,15 @@ def _solve(
         return now
 
     t0 = time.perf_counter()
-    features = extract_features(image_dir, names, cfg.features, threads, progress, mask_dir, large_dir)
+    features = extract_features(image_dir, names, cfg.features, progress=progress, mask_dir=mask_dir, large_dir=large_dir,
+                                executor=executor)  # fmt: skip
     t0 = lap("features", t0)
     pairs = select_pairs(features, cfg.matching, video)
-    matches = match_pairs(features, pairs, cfg.matching, threads, progress)
+    matches = match_pairs(features, pairs, cfg.matching, progress=progress, executor=executor)
     t0 = lap("matching", t0)
-    geometries = verify_pairs(features, matches, cfg.verify, threads)
+    geometries = verify_pairs(features, matches, cfg.verify, executor=executor)
     t0 = lap("verification", t0)
+    threads = executor.workers
     if not geometries:
         raise WildsplatError(f"no two of the {len(names)} images overlap (no pair has {cfg.verify.min_inliers} verified matches)")
     tracks = build_tracks([len(f.keypoints) for f in features], geometries)

@@ -19,8 +19,9 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from wildsplat.executor import Executor
 from wildsplat.interrupt import thread_map
-from wildsplat.sfm.features import Features, Pair, seed_opencv
+from wildsplat.sfm.features import Features, Pair, chunk_images, pair_chunks, seed_opencv
 
 log = logging.getLogger(__name__)
 
@@ -82,16 +83,34 @@ def verify_pair(f1: Features, f2: Features, matches: NDArray[np.int64], cfg: Ver
 
 
 def verify_pairs(
-    features: list[Features], matches: dict[Pair, NDArray[np.int64]], cfg: VerifyConfig = VerifyConfig(), threads: int = 1
-) -> dict[Pair, TwoView]:
+    features: list[Features], matches: dict[Pair, NDArray[np.int64]], cfg: VerifyConfig = VerifyConfig(), threads: int = 1,
+    executor: Executor | None = None,
+) -> dict[Pair, TwoView]:  # fmt: skip
+    """The verified geometry of every pair that has one, in the order of ``matches``; on
+    ``executor`` (None: ``threads`` threads here)."""
     pairs = list(matches)
-
-    def one(p: Pair) -> TwoView | None:
-        seed_opencv(*p)
-        return verify_pair(features[p[0]], features[p[1]], matches[p], cfg)
-
-    out = thread_map(one, pairs, threads)
+    executor = executor or Executor(workers=threads)
+    if executor.distributed:
+        chunks = pair_chunks(pairs)
+        shared = [executor.put(f) for f in features]
+        jobs = [(cfg, chunk, [matches[p] for p in chunk], *(shared[k] for k in chunk_images(chunk))) for chunk in chunks]
+        found = executor.map(_verify_chunk, jobs)
+        by_pair = {p: tv for chunk, tvs in zip(chunks, found, strict=True) for p, tv in zip(chunk, tvs, strict=True)}
+        out = [by_pair[p] for p in pairs]
+    else:
+        out = thread_map(lambda p: _verify(p, features[p[0]], features[p[1]], matches[p], cfg), pairs, executor.workers)
     return {p: tv for p, tv in zip(pairs, out, strict=True) if tv is not None}
+
+
+def _verify(p: Pair, f1: Features, f2: Features, matches: NDArray[np.int64], cfg: VerifyConfig) -> TwoView | None:
+    seed_opencv(*p)
+    return verify_pair(f1, f2, matches, cfg)
+
+
+def _verify_chunk(cfg: VerifyConfig, pairs: list[Pair], matches: list[NDArray[np.int64]],
+                  *features: Features) -> list[TwoView | None]:  # fmt: skip
+    by_image = dict(zip(chunk_images(pairs), features, strict=True))
+    return [_verify(p, by_image[p[0]], by_image[p[1]], m, cfg) for p, m in zip(pairs, matches, strict=True)]
 
 
 def _essential_gap(F: NDArray[np.float64], K: NDArray[np.float64]) -> float:
