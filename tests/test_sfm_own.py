@@ -22,7 +22,16 @@ from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import pose_metrics
 from wildsplat.reconstruction import Image, Reconstruction
 from wildsplat.sfm.bundle import BundleConfig
-from wildsplat.sfm.features import Features, MatchConfig, Matcher, select_pairs
+from wildsplat.sfm.features import (
+    FeatureConfig,
+    Features,
+    MatchConfig,
+    Matcher,
+    _vlad,
+    extract_features,
+    retrieval_pairs,
+    select_pairs,
+)
 from wildsplat.sfm.incremental import MapperConfig, Model, OwnSfmConfig, map_hypotheses, run_own, why_unregistered
 from wildsplat.sfm.tracks import build_tracks
 from wildsplat.sfm.verify import TwoView, estimate_focal, refine_relative_pose, relative_pose
@@ -388,6 +397,28 @@ def test_video_frames_pair_with_a_window_and_loop_candidates() -> None:
     assert all(((i, i + d) in pairs) for i in range(55) for d in range(1, 6))
     assert (3, 53) in pairs or (2, 53) in pairs or (4, 53) in pairs
     assert len(pairs) < 60 * 59 / 2 / 3
+
+
+def test_retrieval_pairs_each_image_with_its_most_similar_ones() -> None:
+    # Unit descriptors around a circle, in shuffled order: an image's two most similar are its two
+    # neighbours on the circle.
+    order = np.random.default_rng(1).permutation(30)
+    angle = 2 * np.pi * order / 30
+    descriptors = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    pairs = retrieval_pairs(descriptors, 2)
+    on_circle = {(min(i, j), max(i, j)) for i in range(30) for j in range(30) if (order[j] - order[i]) % 30 == 1}
+    assert set(pairs) == on_circle and len(pairs) == 30
+
+
+def test_photos_above_the_exhaustive_limit_pair_by_retrieval(scene_dir: Path) -> None:
+    names = sorted_image_names(scene_dir / "images")
+    feats = extract_features(scene_dir / "images", names, FeatureConfig(kind="sift"), 2, False)
+    cfg = MatchConfig(exhaustive_max=5, retrieval_neighbours=2)
+    pairs = select_pairs(feats, cfg)
+    assert pairs == retrieval_pairs(_vlad(feats), 2) and len(pairs) <= 2 * len(names)
+    # Ten views on an orbit, 36 degrees apart: VLAD finds 9 of the 10 neighbouring pairs.
+    assert sum((j - i) % len(names) in (1, len(names) - 1) for i, j in pairs) >= 8
+    assert select_pairs(feats, cfg, video=True) != pairs  # a video's frames pair sequentially
 
 
 def test_refined_relative_pose_beats_the_ransac_one() -> None:

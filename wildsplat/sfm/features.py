@@ -10,10 +10,10 @@ and an exact brute-force search through one BLAS matrix product, which is faster
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal, TypeVar
 
 import cv2
 import numpy as np
@@ -28,6 +28,7 @@ from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL
 log = logging.getLogger(__name__)
 
 Pair = tuple[int, int]
+R = TypeVar("R")
 
 
 @dataclass(frozen=True)
@@ -57,13 +58,17 @@ class MatchConfig:
     """``auto``: exact brute force while n1*n2 <= ``brute_max``, else the FLANN kd-tree."""
     brute_max: int = 4_000_000
     flann_checks: int = 32
-    pairs: Literal["auto", "exhaustive", "sequential"] = "auto"
-    """``auto``: exhaustive up to ``exhaustive_max`` images, else sequential with loop candidates."""
+    pairs: Literal["auto", "exhaustive", "sequential", "retrieval"] = "auto"
+    """``auto``: exhaustive up to ``exhaustive_max`` images; beyond, sequential with loop candidates
+    for a video's frames, retrieval for photos."""
     exhaustive_max: int = 100
     window: int = 10
     """Sequential pairing: each frame with its next ``window`` frames."""
     loop_candidates: int = 5
     """Sequential pairing: extra pairs per frame with the most similar frames outside the window."""
+    retrieval_neighbours: int = 20
+    """Retrieval pairing: each image with the images most similar to it by VLAD (hloc's retrieval
+    default is 20-50 neighbours): at most ``neighbours * n`` pairs instead of ``n * (n - 1) / 2``."""
     min_matches: int = 15
 
 
@@ -261,13 +266,16 @@ def _vlad(features: list[Features], clusters: int = 32, seed: int = 0) -> NDArra
 
 
 def select_pairs(features: list[Features], cfg: MatchConfig, video: bool = False) -> list[Pair]:
-    """Image pairs to match: all pairs, or for video frames a window plus loop candidates."""
+    """Image pairs to match: all pairs; for video frames a window plus loop candidates; or each
+    image with its most similar images (retrieval)."""
     n = len(features)
     mode = cfg.pairs
     if mode == "auto":
-        mode = "sequential" if video and n > cfg.exhaustive_max else "exhaustive"
+        mode = "exhaustive" if n <= cfg.exhaustive_max else "sequential" if video else "retrieval"
     if mode == "exhaustive":
         return [(i, j) for i in range(n) for j in range(i + 1, n)]
+    if mode == "retrieval":
+        return retrieval_pairs(_vlad(features), cfg.retrieval_neighbours)
     pairs = {(i, j) for i in range(n) for j in range(i + 1, min(i + 1 + cfg.window, n))}
     if cfg.loop_candidates > 0 and n > cfg.window + 1:
         g = _vlad(features)
@@ -276,6 +284,19 @@ def select_pairs(features: list[Features], cfg: MatchConfig, video: bool = False
             far = [j for j in np.argsort(-sim[i]) if abs(int(j) - i) > cfg.window]
             pairs |= {(min(i, int(j)), max(i, int(j))) for j in far[: cfg.loop_candidates]}
     return sorted(pairs)
+
+
+def retrieval_pairs(descriptors: NDArray[np.float64], neighbours: int) -> list[Pair]:
+    """Each image paired with the ``neighbours`` images whose global ``descriptors`` (unit rows)
+    are most similar to its own; a pair found from both sides counts once."""
+    sim = descriptors @ descriptors.T
+    np.fill_diagonal(sim, -np.inf)
+    k = min(neighbours, len(sim) - 1)
+    if k <= 0:
+        return []
+    # A stable sort, so that ties (images without descriptors) pair in name order.
+    nearest = np.argsort(-sim, axis=1, kind="stable")[:, :k]
+    return sorted({(min(i, int(j)), max(i, int(j))) for i in range(len(sim)) for j in nearest[i]})
 
 
 def seed_opencv(*key: int) -> None:
@@ -301,12 +322,7 @@ def match_pairs(
     ``threads`` threads here)."""
     executor = executor or Executor(workers=threads)
     if executor.distributed:
-        chunks = pair_chunks(pairs)
-        shared = [executor.put(f) for f in features]
-        jobs = [(cfg, chunk, *(shared[k] for k in chunk_images(chunk))) for chunk in chunks]
-        found = executor.map(_match_chunk, jobs, "matching", progress)
-        by_pair = {p: m for chunk, ms in zip(chunks, found, strict=True) for p, m in zip(chunk, ms, strict=True)}
-        results = [by_pair[p] for p in pairs]
+        results = map_pair_chunks(executor, _match_chunk, pairs, features, lambda chunk: (cfg, chunk), "matching", progress)
     else:
         matcher = _matcher(features, pairs, cfg)
         results = thread_map(lambda p: _match(matcher, p), pairs, executor.workers, "matching", progress)
@@ -329,6 +345,20 @@ def _match_chunk(cfg: MatchConfig, pairs: list[Pair], *features: Features) -> li
 def chunk_images(pairs: list[Pair]) -> list[int]:
     """The images a chunk of pairs touches, in order: the features its job receives."""
     return sorted({k for p in pairs for k in p})
+
+
+def map_pair_chunks(executor: Executor, fn: Callable[..., list[R]], pairs: list[Pair], features: list[Features],
+                    args: Callable[[list[Pair]], tuple[Any, ...]], desc: str | None = None,
+                    progress: bool = False) -> list[R]:  # fmt: skip
+    """``fn(*args(chunk), *features of chunk_images(chunk))`` for each chunk of ``pairs``
+    (``pair_chunks``) on ``executor``, each call giving one result per pair of its chunk; the
+    results in the order of ``pairs``. Every image's features go to the executor once."""
+    chunks = pair_chunks(pairs)
+    shared = [executor.put(f) for f in features]
+    jobs = [(*args(chunk), *(shared[k] for k in chunk_images(chunk))) for chunk in chunks]
+    found = executor.map(fn, jobs, desc, progress)
+    by_pair = {p: r for chunk, rs in zip(chunks, found, strict=True) for p, r in zip(chunk, rs, strict=True)}
+    return [by_pair[p] for p in pairs]
 
 
 def pair_chunks(pairs: list[Pair], block: int = 8) -> list[list[Pair]]:

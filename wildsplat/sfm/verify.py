@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from wildsplat.executor import Executor
 from wildsplat.interrupt import thread_map
-from wildsplat.sfm.features import Features, Pair, chunk_images, pair_chunks, seed_opencv
+from wildsplat.sfm.features import Features, Pair, chunk_images, map_pair_chunks, seed_opencv
 
 log = logging.getLogger(__name__)
 
@@ -91,12 +91,7 @@ def verify_pairs(
     pairs = list(matches)
     executor = executor or Executor(workers=threads)
     if executor.distributed:
-        chunks = pair_chunks(pairs)
-        shared = [executor.put(f) for f in features]
-        jobs = [(cfg, chunk, [matches[p] for p in chunk], *(shared[k] for k in chunk_images(chunk))) for chunk in chunks]
-        found = executor.map(_verify_chunk, jobs)
-        by_pair = {p: tv for chunk, tvs in zip(chunks, found, strict=True) for p, tv in zip(chunk, tvs, strict=True)}
-        out = [by_pair[p] for p in pairs]
+        out = map_pair_chunks(executor, _verify_chunk, pairs, features, lambda chunk: (cfg, chunk, [matches[p] for p in chunk]))
     else:
         out = thread_map(lambda p: _verify(p, features[p[0]], features[p[1]], matches[p], cfg), pairs, executor.workers)
     return {p: tv for p, tv in zip(pairs, out, strict=True) if tv is not None}
