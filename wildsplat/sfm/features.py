@@ -57,11 +57,14 @@ class MatchConfig:
     matcher: Literal["auto", "flann", "brute"] = "auto"
     """``auto``: exact brute force while n1*n2 <= ``brute_max``, else the FLANN kd-tree."""
     brute_max: int = 4_000_000
+    """Largest ``n1 * n2`` (features of the two images) that ``auto`` matches by brute force."""
     flann_checks: int = 32
+    """Leaves the kd-tree search visits per query (more: closer to exact, slower)."""
     pairs: Literal["auto", "exhaustive", "sequential", "retrieval"] = "auto"
     """``auto``: exhaustive up to ``exhaustive_max`` images; beyond, sequential with loop candidates
     for a video's frames, retrieval for photos."""
     exhaustive_max: int = 100
+    """Most images that ``auto`` matches all pairs of."""
     window: int = 10
     """Sequential pairing: each frame with its next ``window`` frames."""
     loop_candidates: int = 5
@@ -70,6 +73,7 @@ class MatchConfig:
     """Retrieval pairing: each image with the images most similar to it by VLAD (hloc's retrieval
     default is 20-50 neighbours): at most ``neighbours * n`` pairs instead of ``n * (n - 1) / 2``."""
     min_matches: int = 15
+    """Fewest putative matches for a pair to go on to verification."""
 
 
 @dataclass

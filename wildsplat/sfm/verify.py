@@ -31,8 +31,11 @@ class VerifyConfig:
     max_error: float = 2.0
     """Epipolar inlier threshold in pixels (MAGSAC++'s maximum)."""
     confidence: float = 0.9999
+    """RANSAC's confidence of having drawn an all-inlier sample when it stops."""
     max_iters: int = 10_000
+    """Most RANSAC iterations per fit."""
     min_inliers: int = 15
+    """Fewest fundamental-matrix inliers for a pair to count as verified."""
     homography_ratio: float = 0.85
     """A pair is degenerate (planar or pure rotation) when a homography explains this fraction of
     the fundamental matrix's inliers."""
