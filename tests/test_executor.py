@@ -3,6 +3,7 @@ also when a worker dies mid-task; the executor's faults are one-line errors."""
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import sys
@@ -88,6 +89,20 @@ def test_our_sfm_on_ray_registers_the_same_images_at_the_same_poses(scene_dir: P
     for im in on_ray.images.values():
         assert np.array_equal(im.qvec, by_name[im.name].qvec) and np.array_equal(im.tvec, by_name[im.name].tvec)
     assert pose_metrics(on_ray, read_reference(scene_dir / "transforms.json")).ate_rmse_pct < 0.5
+
+
+@pytest.mark.slow
+def test_the_cli_runs_our_sfm_on_ray_and_a_rerun_on_threads_reuses_its_cameras(
+    scene_dir: Path, tmp_path: Path, cluster: Executor, caplog: pytest.LogCaptureFixture
+) -> None:
+    out = tmp_path / "run"
+    args = ["sfm", str(scene_dir / "images"), "-o", str(out), "--features", "sift", "--workers", "2", "--quiet"]
+    assert main([*args, "--executor", "ray"]) == 0
+    registered = json.loads((out / "summary.json").read_text())["counts"]["images_registered"]
+    assert registered >= 6  # SIFT alone: 6 of 10, as on threads
+    with caplog.at_level(logging.INFO):
+        assert main([*args, "--executor", "local"]) == 0
+    assert "cameras: reusing" in caplog.text  # where the jobs ran is not part of the stage's settings
 
 
 @pytest.mark.slow
