@@ -47,23 +47,27 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("/tmp/bench_ray"))
     args = parser.parse_args()
     ray = Path(sys.executable).with_name("ray")
-    runs = {"local threads": ["--executor", "local"], "ray, its own cluster": ["--executor", "ray"]}
-    walls: dict[str, float] = {}
-    for name, extra in runs.items():
-        walls[name] = sfm(args.images, args.out / name.split(",")[0].replace(" ", "_"), args.workers, extra)
     address = f"127.0.0.1:{PORT}"
-    subprocess.run([str(ray), "start", "--head", f"--port={PORT}", "--node-ip-address=127.0.0.1", f"--num-cpus={args.workers}",
-                    "--include-dashboard=false", "--disable-usage-stats"], check=True, capture_output=True)  # fmt: skip
-    try:
-        runs["ray, joined at " + address] = []
-        walls["ray, joined at " + address] = sfm(args.images, args.out / "ray_joined", args.workers,
-                                                 ["--executor", "ray", "--ray-address", address])  # fmt: skip
-    finally:
-        subprocess.run([str(ray), "stop"], check=False, capture_output=True)
-    folders = dict(zip(runs, [args.out / "local_threads", args.out / "ray", args.out / "ray_joined"], strict=True))
-    local = poses(folders["local threads"])
+    runs = {  # label: (run folder, executor options)
+        "local threads": (args.out / "local_threads", ["--executor", "local"]),
+        "ray, its own cluster": (args.out / "ray", ["--executor", "ray"]),
+        f"ray, joined at {address}": (args.out / "ray_joined", ["--executor", "ray", "--ray-address", address]),
+    }
+    walls: dict[str, float] = {}
+    for name, (folder, extra) in runs.items():
+        joins = "--ray-address" in extra
+        if joins:
+            subprocess.run([str(ray), "start", "--head", f"--port={PORT}", "--node-ip-address=127.0.0.1",
+                            f"--num-cpus={args.workers}", "--include-dashboard=false", "--disable-usage-stats"],
+                           check=True, capture_output=True)  # fmt: skip
+        try:
+            walls[name] = sfm(args.images, folder, args.workers, extra)
+        finally:
+            if joins:
+                subprocess.run([str(ray), "stop"], check=False, capture_output=True)
+    local = poses(runs["local threads"][0])
     print(f"{'run':<32} {'wall s':>7} " + " ".join(f"{s.split('.')[-1]:>12}" for s in STAGES) + "  registered  same poses")
-    for name, folder in folders.items():
+    for name, (folder, _) in runs.items():
         timings = json.loads((folder / "summary.json").read_text())["timings"]
         found = poses(folder)
         same = found.keys() == local.keys() and all(
