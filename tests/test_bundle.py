@@ -7,7 +7,20 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from wildsplat.geometry import look_at
-from wildsplat.sfm.bundle import BundleConfig, BundleProblem, _apply, _camera_columns, _cost, _jacobians, bundle_adjust, residuals
+from wildsplat.sfm.bundle import (
+    BundleConfig,
+    BundleProblem,
+    _apply,
+    _camera_columns,
+    _cost,
+    _jacobians,
+    _normal_equations,
+    _observation_layout,
+    _point_steps,
+    _schur_terms,
+    bundle_adjust,
+    residuals,
+)
 
 
 def make_problem(num_images: int = 8, num_points: int = 300, seed: int = 0) -> BundleProblem:
@@ -125,3 +138,33 @@ def test_a_focal_prior_holds_a_weakly_observed_camera() -> None:
     for solver in ("schur", "scipy"):
         held, error = adjusted(1500.0, solver)
         assert abs(held - 1) < 0.01 and error == pytest.approx(free_error, rel=0.01), solver
+
+
+def test_reduced_camera_system_matches_the_dense_schur_complement() -> None:
+    """The kernels' camera system ``U - W V^-1 W^T`` and right-hand side against the Schur
+    complement of the dense normal equations ``J^T J``, with a fixed image and fixed principal
+    points (columns the kernels skip)."""
+    p = perturb(make_problem(4, 30))
+    pose_col, intr_col, nc = _camera_columns(p, BundleConfig())
+    cols, slots, by_point, starts = _observation_layout(p, pose_col, intr_col)
+    res, J_pose, J_intr, J_pt = _jacobians(p)
+    Jc = np.ascontiguousarray(np.concatenate([J_pose, J_intr], axis=2))
+    U, gc, W, V, gp = _normal_equations(Jc, J_pt, res, cols, slots, p.obs_point, len(p.points), nc)
+    Vinv = np.linalg.inv(V)
+    Z, z = _schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc)
+    n_obs, n_pts = len(res), len(p.points)
+    J = np.zeros((2 * n_obs, nc + 3 * n_pts))
+    for o in range(n_obs):
+        for s in range(10):
+            if cols[o, s] >= 0:
+                J[2 * o : 2 * o + 2, cols[o, s]] += Jc[o, :, s]
+        J[2 * o : 2 * o + 2, nc + 3 * p.obs_point[o] : nc + 3 * p.obs_point[o] + 3] = J_pt[o]
+    H, g = J.T @ J, J.T @ res.ravel()
+    Hpp_inv = np.linalg.inv(H[nc:, nc:])
+    S = H[:nc, :nc] - H[:nc, nc:] @ Hpp_inv @ H[nc:, :nc]
+    np.testing.assert_allclose(U - Z, S, rtol=1e-8, atol=1e-8 * np.abs(S).max())
+    np.testing.assert_allclose(z - gc, -(g[:nc] - H[:nc, nc:] @ Hpp_inv @ g[nc:]), rtol=1e-8, atol=1e-8 * np.abs(g).max())
+    # Scale is free (one fixed image), so the system is singular: any camera step will do.
+    dc = np.random.default_rng(0).normal(0, 1e-3, nc)
+    dp = _point_steps(W, Vinv, gp, cols, slots, p.obs_point, dc)
+    np.testing.assert_allclose(dp.ravel(), Hpp_inv @ (-g[nc:] - H[nc:, :nc] @ dc), rtol=1e-8, atol=1e-12)

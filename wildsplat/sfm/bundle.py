@@ -5,7 +5,8 @@ Two solvers minimise the same robust reprojection cost:
 * ``schur`` (default): Levenberg-Marquardt on the normal equations, with the point blocks
   eliminated by the Schur complement, so each step solves a system whose size is the number of
   camera parameters. Analytic Jacobians; rotations are updated on the left,
-  ``R <- exp(dw) R``, so the derivative is exact at every step.
+  ``R <- exp(dw) R``, so the derivative is exact at every step. The blocks and the reduced
+  system are summed by numba kernels, observation by observation, over the free parameters only.
 * ``scipy``: ``scipy.optimize.least_squares`` (trust region, ``jac_sparsity`` with finite
   differences): the reference the Schur solver is checked against and benchmarked with.
 
@@ -22,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numba
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
@@ -206,54 +208,131 @@ def _cost(p: BundleProblem, cfg: BundleConfig) -> float:
     return float(_robust((res**2).sum(1), cfg)[0].sum() + (_prior_residuals(p, cfg)[1] ** 2).sum())
 
 
+@numba.njit(cache=True)
+def _normal_equations(Jc, Jp, res, cols, slots, obs_point, n_pts, nc):  # type: ignore[no-untyped-def]
+    """The normal equations' blocks from the weighted per-observation Jacobians: ``U`` ``(nc, nc)``
+    and ``gc`` ``(nc,)`` over the free camera columns (``cols``, ``slots``: see
+    ``_observation_layout``), ``W`` ``(N, 10, 3)`` (one camera-by-point block per observation),
+    ``V`` ``(P, 3, 3)`` and ``gp`` ``(P, 3)``."""
+    n = Jc.shape[0]
+    U, gc = np.zeros((nc, nc)), np.zeros(nc)
+    W, V, gp = np.empty((n, 10, 3)), np.zeros((n_pts, 3, 3)), np.zeros((n_pts, 3))
+    for o in range(n):
+        q = obs_point[o]
+        for a in range(10):
+            for k in range(3):
+                W[o, a, k] = Jc[o, 0, a] * Jp[o, 0, k] + Jc[o, 1, a] * Jp[o, 1, k]
+            sa = slots[o, a]
+            if sa < 0:
+                continue
+            ca = cols[o, sa]
+            gc[ca] += Jc[o, 0, sa] * res[o, 0] + Jc[o, 1, sa] * res[o, 1]
+            for b in range(10):
+                sb = slots[o, b]
+                if sb < 0:
+                    break
+                U[ca, cols[o, sb]] += Jc[o, 0, sa] * Jc[o, 0, sb] + Jc[o, 1, sa] * Jc[o, 1, sb]
+        for k in range(3):
+            gp[q, k] += Jp[o, 0, k] * res[o, 0] + Jp[o, 1, k] * res[o, 1]
+            for j in range(3):
+                V[q, k, j] += Jp[o, 0, k] * Jp[o, 0, j] + Jp[o, 1, k] * Jp[o, 1, j]
+    return U, gc, W, V, gp
+
+
+@numba.njit(cache=True)
+def _schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc):  # type: ignore[no-untyped-def]
+    """What eliminating the points takes from the camera system: ``sum_p W_p V_p^-1 W_p^T``
+    ``(nc, nc)`` and ``sum_p W_p V_p^-1 gp_p`` ``(nc,)``, point by point over its observations
+    with free camera parameters (``_observation_layout``). A local adjustment fixes most images,
+    and a point's pairs of observations cost the square of its track length."""
+    Z, z = np.zeros((nc, nc)), np.zeros(nc)
+    Y = np.empty((10, 3))
+    for q in range(len(starts) - 1):
+        for ia in range(starts[q], starts[q + 1]):
+            a = by_point[ia]
+            for i in range(10):
+                si = slots[a, i]
+                if si < 0:
+                    break
+                for k in range(3):
+                    Y[i, k] = W[a, si, 0] * Vinv[q, 0, k] + W[a, si, 1] * Vinv[q, 1, k] + W[a, si, 2] * Vinv[q, 2, k]
+                z[cols[a, si]] += Y[i, 0] * gp[q, 0] + Y[i, 1] * gp[q, 1] + Y[i, 2] * gp[q, 2]
+            # Z is symmetric: the block of (a, b) is the transpose of (b, a)'s.
+            for ib in range(ia, starts[q + 1]):
+                b = by_point[ib]
+                for i in range(10):
+                    si = slots[a, i]
+                    if si < 0:
+                        break
+                    ci = cols[a, si]
+                    for j in range(10):
+                        sj = slots[b, j]
+                        if sj < 0:
+                            break
+                        s = Y[i, 0] * W[b, sj, 0] + Y[i, 1] * W[b, sj, 1] + Y[i, 2] * W[b, sj, 2]
+                        Z[ci, cols[b, sj]] += s
+                        if ib != ia:
+                            Z[cols[b, sj], ci] += s
+    return Z, z
+
+
+@numba.njit(cache=True)
+def _point_steps(W, Vinv, gp, cols, slots, obs_point, dc):  # type: ignore[no-untyped-def]
+    """The points' steps ``V_p^-1 (-gp_p - W_p^T dc)`` ``(P, 3)`` given the cameras' ``dc``."""
+    rhs = -gp.copy()
+    for o in range(W.shape[0]):
+        q = obs_point[o]
+        for i in range(10):
+            si = slots[o, i]
+            if si < 0:
+                break
+            d = dc[cols[o, si]]
+            for k in range(3):
+                rhs[q, k] -= W[o, si, k] * d
+    out = np.empty_like(rhs)
+    for q in range(rhs.shape[0]):
+        for k in range(3):
+            out[q, k] = Vinv[q, k, 0] * rhs[q, 0] + Vinv[q, k, 1] * rhs[q, 1] + Vinv[q, k, 2] * rhs[q, 2]
+    return out
+
+
+def _observation_layout(p: BundleProblem, pose_col: NDArray[np.int64], intr_col: NDArray[np.int64]
+                        ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:  # fmt: skip
+    """What the kernels index by: the column of each observation's 10 camera parameters ``(N, 10)``
+    (-1 where fixed), its free ones' slots first ``(N, 10)`` (then -1), and the observations with a
+    free parameter sorted by point with each point's offsets ``(P + 1,)``."""
+    cols = np.concatenate([pose_col[p.obs_image], intr_col[p.camera[p.obs_image]]], axis=1)
+    free = cols >= 0
+    slots = np.where(np.sort(~free, axis=1, kind="stable"), -1, np.argsort(~free, axis=1, kind="stable"))
+    by_point = np.flatnonzero(free.any(1))
+    by_point = by_point[np.argsort(p.obs_point[by_point], kind="stable")]
+    return cols, slots, by_point, np.searchsorted(p.obs_point[by_point], np.arange(len(p.points) + 1))
+
+
 def _solve_schur(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, float, int]:
     pose_col, intr_col, nc = _camera_columns(p, cfg)
     n_pts = len(p.points)
-    # Camera-side columns of every observation; fixed parameters go to a scratch column ``nc``.
-    cols = np.concatenate([pose_col[p.obs_image], intr_col[p.camera[p.obs_image]]], axis=1)
-    cols[cols < 0] = nc
-    m = nc + 1
-    u_index = (cols[:, :, None] * m + cols[:, None, :]).ravel()
-    # W's sparsity is the same at every iteration: find once which CSR slot each per-observation
-    # entry adds into, so each iteration only sums (bincount) instead of sorting a COO matrix.
-    w_keys = (np.repeat(cols[:, :, None], 3, axis=2) * (3 * n_pts) + 3 * p.obs_point[:, None, None] + np.arange(3)).ravel()
-    uniq, w_slot = np.unique(w_keys, return_inverse=True)
-    w_indptr = np.searchsorted(uniq // (3 * n_pts), np.arange(m + 1))
-    w_indices = uniq % (3 * n_pts)
-
-    def sparse_w(blocks: Array) -> sp.csr_matrix:
-        data = np.bincount(w_slot, blocks.ravel(), len(uniq))
-        return sp.csr_matrix((data, w_indices, w_indptr), shape=(m, 3 * n_pts))
-
+    cols, slots, by_point, starts = _observation_layout(p, pose_col, intr_col)
     cost = _cost(p, cfg)
     lam, improvement, it = 1e-4, 0.0, 0
     for it in range(1, cfg.max_iterations + 1):
         res, J_pose, J_intr, J_pt = _jacobians(p)
         sw = np.sqrt(_robust((res**2).sum(1), cfg)[1])[:, None]
-        res, J_pt = res * sw, J_pt * sw[..., None]
         Jc = np.concatenate([J_pose, J_intr], axis=2) * sw[..., None]  # (N, 2, 10)
         # Normal equations in blocks: U (cameras), W (cameras x points, per observation), V (3x3
-        # per point). The scratch row and column of fixed parameters are dropped.
-        JcT, JpT = Jc.transpose(0, 2, 1), J_pt.transpose(0, 2, 1)
-        U = np.bincount(u_index, (JcT @ Jc).ravel(), m * m).reshape(m, m)[:nc, :nc]
-        W_obs = JcT @ J_pt
-        W = sparse_w(W_obs)
-        gc = np.bincount(cols.ravel(), (JcT @ res[:, :, None]).ravel(), m)[:nc]
+        # per point).
+        U, gc, W, V, gp = _normal_equations(Jc, J_pt * sw[..., None], res * sw, cols, slots, p.obs_point, n_pts, nc)
         cams, prior_res, prior_jac = _prior_residuals(p, cfg)
         free = intr_col[cams, 0] >= 0
         f_cols = intr_col[cams[free], 0]
         U[f_cols, f_cols] += prior_jac[free] ** 2
         gc[f_cols] += prior_jac[free] * prior_res[free]
-        V = np.stack([np.bincount(p.obs_point, x, n_pts) for x in (JpT @ J_pt).reshape(-1, 9).T], 1).reshape(-1, 3, 3)
-        gp = np.stack([np.bincount(p.obs_point, x, n_pts) for x in (JpT @ res[:, :, None]).reshape(-1, 3).T], 1)
         while True:
             Ud = U + np.diag(lam * np.diag(U) + 1e-12)
             Vd = V + (lam * np.einsum("nii->ni", V) + 1e-12)[:, :, None] * np.eye(3)
             Vinv = np.linalg.inv(Vd)
-            # W V^-1 has W's sparsity: build it from the per-observation products.
-            Y = sparse_w(W_obs @ Vinv[p.obs_point])
-            S = Ud - (Y @ W.T).toarray()[:nc, :nc]
-            rhs = -gc + (Y @ gp.ravel())[:nc]
+            Z, z = _schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc)
+            S, rhs = Ud - Z, z - gc
             try:
                 dc = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), rhs) if nc else np.zeros(0)
             except np.linalg.LinAlgError:
@@ -261,7 +340,7 @@ def _solve_schur(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, fl
                 if lam > 1e10:
                     return p, cost, it
                 continue
-            dp = np.einsum("nij,nj->ni", Vinv, -gp - (W[:nc].T @ dc).reshape(-1, 3))
+            dp = _point_steps(W, Vinv, gp, cols, slots, p.obs_point, dc)
             trial = _apply(p, pose_col, intr_col, dc, dp.ravel())
             new = _cost(trial, cfg)
             if np.isfinite(new) and new < cost:
