@@ -27,6 +27,7 @@ from wildsplat.sfm.features import (
     Features,
     MatchConfig,
     Matcher,
+    _nearest_two,
     _vlad,
     extract_features,
     retrieval_pairs,
@@ -67,6 +68,19 @@ def test_brute_force_and_flann_matchers_agree() -> None:
     assert len(brute) >= 480 and np.all(brute[:, 0] == brute[:, 1])  # the perturbed copies, and only they
     common = len({tuple(m) for m in brute} & {tuple(m) for m in flann})
     assert common >= 0.95 * len(brute)
+
+
+def test_nearest_two_matches_numpy() -> None:
+    """The brute-force matcher's one-pass kernel against numpy's sort and argmax, on similarities
+    rounded to a few levels so that rows and columns hold ties."""
+    sim = np.round(np.random.default_rng(2).random((300, 200)) * 20).astype(np.float32) / 20
+    first, best, second, col_row = _nearest_two(sim)
+    ordered = np.sort(sim, axis=1)
+    np.testing.assert_array_equal(best, ordered[:, -1])
+    np.testing.assert_array_equal(second, ordered[:, -2])
+    np.testing.assert_array_equal(sim[np.arange(300), first], best)
+    np.testing.assert_array_equal(first, np.argmax(sim, axis=1))
+    np.testing.assert_array_equal(col_row, np.argmax(sim, axis=0))
 
 
 def test_focal_from_fundamental_matrices() -> None:

@@ -139,41 +139,44 @@ def _robust(s: Array, cfg: BundleConfig) -> tuple[Array, Array]:
     return s, np.ones_like(s)
 
 
-def _skew(v: Array) -> Array:
-    z = np.zeros(len(v))
-    return np.stack(
-        [np.stack([z, -v[:, 2], v[:, 1]], 1), np.stack([v[:, 2], z, -v[:, 0]], 1), np.stack([-v[:, 1], v[:, 0], z], 1)], 1
-    )
+@numba.njit(cache=True)
+def _linearize(R, t, camera, intrinsics, points, obs_image, obs_point, obs_xy):  # type: ignore[no-untyped-def]
+    n = len(obs_image)
+    res, J_pose, J_intr, J_pt = np.empty((n, 2)), np.empty((n, 2, 6)), np.zeros((n, 2, 4)), np.empty((n, 2, 3))
+    for o in range(n):
+        i, X = obs_image[o], points[obs_point[o]]
+        Ri, intr = R[i], intrinsics[camera[i]]
+        RX = Ri @ X
+        Xc = RX + t[i]
+        z = Xc[2]
+        u, v = Xc[0] / z, Xc[1] / z
+        f, k = intr[0], intr[3]
+        r2 = u * u + v * v
+        d = 1 + k * r2
+        res[o, 0] = f * d * u + intr[1] - obs_xy[o, 0]
+        res[o, 1] = f * d * v + intr[2] - obs_xy[o, 1]
+        # d pixel / d camera point: the distortion's 2x2 times the projection's 2x3.
+        a00, a01, a11 = f * (d + 2 * k * u * u), f * 2 * k * u * v, f * (d + 2 * k * v * v)
+        J_xc = np.array([[a00 / z, a01 / z, -(a00 * u + a01 * v) / z], [a01 / z, a11 / z, -(a01 * u + a11 * v) / z]])
+        for r in range(2):
+            # A left increment dw moves the camera point by dw x RX = -[RX]x dw.
+            J_pose[o, r, 0] = J_xc[r, 1] * -RX[2] + J_xc[r, 2] * RX[1]
+            J_pose[o, r, 1] = J_xc[r, 0] * RX[2] + J_xc[r, 2] * -RX[0]
+            J_pose[o, r, 2] = J_xc[r, 0] * -RX[1] + J_xc[r, 1] * RX[0]
+            for c in range(3):
+                J_pose[o, r, 3 + c] = J_xc[r, c]
+                J_pt[o, r, c] = J_xc[r, 0] * Ri[0, c] + J_xc[r, 1] * Ri[1, c] + J_xc[r, 2] * Ri[2, c]
+        J_intr[o, 0, 0], J_intr[o, 1, 0] = d * u, d * v
+        J_intr[o, 0, 1] = J_intr[o, 1, 2] = 1.0
+        J_intr[o, 0, 3], J_intr[o, 1, 3] = f * u * r2, f * v * r2
+    return res, J_pose, J_intr, J_pt
 
 
 def _jacobians(p: BundleProblem) -> tuple[Array, Array, Array, Array]:
     """Residuals ``(N, 2)`` and the Jacobians per observation w.r.t. the pose ``(N, 2, 6)``
     (left rotation increment, then translation), the intrinsics ``(N, 2, 4)`` and the point
     ``(N, 2, 3)``."""
-    i = p.obs_image
-    R, intr, X = p.R[i], p.intrinsics[p.camera[i]], p.points[p.obs_point]
-    RX = np.einsum("nij,nj->ni", R, X)
-    Xc = RX + p.t[i]
-    z = Xc[:, 2]
-    u, v = Xc[:, 0] / z, Xc[:, 1] / z
-    f, k = intr[:, 0], intr[:, 3]
-    r2 = u * u + v * v
-    d = 1 + k * r2
-    res = np.stack([f * d * u + intr[:, 1], f * d * v + intr[:, 2]], axis=1) - p.obs_xy
-    J_uv = np.empty((len(u), 2, 2))
-    J_uv[:, 0, 0] = f * (d + 2 * k * u * u)
-    J_uv[:, 0, 1] = J_uv[:, 1, 0] = f * 2 * k * u * v
-    J_uv[:, 1, 1] = f * (d + 2 * k * v * v)
-    J_proj = np.zeros((len(u), 2, 3))
-    J_proj[:, 0, 0] = J_proj[:, 1, 1] = 1 / z
-    J_proj[:, 0, 2], J_proj[:, 1, 2] = -u / z, -v / z
-    J_xc = J_uv @ J_proj
-    J_pose = np.concatenate([J_xc @ -_skew(RX), J_xc], axis=2)
-    J_intr = np.zeros((len(u), 2, 4))
-    J_intr[:, :, 0] = np.stack([d * u, d * v], 1)
-    J_intr[:, 0, 1] = J_intr[:, 1, 2] = 1.0
-    J_intr[:, :, 3] = np.stack([f * u * r2, f * v * r2], 1)
-    return res, J_pose, J_intr, J_xc @ R
+    return _linearize(p.R, p.t, p.camera, p.intrinsics, p.points, p.obs_image, p.obs_point, p.obs_xy)  # type: ignore[no-any-return]
 
 
 def _camera_columns(p: BundleProblem, cfg: BundleConfig) -> tuple[NDArray[np.int64], NDArray[np.int64], int]:
