@@ -13,12 +13,14 @@ from wildsplat.sfm.bundle import (
     _apply,
     _camera_columns,
     _cost,
+    _damped_inverses,
     _jacobians,
     _normal_equations,
     _observation_layout,
     _point_steps,
     _schur_terms,
     bundle_adjust,
+    project,
     residuals,
 )
 
@@ -59,6 +61,10 @@ def test_jacobian_matches_finite_differences() -> None:
     cfg = BundleConfig(refine=("f", "cx", "cy", "k"))
     pose_col, intr_col, nc = _camera_columns(p, cfg)
     res, J_pose, J_intr, J_pt = _jacobians(p)
+    i = p.obs_image
+    pixels = project(p.R[i], p.t[i], p.intrinsics[p.camera[i]], p.points[p.obs_point])[0]
+    np.testing.assert_allclose(res, pixels - p.obs_xy, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(residuals(p), res, rtol=0, atol=1e-9)
     eps = 1e-6
     obs = 5
     for col in range(6):
@@ -150,6 +156,8 @@ def test_reduced_camera_system_matches_the_dense_schur_complement() -> None:
     res, J_pose, J_intr, J_pt = _jacobians(p)
     Jc = np.ascontiguousarray(np.concatenate([J_pose, J_intr], axis=2))
     U, gc, W, V, gp = _normal_equations(Jc, J_pt, res, cols, slots, p.obs_point, len(p.points), nc)
+    damped = V + (0.3 * np.einsum("nii->ni", V) + 1e-12)[:, :, None] * np.eye(3)
+    np.testing.assert_allclose(_damped_inverses(V, 0.3), np.linalg.inv(damped), rtol=1e-9)
     Vinv = np.linalg.inv(V)
     Z, z = _schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc)
     n_obs, n_pts = len(res), len(p.points)

@@ -115,9 +115,8 @@ def unproject(xy: Array, intr: Array, iterations: int = 10) -> Array:
 
 
 def residuals(p: BundleProblem) -> Array:
-    """``(N, 2)`` projected minus observed pixels."""
-    i = p.obs_image
-    return project(p.R[i], p.t[i], p.intrinsics[p.camera[i]], p.points[p.obs_point])[0] - p.obs_xy
+    """``(N, 2)`` projected minus observed pixels (``project``'s, in a kernel: the adjustment's cost)."""
+    return _reprojection(p.R, p.t, p.camera, p.intrinsics, p.points, p.obs_image, p.obs_point, p.obs_xy)  # type: ignore[no-any-return]
 
 
 def _prior_residuals(p: BundleProblem, cfg: BundleConfig) -> tuple[NDArray[np.int64], Array, Array]:
@@ -139,30 +138,53 @@ def _robust(s: Array, cfg: BundleConfig) -> tuple[Array, Array]:
     return s, np.ones_like(s)
 
 
+@numba.njit(cache=True, inline="always")
+def _rotated(R, points, obs_image, obs_point, o):  # type: ignore[no-untyped-def]
+    """``R X`` of observation ``o``'s point in its image, as scalars (no allocation per observation)."""
+    Ri, X = R[obs_image[o]], points[obs_point[o]]
+    return (Ri[0, 0] * X[0] + Ri[0, 1] * X[1] + Ri[0, 2] * X[2], Ri[1, 0] * X[0] + Ri[1, 1] * X[1] + Ri[1, 2] * X[2],
+            Ri[2, 0] * X[0] + Ri[2, 1] * X[1] + Ri[2, 2] * X[2])  # fmt: skip
+
+
+@numba.njit(cache=True)
+def _reprojection(R, t, camera, intrinsics, points, obs_image, obs_point, obs_xy):  # type: ignore[no-untyped-def]
+    res = np.empty((len(obs_image), 2))
+    for o in range(len(obs_image)):
+        i = obs_image[o]
+        x, y, z = _rotated(R, points, obs_image, obs_point, o)
+        x, y, z = x + t[i, 0], y + t[i, 1], z + t[i, 2]
+        z = z if abs(z) > 1e-12 else 1e-12  # a point in the camera plane: callers test the depth
+        u, v = x / z, y / z
+        f, cx, cy, k = intrinsics[camera[i]]
+        d = 1 + k * (u * u + v * v)
+        res[o, 0], res[o, 1] = f * d * u + cx - obs_xy[o, 0], f * d * v + cy - obs_xy[o, 1]
+    return res
+
+
 @numba.njit(cache=True)
 def _linearize(R, t, camera, intrinsics, points, obs_image, obs_point, obs_xy):  # type: ignore[no-untyped-def]
     n = len(obs_image)
     res, J_pose, J_intr, J_pt = np.empty((n, 2)), np.empty((n, 2, 6)), np.zeros((n, 2, 4)), np.empty((n, 2, 3))
+    J_xc = np.empty((2, 3))
     for o in range(n):
-        i, X = obs_image[o], points[obs_point[o]]
-        Ri, intr = R[i], intrinsics[camera[i]]
-        RX = Ri @ X
-        Xc = RX + t[i]
-        z = Xc[2]
-        u, v = Xc[0] / z, Xc[1] / z
-        f, k = intr[0], intr[3]
+        i = obs_image[o]
+        Ri = R[i]
+        rx, ry, rz = _rotated(R, points, obs_image, obs_point, o)
+        z = rz + t[i, 2]
+        u, v = (rx + t[i, 0]) / z, (ry + t[i, 1]) / z
+        f, cx, cy, k = intrinsics[camera[i]]
         r2 = u * u + v * v
         d = 1 + k * r2
-        res[o, 0] = f * d * u + intr[1] - obs_xy[o, 0]
-        res[o, 1] = f * d * v + intr[2] - obs_xy[o, 1]
+        res[o, 0], res[o, 1] = f * d * u + cx - obs_xy[o, 0], f * d * v + cy - obs_xy[o, 1]
         # d pixel / d camera point: the distortion's 2x2 times the projection's 2x3.
         a00, a01, a11 = f * (d + 2 * k * u * u), f * 2 * k * u * v, f * (d + 2 * k * v * v)
-        J_xc = np.array([[a00 / z, a01 / z, -(a00 * u + a01 * v) / z], [a01 / z, a11 / z, -(a01 * u + a11 * v) / z]])
+        J_xc[0, 0], J_xc[0, 1], J_xc[0, 2] = a00 / z, a01 / z, -(a00 * u + a01 * v) / z
+        J_xc[1, 0], J_xc[1, 1], J_xc[1, 2] = a01 / z, a11 / z, -(a01 * u + a11 * v) / z
         for r in range(2):
             # A left increment dw moves the camera point by dw x RX = -[RX]x dw.
-            J_pose[o, r, 0] = J_xc[r, 1] * -RX[2] + J_xc[r, 2] * RX[1]
-            J_pose[o, r, 1] = J_xc[r, 0] * RX[2] + J_xc[r, 2] * -RX[0]
-            J_pose[o, r, 2] = J_xc[r, 0] * -RX[1] + J_xc[r, 1] * RX[0]
+            J_pose[o, r, 0] = J_xc[r, 2] * ry - J_xc[r, 1] * rz
+            J_pose[o, r, 1] = J_xc[r, 0] * rz - J_xc[r, 2] * rx
+            J_pose[o, r, 2] = J_xc[r, 1] * rx - J_xc[r, 0] * ry
             for c in range(3):
                 J_pose[o, r, 3 + c] = J_xc[r, c]
                 J_pt[o, r, c] = J_xc[r, 0] * Ri[0, c] + J_xc[r, 1] * Ri[1, c] + J_xc[r, 2] * Ri[2, c]
@@ -280,6 +302,22 @@ def _schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc):  # type: ignor
 
 
 @numba.njit(cache=True)
+def _damped_inverses(V, lam):  # type: ignore[no-untyped-def]
+    """``(V_p + diag(lam V_p + 1e-12))^-1`` of every point's 3x3 block, by cofactors."""
+    out = np.empty_like(V)
+    for q in range(V.shape[0]):
+        a, b, c = V[q, 0, 0] * (1 + lam) + 1e-12, V[q, 0, 1], V[q, 0, 2]
+        d, e, f = V[q, 1, 0], V[q, 1, 1] * (1 + lam) + 1e-12, V[q, 1, 2]
+        g, h, k = V[q, 2, 0], V[q, 2, 1], V[q, 2, 2] * (1 + lam) + 1e-12
+        A, B, C = e * k - f * h, f * g - d * k, d * h - e * g
+        inv_det = 1.0 / (a * A + b * B + c * C)
+        out[q, 0, 0], out[q, 0, 1], out[q, 0, 2] = A * inv_det, (c * h - b * k) * inv_det, (b * f - c * e) * inv_det
+        out[q, 1, 0], out[q, 1, 1], out[q, 1, 2] = B * inv_det, (a * k - c * g) * inv_det, (c * d - a * f) * inv_det
+        out[q, 2, 0], out[q, 2, 1], out[q, 2, 2] = C * inv_det, (b * g - a * h) * inv_det, (a * e - b * d) * inv_det
+    return out
+
+
+@numba.njit(cache=True)
 def _point_steps(W, Vinv, gp, cols, slots, obs_point, dc):  # type: ignore[no-untyped-def]
     """The points' steps ``V_p^-1 (-gp_p - W_p^T dc)`` ``(P, 3)`` given the cameras' ``dc``."""
     rhs = -gp.copy()
@@ -332,8 +370,7 @@ def _solve_schur(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, fl
         gc[f_cols] += prior_jac[free] * prior_res[free]
         while True:
             Ud = U + np.diag(lam * np.diag(U) + 1e-12)
-            Vd = V + (lam * np.einsum("nii->ni", V) + 1e-12)[:, :, None] * np.eye(3)
-            Vinv = np.linalg.inv(Vd)
+            Vinv = _damped_inverses(V, lam)
             Z, z = _schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc)
             S, rhs = Ud - Z, z - gc
             try:
