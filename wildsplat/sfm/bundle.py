@@ -369,12 +369,15 @@ def _solve_schur(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, fl
         U[f_cols, f_cols] += prior_jac[free] ** 2
         gc[f_cols] += prior_jac[free] * prior_res[free]
         while True:
-            Ud = U + np.diag(lam * np.diag(U) + 1e-12)
             Vinv = _damped_inverses(V, lam)
-            Z, z = _schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc)
-            S, rhs = Ud - Z, z - gc
+            S, z = _schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc)
+            # S = U + diag(lam U_ii + 1e-12) - Z without temporaries: the system is nc x nc, 11 MB at 200 images.
+            Ud = U.copy()
+            Ud.flat[:: nc + 1] += lam * np.diag(U) + 1e-12
+            np.subtract(Ud, S, out=S)
+            rhs = z - gc
             try:
-                dc = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), rhs) if nc else np.zeros(0)
+                dc = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S, overwrite_a=True), rhs) if nc else np.zeros(0)
             except np.linalg.LinAlgError:
                 lam *= 10
                 if lam > 1e10:
