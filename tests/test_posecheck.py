@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import dataset
 
-from wildsplat.cameras import CamerasConfig, Prior, solve
+from wildsplat.cameras import CamerasConfig, Prior, solve, solve_checked
 from wildsplat.geometry import rotation_about_axis
 from wildsplat.ingest import IngestConfig, ingest
 from wildsplat.io.reference import read_reference
@@ -230,3 +230,30 @@ def test_an_object_that_turns_against_its_background_is_two_motions():
     turning = check_poses(*_two_motion_capture(12.0))
     assert not turning.passed and "second rigid motion" in turning.reason
     assert turning.figures["second_motion_pairs_fraction"] >= 0.5  # measured: 0.6 (0.2 at 6 degrees, 0.8 at 20)
+
+
+def test_our_sfm_hands_the_check_the_matches_it_made(tmp_path, monkeypatch):
+    """On 16 views our SfM matches every pair with SIFT at the check's settings: the check takes
+    those (the same features and matches ``match_photos`` makes) and matches nothing again."""
+    import wildsplat.cameras as cameras
+    import wildsplat.sfm.incremental as incremental
+
+    write_scene(tmp_path / "scene", SceneConfig(num_views=16), progress=False)
+    image_dir = tmp_path / "scene" / "images"
+    names = sorted(p.name for p in image_dir.iterdir())
+    made = match_photos(image_dir, names, progress=False)
+    calls: list[str] = []
+
+    def counted(*args, **kwargs):
+        calls.append("match_photos")
+        return made
+
+    monkeypatch.setattr(cameras, "match_photos", counted)
+    monkeypatch.setattr(incremental, "match_photos", counted)
+    choice = solve_checked("own", image_dir, names, CamerasConfig(), progress=False)
+    assert calls == []
+    assert choice.check is not None and choice.check.passed and len(choice.result.reconstruction.images) == 16
+    photos = choice.photos
+    assert photos is not None and photos.names == names and photos.matches.keys() == made.matches.keys()
+    assert all(np.array_equal(photos.matches[p], made.matches[p]) for p in made.matches)
+    assert all(np.array_equal(a.keypoints, b.keypoints) for a, b in zip(photos.features, made.features, strict=True))

@@ -233,6 +233,8 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
         when it passes."""
         if not cfg.run_check:
             return result
+        if result.photos is not None:
+            photos.setdefault(trial.masked, result.photos)
         check = check_poses(result.reconstruction, matched(trial.masked), cfg.check)
         if prior.masks is not None and not trial.masked:
             check = both_checks(check, check_poses(result.reconstruction, matched(True), cfg.check))

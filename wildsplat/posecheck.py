@@ -138,19 +138,43 @@ class PoseCheck:
                 "reason": self.reason, **self.figures, "contradicted_images": self.contradicted}  # fmt: skip
 
 
-def match_photos(image_dir: Path, names: list[str], cfg: PoseCheckConfig = PoseCheckConfig(), progress: bool = True,
-                 mask_dir: Path | None = None, executor: Executor | None = None) -> PairMatches:  # fmt: skip
-    """SIFT features (inside the masks of ``mask_dir``, when given) and ratio-test matches of
-    ``names`` (all pairs, or ``cfg.max_pairs`` of them), on ``executor`` (None: ``cfg.threads`` here)."""
-    executor = executor or Executor(workers=cores(cfg.threads))
-    features = extract_features(image_dir, names, FeatureConfig(kind="sift"), progress=progress, mask_dir=mask_dir,
-                                executor=executor)  # fmt: skip
-    n = len(names)
+CHECK_FEATURES = FeatureConfig(kind="sift")
+CHECK_MATCHING = MatchConfig()
+"""How the check's photos are matched: SIFT at the defaults, ratio test and mutual check."""
+
+
+def check_pairs(n: int, cfg: PoseCheckConfig) -> list[tuple[int, int]]:
+    """The pairs of ``n`` photos that the check matches: all, or ``cfg.max_pairs`` of them drawn with ``cfg.seed``."""
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     if len(pairs) > cfg.max_pairs:
         rng = np.random.default_rng(cfg.seed)
         pairs = sorted(pairs[k] for k in rng.choice(len(pairs), cfg.max_pairs, replace=False))
-    return PairMatches(names, features, match_pairs(features, pairs, MatchConfig(), progress=progress, executor=executor))
+    return pairs
+
+
+def match_photos(image_dir: Path, names: list[str], cfg: PoseCheckConfig = PoseCheckConfig(), progress: bool = True,
+                 mask_dir: Path | None = None, executor: Executor | None = None) -> PairMatches:  # fmt: skip
+    """SIFT features (inside the masks of ``mask_dir``, when given) and ratio-test matches of
+    ``names`` (``check_pairs``), on ``executor`` (None: ``cfg.threads`` here)."""
+    executor = executor or Executor(workers=cores(cfg.threads))
+    features = extract_features(image_dir, names, CHECK_FEATURES, progress=progress, mask_dir=mask_dir, executor=executor)
+    pairs = check_pairs(len(names), cfg)
+    return PairMatches(names, features, match_pairs(features, pairs, CHECK_MATCHING, progress=progress, executor=executor))
+
+
+def photos_of_solver(names: list[str], features: list[Features], matched: list[tuple[int, int]],
+                     matches: dict[tuple[int, int], NDArray[np.int64]], feature_cfg: FeatureConfig, match_cfg: MatchConfig,
+                     cfg: PoseCheckConfig = PoseCheckConfig()) -> PairMatches | None:  # fmt: skip
+    """What ``match_photos`` would make, taken from a solver that extracted ``features`` of the
+    same images (the same masks) and matched the pairs ``matched`` into ``matches``, when it did so
+    with the check's settings and matched every pair the check needs; None otherwise. Our SfM on
+    fox's 50 frames makes the same 1,225 pairs' matches that the check made again (8.6 s of 31)."""
+    if feature_cfg != CHECK_FEATURES or match_cfg != CHECK_MATCHING:
+        return None
+    wanted = check_pairs(len(names), cfg)
+    if not set(wanted) <= set(matched):
+        return None
+    return PairMatches(names, features, {p: matches[p] for p in wanted if p in matches})
 
 
 def _pair_rays(rec: Reconstruction, by_name: dict[str, Image], photos: PairMatches, p: tuple[int, int],

@@ -12,11 +12,14 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from wildsplat.errors import WildsplatError
 from wildsplat.io.colmap import read_model
 from wildsplat.reconstruction import Reconstruction
+
+if TYPE_CHECKING:
+    from wildsplat.posecheck import PairMatches
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +48,8 @@ class SolverResult:
     """Solver-specific counts for summary.json."""
     unregistered_why: dict[str, str] = field(default_factory=dict)
     """Why an unregistered image is not in the model, where the solver can tell."""
+    photos: PairMatches | None = None
+    """The pose check's matches of the photos, where the solver made them on its way (``posecheck.photos_of_solver``)."""
 
 
 def run_colmap(

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.executor import Executor, ExecutorConfig
 from wildsplat.ingest import default_focal
-from wildsplat.posecheck import PairMatches, PoseCheck, PoseCheckConfig, check_poses, match_photos
+from wildsplat.posecheck import PairMatches, PoseCheck, PoseCheckConfig, check_poses, match_photos, photos_of_solver
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
 from wildsplat.sfm.bundle import BundleConfig, BundleProblem, bundle_adjust, project, unproject
 from wildsplat.sfm.colmap import SolverResult
@@ -1004,7 +1004,11 @@ def run_own(
     judge: Callable[[SolverResult], PoseCheck] | None = None
     if check is not None:
         pose_cfg = check
-        matched = photos or functools.cache(lambda: match_photos(image_dir, names, pose_cfg, progress, mask_dir, executor))
+        shared = photos or functools.cache(lambda: match_photos(image_dir, names, pose_cfg, progress, mask_dir, executor))
+
+        def matched() -> PairMatches:
+            made = next((r.photos for r in attempts if r.photos is not None), None)
+            return made if made is not None else shared()
 
         def judge(r: SolverResult) -> PoseCheck:
             if id(r) not in verdicts:
@@ -1026,7 +1030,7 @@ def run_own(
             mapper = replace(cfg.mapper, relaxed_start=cfg.mapper.relaxed_start and not asift_next)
             try:
                 result = _solve(image_dir, names, replace(cfg, features=replace(cfg.features, kind=kind), mapper=mapper),
-                                focal_priors or {}, video, executor, progress, timings, mask_dir, large)  # fmt: skip
+                                focal_priors or {}, video, executor, progress, timings, mask_dir, large, check)  # fmt: skip
             except WildsplatError as exc:
                 error = exc
                 continue
@@ -1042,6 +1046,7 @@ def run_own(
             for r in attempts
         ]  # fmt: skip
     best.timings = timings
+    best.photos = next((r.photos for r in attempts if r.photos is not None), None)
     return best
 
 
@@ -1078,7 +1083,10 @@ def _features_label(r: SolverResult) -> str:
 def _solve(
     image_dir: Path, names: list[str], cfg: OwnSfmConfig, focal_priors: dict[str, float], video: bool,
     executor: Executor, progress: bool, timings: dict[str, float], mask_dir: Path | None, large_dir: Path | None,
+    check: PoseCheckConfig | None,
 ) -> SolverResult:  # fmt: skip
+    """One attempt of ``run_own``; its result carries the ``check``'s matches where it made them (``photos_of_solver``)."""
+
     def lap(stage: str, t0: float) -> float:
         now = time.perf_counter()
         timings[stage] = timings.get(stage, 0.0) + now - t0
@@ -1163,5 +1171,8 @@ def _solve(
         "corner_distortion": [round(float(d), 4) for d in distortion], "relaxed_start": best.relaxed_start,
         "registered_from_pairs": [names[i] for i in best.from_pairs], **engine,
     }  # fmt: skip
+    photos = None
+    if check is not None and large_dir is None:
+        photos = photos_of_solver(names, features, pairs, matches, cfg.features, cfg.matching, check)
     return SolverResult(rec, unregistered, timings, num_models=len(models), details=details,
-                        unregistered_why=why_unregistered(best, tracks, geometries, names, cfg))  # fmt: skip
+                        unregistered_why=why_unregistered(best, tracks, geometries, names, cfg), photos=photos)  # fmt: skip
