@@ -168,7 +168,7 @@ def photos_of_solver(names: list[str], features: list[Features], matched: list[t
     """What ``match_photos`` would make, taken from a solver that extracted ``features`` of the
     same images (the same masks) and matched the pairs ``matched`` into ``matches``, when it did so
     with the check's settings and matched every pair the check needs; None otherwise. Our SfM on
-    fox's 50 frames makes the same 1,225 pairs' matches that the check made again (8.6 s of 31)."""
+    fox's 50 frames makes the same 1,225 pairs' matches that the check made again (25-29 s -> 19 s a run)."""
     if feature_cfg != CHECK_FEATURES or match_cfg != CHECK_MATCHING:
         return None
     wanted = check_pairs(len(names), cfg)
