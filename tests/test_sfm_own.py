@@ -338,8 +338,10 @@ def test_sparse_dtu_views_register_where_colmap_registers_none() -> None:
 
 @pytest.mark.slow
 def test_asift_images_that_fail_the_pose_check_lose_to_sifts(tmp_path: Path) -> None:
-    """5 evenly spaced fox frames: SIFT registers 4, ASIFT all 5 in a model 26% off that the pose
-    check fails; more images must not win then."""
+    """5 evenly spaced fox frames: SIFT registers 4, ASIFT all 5 in a wrong model that the pose
+    check fails (26% off, as measured on 2026-12-17) or passes only without 0001.jpg, which its
+    pairs contradict (6.7% off without it, as it runs on 2026-12-18, at 1872a8e too); more images
+    must not win then."""
     fox = dataset("fox")
     names = sorted_image_names(fox / "images")
     folder = tmp_path / "fox5"
@@ -352,7 +354,7 @@ def test_asift_images_that_fail_the_pose_check_lose_to_sifts(tmp_path: Path) -> 
     summary = json.loads((out / "summary.json").read_text())
     attempts = summary["cameras"]["feature_attempts"]
     assert [(a["features"], a["registered"]) for a in attempts] == [("sift", 4), ("asift", 5)]
-    assert "disagree" in attempts[1]["check"]
+    assert "disagree" in attempts[1]["check"] or "contradict are left out" in attempts[1]["check"]
     assert summary["counts"]["images_registered"] == 4
     assert summary["metrics"]["poses"]["ate_rmse_pct"] < 1.0  # measured 0.274%
 

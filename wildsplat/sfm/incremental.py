@@ -1055,10 +1055,12 @@ def _checked_better(first: SolverResult, second: SolverResult, judge: Callable[[
     """Of two attempts' models, the one with more images (of as many, more registered by PnP:
     nle_tower's 7 photos give SIFT 4 images, 2 of them from their pairs, and ASIFT the same 4 by
     PnP with 5 times the points), unless the pose check (``judge``; None: none) fails it and not
-    the other."""
+    the other. The images a passing check contradicts do not count: they leave the model (5 fox
+    frames: ASIFT's 5 pass without 0001.jpg, and those 4 are 6.7% off where SIFT's 4 are 0.27%)."""
 
-    def size(r: SolverResult) -> tuple[int, int]:
-        return len(r.reconstruction.images), len(r.reconstruction.images) - len(r.details["registered_from_pairs"])
+    def size(r: SolverResult, contradicted: int = 0) -> tuple[int, int]:
+        n = len(r.reconstruction.images) - contradicted
+        return n, n - len(r.details["registered_from_pairs"])
 
     if size(second) <= size(first):
         return first
@@ -1072,6 +1074,12 @@ def _checked_better(first: SolverResult, second: SolverResult, judge: Callable[[
         log.info("own SfM: kept the %d images of %s, as the %d of %s fail the pose check (%s)",
                  len(first.reconstruction.images), _features_label(first), len(second.reconstruction.images),
                  _features_label(second), checks[1].reason)  # fmt: skip
+        return first
+    kept = [len(v.contradicted) if v.passed else 0 for v in checks]
+    if not fails[1] and size(second, kept[1]) <= size(first, kept[0]):
+        log.info("own SfM: kept the %d images of %s, as %d of the %d of %s are contradicted by their pairs",
+                 len(first.reconstruction.images), _features_label(first), kept[1], len(second.reconstruction.images),
+                 _features_label(second))  # fmt: skip
         return first
     return second
 
