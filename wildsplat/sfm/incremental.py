@@ -1002,13 +1002,17 @@ def run_own(
     attempts: list[SolverResult] = []
     verdicts: dict[int, PoseCheck] = {}
     judge: Callable[[SolverResult], PoseCheck] | None = None
+
+    def made() -> PairMatches | None:
+        """The check's matches from the first attempt that made them."""
+        return next((r.photos for r in attempts if r.photos is not None), None)
+
     if check is not None:
         pose_cfg = check
         shared = photos or functools.cache(lambda: match_photos(image_dir, names, pose_cfg, progress, mask_dir, executor))
 
         def matched() -> PairMatches:
-            made = next((r.photos for r in attempts if r.photos is not None), None)
-            return made if made is not None else shared()
+            return made() or shared()
 
         def judge(r: SolverResult) -> PoseCheck:
             if id(r) not in verdicts:
@@ -1046,7 +1050,7 @@ def run_own(
             for r in attempts
         ]  # fmt: skip
     best.timings = timings
-    best.photos = next((r.photos for r in attempts if r.photos is not None), None)
+    best.photos = made()
     return best
 
 
