@@ -1,13 +1,14 @@
 """The viewer and the report in headless Chromium (software WebGL): how long they take to show something.
 
-    .venv/bin/python benchmarks/bench_view.py RUN_DIR [RUN_DIR ...] [--splats 300000] [--shots DIR]
+    .venv/bin/python benchmarks/bench_view.py RUN_DIR [RUN_DIR ...] [--splats 300000] [--first-splats N] [--shots DIR]
 
 For each run folder: the size of report.html (rewritten first), the time until it has loaded offline
 in Chromium, and the times until its 3D view has drawn and has settled (after its button is pressed;
 settled: the splats' sorted order has been drawn). Then the first run folder's dense cloud (else its
 splat start) becomes ``--splats`` untrained Gaussians in a copy (RUN_DIR-view-bench beside it), and
 `wildsplat view` on it is timed: until it serves, and until the first frame is visible in Chromium
-(5% of the page differs from viser's white background), with the time each screenshot took.
+(5% of the page differs from viser's white background), with the time each screenshot took;
+``--first-splats`` is how many the viewer sends before the rest (``ViewConfig.first_splats``).
 Screenshots go to ``--shots``; ``--splats 0`` times the reports only.
 """
 
@@ -88,6 +89,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("runs", type=Path, nargs="+")
     parser.add_argument("--splats", type=int, default=300_000, help="0: the reports only")
+    parser.add_argument("--first-splats", type=int, default=ViewConfig.first_splats)
     parser.add_argument("--shots", type=Path, default=Path("/tmp/wildsplat-view-shots"))
     args = parser.parse_args()
     args.shots.mkdir(parents=True, exist_ok=True)
@@ -116,7 +118,7 @@ def main() -> None:
             return
         bench = splat_copy(args.runs[0], args.splats)
         t0 = time.perf_counter()
-        server = start_viewer(bench, ViewConfig(port=8765))
+        server = start_viewer(bench, ViewConfig(port=8765, first_splats=args.first_splats))
         serving = time.perf_counter() - t0
         try:
             page = browser.new_page(viewport={"width": 1100, "height": 800})
@@ -127,7 +129,8 @@ def main() -> None:
             page.screenshot(path=str(args.shots / f"viewer-{bench.name}.png"), timeout=300_000)
         finally:
             stop(server)
-        print(f"\n`wildsplat view` on {bench.name} ({args.splats} Gaussians): serving after {serving:.1f} s, "
+        print(f"\n`wildsplat view` on {bench.name} ({args.splats} Gaussians, {args.first_splats} first): "
+              f"serving after {serving:.1f} s, "
               f"first frame visible {first:.1f} s after the page was opened; the screenshots took "
               f"{', '.join(f'{t:.1f}' for t in shots)} s")  # fmt: skip
         browser.close()

@@ -148,32 +148,31 @@ def test_the_report_opens_offline_and_its_3d_view_draws(browser: Any, run: Path)
     assert errors == []
 
 
-@pytest.mark.parametrize("surfels", [False, True], ids=["3dgs", "2dgs"])
-@pytest.mark.slow
-def test_the_report_view_sorts_its_splats_so_the_nearer_ones_hide_the_farther(
-    browser: Any, tmp_path: Path, surfels: bool
-) -> None:
+def square_splats(run: Path, squares: list[tuple[float, float, tuple[int, int, int], float]], surfels: bool = False) -> None:
+    """Replace ``run``'s splats by squares of Gaussians across its first camera's view, each given as
+    (depth as a fraction of the distance to what the camera looks at, shift to the right in square
+    widths, RGB, opacity); 2DGS surfels face the camera (their normal, the third axis, along its view)."""
     import torch
     from scipy.spatial.transform import Rotation
 
     from wildsplat.splat.model import Gaussians
     from wildsplat.view import camera_views, read_run
 
-    run = splat_run(tmp_path / "run")
     first = camera_views(read_run(run, splats=False))[0]
-    # Two opaque squares across the first camera's view, the near red one first in the file: drawn
-    # in file order (no sorting) the far blue one would cover it.
     distance = float(np.linalg.norm(first.look_at - first.position))
     u = np.linspace(-1, 1, 40)
     grid = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
-    squares, colours = [], []
-    for fraction, colour in ((0.5, (230, 20, 20)), (0.7, (20, 20, 230))):
+    points, colours, opacities = [], [], []
+    for fraction, shift, colour, opacity in squares:
         depth = fraction * distance
         half = 0.4 * depth * np.tan(first.fov / 2)
-        squares.append(first.position + first.rotation @ np.array([0, 0, depth]) + half * grid @ first.rotation[:, :2].T)
+        centre = first.position + first.rotation @ np.array([0, 0, depth]) + 2 * half * shift * first.rotation[:, 0]
+        points.append(centre + half * grid @ first.rotation[:, :2].T)
         colours.append(np.tile(np.array(colour, np.uint8), (len(grid), 1)))
-    g = Gaussians.from_points(np.concatenate(squares), np.concatenate(colours), degree=0, opacity=0.99, surfels=surfels)
-    if surfels:  # 2DGS surfels facing the camera (their normal, the third axis, along its view)
+        opacities.append(np.full(len(grid), opacity))
+    g = Gaussians.from_points(np.concatenate(points), np.concatenate(colours), degree=0, surfels=surfels)
+    g.logit_opacities = torch.logit(torch.tensor(np.concatenate(opacities), dtype=torch.float32))[:, None]
+    if surfels:
         x, y, z, w = Rotation.from_matrix(first.rotation).as_quat()
         g.quats = torch.tensor([w, x, y, z], dtype=torch.float32).repeat(len(g.quats), 1)
     with open_run(run, existing=True) as r, r.writing(r.splats):
@@ -181,11 +180,59 @@ def test_the_report_view_sorts_its_splats_so_the_nearer_ones_hide_the_farther(
         r.splats.mkdir()
         g.write_ply(r.splats / "point_cloud.ply")
 
-    def middle(picture: np.ndarray) -> np.ndarray:
-        h, w = picture.shape[:2]
-        return picture[h * 2 // 5 : h * 3 // 5, w * 2 // 5 : w * 3 // 5].reshape(-1, 3).mean(0)
 
+def mean_colour(picture: np.ndarray, rows: tuple[float, float], columns: tuple[float, float]) -> np.ndarray:
+    """The mean RGB of the part of ``picture`` between the given fractions of its height and width."""
+    h, w = picture.shape[:2]
+    part = picture[int(h * rows[0]) : int(h * rows[1]), int(w * columns[0]) : int(w * columns[1])]
+    return part.reshape(-1, 3).mean(0)
+
+
+RED, BLUE = (230, 20, 20), (20, 20, 230)
+
+
+@pytest.mark.parametrize("surfels", [False, True], ids=["3dgs", "2dgs"])
+@pytest.mark.slow
+def test_the_report_view_sorts_its_splats_so_the_nearer_ones_hide_the_farther(
+    browser: Any, tmp_path: Path, surfels: bool
+) -> None:
+    run = splat_run(tmp_path / "run")
+    # Two opaque squares across the first camera's view, the near red one first in the file: drawn
+    # in file order (no sorting) the far blue one would cover it.
+    square_splats(run, [(0.5, 0.0, RED, 0.99), (0.7, 0.0, BLUE, 0.99)], surfels)
+    middle = lambda p: mean_colour(p, (0.4, 0.6), (0.4, 0.6))  # noqa: E731
     red = lambda p: middle(p)[0] > middle(p)[2] + 100  # noqa: E731
     scene, errors, _ = open_report_view(browser, run, red)
     assert red(scene), f"the middle of the view is {middle(scene).round()} (RGB), not the near red square"
     assert errors == []
+
+
+@pytest.mark.slow
+def test_the_viewer_sends_the_most_opaque_splats_first_and_the_rest_once_they_are_drawn(browser: Any, tmp_path: Path) -> None:
+    from wildsplat.view import ViewConfig, start_viewer, stop
+
+    run = splat_run(tmp_path / "run")
+    # A red square left of the view's middle and a less opaque blue one right of it; only the red
+    # one's 1600 Gaussians go first.
+    square_splats(run, [(0.6, -0.55, RED, 0.99), (0.6, 0.55, BLUE, 0.9)])
+    left = lambda p: mean_colour(p, (0.45, 0.55), (0.3, 0.45))  # noqa: E731
+    right = lambda p: mean_colour(p, (0.45, 0.55), (0.55, 0.7))  # noqa: E731
+    red_left = lambda p: left(p)[0] > left(p)[2] + 100  # noqa: E731
+    blue_right = lambda p: right(p)[2] > right(p)[0] + 100  # noqa: E731
+    both = lambda p: red_left(p) and blue_right(p)  # noqa: E731
+    neither = lambda p: not red_left(p) and not blue_right(p)  # noqa: E731
+    server = start_viewer(run, ViewConfig(port=free_port(), first_splats=1600))
+    try:
+        page = browser.new_page(viewport={"width": 900, "height": 600})
+        errors = console_errors(page)
+        page.goto(f"http://127.0.0.1:{server.get_port()}")
+        page.get_by_text("Connected").wait_for(timeout=60_000)
+        picture = settled(page, both)
+        assert both(picture), f"left of the middle {left(picture).round()}, right {right(picture).round()} (RGB)"
+        # Both parts are one layer: switched off together.
+        page.get_by_role("checkbox", name="splats").uncheck()
+        gone = settled(page, neither)
+        assert neither(gone), f"left {left(gone).round()}, right {right(gone).round()} (RGB)"
+        assert errors == []
+    finally:
+        stop(server)

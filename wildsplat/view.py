@@ -13,6 +13,7 @@ import functools
 import logging
 import socket
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +51,10 @@ class ViewConfig:
     """Points per cloud layer sent to the browser; a larger cloud is subsampled (seeded)."""
     max_splats: int = 1_000_000
     """Gaussians sent to the browser; more are subsampled, the most opaque kept."""
+    first_splats: int = 50_000
+    """Gaussians (the most opaque) a browser of ``wildsplat view`` gets first; the rest follow once it
+    has drawn these. Without a GPU (software WebGL) a frame of 50,000 large Gaussians takes 6-7 s
+    here and one of 300,000 takes 27-37 s: the first picture should not wait for them all."""
     thumbnail: int = 256
     """Long side in pixels of the photo shown in each camera frustum and in the compare panel."""
     splats: bool = True
@@ -59,6 +64,7 @@ class ViewConfig:
         check_range("port", self.port, 1, 65535)
         check_range("max_points", self.max_points, 1)
         check_range("max_splats", self.max_splats, 1)
+        check_range("first_splats", self.first_splats, 1)
         check_range("thumbnail", self.thumbnail, 16)
 
 
@@ -225,6 +231,8 @@ class Layers:
     nodes: dict[str, list[Any]] = field(default_factory=dict)
     views: list[CameraView] = field(default_factory=list)
     """The input cameras the scene drew, for the fly-to."""
+    held_back: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    """Indices of the splats ``add_scene`` was told to leave for later (``add_held_back_splats``)."""
 
     def set_visible(self, layer: str, visible: bool) -> None:
         for node in self.nodes.get(layer, []):
@@ -248,9 +256,10 @@ def _frustum_depth(view: CameraView, scale: float) -> float:
     return float(scale / np.cbrt(y * y * view.aspect / 3))
 
 
-def add_scene(server: viser.ViserServer, contents: RunContents, cfg: ViewConfig) -> Layers:
-    """Add the run's cameras, clouds and splats to ``server``'s scene; the browser opens looking through
-    the first input camera. Shown at first: the cameras, and the splats or else the last cloud."""
+def add_scene(server: viser.ViserServer, contents: RunContents, cfg: ViewConfig, first_splats: int | None = None) -> Layers:
+    """Add the run's cameras, clouds and splats (only the ``first_splats`` most opaque, when given) to
+    ``server``'s scene; the browser opens looking through the first input camera. Shown at first: the
+    cameras, and the splats or else the last cloud."""
     import viser.transforms as vtf
 
     center, size = _scene_scale(contents)
@@ -282,13 +291,45 @@ def add_scene(server: viser.ViserServer, contents: RunContents, cfg: ViewConfig)
                                          point_size=size / (300 if name == "sparse points" else 900), visible=visible)
         ]  # fmt: skip
     if contents.splats is not None:
-        s = contents.splats
-        keep = np.sort(np.argsort(-s.opacities[:, 0], kind="stable")[: cfg.max_splats])
-        layers.nodes["splats (2DGS surfels)" if s.surfels else "splats"] = [
-            server.scene.add_gaussian_splats("/splats", centers=s.centers[keep], covariances=s.covariances[keep],
-                                             rgbs=s.rgbs[keep], opacities=s.opacities[keep])
-        ]  # fmt: skip
+        order = np.argsort(-contents.splats.opacities[:, 0], kind="stable")[: cfg.max_splats]
+        shown = len(order) if first_splats is None else first_splats
+        layers.nodes[_splat_layer(contents.splats)] = [_add_splats(server, "/splats", contents.splats, order[:shown])]
+        layers.held_back = order[shown:]
     return layers
+
+
+def _splat_layer(splats: Splats) -> str:
+    return "splats (2DGS surfels)" if splats.surfels else "splats"
+
+
+def _add_splats(server: viser.ViserServer, name: str, s: Splats, keep: NDArray[np.int64], visible: bool = True) -> Any:
+    keep = np.sort(keep)
+    return server.scene.add_gaussian_splats(name, centers=s.centers[keep], covariances=s.covariances[keep],
+                                            rgbs=s.rgbs[keep], opacities=s.opacities[keep], visible=visible)  # fmt: skip
+
+
+def add_held_back_splats(server: viser.ViserServer, contents: RunContents, layers: Layers) -> None:
+    """The splats ``add_scene`` left for later, as a second node of the splat layer (shown as the layer is)."""
+    assert contents.splats is not None and len(layers.held_back)
+    nodes = layers.nodes[_splat_layer(contents.splats)]
+    nodes.append(_add_splats(server, "/splats_rest", contents.splats, layers.held_back, bool(nodes[0].visible)))
+    layers.held_back = layers.held_back[:0]
+
+
+def _wait_until_drawn(client: viser.ClientHandle, seconds: float = 1.0, timeout: float = 120.0) -> None:
+    """Returns once ``client``'s page has drawn frames for ``seconds``: viser grows new splats from
+    nothing over their first half second of frames and shows splats added later at once, so the rest
+    sent sooner would be in the first full-size frame. Each tiny render asked of viser is made in a
+    frame of the page, after the page's own drawing. RuntimeError when the page closes first,
+    TimeoutError when it draws nothing for ``timeout`` s (a hidden tab)."""
+    first = None
+    while True:
+        client.get_render(8, 8, timeout=timeout)
+        now = time.perf_counter()
+        if first is None:
+            first = now
+        elif now - first >= seconds:
+            return
 
 
 def add_controls(server: viser.ViserServer, contents: RunContents, layers: Layers, cfg: ViewConfig) -> None:
@@ -385,10 +426,26 @@ def start_viewer(root: Path, cfg: ViewConfig = ViewConfig()) -> viser.ViserServe
     _check_port(cfg.host, cfg.port)
     server = _server(cfg.host, cfg.port)
     try:
-        add_controls(server, contents, add_scene(server, contents, cfg), cfg)
+        layers = add_scene(server, contents, cfg, cfg.first_splats)
+        add_controls(server, contents, layers, cfg)
     except BaseException:
         stop(server)
         raise
+    if len(layers.held_back):
+        sending = threading.Lock()
+
+        @server.on_client_connect
+        def _(client: viser.ClientHandle) -> None:
+            try:
+                _wait_until_drawn(client)
+            except RuntimeError:  # closed before it drew: the next page to connect waits instead
+                return
+            except TimeoutError:  # a page that draws nothing gets them all, as it would have at once
+                pass
+            with sending:
+                if len(layers.held_back):
+                    add_held_back_splats(server, contents, layers)
+
     for line in contents.missing:
         log.info(f"not shown: {line}")
     return server
