@@ -20,12 +20,14 @@ from wildsplat.io.colmap import read_model, write_model
 from wildsplat.io.ply import read_vertices
 from wildsplat.reconstruction import DenseCloud
 from wildsplat.runfolder import open_run
+from wildsplat.splat import strategy
 from wildsplat.splat.config import TrainConfig, resolve_config
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import Gaussians
 from wildsplat.splat.render import RenderCamera
+from wildsplat.splat.strategy import schedule
 from wildsplat.splat.surfel import render_surfels
-from wildsplat.splat.train import Trainer, View, load_views, resolve_device, schedule, ssim_torch, train
+from wildsplat.splat.train import Trainer, View, load_views, resolve_device, ssim_torch, train
 from wildsplat.synthetic import SceneConfig, write_training_run
 
 SMALL = SceneConfig(num_views=9, width=128, height=96, focal=105.0)
@@ -173,25 +175,29 @@ def densify_trainer(max_gaussians: int = 1_000) -> Trainer:
     camera = RenderCamera(torch.eye(3), torch.zeros(3), 10.0, 10.0, 4.0, 4.0, 8, 8)
     views = [View("v", camera, torch.zeros((8, 8, 3)))]
     trainer = Trainer(views, g, TrainConfig(test_every=0, device="cpu", sh_degree=0, max_gaussians=max_gaussians), 1.0)
-    trainer.grad_accum = torch.tensor([1, 2, 3, 4, 5, 8, 6, 7, 0.01, 0.01]) * 1e-3  # row 5 the hottest
-    trainer.denom = torch.ones(n)
-    trainer.max_radii = torch.tensor([5.0] * 9 + [25.0])
+    trainer.stats.grad_accum = torch.tensor([1, 2, 3, 4, 5, 8, 6, 7, 0.01, 0.01]) * 1e-3  # row 5 the hottest
+    trainer.stats.denom = torch.ones(n)
+    trainer.stats.max_radii = torch.tensor([5.0] * 9 + [25.0])
     for moments in (trainer.adam.m, trainer.adam.v):
         for k, v in moments.items():
             moments[k] = torch.arange(1, n + 1, dtype=torch.float32).reshape(-1, *[1] * (v.dim() - 1)) * torch.ones_like(v)
     return trainer
 
 
+def densify_once(trainer: Trainer, prune_big: bool) -> None:
+    strategy.densify(trainer.params, trainer.adam, trainer.stats, trainer.cfg, trainer.extent, prune_big)
+
+
 def test_densification_clones_splits_prunes_and_carries_the_moments_of_the_survivors() -> None:
     t = densify_trainer()
     before = {k: v.detach().clone() for k, v in t.params.items()}
-    t.densify(prune_big=False)
+    densify_once(t, prune_big=False)
     p, m = t.params, t.adam.m["means"][:, 0]
     # 10 + 5 clones + 3 splits into 2 - the 3 split originals - the transparent one and its clone.
     kept = [0, 1, 2, 3, 8, 9]
     assert len(p["means"]) == len(kept) + 4 + 6
     assert all(len(v) == len(p["means"]) for d in (t.adam.m, t.adam.v) for v in d.values())
-    assert all(len(x) == len(p["means"]) for x in (t.grad_accum, t.denom, t.max_radii))
+    assert all(len(x) == len(p["means"]) and not x.any() for x in t.stats.tensors())
     assert m[: len(kept)].tolist() == [k + 1.0 for k in kept] and (m[len(kept) :] == 0).all()  # new rows start at zero
     assert torch.equal(p["means"][len(kept) : len(kept) + 4], before["means"][:4])  # clones sit where their originals do
     children = slice(len(kept) + 4, None)
@@ -203,11 +209,11 @@ def test_densification_clones_splits_prunes_and_carries_the_moments_of_the_survi
 
 def test_densification_keeps_the_hottest_within_the_budget_and_prunes_the_big() -> None:
     t = densify_trainer(max_gaussians=12)
-    t.densify(prune_big=False)  # room for 2 new: only the hottest, row 5, is split
+    densify_once(t, prune_big=False)  # room for 2 new: only the hottest, row 5, is split
     rows = t.params["means"][:, 0].detach()
     assert rows[:8].tolist() == [0.0, 1, 2, 3, 4, 6, 8, 9] and ((rows[8:] - 5).abs() < 0.5).all() and len(rows) == 10
     t = densify_trainer(max_gaussians=10)
-    t.densify(prune_big=True)  # no room: nothing new; the one drawn 25 px wide goes, and the transparent one
+    densify_once(t, prune_big=True)  # no room: nothing new; the one drawn 25 px wide goes, and the transparent one
     assert t.params["means"][:, 0].tolist() == [0.0, 1, 2, 3, 4, 5, 6, 8]
 
 

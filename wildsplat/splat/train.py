@@ -1,10 +1,7 @@
 """3DGS and 2DGS training on the CPU: L1 + D-SSIM (2DGS adds its normal-consistency and
-depth-distortion losses), Adam with 3DGS's per-parameter learning rates, adaptive density
-control, held-out evaluation, checkpoints.
-
-The schedule follows Kerbl et al. 2023 for 30,000 iterations (densify every 100 from 500 to
-15,000, opacity reset every 3,000, one more SH degree every 1,000) and is scaled to the
-iteration count, so a short CPU run keeps the same shape.
+depth-distortion losses), Adam with 3DGS's per-parameter learning rates (``adam.py``), adaptive
+density control on 3DGS's schedule scaled to the iteration count (``strategy.py``), held-out
+evaluation, checkpoints.
 """
 
 from __future__ import annotations
@@ -33,12 +30,14 @@ from wildsplat.io.ply import read_cloud
 from wildsplat.metrics import psnr, ssim
 from wildsplat.reconstruction import Reconstruction
 from wildsplat.runfolder import RunFolder, open_run
+from wildsplat.splat.adam import Adam
 from wildsplat.splat.config import TrainConfig
 from wildsplat.splat.gsplat_backend import available as gsplat_available
 from wildsplat.splat.gsplat_backend import gsplat
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
-from wildsplat.splat.model import PARAMS, Gaussians
-from wildsplat.splat.render import RenderCamera, RenderInfo, quat_to_rotmat, render
+from wildsplat.splat.model import Gaussians
+from wildsplat.splat.render import RenderCamera, RenderInfo, render
+from wildsplat.splat.strategy import DensifyStats, densify, reset_opacity, scaled, schedule
 from wildsplat.splat.surfel import SurfelRender, normal_consistency, render_surfels
 
 log = logging.getLogger(__name__)
@@ -120,38 +119,6 @@ def ssim_torch(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     return (((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))).mean()
 
 
-class Adam:
-    """Adam over a dict of tensors whose first dimension (the Gaussians) changes with densification."""
-
-    def __init__(self, params: dict[str, torch.Tensor], betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-15) -> None:
-        self.m = {k: torch.zeros_like(v) for k, v in params.items()}
-        self.v = {k: torch.zeros_like(v) for k, v in params.items()}
-        self.step_count = 0
-        self.betas, self.eps = betas, eps
-
-    @torch.no_grad()
-    def step(self, params: dict[str, torch.Tensor], lrs: dict[str, float]) -> None:
-        self.step_count += 1
-        b1, b2 = self.betas
-        c1, c2 = 1 - b1**self.step_count, 1 - b2**self.step_count
-        for k, p in params.items():
-            if p.grad is None:
-                continue
-            self.m[k].mul_(b1).add_(p.grad, alpha=1 - b1)
-            self.v[k].mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
-            p.addcdiv_(self.m[k] / c1, (self.v[k] / c2).sqrt_().add_(self.eps), value=-lrs[k])
-
-    def select(self, keep: torch.Tensor) -> None:
-        for d in (self.m, self.v):
-            for k in d:
-                d[k] = d[k][keep]
-
-    def extend(self, count: int) -> None:
-        for d in (self.m, self.v):
-            for k in d:
-                d[k] = torch.cat([d[k], d[k].new_zeros((count, *d[k].shape[1:]))])
-
-
 @dataclass
 class TrainResult:
     gaussians: Gaussians
@@ -159,19 +126,6 @@ class TrainResult:
     timings: dict[str, float] = field(default_factory=dict)
     config: TrainConfig | None = None
     """The settings it trained with: a resumed run's are its checkpoint's."""
-
-
-def scaled(cfg: TrainConfig, step: int) -> int:
-    """A step of the 30,000-iteration schedule, scaled to ``cfg.iterations``."""
-    return max(1, round(step * cfg.iterations / 30_000))
-
-
-def schedule(cfg: TrainConfig, iteration: int) -> tuple[bool, bool, bool]:
-    """Whether ``iteration`` densifies, prunes large Gaussians when it does, and resets opacities."""
-    if not scaled(cfg, cfg.densify_from) <= iteration <= scaled(cfg, cfg.densify_until):
-        return False, False, False
-    reset_every = max(scaled(cfg, cfg.opacity_reset_every), 1_000) if cfg.opacity_reset_every else 0
-    return iteration % cfg.densify_every == 0, 0 < reset_every < iteration, bool(reset_every) and iteration % reset_every == 0
 
 
 class Trainer:
@@ -190,7 +144,7 @@ class Trainer:
         self.iteration = 0
         self.sh_active = 0
         self.background = torch.tensor(cfg.background, dtype=torch.float32, device=self.device)
-        self._reset_stats()
+        self.stats = DensifyStats.zeros(len(self.params["means"]), self.device)
         self.rng = np.random.default_rng(cfg.seed)
         self.history: list[dict[str, float]] = []
         self.curve: list[tuple[int, float, float]] = []
@@ -199,12 +153,6 @@ class Trainer:
         self.curve_window: list[tuple[float, float]] = []
         """Loss and PSNR of the steps since the last curve entry (in the checkpoint: a resumed run
         draws the same curve)."""
-
-    def _reset_stats(self) -> None:
-        n = len(self.params["means"])
-        self.grad_accum = torch.zeros(n, device=self.device)
-        self.denom = torch.zeros(n, device=self.device)
-        self.max_radii = torch.zeros(n, device=self.device)
 
     def gaussians(self) -> Gaussians:
         return Gaussians.from_tensors({k: v.detach().cpu() for k, v in self.params.items()})
@@ -255,72 +203,15 @@ class Trainer:
         for v in self.params.values():
             v.grad = None
         loss.backward()
-        with torch.no_grad():
-            radii = torch.from_numpy(info.radii).to(self.device)
-            visible = radii > 0
-            g = torch.from_numpy(info.screen_grad()).to(self.device)
-            ndc = torch.stack([g[:, 0] * view.camera.width / 2, g[:, 1] * view.camera.height / 2], 1).norm(dim=1)
-            self.grad_accum[visible] += ndc[visible]
-            self.denom[visible] += 1
-            self.max_radii[visible] = torch.maximum(self.max_radii[visible], radii[visible].float())
+        radii, screen_grad = torch.from_numpy(info.radii).to(self.device), torch.from_numpy(info.screen_grad()).to(self.device)
+        self.stats.add(radii, screen_grad, view.camera.width, view.camera.height)
         self.adam.step(self.params, self.lrs())
-        densify, prune_big, reset = schedule(cfg, self.iteration)
-        if densify:
-            self.densify(prune_big)
+        grow, prune_big, reset = schedule(cfg, self.iteration)
+        if grow:
+            densify(self.params, self.adam, self.stats, cfg, self.extent, prune_big)
         if reset:
-            self.reset_opacity()
+            reset_opacity(self.params, self.adam)
         return {"loss": float(loss.detach()), "psnr": psnr(image.detach().cpu().numpy(), view.image.cpu().numpy())}
-
-    @torch.no_grad()
-    def densify(self, prune_big: bool) -> None:
-        cfg, p = self.cfg, self.params
-        grads = self.grad_accum / self.denom.clamp(min=1)
-        max_scale = torch.exp(p["log_scales"]).max(dim=1).values
-        hot = grads >= cfg.densify_grad_threshold
-        room = cfg.max_gaussians - len(grads)
-        if room <= 0:
-            hot[:] = False
-        elif int(hot.sum()) > room // 2:  # a split adds two; keep the hottest that fit
-            order = torch.argsort(torch.where(hot, grads, torch.zeros_like(grads)), descending=True)
-            hot[:] = False
-            hot[order[: room // 2]] = True
-        small = max_scale <= cfg.percent_dense * self.extent
-        clone, split = hot & small, hot & ~small
-        new: dict[str, torch.Tensor] = {k: v[clone] for k, v in p.items()}
-        if split.any():
-            # Two samples from each large Gaussian, 1.6 times smaller (3DGS's split); a surfel's
-            # stay in its plane.
-            s = torch.exp(p["log_scales"][split]).repeat(2, 1)
-            R = quat_to_rotmat(p["quats"][split]).repeat(2, 1, 1)
-            s3 = torch.nn.functional.pad(s, (0, 3 - s.shape[1]))
-            offset = (R @ (torch.randn_like(s3) * s3)[:, :, None])[:, :, 0]
-            part = {k: v[split].repeat(2, *([1] * (v.dim() - 1))) for k, v in p.items()}
-            part["means"] = part["means"] + offset
-            part["log_scales"] = torch.log(s / 1.6)
-            new = {k: torch.cat([new[k], part[k]]) for k in p}
-        n_old, n_new = len(grads), len(new["means"])
-        for k in PARAMS:
-            p[k] = torch.cat([p[k].detach(), new[k]]).requires_grad_(True)
-        self.adam.extend(n_new)
-        opacity = torch.sigmoid(p["logit_opacities"][:, 0])
-        prune = opacity < cfg.prune_opacity
-        prune[:n_old] |= split
-        if prune_big:
-            max_radii = torch.cat([self.max_radii, self.max_radii.new_zeros(n_new)])
-            prune |= (max_radii > 20) | (torch.exp(p["log_scales"]).max(dim=1).values > 0.1 * self.extent)
-        keep = ~prune
-        for k in PARAMS:
-            p[k] = p[k].detach()[keep].requires_grad_(True)
-        self.adam.select(keep)
-        self._reset_stats()
-
-    @torch.no_grad()
-    def reset_opacity(self) -> None:
-        p = self.params
-        cap = math.log(0.01 / 0.99)
-        p["logit_opacities"] = torch.clamp(p["logit_opacities"].detach(), max=cap).requires_grad_(True)
-        self.adam.m["logit_opacities"].zero_()
-        self.adam.v["logit_opacities"].zero_()
 
     @torch.no_grad()
     def evaluate(self, out_dir: Path | None = None) -> dict[str, float]:
@@ -348,7 +239,7 @@ class Trainer:
                 "adam_step": self.adam.step_count, "iteration": self.iteration, "sh_active": self.sh_active,
                 "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "history": self.history,
                 "curve": self.curve, "curve_window": self.curve_window,
-                "densify_stats": {"grad_accum": self.grad_accum, "denom": self.denom, "max_radii": self.max_radii},
+                "densify_stats": asdict(self.stats),
                 "config": asdict(self.cfg)}  # fmt: skip
 
     def load_state(self, state: dict[str, Any]) -> None:
@@ -363,8 +254,7 @@ class Trainer:
         self.curve = state.get("curve", [])  # checkpoints from before the curve have none
         self.curve_window = state.get("curve_window", [])
         # Mid-interval statistics too: a resumed run densifies exactly as an uninterrupted one.
-        for name, value in state["densify_stats"].items():
-            setattr(self, name, value.to(self.device))
+        self.stats = DensifyStats(**{name: value.to(self.device) for name, value in state["densify_stats"].items()})
 
 
 @torch.no_grad()
