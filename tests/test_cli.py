@@ -344,3 +344,14 @@ def test_a_reference_sharing_too_few_images_costs_the_metrics_not_the_run(demo_r
     summary = json.loads((run / "summary.json").read_text())
     assert summary["evaluation"]["skipped"] is None and summary["metrics"]["poses"]["num_matched"] == 16
     assert summary["warnings"]["evaluation"] == []
+
+
+def test_the_command_line_loads_neither_pytorch_nor_viser():
+    # Every command's start-up pays for what `import wildsplat.cli` loads: PyTorch alone took 1.1 s of
+    # its 1.8 s when the hybrid method pulled it in through the mesh module.
+    import subprocess
+    import sys
+
+    probe = "import sys, wildsplat.cli; print(sorted({'torch', 'viser'} & set(sys.modules)))"
+    loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout.strip()
+    assert loaded == "[]"

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,7 +18,9 @@ from tqdm import tqdm
 
 from wildsplat.errors import WildsplatError
 from wildsplat.io.ply import write_vertices
-from wildsplat.splat.render import RenderCamera
+
+if TYPE_CHECKING:  # the render module loads PyTorch, which the hybrid method's import of open3d() need not
+    from wildsplat.splat.render import RenderCamera
 
 
 @dataclass(frozen=True)
