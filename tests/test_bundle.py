@@ -7,18 +7,15 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from wildsplat.geometry import look_at
+from wildsplat.sfm import bundle_kernels as kernels
 from wildsplat.sfm.bundle import (
     BundleConfig,
     BundleProblem,
     _apply,
     _camera_columns,
     _cost,
-    _damped_inverses,
     _jacobians,
-    _normal_equations,
     _observation_layout,
-    _point_steps,
-    _schur_terms,
     bundle_adjust,
     project,
     residuals,
@@ -155,11 +152,11 @@ def test_reduced_camera_system_matches_the_dense_schur_complement() -> None:
     cols, slots, by_point, starts = _observation_layout(p, pose_col, intr_col)
     res, J_pose, J_intr, J_pt = _jacobians(p)
     Jc = np.ascontiguousarray(np.concatenate([J_pose, J_intr], axis=2))
-    U, gc, W, V, gp = _normal_equations(Jc, J_pt, res, cols, slots, p.obs_point, len(p.points), nc)
+    U, gc, W, V, gp = kernels.normal_equations(Jc, J_pt, res, cols, slots, p.obs_point, len(p.points), nc)
     damped = V + (0.3 * np.einsum("nii->ni", V) + 1e-12)[:, :, None] * np.eye(3)
-    np.testing.assert_allclose(_damped_inverses(V, 0.3), np.linalg.inv(damped), rtol=1e-9)
+    np.testing.assert_allclose(kernels.damped_inverses(V, 0.3), np.linalg.inv(damped), rtol=1e-9)
     Vinv = np.linalg.inv(V)
-    Z, z = _schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc)
+    Z, z = kernels.schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc)
     n_obs, n_pts = len(res), len(p.points)
     J = np.zeros((2 * n_obs, nc + 3 * n_pts))
     for o in range(n_obs):
@@ -174,5 +171,5 @@ def test_reduced_camera_system_matches_the_dense_schur_complement() -> None:
     np.testing.assert_allclose(z - gc, -(g[:nc] - H[:nc, nc:] @ Hpp_inv @ g[nc:]), rtol=1e-8, atol=1e-8 * np.abs(g).max())
     # Scale is free (one fixed image), so the system is singular: any camera step will do.
     dc = np.random.default_rng(0).normal(0, 1e-3, nc)
-    dp = _point_steps(W, Vinv, gp, cols, slots, p.obs_point, dc)
+    dp = kernels.point_steps(W, Vinv, gp, cols, slots, p.obs_point, dc)
     np.testing.assert_allclose(dp.ravel(), Hpp_inv @ (-g[nc:] - H[nc:, :nc] @ dc), rtol=1e-8, atol=1e-12)

@@ -346,12 +346,13 @@ def test_a_reference_sharing_too_few_images_costs_the_metrics_not_the_run(demo_r
     assert summary["warnings"]["evaluation"] == []
 
 
-def test_the_command_line_loads_neither_pytorch_nor_viser():
+def test_the_command_line_loads_neither_pytorch_nor_viser_nor_numba():
     # Every command's start-up pays for what `import wildsplat.cli` loads: PyTorch alone took 1.1 s of
-    # its 1.8 s when the hybrid method pulled it in through the mesh module.
+    # its 1.8 s when the hybrid method pulled it in through the mesh module, numba 0.12-0.14 s more
+    # through the bundle adjustment's, the matcher's and the plane sweep's kernels.
     import subprocess
     import sys
 
-    probe = "import sys, wildsplat.cli; print(sorted({'torch', 'viser'} & set(sys.modules)))"
+    probe = "import sys, wildsplat.cli; print(sorted({'torch', 'viser', 'numba'} & set(sys.modules)))"
     loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout.strip()
     assert loaded == "[]"

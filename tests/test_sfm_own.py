@@ -27,13 +27,13 @@ from wildsplat.sfm.features import (
     Features,
     MatchConfig,
     Matcher,
-    _nearest_two,
     _vlad,
     extract_features,
     retrieval_pairs,
     select_pairs,
 )
 from wildsplat.sfm.incremental import MapperConfig, Model, OwnSfmConfig, map_hypotheses, run_own, why_unregistered
+from wildsplat.sfm.match_kernels import nearest_two
 from wildsplat.sfm.tracks import build_tracks
 from wildsplat.sfm.verify import TwoView, estimate_focal, refine_relative_pose, relative_pose
 from wildsplat.synthetic import SceneConfig, SyntheticScene, write_scene
@@ -74,7 +74,7 @@ def test_nearest_two_matches_numpy() -> None:
     """The brute-force matcher's one-pass kernel against numpy's sort and argmax, on similarities
     rounded to a few levels so that rows and columns hold ties."""
     sim = np.round(np.random.default_rng(2).random((300, 200)) * 20).astype(np.float32) / 20
-    first, best, second, col_row = _nearest_two(sim)
+    first, best, second, col_row = nearest_two(sim)
     ordered = np.sort(sim, axis=1)
     np.testing.assert_array_equal(best, ordered[:, -1])
     np.testing.assert_array_equal(second, ordered[:, -2])

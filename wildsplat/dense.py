@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Literal
 
 import cv2
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -203,52 +202,14 @@ def _local_stats(img: NDArray[np.float32], window: int) -> tuple[NDArray[np.floa
     return mean, np.maximum(square - mean * mean, np.float32(0.0))
 
 
-@numba.njit(cache=True, nogil=True)
-def _insert_ncc(sums: NDArray[np.float32], warped: NDArray[np.float32], mean_r: NDArray[np.float32],
-                var_r: NDArray[np.float32], best: NDArray[np.float32]) -> None:  # fmt: skip
-    """Each pixel's cross-correlation with one warped source (``sums``: the windows' mean of the
-    source, of its square and of its product with the reference), inserted into the pixel's
-    descending list of the best ``best.shape[0]`` sources' scores. (numba: the same in numpy
-    makes eight temporaries per source and plane, half the sweep's time.)"""
-    k, h, w = best.shape
-    for y in range(h):
-        for x in range(w):
-            if warped[y, x] < 0:
-                continue  # outside the source image
-            ms = sums[y, x, 0]
-            vs = max(sums[y, x, 1] - ms * ms, 0.0)
-            v = (sums[y, x, 2] - mean_r[y, x] * ms) / np.sqrt(var_r[y, x] * vs + 1e-10)
-            for i in range(k):
-                if v > best[i, y, x]:
-                    v, best[i, y, x] = best[i, y, x], v
-
-
-@numba.njit(cache=True, nogil=True)
-def _keep_best_plane(best: NDArray[np.float32], d: int, s0: NDArray[np.float32], sm: NDArray[np.float32],
-                     sp: NDArray[np.float32], prev: NDArray[np.float32], idx: NDArray[np.int64]) -> None:  # fmt: skip
-    """Fold plane ``d``'s score (the mean of ``best``) into each pixel's best plane ``idx``, its
-    score ``s0`` and its neighbours' scores ``sm`` and ``sp``; ``prev`` holds plane ``d - 1``'s
-    scores on entry and plane ``d``'s on return."""
-    k, h, w = best.shape
-    for y in range(h):
-        for x in range(w):
-            score = 0.0
-            for i in range(k):
-                score += best[i, y, x]
-            score /= k
-            if idx[y, x] == d - 1:
-                sp[y, x] = score
-            if score > s0[y, x]:
-                sm[y, x], s0[y, x], idx[y, x], sp[y, x] = prev[y, x], score, d, -1.0
-            prev[y, x] = score
-
-
 def plane_sweep(
     rec: Reconstruction, iid: int, srcs: list[int], grays: dict[int, NDArray[np.float32]], bounds: tuple[float, float],
     cfg: DenseConfig, mask: Mask | None = None, scale: float = 1.0,
 ) -> DepthMap:  # fmt: skip
     """The depth map of image ``iid`` from its sources ``srcs`` (``grays``: intensities 0 to 1, the
     images resized by ``scale``)."""
+    from wildsplat import dense_kernels
+
     ref = grays[iid]
     h, w = ref.shape
     win = cfg.window
@@ -280,8 +241,8 @@ def plane_sweep(
             # One three-channel box filter instead of three: the source's mean, its square's and the product's.
             sums = np.asarray(cv2.boxFilter(cv2.merge([warped, warped * warped, ref * warped]), cv2.CV_32F, (win, win),
                                             borderType=cv2.BORDER_REFLECT), np.float32)  # fmt: skip
-            _insert_ncc(sums, warped, mean_r, var_r, best)
-        _keep_best_plane(best, d, s0, sm, sp, prev, idx)
+            dense_kernels.insert_ncc(sums, warped, mean_r, var_r, best)
+        dense_kernels.keep_best_plane(best, d, s0, sm, sp, prev, idx)
     inner = (idx > 0) & (idx < cfg.planes - 1)
     curvature = sm - 2 * s0 + sp
     offset = np.where(inner & (curvature < 0), 0.5 * (sm - sp) / np.where(curvature < 0, curvature, -1.0), 0.0)

@@ -6,7 +6,8 @@ Two solvers minimise the same robust reprojection cost:
   eliminated by the Schur complement, so each step solves a system whose size is the number of
   camera parameters. Analytic Jacobians; rotations are updated on the left,
   ``R <- exp(dw) R``, so the derivative is exact at every step. The blocks and the reduced
-  system are summed by numba kernels, observation by observation, over the free parameters only.
+  system are summed by numba kernels (``bundle_kernels.py``), observation by observation, over the
+  free parameters only.
 * ``scipy``: ``scipy.optimize.least_squares`` (trust region, ``jac_sparsity`` with finite
   differences): the reference the Schur solver is checked against and benchmarked with.
 
@@ -23,12 +24,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-import numba
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 Array = NDArray[np.float64]
@@ -116,7 +115,9 @@ def unproject(xy: Array, intr: Array, iterations: int = 10) -> Array:
 
 def residuals(p: BundleProblem) -> Array:
     """``(N, 2)`` projected minus observed pixels (``project``'s, in a kernel: the adjustment's cost)."""
-    return _reprojection(p.R, p.t, p.camera, p.intrinsics, p.points, p.obs_image, p.obs_point, p.obs_xy)  # type: ignore[no-any-return]
+    from wildsplat.sfm import bundle_kernels as kernels
+
+    return kernels.reprojection(p.R, p.t, p.camera, p.intrinsics, p.points, p.obs_image, p.obs_point, p.obs_xy)  # type: ignore[no-any-return]
 
 
 def _prior_residuals(p: BundleProblem, cfg: BundleConfig) -> tuple[NDArray[np.int64], Array, Array]:
@@ -138,67 +139,13 @@ def _robust(s: Array, cfg: BundleConfig) -> tuple[Array, Array]:
     return s, np.ones_like(s)
 
 
-@numba.njit(cache=True, inline="always")
-def _rotated(R, points, obs_image, obs_point, o):  # type: ignore[no-untyped-def]
-    """``R X`` of observation ``o``'s point in its image, as scalars (no allocation per observation)."""
-    Ri, X = R[obs_image[o]], points[obs_point[o]]
-    return (Ri[0, 0] * X[0] + Ri[0, 1] * X[1] + Ri[0, 2] * X[2], Ri[1, 0] * X[0] + Ri[1, 1] * X[1] + Ri[1, 2] * X[2],
-            Ri[2, 0] * X[0] + Ri[2, 1] * X[1] + Ri[2, 2] * X[2])  # fmt: skip
-
-
-@numba.njit(cache=True)
-def _reprojection(R, t, camera, intrinsics, points, obs_image, obs_point, obs_xy):  # type: ignore[no-untyped-def]
-    res = np.empty((len(obs_image), 2))
-    for o in range(len(obs_image)):
-        i = obs_image[o]
-        x, y, z = _rotated(R, points, obs_image, obs_point, o)
-        x, y, z = x + t[i, 0], y + t[i, 1], z + t[i, 2]
-        z = z if abs(z) > 1e-12 else 1e-12  # a point in the camera plane: callers test the depth
-        u, v = x / z, y / z
-        f, cx, cy, k = intrinsics[camera[i]]
-        d = 1 + k * (u * u + v * v)
-        res[o, 0], res[o, 1] = f * d * u + cx - obs_xy[o, 0], f * d * v + cy - obs_xy[o, 1]
-    return res
-
-
-@numba.njit(cache=True)
-def _linearize(R, t, camera, intrinsics, points, obs_image, obs_point, obs_xy):  # type: ignore[no-untyped-def]
-    n = len(obs_image)
-    res, J_pose, J_intr, J_pt = np.empty((n, 2)), np.empty((n, 2, 6)), np.zeros((n, 2, 4)), np.empty((n, 2, 3))
-    J_xc = np.empty((2, 3))
-    for o in range(n):
-        i = obs_image[o]
-        Ri = R[i]
-        rx, ry, rz = _rotated(R, points, obs_image, obs_point, o)
-        z = rz + t[i, 2]
-        u, v = (rx + t[i, 0]) / z, (ry + t[i, 1]) / z
-        f, cx, cy, k = intrinsics[camera[i]]
-        r2 = u * u + v * v
-        d = 1 + k * r2
-        res[o, 0], res[o, 1] = f * d * u + cx - obs_xy[o, 0], f * d * v + cy - obs_xy[o, 1]
-        # d pixel / d camera point: the distortion's 2x2 times the projection's 2x3.
-        a00, a01, a11 = f * (d + 2 * k * u * u), f * 2 * k * u * v, f * (d + 2 * k * v * v)
-        J_xc[0, 0], J_xc[0, 1], J_xc[0, 2] = a00 / z, a01 / z, -(a00 * u + a01 * v) / z
-        J_xc[1, 0], J_xc[1, 1], J_xc[1, 2] = a01 / z, a11 / z, -(a01 * u + a11 * v) / z
-        for r in range(2):
-            # A left increment dw moves the camera point by dw x RX = -[RX]x dw.
-            J_pose[o, r, 0] = J_xc[r, 2] * ry - J_xc[r, 1] * rz
-            J_pose[o, r, 1] = J_xc[r, 0] * rz - J_xc[r, 2] * rx
-            J_pose[o, r, 2] = J_xc[r, 1] * rx - J_xc[r, 0] * ry
-            for c in range(3):
-                J_pose[o, r, 3 + c] = J_xc[r, c]
-                J_pt[o, r, c] = J_xc[r, 0] * Ri[0, c] + J_xc[r, 1] * Ri[1, c] + J_xc[r, 2] * Ri[2, c]
-        J_intr[o, 0, 0], J_intr[o, 1, 0] = d * u, d * v
-        J_intr[o, 0, 1] = J_intr[o, 1, 2] = 1.0
-        J_intr[o, 0, 3], J_intr[o, 1, 3] = f * u * r2, f * v * r2
-    return res, J_pose, J_intr, J_pt
-
-
 def _jacobians(p: BundleProblem) -> tuple[Array, Array, Array, Array]:
     """Residuals ``(N, 2)`` and the Jacobians per observation w.r.t. the pose ``(N, 2, 6)``
     (left rotation increment, then translation), the intrinsics ``(N, 2, 4)`` and the point
     ``(N, 2, 3)``."""
-    return _linearize(p.R, p.t, p.camera, p.intrinsics, p.points, p.obs_image, p.obs_point, p.obs_xy)  # type: ignore[no-any-return]
+    from wildsplat.sfm import bundle_kernels as kernels
+
+    return kernels.linearize(p.R, p.t, p.camera, p.intrinsics, p.points, p.obs_image, p.obs_point, p.obs_xy)  # type: ignore[no-any-return]
 
 
 def _camera_columns(p: BundleProblem, cfg: BundleConfig) -> tuple[NDArray[np.int64], NDArray[np.int64], int]:
@@ -233,110 +180,6 @@ def _cost(p: BundleProblem, cfg: BundleConfig) -> float:
     return float(_robust((res**2).sum(1), cfg)[0].sum() + (_prior_residuals(p, cfg)[1] ** 2).sum())
 
 
-@numba.njit(cache=True)
-def _normal_equations(Jc, Jp, res, cols, slots, obs_point, n_pts, nc):  # type: ignore[no-untyped-def]
-    """The normal equations' blocks from the weighted per-observation Jacobians: ``U`` ``(nc, nc)``
-    and ``gc`` ``(nc,)`` over the free camera columns (``cols``, ``slots``: see
-    ``_observation_layout``), ``W`` ``(N, 10, 3)`` (one camera-by-point block per observation),
-    ``V`` ``(P, 3, 3)`` and ``gp`` ``(P, 3)``."""
-    n = Jc.shape[0]
-    U, gc = np.zeros((nc, nc)), np.zeros(nc)
-    W, V, gp = np.empty((n, 10, 3)), np.zeros((n_pts, 3, 3)), np.zeros((n_pts, 3))
-    for o in range(n):
-        q = obs_point[o]
-        for a in range(10):
-            for k in range(3):
-                W[o, a, k] = Jc[o, 0, a] * Jp[o, 0, k] + Jc[o, 1, a] * Jp[o, 1, k]
-            sa = slots[o, a]
-            if sa < 0:
-                continue
-            ca = cols[o, sa]
-            gc[ca] += Jc[o, 0, sa] * res[o, 0] + Jc[o, 1, sa] * res[o, 1]
-            for b in range(10):
-                sb = slots[o, b]
-                if sb < 0:
-                    break
-                U[ca, cols[o, sb]] += Jc[o, 0, sa] * Jc[o, 0, sb] + Jc[o, 1, sa] * Jc[o, 1, sb]
-        for k in range(3):
-            gp[q, k] += Jp[o, 0, k] * res[o, 0] + Jp[o, 1, k] * res[o, 1]
-            for j in range(3):
-                V[q, k, j] += Jp[o, 0, k] * Jp[o, 0, j] + Jp[o, 1, k] * Jp[o, 1, j]
-    return U, gc, W, V, gp
-
-
-@numba.njit(cache=True)
-def _schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc):  # type: ignore[no-untyped-def]
-    """What eliminating the points takes from the camera system: ``sum_p W_p V_p^-1 W_p^T``
-    ``(nc, nc)`` and ``sum_p W_p V_p^-1 gp_p`` ``(nc,)``, point by point over its observations
-    with free camera parameters (``_observation_layout``). A local adjustment fixes most images,
-    and a point's pairs of observations cost the square of its track length."""
-    Z, z = np.zeros((nc, nc)), np.zeros(nc)
-    Y = np.empty((10, 3))
-    for q in range(len(starts) - 1):
-        for ia in range(starts[q], starts[q + 1]):
-            a = by_point[ia]
-            for i in range(10):
-                si = slots[a, i]
-                if si < 0:
-                    break
-                for k in range(3):
-                    Y[i, k] = W[a, si, 0] * Vinv[q, 0, k] + W[a, si, 1] * Vinv[q, 1, k] + W[a, si, 2] * Vinv[q, 2, k]
-                z[cols[a, si]] += Y[i, 0] * gp[q, 0] + Y[i, 1] * gp[q, 1] + Y[i, 2] * gp[q, 2]
-            # Z is symmetric: the block of (a, b) is the transpose of (b, a)'s.
-            for ib in range(ia, starts[q + 1]):
-                b = by_point[ib]
-                for i in range(10):
-                    si = slots[a, i]
-                    if si < 0:
-                        break
-                    ci = cols[a, si]
-                    for j in range(10):
-                        sj = slots[b, j]
-                        if sj < 0:
-                            break
-                        s = Y[i, 0] * W[b, sj, 0] + Y[i, 1] * W[b, sj, 1] + Y[i, 2] * W[b, sj, 2]
-                        Z[ci, cols[b, sj]] += s
-                        if ib != ia:
-                            Z[cols[b, sj], ci] += s
-    return Z, z
-
-
-@numba.njit(cache=True)
-def _damped_inverses(V, lam):  # type: ignore[no-untyped-def]
-    """``(V_p + diag(lam V_p + 1e-12))^-1`` of every point's 3x3 block, by cofactors."""
-    out = np.empty_like(V)
-    for q in range(V.shape[0]):
-        a, b, c = V[q, 0, 0] * (1 + lam) + 1e-12, V[q, 0, 1], V[q, 0, 2]
-        d, e, f = V[q, 1, 0], V[q, 1, 1] * (1 + lam) + 1e-12, V[q, 1, 2]
-        g, h, k = V[q, 2, 0], V[q, 2, 1], V[q, 2, 2] * (1 + lam) + 1e-12
-        A, B, C = e * k - f * h, f * g - d * k, d * h - e * g
-        inv_det = 1.0 / (a * A + b * B + c * C)
-        out[q, 0, 0], out[q, 0, 1], out[q, 0, 2] = A * inv_det, (c * h - b * k) * inv_det, (b * f - c * e) * inv_det
-        out[q, 1, 0], out[q, 1, 1], out[q, 1, 2] = B * inv_det, (a * k - c * g) * inv_det, (c * d - a * f) * inv_det
-        out[q, 2, 0], out[q, 2, 1], out[q, 2, 2] = C * inv_det, (b * g - a * h) * inv_det, (a * e - b * d) * inv_det
-    return out
-
-
-@numba.njit(cache=True)
-def _point_steps(W, Vinv, gp, cols, slots, obs_point, dc):  # type: ignore[no-untyped-def]
-    """The points' steps ``V_p^-1 (-gp_p - W_p^T dc)`` ``(P, 3)`` given the cameras' ``dc``."""
-    rhs = -gp.copy()
-    for o in range(W.shape[0]):
-        q = obs_point[o]
-        for i in range(10):
-            si = slots[o, i]
-            if si < 0:
-                break
-            d = dc[cols[o, si]]
-            for k in range(3):
-                rhs[q, k] -= W[o, si, k] * d
-    out = np.empty_like(rhs)
-    for q in range(rhs.shape[0]):
-        for k in range(3):
-            out[q, k] = Vinv[q, k, 0] * rhs[q, 0] + Vinv[q, k, 1] * rhs[q, 1] + Vinv[q, k, 2] * rhs[q, 2]
-    return out
-
-
 def _observation_layout(p: BundleProblem, pose_col: NDArray[np.int64], intr_col: NDArray[np.int64]
                         ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:  # fmt: skip
     """What the kernels index by: the column of each observation's 10 camera parameters ``(N, 10)``
@@ -351,6 +194,8 @@ def _observation_layout(p: BundleProblem, pose_col: NDArray[np.int64], intr_col:
 
 
 def _solve_schur(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, float, int]:
+    from wildsplat.sfm import bundle_kernels as kernels
+
     pose_col, intr_col, nc = _camera_columns(p, cfg)
     n_pts = len(p.points)
     cols, slots, by_point, starts = _observation_layout(p, pose_col, intr_col)
@@ -362,15 +207,15 @@ def _solve_schur(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, fl
         Jc = np.concatenate([J_pose, J_intr], axis=2) * sw[..., None]  # (N, 2, 10)
         # Normal equations in blocks: U (cameras), W (cameras x points, per observation), V (3x3
         # per point).
-        U, gc, W, V, gp = _normal_equations(Jc, J_pt * sw[..., None], res * sw, cols, slots, p.obs_point, n_pts, nc)
+        U, gc, W, V, gp = kernels.normal_equations(Jc, J_pt * sw[..., None], res * sw, cols, slots, p.obs_point, n_pts, nc)
         cams, prior_res, prior_jac = _prior_residuals(p, cfg)
         free = intr_col[cams, 0] >= 0
         f_cols = intr_col[cams[free], 0]
         U[f_cols, f_cols] += prior_jac[free] ** 2
         gc[f_cols] += prior_jac[free] * prior_res[free]
         while True:
-            Vinv = _damped_inverses(V, lam)
-            S, z = _schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc)
+            Vinv = kernels.damped_inverses(V, lam)
+            S, z = kernels.schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc)
             # S = U + diag(lam U_ii + 1e-12) - Z without temporaries: the system is nc x nc, 11 MB at 200 images.
             Ud = U.copy()
             Ud.flat[:: nc + 1] += lam * np.diag(U) + 1e-12
@@ -383,7 +228,7 @@ def _solve_schur(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, fl
                 if lam > 1e10:
                     return p, cost, it
                 continue
-            dp = _point_steps(W, Vinv, gp, cols, slots, p.obs_point, dc)
+            dp = kernels.point_steps(W, Vinv, gp, cols, slots, p.obs_point, dc)
             trial = _apply(p, pose_col, intr_col, dc, dp.ravel())
             new = _cost(trial, cfg)
             if np.isfinite(new) and new < cost:
@@ -399,6 +244,8 @@ def _solve_schur(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, fl
 
 
 def _solve_scipy(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, float, int]:
+    from scipy.optimize import least_squares  # 0.12 s to load: not at the command line's start
+
     pose_col, intr_col, nc = _camera_columns(p, cfg)
     n_obs, n_pts = len(p.obs_xy), len(p.points)
 

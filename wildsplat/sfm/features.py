@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import cv2
-import numba
 import numpy as np
 from numpy.typing import NDArray
 from PIL import Image as PILImage
@@ -184,32 +183,11 @@ def _kind(cfg: FeatureConfig, n: int) -> str:
     return cfg.kind
 
 
-@numba.njit(cache=True)
-def _nearest_two(sim):  # type: ignore[no-untyped-def]
-    """Per row of ``sim``: the column of its largest value, that value and the second largest;
-    per column: the row of its largest value (the first where tied, as ``np.argmax``). One pass
-    over the matrix: ``np.argpartition`` and ``np.argmax`` made two and took 7 of a fox pair's 12 ms."""
-    n, m = sim.shape
-    best_col = np.zeros(n, np.int64)
-    best, second = np.full(n, -np.inf, np.float32), np.full(n, -np.inf, np.float32)
-    col_best, col_row = np.full(m, -np.inf, np.float32), np.zeros(m, np.int64)
-    for r in range(n):
-        b, s, c = best[r], second[r], 0
-        for j in range(m):
-            x = sim[r, j]
-            if x > b:
-                b, s, c = x, b, j
-            elif x > s:
-                s = x
-            if x > col_best[j]:
-                col_best[j], col_row[j] = x, r
-        best[r], second[r], best_col[r] = b, s, c
-    return best_col, best, second, col_row
-
-
 def _ratio_mutual_brute(d1: NDArray[np.float32], d2: NDArray[np.float32], cfg: MatchConfig) -> NDArray[np.int64]:
+    from wildsplat.sfm import match_kernels
+
     # Unit-norm descriptors: squared distance = 2 - 2 * similarity.
-    first, s_a, s_b, col_row = _nearest_two(d1 @ d2.T)
+    first, s_a, s_b, col_row = match_kernels.nearest_two(d1 @ d2.T)
     rows = np.arange(len(d1))
     dist1 = np.sqrt(np.maximum(2 - 2 * s_a, 0))
     dist2 = np.sqrt(np.maximum(2 - 2 * s_b, 0))

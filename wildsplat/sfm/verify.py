@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from wildsplat.executor import Executor
@@ -185,6 +184,8 @@ def refine_relative_pose(
     """``R``, unit ``t`` refined by Levenberg-Marquardt on the Sampson error of the (inlier) rays,
     Cauchy loss at ``scale``: RANSAC's minimal-sample E is only as good as its five points, which
     on a pair with few matches leaves degrees of error (dtu24, docs/BENCHMARKS.md)."""
+    from scipy.optimize import least_squares  # 0.12 s to load: not at the command line's start
+
     x0 = np.r_[Rotation.from_matrix(R).as_rotvec(), t / np.linalg.norm(t)]
     res = least_squares(_sampson, x0, args=(rays1, rays2), loss="cauchy", f_scale=scale, method="trf")
     R1, t1 = Rotation.from_rotvec(res.x[:3]).as_matrix(), res.x[3:] / np.linalg.norm(res.x[3:])
