@@ -21,6 +21,7 @@ from wildsplat.io.ply import read_vertices
 from wildsplat.reconstruction import DenseCloud
 from wildsplat.runfolder import open_run
 from wildsplat.splat import strategy
+from wildsplat.splat.adam import Adam
 from wildsplat.splat.config import TrainConfig, resolve_config
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import Gaussians
@@ -306,3 +307,30 @@ def test_device_choice_without_cuda(small_run: Path, capsys: pytest.CaptureFixtu
     assert resolve_device("auto") == torch.device("cpu")
     assert main(["train", str(small_run), "--iterations", "1", "--device", "cuda", "--quiet"]) == 2
     assert "sees no CUDA device" in capsys.readouterr().err
+
+
+def test_adam_on_the_cpu_keeps_to_a_float64_adam() -> None:
+    # The reference: the textbook update (Kingma and Ba, eps added to the root) in float64. The
+    # kernel's float32 values were 5.2e-8 from it in the median after 20 steps, as PyTorch's
+    # float32 ops are; with 1 - 0.999 rounded in float32 they were 1.2e-6 off.
+    rng = np.random.default_rng(0)
+    shapes = {"means": (500, 3), "sh_rest": (500, 15, 3)}
+    start = {k: rng.normal(size=s) for k, s in shapes.items()}
+    params = {k: torch.tensor(x, dtype=torch.float32, requires_grad=True) for k, x in start.items()}
+    ref = {k: x.copy() for k, x in start.items()}
+    m = {k: np.zeros(s) for k, s in shapes.items()}
+    v = {k: np.zeros(s) for k, s in shapes.items()}
+    adam, lrs = Adam(params), {"means": 1e-3, "sh_rest": 5e-2}
+    for step in range(1, 21):
+        # sh_rest's gradient a strided view, as the split of the SH tensor's gradient hands it over
+        grads = {"means": torch.tensor(rng.normal(size=(500, 3)), dtype=torch.float32),
+                 "sh_rest": torch.tensor(rng.normal(size=(500, 16, 3)), dtype=torch.float32)[:, 1:]}  # fmt: skip
+        for k, g in grads.items():
+            params[k].grad = g
+            m[k] = 0.9 * m[k] + 0.1 * g.numpy()
+            v[k] = 0.999 * v[k] + 0.001 * g.numpy().astype(np.float64) ** 2
+            ref[k] -= lrs[k] * (m[k] / (1 - 0.9**step)) / (np.sqrt(v[k] / (1 - 0.999**step)) + 1e-15)
+        adam.step(params, lrs)
+    for k in params:
+        error = np.abs(params[k].detach().numpy() - ref[k])
+        assert np.median(error) < 1e-7 and error.max() < 3e-6, (k, np.median(error), error.max())

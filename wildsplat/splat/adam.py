@@ -1,9 +1,26 @@
 """Adam over the splat parameters, whose first dimension (the Gaussians) densification changes:
-the moments are selected and extended with the parameters (``strategy.densify``)."""
+the moments are selected and extended with the parameters (``strategy.densify``). On the CPU one
+numba kernel updates a tensor's moments and values in one pass, where PyTorch's in-place ops take
+seven passes and two temporaries: 3.7 ms against 13.3 ms for 61k Gaussians of degree 3 on one
+thread (docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
+import numba
+import numpy as np
 import torch
+
+
+@numba.njit(parallel=True, cache=True)
+def _fused_step(p, g, m, v, lr, b1, a1, b2, a2, c1, c2, eps):  # type: ignore[no-untyped-def]
+    """One Adam step of the flat float32 arrays ``p``, ``m``, ``v`` in place; the scalars are float32,
+    ``a1 = 1 - b1`` and ``a2 = 1 - b2`` rounded from float64 (``1 - b2`` in float32 is 1.3e-5 off)."""
+    for i in numba.prange(p.size):
+        gi = g[i]
+        mi = b1 * m[i] + a1 * gi
+        vi = b2 * v[i] + a2 * gi * gi
+        m[i], v[i] = mi, vi
+        p[i] = p[i] - lr * (mi / c1) / (np.sqrt(vi / c2) + eps)
 
 
 class Adam:
@@ -23,9 +40,15 @@ class Adam:
         for k, p in params.items():
             if p.grad is None:
                 continue
-            self.m[k].mul_(b1).add_(p.grad, alpha=1 - b1)
-            self.v[k].mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
-            p.addcdiv_(self.m[k] / c1, (self.v[k] / c2).sqrt_().add_(self.eps), value=-lrs[k])
+            m, v = self.m[k], self.v[k]
+            if p.is_cuda or not (p.is_contiguous() and m.is_contiguous() and v.is_contiguous()):
+                m.mul_(b1).add_(p.grad, alpha=1 - b1)
+                v.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
+                p.addcdiv_(m / c1, (v / c2).sqrt_().add_(self.eps), value=-lrs[k])
+                continue
+            flat = [x.detach().numpy().reshape(-1) for x in (p, p.grad.contiguous(), m, v)]
+            scalars = (lrs[k], b1, 1 - b1, b2, 1 - b2, c1, c2, self.eps)
+            _fused_step(*flat, *(np.float32(x) for x in scalars))  # type: ignore[call-arg]
 
     def select(self, keep: torch.Tensor) -> None:
         """Keep the moments of the Gaussians ``keep`` (a boolean mask) selects."""
