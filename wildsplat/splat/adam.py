@@ -41,6 +41,7 @@ class Adam:
             if p.grad is None:
                 continue
             m, v = self.m[k], self.v[k]
+            # CUDA tensors, and strided ones whose flat view would be a copy, take PyTorch's ops.
             if p.is_cuda or not (p.is_contiguous() and m.is_contiguous() and v.is_contiguous()):
                 m.mul_(b1).add_(p.grad, alpha=1 - b1)
                 v.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
