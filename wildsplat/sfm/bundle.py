@@ -216,10 +216,11 @@ def _solve_schur(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, fl
         while True:
             Vinv = kernels.damped_inverses(V, lam)
             S, z = kernels.schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc)
-            # S = U + diag(lam U_ii + 1e-12) - Z without temporaries: the system is nc x nc, 11 MB at 200 images.
-            Ud = U.copy()
-            Ud.flat[:: nc + 1] += lam * np.diag(U) + 1e-12
-            np.subtract(Ud, S, out=S)
+            # S = U + diag(lam U_ii + 1e-12) - Z in Z's place, the diagonal summed in that order: the
+            # system is nc x nc, 11 MB at 200 images, and a copy of U per damping try is not needed.
+            diagonal = np.diag(U) + (lam * np.diag(U) + 1e-12) - np.diag(S)
+            np.subtract(U, S, out=S)
+            S.flat[:: nc + 1] = diagonal
             rhs = z - gc
             try:
                 dc = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S, overwrite_a=True), rhs) if nc else np.zeros(0)
