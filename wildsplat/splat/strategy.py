@@ -59,7 +59,7 @@ class DensifyStats:
 
     def restart(self, n: int) -> None:
         """Zeros for ``n`` Gaussians: a densification has changed the rows."""
-        self.grad_accum, self.denom, self.max_radii = (torch.zeros(n, device=x.device) for x in self.tensors())
+        self.grad_accum, self.denom, self.max_radii = DensifyStats.zeros(n, self.grad_accum.device).tensors()
 
     def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         return self.grad_accum, self.denom, self.max_radii
