@@ -30,16 +30,25 @@ def problem(num_images: int = 49, num_points: int = 3300, per_point: int = 4, se
     obs_image = (first[:, None] + np.arange(per_point + 1)).ravel()
     obs_point = np.repeat(np.arange(num_points), per_point + 1)
     intr = np.array([[900.0, 192.0, 192.0, 0.01]])
-    truth = BundleProblem(np.array(R), np.array(t), np.zeros(num_images, np.int64), intr, points, obs_image, obs_point,
-                          np.zeros((len(obs_image), 2)))  # fmt: skip
+    truth = BundleProblem(
+        np.array(R),
+        np.array(t),
+        np.zeros(num_images, np.int64),
+        intr,
+        points,
+        obs_image,
+        obs_point,
+        np.zeros((len(obs_image), 2)),
+    )
     xy = residuals(truth) + rng.normal(0, 0.3, (len(obs_image), 2))
     Rp = np.array([Rotation.from_rotvec(rng.normal(0, 0.003, 3)).as_matrix() @ r for r in R])
     fixed = np.zeros(num_images, bool)
     fixed[0] = True
     Rp[0] = R[0]
     tp = np.array(t) + rng.normal(0, 0.01, (num_images, 3)) * ~fixed[:, None]
-    return BundleProblem(Rp, tp, truth.camera, intr * [1.05, 1, 1, 1], points + rng.normal(0, 0.005, points.shape),
-                         obs_image, obs_point, xy, fixed)  # fmt: skip
+    return BundleProblem(
+        Rp, tp, truth.camera, intr * [1.05, 1, 1, 1], points + rng.normal(0, 0.005, points.shape), obs_image, obs_point, xy, fixed
+    )
 
 
 def main() -> None:

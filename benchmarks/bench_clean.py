@@ -36,8 +36,10 @@ def main() -> None:
     write_masks({scene.reconstruction.images[i].name: m for i, m in auto.items()}, out / "masks_auto")
     iou = np.mean([(auto[i] & true_masks[i]).sum() / (auto[i] | true_masks[i]).sum() for i in true_masks])
     before = chamfer(cloud.xyz, truth)
-    print(f"raw: {len(cloud)} points ({(labels == 0).sum()} object, {(labels == 1).sum()} background, "
-          f"{(labels == 2).sum()} floaters); Chamfer to the true surface {before['chamfer']:.4f}")  # fmt: skip
+    print(
+        f"raw: {len(cloud)} points ({(labels == 0).sum()} object, {(labels == 1).sum()} background, "
+        f"{(labels == 2).sum()} floaters); Chamfer to the true surface {before['chamfer']:.4f}"
+    )
     print(f"auto masks (geometric, 16 views): mean IoU with the true masks {iou:.3f}, {t_auto:.1f} s\n")
     print("| masks | SOR | object kept | background removed | floaters removed | Chamfer | points left | time |")
     print("|---|---|---|---|---|---|---|---|")
@@ -54,8 +56,10 @@ def main() -> None:
 
             c = chamfer(result.cloud.xyz, truth)["chamfer"]
             sor = "adaptive" if cfg.adaptive else "k=30, std 2.0"
-            print(f"| {mask_name} | {sor} | {100 * frac(0):.2f}% | {100 * (1 - frac(1)):.2f}% | "
-                  f"{100 * (1 - frac(2)):.2f}% | {c:.4f} | {len(result.cloud)} | {dt:.1f} s |")  # fmt: skip
+            print(
+                f"| {mask_name} | {sor} | {100 * frac(0):.2f}% | {100 * (1 - frac(1)):.2f}% | "
+                f"{100 * (1 - frac(2)):.2f}% | {c:.4f} | {len(result.cloud)} | {dt:.1f} s |"
+            )
 
 
 if __name__ == "__main__":

@@ -52,8 +52,10 @@ def surface_figures(scene: SyntheticScene, xyz: np.ndarray) -> str:
         pick = np.arange(0, len(rows), 7)
         visible.append(im.backproject(cam, np.stack([cols[pick] + 0.5, rows[pick] + 0.5], 1), depth[rows[pick], cols[pick]]))
     gap, _ = cKDTree(xyz).query(np.concatenate(visible), workers=-1)
-    return (f"{len(xyz):,} | {np.median(d) / size:.3%} | {np.mean(d < 0.01 * size):.1%} | {np.median(d[near]) / size:.3%} | "
-            f"{np.mean(d[near] < 0.01 * size):.1%} | {np.mean(gap < 0.01 * size):.1%}")  # fmt: skip
+    return (
+        f"{len(xyz):,} | {np.median(d) / size:.3%} | {np.mean(d < 0.01 * size):.1%} | {np.median(d[near]) / size:.3%} | "
+        f"{np.mean(d[near] < 0.01 * size):.1%} | {np.mean(gap < 0.01 * size):.1%}"
+    )
 
 
 def synthetic(out: Path, methods: list[str]) -> None:
@@ -67,8 +69,10 @@ def synthetic(out: Path, methods: list[str]) -> None:
     ours = read_model(run / "sparse" / "0")
     sim3, _ = align_reconstruction(ours, scene.reconstruction)
     print(f"synthetic scene, 16 views at 512x384; object size {scene.object_size:.2f}\n")
-    print("| cameras | method | points | median distance (% of object) | within 1% | near the object: median | within 1% "
-          "| completeness (object, 1%) | time (s) |\n|---|---|---|---|---|---|---|---|---|")  # fmt: skip
+    print(
+        "| cameras | method | points | median distance (% of object) | within 1% | near the object: median | within 1% "
+        "| completeness (object, 1%) | time (s) |\n|---|---|---|---|---|---|---|---|---|"
+    )
     cases = [("true", scene.sparse_model(), data / "images", None), ("our SfM", ours, run / "images", sim3)]
     for label, rec, images, to_true in cases:
         for method in methods:
@@ -93,8 +97,11 @@ def real(out: Path, name: str, methods: list[str]) -> None:
             shutil.rmtree(target)
         shutil.copytree(base, target)
         t0 = time.perf_counter()
-        proc = subprocess.run(["/usr/bin/time", "-v", WILDSPLAT, "dense", str(target), "--method", method, "--quiet"],
-                              capture_output=True, text=True)  # fmt: skip
+        proc = subprocess.run(
+            ["/usr/bin/time", "-v", WILDSPLAT, "dense", str(target), "--method", method, "--quiet"],
+            capture_output=True,
+            text=True,
+        )
         seconds = time.perf_counter() - t0
         peak = next((int(ln.split(":")[1]) / 2**20 for ln in proc.stderr.splitlines() if "Maximum resident" in ln), float("nan"))
         dense = json.loads((target / "summary.json").read_text()).get("dense", {})
@@ -104,8 +111,11 @@ def real(out: Path, name: str, methods: list[str]) -> None:
         counts = dense.get("counts", {})
         maps = f"{counts.get('depth_maps', '-')}/{counts.get('images', '-')}"
         points = counts.get("dense_points", 0)
-        print(f"| {name} | {method} | {proc.returncode} | {maps} | {valid:.1%} | {agree:.1%} | {points:,} | "
-              f"{seconds / 60:.1f} | {peak:.2f} |", flush=True)  # fmt: skip
+        print(
+            f"| {name} | {method} | {proc.returncode} | {maps} | {valid:.1%} | {agree:.1%} | {points:,} | "
+            f"{seconds / 60:.1f} | {peak:.2f} |",
+            flush=True,
+        )
 
 
 def main() -> None:
@@ -119,8 +129,10 @@ def main() -> None:
         synthetic(args.out, args.methods)
     real_sets = [d for d in args.datasets if d in REAL]
     if real_sets:
-        print("\n| dataset | method | exit | depth maps | pixels with a depth | agreed | fused points | time (min) | peak (GB) |"
-              "\n|---|---|---|---|---|---|---|---|---|")  # fmt: skip
+        print(
+            "\n| dataset | method | exit | depth maps | pixels with a depth | agreed | fused points | time (min) | peak (GB) |"
+            "\n|---|---|---|---|---|---|---|---|---|"
+        )
     for name in real_sets:
         real(args.out, name, args.methods)
 

@@ -71,8 +71,10 @@ def main() -> None:
         src.predict(rgbs, pairs, progress=False)
         total = time.perf_counter() - t0
         per = total / len(pairs)
-        rows.append(f"| {precision} | {args.images} | {len(pairs)} | {src.timings['encode']:.1f} | {src.timings['pairs']:.1f} "
-                    f"| {per:.2f} | {2 * per:.2f} | {generic / per:.1f}x |")  # fmt: skip
+        rows.append(
+            f"| {precision} | {args.images} | {len(pairs)} | {src.timings['encode']:.1f} | {src.timings['pairs']:.1f} "
+            f"| {per:.2f} | {2 * per:.2f} | {generic / per:.1f}x |"
+        )
         print(rows[-1], flush=True)
     print("| precision | images | ordered pairs | encoder s | dec.+heads s | s per ordered pair | s per pair | vs generic |")
     print("\n".join(rows))

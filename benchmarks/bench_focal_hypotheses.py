@@ -47,8 +47,9 @@ def main() -> None:
             (src / n).symlink_to(dataset.images.resolve() / n)
         ingest_folder(src, work, IngestConfig(), progress=False)
         features = extract_features(work, names, FeatureConfig(kind=args.features), 2, False, None)
-    geometries = verify_pairs(features, match_pairs(features, select_pairs(features, MatchConfig()), MatchConfig(), 2, False),
-                              VerifyConfig(), 2)  # fmt: skip
+    geometries = verify_pairs(
+        features, match_pairs(features, select_pairs(features, MatchConfig()), MatchConfig(), 2, False), VerifyConfig(), 2
+    )
     tracks = build_tracks([len(f.keypoints) for f in features], geometries)
     cfg = inc.MapperConfig(engine=args.engine)
     camera_of = inc._camera_groups([f.size for f in features], cfg.camera_mode, np.full(len(names), np.nan))

@@ -36,8 +36,17 @@ def agreement(model: str) -> None:
     for device in ("cpu", "cuda"):
         p = {k: v.detach().to(device).requires_grad_(True) for k, v in trainer.params.items()}
         sh = torch.cat([p["sh_dc"], p["sh_rest"]], 1)
-        args = (cam, p["means"], p["log_scales"], p["quats"], p["logit_opacities"], sh, 3, torch.zeros(3, device=device),
-                RenderInfo())  # fmt: skip
+        args = (
+            cam,
+            p["means"],
+            p["log_scales"],
+            p["quats"],
+            p["logit_opacities"],
+            sh,
+            3,
+            torch.zeros(3, device=device),
+            RenderInfo(),
+        )
         image = render_surfels(*args).image if model == "2dgs" else render(*args)[0]
         (image * weights.to(device)).sum().backward()
         images.append(image.detach().cpu().numpy())
@@ -45,8 +54,11 @@ def agreement(model: str) -> None:
     diff = np.abs(images[0] - images[1])
     cos = {k: float(torch.nn.functional.cosine_similarity(grads[0][k], grads[1][k], dim=0)) for k in grads[0]}
     cells = ", ".join(f"{k} {v:.4f}" for k, v in cos.items())
-    print(f"| {model} CPU vs gsplat, 512x384, 100k | image PSNR {psnr(images[1], images[0]):.1f} dB, max |diff| "
-          f"{diff.max():.4f}, mean {diff.mean():.5f} | gradient cosine: {cells} |", flush=True)  # fmt: skip
+    print(
+        f"| {model} CPU vs gsplat, 512x384, 100k | image PSNR {psnr(images[1], images[0]):.1f} dB, max |diff| "
+        f"{diff.max():.4f}, mean {diff.mean():.5f} | gradient cosine: {cells} |",
+        flush=True,
+    )
 
 
 def step(model: str) -> None:
@@ -62,8 +74,9 @@ def step(model: str) -> None:
         trainer.step()
         torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
-    print(f"| {model} step on CUDA (gsplat), 512x384, 100k | {1000 * float(np.median(times)):.1f} ms (median of 20) |",
-          flush=True)  # fmt: skip
+    print(
+        f"| {model} step on CUDA (gsplat), 512x384, 100k | {1000 * float(np.median(times)):.1f} ms (median of 20) |", flush=True
+    )
 
 
 def preset(model: str) -> None:
@@ -73,8 +86,11 @@ def preset(model: str) -> None:
         t0 = time.perf_counter()
         result = train(run, TrainConfig(**PRESETS["cpu"], model=model, device="cuda"), progress=False)  # type: ignore[arg-type]
         m = result.metrics
-        print(f"| {model} CPU preset on CUDA, synthetic | test PSNR {m['test']['psnr']:.2f} dB, SSIM {m['test']['ssim']:.4f}, "
-              f"{m['gaussians']} Gaussians | {time.perf_counter() - t0:.0f} s |", flush=True)  # fmt: skip
+        print(
+            f"| {model} CPU preset on CUDA, synthetic | test PSNR {m['test']['psnr']:.2f} dB, SSIM {m['test']['ssim']:.4f}, "
+            f"{m['gaussians']} Gaussians | {time.perf_counter() - t0:.0f} s |",
+            flush=True,
+        )
 
 
 def main() -> None:

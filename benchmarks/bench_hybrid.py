@@ -107,8 +107,9 @@ def _pointmaps(image_dir: Path, sel: list[str], out: Path) -> Reconstruction:
         rec.dense = read_cloud(cache / "dense.ply")
         return rec
     t0 = time.perf_counter()
-    rec = run_pointmaps([read_image(image_dir / n) for n in sel], sel, PointmapConfig(stereo=StereoConfig(threads=2)),
-                        progress=False).reconstruction  # fmt: skip
+    rec = run_pointmaps(
+        [read_image(image_dir / n) for n in sel], sel, PointmapConfig(stereo=StereoConfig(threads=2)), progress=False
+    ).reconstruction
     print(f"pointmap pipeline: {len(rec.images)} images posed in {time.perf_counter() - t0:.1f} s", flush=True)
     write_model(rec, cache)
     assert rec.dense is not None
@@ -120,16 +121,23 @@ def _row(result: object) -> dict[str, object]:
     from wildsplat.hybrid import HybridResult
 
     assert isinstance(result, HybridResult)
-    return {"counts": result.counts, "fallback": result.fallback, "icp": None if result.icp is None else result.icp.as_dict(),
-            "timings": result.timings, "triangulations": result.triangulations}  # fmt: skip
+    return {
+        "counts": result.counts,
+        "fallback": result.fallback,
+        "icp": None if result.icp is None else result.icp.as_dict(),
+        "timings": result.timings,
+        "triangulations": result.triangulations,
+    }
 
 
 def stages(out: Path) -> dict[str, object]:
     image_dir, sel, gt = dtu10()
     pm = _pointmaps(image_dir, sel, out)
     rows: dict[str, object] = {}
-    print("| poses | ATE (% diam.) | rot. err. (deg) | pointmap cloud | triangulated, own | triangulated, COLMAP | stereo "
-          "| stereo agreement | aligned | merged | ICP overlap / scale | time (s) |")  # fmt: skip
+    print(
+        "| poses | ATE (% diam.) | rot. err. (deg) | pointmap cloud | triangulated, own | triangulated, COLMAP | stereo "
+        "| stereo agreement | aligned | merged | ICP overlap / scale | time (s) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for label, poses in (("pointmap", pm), ("ground truth", gt)):
         t0 = time.perf_counter()
@@ -137,11 +145,13 @@ def stages(out: Path) -> dict[str, object]:
         seconds = time.perf_counter() - t0
         m = pose_metrics(poses, gt)
         c, icp = result.counts, result.icp
-        print(f"| {label} | {m.ate_rmse_pct:.3f}% | {m.rot_error_mean_deg:.2f} | {c['pointmap_cloud']:,} | "
-              f"{c['triangulated_own']:,} | {c['triangulated_colmap']:,} | {c['stereo'] or 0:,} | "
-              f"{'-' if result.stereo is None else f'{agreement(result.stereo):.2f}'} | {c['aligned'] or 0:,} | "
-              f"{c['merged']:,} | {'-' if icp is None else f'{icp.overlap:.3f} / {icp.transform.scale:.4f}'} | {seconds:.0f} |",
-              flush=True)  # fmt: skip
+        print(
+            f"| {label} | {m.ate_rmse_pct:.3f}% | {m.rot_error_mean_deg:.2f} | {c['pointmap_cloud']:,} | "
+            f"{c['triangulated_own']:,} | {c['triangulated_colmap']:,} | {c['stereo'] or 0:,} | "
+            f"{'-' if result.stereo is None else f'{agreement(result.stereo):.2f}'} | {c['aligned'] or 0:,} | "
+            f"{c['merged']:,} | {'-' if icp is None else f'{icp.overlap:.3f} / {icp.transform.scale:.4f}'} | {seconds:.0f} |",
+            flush=True,
+        )
         rows[label] = {**_row(result), "ate_pct": m.ate_rmse_pct, "rot_deg": m.rot_error_mean_deg, "seconds": seconds}
         if label == "ground truth" and result.stereo is not None:
             from wildsplat.io.ply import write_cloud
@@ -158,8 +168,10 @@ def curve(out: Path) -> dict[str, object]:
     ref_cloud = read_cloud(out / "reference_stereo.ply")
     tree, size = cKDTree(np.asarray(ref_cloud.xyz, np.float64)), extent(ref_cloud.xyz)
     rows = []
-    print("| noise (deg) | seed | rot. err. (deg) | triangulated, own | triangulated, COLMAP | stereo | stereo agreement "
-          "| merged | fell back | stereo accuracy (% extent) | merged accuracy (% extent) | time (s) |")  # fmt: skip
+    print(
+        "| noise (deg) | seed | rot. err. (deg) | triangulated, own | triangulated, COLMAP | stereo | stereo agreement "
+        "| merged | fell back | stereo accuracy (% extent) | merged accuracy (% extent) | time (s) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for deg in LEVELS:
         for seed in SEEDS if deg else SEEDS[:1]:
@@ -169,16 +181,24 @@ def curve(out: Path) -> dict[str, object]:
             seconds = time.perf_counter() - t0
             c = result.counts
             stereo = None if result.stereo is None else result.stereo.cloud
-            row = {"deg": deg, "seed": seed, "rot_deg": pose_metrics(poses, gt).rot_error_mean_deg, **_row(result),
-                   "agreement": None if result.stereo is None else agreement(result.stereo),
-                   "stereo_accuracy_pct": accuracy(stereo, tree, size),
-                   "merged_accuracy_pct": accuracy(result.reconstruction.dense, tree, size), "seconds": seconds}  # fmt: skip
+            row = {
+                "deg": deg,
+                "seed": seed,
+                "rot_deg": pose_metrics(poses, gt).rot_error_mean_deg,
+                **_row(result),
+                "agreement": None if result.stereo is None else agreement(result.stereo),
+                "stereo_accuracy_pct": accuracy(stereo, tree, size),
+                "merged_accuracy_pct": accuracy(result.reconstruction.dense, tree, size),
+                "seconds": seconds,
+            }
             rows.append(row)
             fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
-            print(f"| {deg:g} | {seed} | {row['rot_deg']:.2f} | {c['triangulated_own']:,} | {c['triangulated_colmap']:,} | "
-                  f"{c['stereo'] or 0:,} | {fmt(row['agreement'])} | {c['merged']:,} | {'yes' if result.fallback else 'no'} | "
-                  f"{fmt(row['stereo_accuracy_pct'])} | {fmt(row['merged_accuracy_pct'])} | {seconds:.0f} |",
-                  flush=True)  # fmt: skip
+            print(
+                f"| {deg:g} | {seed} | {row['rot_deg']:.2f} | {c['triangulated_own']:,} | {c['triangulated_colmap']:,} | "
+                f"{c['stereo'] or 0:,} | {fmt(row['agreement'])} | {c['merged']:,} | {'yes' if result.fallback else 'no'} | "
+                f"{fmt(row['stereo_accuracy_pct'])} | {fmt(row['merged_accuracy_pct'])} | {seconds:.0f} |",
+                flush=True,
+            )
     return {"rows": rows}
 
 
@@ -196,10 +216,22 @@ def refine(out: Path) -> dict[str, object]:
             result = triangulate(poses, image_dir, cfg, False, matched)
             seconds = time.perf_counter() - t0
             before, after = pose_metrics(poses, gt), pose_metrics(result.reconstruction, gt)
-            rows.append({"deg": deg, "seed": seed, "before_deg": before.rot_error_mean_deg, "after_deg": after.rot_error_mean_deg,
-                         "ate_after_pct": after.ate_rmse_pct, "points": result.counts["points"], "seconds": seconds})  # fmt: skip
-            print(f"| {deg:g} | {seed} | {before.rot_error_mean_deg:.2f} | {after.rot_error_mean_deg:.2f} | "
-                  f"{after.ate_rmse_pct:.3f}% | {result.counts['points']:,} | {seconds:.1f} |", flush=True)  # fmt: skip
+            rows.append(
+                {
+                    "deg": deg,
+                    "seed": seed,
+                    "before_deg": before.rot_error_mean_deg,
+                    "after_deg": after.rot_error_mean_deg,
+                    "ate_after_pct": after.ate_rmse_pct,
+                    "points": result.counts["points"],
+                    "seconds": seconds,
+                }
+            )
+            print(
+                f"| {deg:g} | {seed} | {before.rot_error_mean_deg:.2f} | {after.rot_error_mean_deg:.2f} | "
+                f"{after.ate_rmse_pct:.3f}% | {result.counts['points']:,} | {seconds:.1f} |",
+                flush=True,
+            )
     return {"rows": rows}
 
 
@@ -212,8 +244,10 @@ def verified(out: Path) -> dict[str, object]:
     for name in ("own", "colmap"):
         result = triangulate(gt, image_dir, TriangulateConfig(triangulator=name, matching="verified"), False)  # type: ignore[arg-type]
         c = result.counts
-        print(f"| {name} | {c.get('matches', '-')} | {c['points']:,} | {c['images_observing']} | {c['reprojection_px_mean']} |",
-              flush=True)  # fmt: skip
+        print(
+            f"| {name} | {c.get('matches', '-')} | {c['points']:,} | {c['images_observing']} | {c['reprojection_px_mean']} |",
+            flush=True,
+        )
         rows[name] = c
     return rows
 
@@ -236,8 +270,11 @@ def sceaux(out: Path) -> dict[str, object]:
         seconds = time.perf_counter() - t0
         counts, rep = summary["counts"], summary["metrics"]["reprojection"]
         mean = "-" if rep.get("mean") is None else f"{rep['mean']:.2f} / {rep['median']:.2f}"
-        print(f"| {label} | {counts['images_registered']}/11 | {counts.get('sparse_points', 0):,} | {mean} | "
-              f"{counts.get('dense_points', 0):,} | {seconds:.0f} |", flush=True)  # fmt: skip
+        print(
+            f"| {label} | {counts['images_registered']}/11 | {counts.get('sparse_points', 0):,} | {mean} | "
+            f"{counts.get('dense_points', 0):,} | {seconds:.0f} |",
+            flush=True,
+        )
         rows[label] = {"counts": counts, "reprojection": rep, "seconds": seconds, "hybrid": summary.get("hybrid")}
     return rows
 
@@ -259,15 +296,23 @@ def plot(curve_rows: list[dict[str, object]], refine_rows: list[dict[str, object
         xs = sorted(by)
         return [max(x, 0.03) for x in xs], [float(np.nanmean(by[x])) if not np.all(np.isnan(by[x])) else np.nan for x in xs]
 
-    for label, key in (("triangulated (own)", lambda r: r["counts"]["triangulated_own"]),
-                       ("triangulated (COLMAP)", lambda r: r["counts"]["triangulated_colmap"]),
-                       ("stereo", lambda r: r["counts"]["stereo"]), ("merged", lambda r: r["counts"]["merged"])):  # fmt: skip
+    for label, key in (
+        ("triangulated (own)", lambda r: r["counts"]["triangulated_own"]),
+        ("triangulated (COLMAP)", lambda r: r["counts"]["triangulated_colmap"]),
+        ("stereo", lambda r: r["counts"]["stereo"]),
+        ("merged", lambda r: r["counts"]["merged"]),
+    ):
         a.plot(*series(curve_rows, key), marker="o", label=label)
     a.axhline(HybridConfig().min_points, color="grey", ls="--", lw=1, label="fallback below")
     if pointmap_rot is not None:
         a.axvline(pointmap_rot, color="black", ls=":", lw=1, label="pointmap poses' error vs the reference")
-    a.set(xscale="log", yscale="log", xlabel="pose noise (deg; 0 drawn at 0.03)", ylabel="points (mean of 3 seeds)",
-          title="dtu24, 10 views: points vs pose noise")  # fmt: skip
+    a.set(
+        xscale="log",
+        yscale="log",
+        xlabel="pose noise (deg; 0 drawn at 0.03)",
+        ylabel="points (mean of 3 seeds)",
+        title="dtu24, 10 views: points vs pose noise",
+    )
     a.legend(fontsize=7)
     b.plot(*series(curve_rows, "stereo_accuracy_pct"), marker="o", label="stereo cloud accuracy (% extent)")
     b.plot(*series(curve_rows, "merged_accuracy_pct"), marker="o", label="merged cloud accuracy (% extent)")

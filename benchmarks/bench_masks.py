@@ -48,8 +48,17 @@ def inputs(name: str, out: Path) -> tuple[Path, list[str], Path | None, Path | N
         return d / "images", ref, d / "masks", d / "poses_bounds.npy"
     if name == "dtu24":
         d = DATA / name
-        ref = ["--reference", str(d / "cameras.npz"), "--reference-images", str(d / "image"), "--reference-crop", "200", "0",
-               "--reference-scale", "0.32"]  # fmt: skip
+        ref = [
+            "--reference",
+            str(d / "cameras.npz"),
+            "--reference-images",
+            str(d / "image"),
+            "--reference-crop",
+            "200",
+            "0",
+            "--reference-scale",
+            "0.32",
+        ]
         return d / "image", ref, None, None
     if name == "fox":
         return DATA / name / "images", ["--reference", str(DATA / name / "transforms.json")], None, None
@@ -105,9 +114,11 @@ def main() -> None:
             subprocess.run([*base, "-o", str(given), *given_masks], capture_output=True, check=True)
             g = json.loads((given / "summary.json").read_text())
             common = set(read_model(given / "cameras").image_by_name()) & set(read_model(run / "cameras").image_by_name())
-            cameras += (f"; given masks: {g['counts']['images_registered']}/{g['counts']['images_used']}, ATE "
-                        f"{g['metrics']['poses']['ate_rmse_pct']:.3f}%; on the {len(common)} both registered: "
-                        f"{ate_on(run, common, reference):.3f}% vs {ate_on(given, common, reference):.3f}%")  # fmt: skip
+            cameras += (
+                f"; given masks: {g['counts']['images_registered']}/{g['counts']['images_used']}, ATE "
+                f"{g['metrics']['poses']['ate_rmse_pct']:.3f}%; on the {len(common)} both registered: "
+                f"{ate_on(run, common, reference):.3f}% vs {ate_on(given, common, reference):.3f}%"
+            )
         auto = s["clean"].get("auto_masks") or {}
         if auto.get("skipped"):
             drawn, iou, per_image = auto["skipped"], "", ""

@@ -34,8 +34,10 @@ def main() -> None:
     parser.add_argument("--plot", type=Path)
     args = parser.parse_args()
     rows: list[tuple[int, str, float]] = []
-    print(f"{'views':>5} {'mode':<10} {'pairs':>6} {'verified':>8} {'registered':>10} {'ATE %':>7} "
-          f"{'features':>8} {'matching':>8} {'verify':>7} {'mapping':>8} {'total s':>8}")  # fmt: skip
+    print(
+        f"{'views':>5} {'mode':<10} {'pairs':>6} {'verified':>8} {'registered':>10} {'ATE %':>7} "
+        f"{'features':>8} {'matching':>8} {'verify':>7} {'mapping':>8} {'total s':>8}"
+    )
     for n in [int(v) for v in args.views.split(",")]:
         scene = args.work / f"scene-{n}"
         if not (scene / "transforms.json").exists():
@@ -45,16 +47,22 @@ def main() -> None:
         for mode in args.modes.split(","):
             if mode == "exhaustive" and n > args.exhaustive_up_to:
                 continue
-            cfg = OwnSfmConfig(features=FeatureConfig(kind="sift"), num_threads=args.workers,
-                               matching=MatchConfig(pairs=mode, retrieval_neighbours=args.neighbours))  # type: ignore[arg-type]  # fmt: skip
+            cfg = OwnSfmConfig(
+                features=FeatureConfig(kind="sift"),
+                num_threads=args.workers,
+                matching=MatchConfig(pairs=mode, retrieval_neighbours=args.neighbours),
+            )  # type: ignore[arg-type]
             t0 = time.perf_counter()
             result = run_own(scene / "images", names, cfg, progress=False, check=None)
             total = time.perf_counter() - t0
             ate = pose_metrics(result.reconstruction, reference).ate_rmse_pct
             t = result.timings
-            print(f"{n:>5} {mode:<10} {result.details['pairs_matched']:>6} {result.details['pairs_verified']:>8} "
-                  f"{len(result.reconstruction.images):>6}/{n:<3} {ate:>7.3f} {t['features']:>8.1f} {t['matching']:>8.1f} "
-                  f"{t['verification']:>7.1f} {t['mapping']:>8.1f} {total:>8.1f}", flush=True)  # fmt: skip
+            print(
+                f"{n:>5} {mode:<10} {result.details['pairs_matched']:>6} {result.details['pairs_verified']:>8} "
+                f"{len(result.reconstruction.images):>6}/{n:<3} {ate:>7.3f} {t['features']:>8.1f} {t['matching']:>8.1f} "
+                f"{t['verification']:>7.1f} {t['mapping']:>8.1f} {total:>8.1f}",
+                flush=True,
+            )
             rows.append((n, mode, total))
     if args.plot is not None:
         import matplotlib

@@ -55,8 +55,10 @@ def align() -> None:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print("| pairs | ATE (% diam.) | rot. err. (deg) | max focal err. | time (s) | of it, init (s) | peak memory (GiB) |")
     print("|---|---|---|---|---|---|---|")
-    print(f"| {len(pairs)} | {m.ate_rmse_pct:.4f}% | {m.rot_error_mean_deg:.4f} | {focal_err:.3f}% | {seconds:.1f} | "
-          f"{result.timings['init']:.2f} | {peak:.2f} |")  # fmt: skip
+    print(
+        f"| {len(pairs)} | {m.ate_rmse_pct:.4f}% | {m.rot_error_mean_deg:.4f} | {focal_err:.3f}% | {seconds:.1f} | "
+        f"{result.timings['init']:.2f} | {peak:.2f} |"
+    )
 
 
 def _ate(poses: dict[str, tuple[np.ndarray, np.ndarray]], ref: Reconstruction) -> str:
@@ -72,23 +74,30 @@ def stereo_row(case: str, rgbs: list[np.ndarray], names: list[str], ref: Reconst
     try:
         result = run_pointmaps(rgbs, names, cfg, progress=False)
     except WildsplatError as exc:
-        print(f"| {case} | {'given' if focal else 'estimated'} | - | - | - | - | - | - | - | {time.perf_counter() - t0:.1f} |"
-              f" {exc} |")  # fmt: skip
+        print(
+            f"| {case} | {'given' if focal else 'estimated'} | - | - | - | - | - | - | - | {time.perf_counter() - t0:.1f} |"
+            f" {exc} |"
+        )
         return
     seconds = time.perf_counter() - t0
     m = pose_metrics(result.reconstruction, ref)
     c = result.counts
     f = next(iter(result.reconstruction.cameras.values())).params[0]
     aligned, refined = (_ate(result.stages[k], ref) if k in result.stages else "-" for k in ("aligned", "refined"))
-    print(f"| {case} | {'given' if focal else 'estimated'} ({f:.0f} px) | {c['images_registered']}/{len(rgbs)} | "
-          f"{c['pairs_used']}/{c['pairs_requested']} | {aligned} | {refined} | {m.ate_rmse_pct:.3f}% | "
-          f"{m.rot_error_mean_deg:.2f} | {c['dense_points']:,} | {seconds:.1f} | |", flush=True)  # fmt: skip
+    print(
+        f"| {case} | {'given' if focal else 'estimated'} ({f:.0f} px) | {c['images_registered']}/{len(rgbs)} | "
+        f"{c['pairs_used']}/{c['pairs_requested']} | {aligned} | {refined} | {m.ate_rmse_pct:.3f}% | "
+        f"{m.rot_error_mean_deg:.2f} | {c['dense_points']:,} | {seconds:.1f} | |",
+        flush=True,
+    )
 
 
 def stereo() -> None:
     torch.set_num_threads(1)
-    print("| case | focal | posed | pairs used | aligned | refined | ATE (% diam.) | rot. err. (deg) | dense points | time (s) "
-          "| note |")  # fmt: skip
+    print(
+        "| case | focal | posed | pairs used | aligned | refined | ATE (% diam.) | rot. err. (deg) | dense points | time (s) "
+        "| note |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     scene = SyntheticScene(SceneConfig(num_views=6, arc_degrees=100.0))
     ids = sorted(scene.reconstruction.images)

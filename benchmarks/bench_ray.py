@@ -30,8 +30,21 @@ STAGES = ("ingest", "cameras.features", "cameras.matching", "cameras.verificatio
 def sfm(images: Path, out: Path, threads: int, extra: list[str]) -> float:
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
-    cmd = [sys.executable, "-m", "wildsplat", "sfm", str(images), "-o", str(out), "--method", "own",
-           "--workers", str(threads), "--quiet", *extra]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "wildsplat",
+        "sfm",
+        str(images),
+        "-o",
+        str(out),
+        "--method",
+        "own",
+        "--workers",
+        str(threads),
+        "--quiet",
+        *extra,
+    ]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     return time.perf_counter() - t0
 
@@ -57,9 +70,20 @@ def main() -> None:
     for name, (folder, extra) in runs.items():
         joins = "--ray-address" in extra
         if joins:
-            subprocess.run([str(ray), "start", "--head", f"--port={PORT}", "--node-ip-address=127.0.0.1",
-                            f"--num-cpus={args.workers}", "--include-dashboard=false", "--disable-usage-stats"],
-                           check=True, capture_output=True)  # fmt: skip
+            subprocess.run(
+                [
+                    str(ray),
+                    "start",
+                    "--head",
+                    f"--port={PORT}",
+                    "--node-ip-address=127.0.0.1",
+                    f"--num-cpus={args.workers}",
+                    "--include-dashboard=false",
+                    "--disable-usage-stats",
+                ],
+                check=True,
+                capture_output=True,
+            )
         try:
             walls[name] = sfm(args.images, folder, args.workers, extra)
         finally:

@@ -84,22 +84,28 @@ def main() -> None:
         psnr = summary.get("train", {}).get("test", {}).get("psnr")
         last = err.strip().splitlines()[-1] if code and err.strip() else ""
         points = f"{counts.get('dense_points', '-')} / {counts.get('points_cleaned', '-')}"
-        print(f"| {name} | {code} {last[:120]} | {seconds / 60:.1f} | {peak:.2f} | {cams.get('method', '-')} | {check} | "
-              f"{'-' if ate is None else f'{ate:.3f}%'} | {points} | {'-' if psnr is None else f'{psnr:.2f}'} |",
-              flush=True)  # fmt: skip
+        print(
+            f"| {name} | {code} {last[:120]} | {seconds / 60:.1f} | {peak:.2f} | {cams.get('method', '-')} | {check} | "
+            f"{'-' if ate is None else f'{ate:.3f}%'} | {points} | {'-' if psnr is None else f'{psnr:.2f}'} |",
+            flush=True,
+        )
         for method in args.methods:
             m_out = args.out / f"{name}-{method}"
-            code, seconds, peak, _ = timed([WILDSPLAT, "sfm", given[0], "-o", str(m_out), "--quiet", "--method", method,
-                                            *options(given, "--masks")])  # fmt: skip
+            code, seconds, peak, _ = timed(
+                [WILDSPLAT, "sfm", given[0], "-o", str(m_out), "--quiet", "--method", method, *options(given, "--masks")]
+            )
             ev = subprocess.run(
                 [WILDSPLAT, "eval", str(m_out), *options(given, "--reference"), "--json"], capture_output=True, text=True
             )
             ate_m = json.loads(ev.stdout)["poses"]["ate_rmse_pct"] if ev.returncode == 0 else None
             s = json.loads((m_out / "summary.json").read_text()) if (m_out / "summary.json").exists() else {}
             chk = s.get("cameras", {}).get("check") or {}
-            print(f"| {name}: sfm --method {method} | {code} | {seconds / 60:.1f} | {peak:.2f} | {method} | "
-                  f"{'passed' if chk.get('passed') else 'failed'}: {chk.get('reason', '-')} | "
-                  f"{'-' if ate_m is None else f'{ate_m:.3f}%'} | - | - |", flush=True)  # fmt: skip
+            print(
+                f"| {name}: sfm --method {method} | {code} | {seconds / 60:.1f} | {peak:.2f} | {method} | "
+                f"{'passed' if chk.get('passed') else 'failed'}: {chk.get('reason', '-')} | "
+                f"{'-' if ate_m is None else f'{ate_m:.3f}%'} | - | - |",
+                flush=True,
+            )
     sys.stdout.flush()
 
 

@@ -88,8 +88,16 @@ def main() -> None:
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
-    columns = ["case", "engine", "registered", "ATE (% diam.)", "rot. err. (deg)", "rot. err., offset removed (deg)",
-               "reproj. (px)", "time (s)"]  # fmt: skip
+    columns = [
+        "case",
+        "engine",
+        "registered",
+        "ATE (% diam.)",
+        "rot. err. (deg)",
+        "rot. err., offset removed (deg)",
+        "reproj. (px)",
+        "time (s)",
+    ]
     header = ["| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
     print("\n".join(header), flush=True)
     rows = []

@@ -68,8 +68,10 @@ def synthetic_trainer(n: int, model: str = "3dgs") -> Trainer:
     cloud, _ = noisy_dense_cloud(scene, num_surface=n * 2 // 3, num_background=n - n * 2 // 3, floater_fraction=0.0, noise=0.0)
     gaussians = Gaussians.from_points(cloud.xyz[:n], np.full((n, 3), 128, np.uint8), 3, surfels=model == "2dgs")
     rec = scene.reconstruction
-    views = [View(rec.images[i].name, view_camera(rec, i, 512, 384), torch.from_numpy(scene.render(i)[0]).float() / 255)
-             for i in sorted(rec.images)]  # fmt: skip
+    views = [
+        View(rec.images[i].name, view_camera(rec, i, 512, 384), torch.from_numpy(scene.render(i)[0]).float() / 255)
+        for i in sorted(rec.images)
+    ]
     # The 2DGS losses on from the first step: the step measured is the full one.
     cfg = TrainConfig(model=model, densify_from=10**9, normal_from=0, distortion_from=0)  # type: ignore[arg-type]
     trainer = Trainer(views, gaussians, cfg, 5.0)
@@ -101,8 +103,11 @@ def bench_step(model: str, threads: int) -> None:
         trainer.step()
         ours.append(time.perf_counter() - t0)
     if model == "2dgs":
-        print(f"| 2DGS step (with normal and distortion losses), 512x384, 100k surfels, {threads} thread(s) | ours "
-              f"{float(np.median(ours)):.3f} s (median of 10) |", flush=True)  # fmt: skip
+        print(
+            f"| 2DGS step (with normal and distortion losses), 512x384, 100k surfels, {threads} thread(s) | ours "
+            f"{float(np.median(ours)):.3f} s (median of 10) |",
+            flush=True,
+        )
         return
     ref = []
     for _ in range(2):
@@ -110,8 +115,11 @@ def bench_step(model: str, threads: int) -> None:
         torch_step(trainer)
         ref.append(time.perf_counter() - t0)
     a, b = float(np.median(ours)), float(np.median(ref))
-    print(f"| step, 512x384, 100k Gaussians, {threads} thread(s) | ours {a:.3f} s (median of 10) | PyTorch autograd {b:.2f} s "
-          f"(median of 2) | ratio {b / a:.1f}x |", flush=True)  # fmt: skip
+    print(
+        f"| step, 512x384, 100k Gaussians, {threads} thread(s) | ours {a:.3f} s (median of 10) | PyTorch autograd {b:.2f} s "
+        f"(median of 2) | ratio {b / a:.1f}x |",
+        flush=True,
+    )
 
 
 def bench_memory_child(model: str) -> None:
@@ -126,11 +134,14 @@ def bench_memory_child(model: str) -> None:
 
 
 def bench_memory(model: str) -> None:
-    out = subprocess.run([sys.executable, __file__, "--memory-child", "--model", model], capture_output=True, text=True,
-                         check=True)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, __file__, "--memory-child", "--model", model], capture_output=True, text=True, check=True
+    )
     stats = json.loads(out.stdout.strip().splitlines()[-1])
-    print(f"| {model} peak memory, 3 steps with {stats['gaussians']} at 512x384 | {stats['maxrss_kb'] / 2**20:.2f} GiB |",
-          flush=True)  # fmt: skip
+    print(
+        f"| {model} peak memory, 3 steps with {stats['gaussians']} at 512x384 | {stats['maxrss_kb'] / 2**20:.2f} GiB |",
+        flush=True,
+    )
 
 
 def bench_train(name: str, run: Path, model: str, scene: SyntheticScene | None = None) -> None:
@@ -140,9 +151,17 @@ def bench_train(name: str, run: Path, model: str, scene: SyntheticScene | None =
     dt = time.perf_counter() - t0
     m = result.metrics
     hist = ", ".join(f"{h['iteration']}: {h['psnr']:.2f}" for h in m["history"])
-    cells = [f"{name}, {model}", "x".join(map(str, m["resolution"])), str(m["iterations"]), str(m["gaussians"]),
-             f"{m['train_views']} / {m['test_views']}", f"{m['test']['psnr']:.2f} dB", f"{m['test']['ssim']:.4f}",
-             f"{dt / 60:.1f} min", hist]  # fmt: skip
+    cells = [
+        f"{name}, {model}",
+        "x".join(map(str, m["resolution"])),
+        str(m["iterations"]),
+        str(m["gaussians"]),
+        f"{m['train_views']} / {m['test_views']}",
+        f"{m['test']['psnr']:.2f} dB",
+        f"{m['test']['ssim']:.4f}",
+        f"{dt / 60:.1f} min",
+        hist,
+    ]
     print("| " + " | ".join(cells) + " |", flush=True)
     if model == "2dgs" and scene is not None:
         surfel_geometry(run, result.gaussians, cfg, scene)
@@ -175,8 +194,7 @@ def surfel_geometry(run: Path, gaussians: Gaussians, cfg: TrainConfig, scene: Sy
     hi = np.array([c.box_size / 2, c.box_size / 2, c.box_size + 1.6 * c.sphere_radius]) + 0.05
     truth = scene.sample_surface(200_000)
     t0 = time.perf_counter()
-    mesh = extract_mesh(trainer.render_rgbd, [v.camera for v in trainer.train], scene_extent(views), MeshConfig(),
-                        progress=False)  # fmt: skip
+    mesh = extract_mesh(trainer.render_rgbd, [v.camera for v in trainer.train], scene_extent(views), MeshConfig(), progress=False)
     t_mesh = time.perf_counter() - t0
 
     def crop(p: np.ndarray) -> np.ndarray:
@@ -189,11 +207,14 @@ def surfel_geometry(run: Path, gaussians: Gaussians, cfg: TrainConfig, scene: Sy
 
     cm = chamfer(object_only(mesh.sample(200_000)), truth)
     cc = chamfer(object_only(gaussians.means.numpy()), truth)
-    print(f"| 2DGS geometry, synthetic held-out views | depth error median {100 * np.median(rel):.2f}% of depth, "
-          f"mean {np.mean(absolute):.4f} units, {100 * np.mean(covered):.1f}% of true pixels covered | "
-          f"TSDF mesh ({len(mesh.faces)} triangles, {t_mesh:.1f} s) Chamfer {cm['chamfer']:.4f} (acc {cm['accuracy']:.4f}, "
-          f"comp {cm['completeness']:.4f}) | surfel centres Chamfer {cc['chamfer']:.4f} (acc {cc['accuracy']:.4f}, "
-          f"comp {cc['completeness']:.4f}) | units: box side {c.box_size} |", flush=True)  # fmt: skip
+    print(
+        f"| 2DGS geometry, synthetic held-out views | depth error median {100 * np.median(rel):.2f}% of depth, "
+        f"mean {np.mean(absolute):.4f} units, {100 * np.mean(covered):.1f}% of true pixels covered | "
+        f"TSDF mesh ({len(mesh.faces)} triangles, {t_mesh:.1f} s) Chamfer {cm['chamfer']:.4f} (acc {cm['accuracy']:.4f}, "
+        f"comp {cm['completeness']:.4f}) | surfel centres Chamfer {cc['chamfer']:.4f} (acc {cc['accuracy']:.4f}, "
+        f"comp {cc['completeness']:.4f}) | units: box side {c.box_size} |",
+        flush=True,
+    )
 
 
 def dtu_run(out: Path) -> Path:

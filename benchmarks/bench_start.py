@@ -97,8 +97,11 @@ def main() -> None:
         result = train(run, cfg, progress=False)
         test = result.metrics["test"]
         points = len(read_cloud(run / "points3D.ply"))
-        print(f"| {label} | {start} | {points} | {result.metrics['gaussians']} | {test['psnr']:.2f} | {test['ssim']:.4f} | "
-              f"{time.perf_counter() - t0:.0f} |", flush=True)  # fmt: skip
+        print(
+            f"| {label} | {start} | {points} | {result.metrics['gaussians']} | {test['psnr']:.2f} | {test['ssim']:.4f} | "
+            f"{time.perf_counter() - t0:.0f} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -129,10 +129,12 @@ def main() -> None:
             page.screenshot(path=str(args.shots / f"viewer-{bench.name}.png"), timeout=300_000)
         finally:
             stop(server)
-        print(f"\n`wildsplat view` on {bench.name} ({args.splats} Gaussians, {args.first_splats} first): "
-              f"serving after {serving:.1f} s, "
-              f"first frame visible {first:.1f} s after the page was opened; the screenshots took "
-              f"{', '.join(f'{t:.1f}' for t in shots)} s")  # fmt: skip
+        print(
+            f"\n`wildsplat view` on {bench.name} ({args.splats} Gaussians, {args.first_splats} first): "
+            f"serving after {serving:.1f} s, "
+            f"first frame visible {first:.1f} s after the page was opened; the screenshots took "
+            f"{', '.join(f'{t:.1f}' for t in shots)} s"
+        )
         browser.close()
 
 

@@ -12,8 +12,9 @@ from wildsplat.splat.rasterize_surfel import FILTER, M_SCALE
 from wildsplat.splat.surfel import ProjectedSurfels
 
 
-def rasterize_surfels_torch(p: ProjectedSurfels, width: int, height: int, background: torch.Tensor
-                            ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+def rasterize_surfels_torch(
+    p: ProjectedSurfels, width: int, height: int, background: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Channel maps ``(H, W, 9)`` and alpha ``(H, W)``."""
     rects = torch.from_numpy(p.rects.astype("int64"))
     order = torch.argsort(p.depths, stable=True)

@@ -42,12 +42,16 @@ def test_datasets_from_the_project_file_a_dataset_toml_or_as_they_are(tmp_path: 
     (own / "poses_bounds.npy").write_bytes(b"")
     [mine] = find_datasets([own], None)
     assert (mine.images, mine.reference, mine.masks) == (
-        own / "images", ReferenceSpec(own / "poses_bounds.npy", own / "images"), own / "masks")  # fmt: skip
+        own / "images",
+        ReferenceSpec(own / "poses_bounds.npy", own / "images"),
+        own / "masks",
+    )
     assert mine.reference is not None
     assert mine.reference.options() == ["--reference", str(own / "poses_bounds.npy"), "--reference-images", str(own / "images")]
     # ... or described by its dataset.toml, paths relative to it; mistakes name the key and the file.
-    (own / "dataset.toml").write_text('images = "images"\nreference = "poses_bounds.npy"\nreference_crop = [200, 0]\n'
-                                      "reference_scale = 0.32\n")  # fmt: skip
+    (own / "dataset.toml").write_text(
+        'images = "images"\nreference = "poses_bounds.npy"\nreference_crop = [200, 0]\nreference_scale = 0.32\n'
+    )
     [described] = find_datasets([own], None)
     assert described.reference == ReferenceSpec(own / "poses_bounds.npy", None, (200.0, 0.0), 0.32)
     assert described.reference.options()[2:] == ["--reference-crop", "200", "0", "--reference-scale", "0.32"]
@@ -128,7 +132,10 @@ def test_a_run_out_of_time_is_a_row_and_the_bench_goes_on(scene_dir: Path, tmp_p
         assert r["error"].startswith("stopped after") and r["exit"] != 0 and r["seconds"] < 30
         assert r["args"][r["args"].index("--workers") + 1] == "1"
     assert sorted(p.name for p in (tmp_path / "bench" / "inputs" / "scene-3").iterdir()) == [
-        "view_000.png", "view_004.png", "view_009.png"]  # fmt: skip
+        "view_000.png",
+        "view_004.png",
+        "view_009.png",
+    ]
     assert "stopped after" in (tmp_path / "bench" / "bench.md").read_text()
     # With time enough the stopped cases run again, in run folders emptied of the stopped tries.
     again = run_bench([scene], tmp_path / "bench", replace(cfg, timeout=120.0), "test")

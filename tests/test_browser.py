@@ -33,8 +33,9 @@ def browser() -> Iterator[Any]:
         pytest.skip("Chromium is not installed (apt-get install chromium; scripts/test.sh installs it as root)")
     with sync_api.sync_playwright() as p:
         # As root Chromium needs --no-sandbox; the network flags keep it from calling home on a closed network.
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--disable-background-networking",
-                                                                    "--disable-component-update"])  # fmt: skip
+        browser = p.chromium.launch(
+            executable_path=CHROMIUM, args=["--no-sandbox", "--disable-background-networking", "--disable-component-update"]
+        )
         yield browser
         browser.close()
 

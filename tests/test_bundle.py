@@ -34,8 +34,16 @@ def make_problem(num_images: int = 8, num_points: int = 300, seed: int = 0) -> B
     intr = np.array([[500.0, 256.0, 192.0, -0.05]])
     obs_image = np.repeat(np.arange(num_images), num_points)
     obs_point = np.tile(np.arange(num_points), num_images)
-    p = BundleProblem(np.array(R), np.array(t), np.zeros(num_images, np.int64), intr, points, obs_image, obs_point,
-                      np.zeros((len(obs_image), 2)))  # fmt: skip
+    p = BundleProblem(
+        np.array(R),
+        np.array(t),
+        np.zeros(num_images, np.int64),
+        intr,
+        points,
+        obs_image,
+        obs_point,
+        np.zeros((len(obs_image), 2)),
+    )
     p.obs_xy = residuals(p) + rng.normal(0, 0.3, (len(obs_image), 2))
     return p
 
@@ -43,8 +51,17 @@ def make_problem(num_images: int = 8, num_points: int = 300, seed: int = 0) -> B
 def perturb(p: BundleProblem, seed: int = 1) -> BundleProblem:
     rng = np.random.default_rng(seed)
     points = p.points + rng.normal(0, 0.02, p.points.shape)
-    q = BundleProblem(p.R.copy(), p.t.copy(), p.camera, p.intrinsics * [1.05, 1, 1, 0], points, p.obs_image, p.obs_point,
-                      p.obs_xy, p.image_fixed.copy())  # fmt: skip
+    q = BundleProblem(
+        p.R.copy(),
+        p.t.copy(),
+        p.camera,
+        p.intrinsics * [1.05, 1, 1, 0],
+        points,
+        p.obs_image,
+        p.obs_point,
+        p.obs_xy,
+        p.image_fixed.copy(),
+    )
     for i in range(1, len(q.R)):
         q.R[i] = Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix() @ q.R[i]
         q.t[i] += rng.normal(0, 0.03, 3)
@@ -121,18 +138,31 @@ def test_a_focal_prior_holds_a_weakly_observed_camera() -> None:
     the true focal as prior it ends at it, at the same error, in both solvers."""
     rng = np.random.default_rng(0)
     points = rng.uniform(-1, 1, (200, 3)) * [1, 1, 0.3]
-    poses = [look_at(np.array([20 * np.sin(a), 0.5 * k, -20 * np.cos(a)]), np.zeros(3), np.array([0, -1.0, 0]))
-             for k, a in enumerate([-0.08, 0.0, 0.08])]  # fmt: skip
+    poses = [
+        look_at(np.array([20 * np.sin(a), 0.5 * k, -20 * np.cos(a)]), np.zeros(3), np.array([0, -1.0, 0]))
+        for k, a in enumerate([-0.08, 0.0, 0.08])
+    ]
     R, t = np.array([p[0] for p in poses]), np.array([p[1] for p in poses])
     obs_image, obs_point = np.repeat(np.arange(3), 200), np.tile(np.arange(200), 3)
-    true = BundleProblem(R, t, np.zeros(3, np.int64), np.array([[1500.0, 512, 384, 0]]), points, obs_image, obs_point,
-                         np.zeros((600, 2)))  # fmt: skip
+    true = BundleProblem(
+        R, t, np.zeros(3, np.int64), np.array([[1500.0, 512, 384, 0]]), points, obs_image, obs_point, np.zeros((600, 2))
+    )
     xy = residuals(true) + rng.normal(0, 0.5, (600, 2))
     noisy = points + rng.normal(0, 0.01, points.shape)
 
     def adjusted(prior: float, solver: str) -> tuple[float, float]:
-        start = BundleProblem(R.copy(), t.copy(), true.camera, np.array([[1875.0, 512, 384, 0]]), noisy, obs_image,
-                              obs_point, xy, np.array([True, False, False]), focal_prior=np.array([prior]))  # fmt: skip
+        start = BundleProblem(
+            R.copy(),
+            t.copy(),
+            true.camera,
+            np.array([[1875.0, 512, 384, 0]]),
+            noisy,
+            obs_image,
+            obs_point,
+            xy,
+            np.array([True, False, False]),
+            focal_prior=np.array([prior]),
+        )
         out, report = bundle_adjust(start, BundleConfig(solver=solver, loss="linear", max_iterations=100))  # type: ignore[arg-type]
         return float(out.intrinsics[0, 0] / 1500.0), float(report.residuals.mean())
 

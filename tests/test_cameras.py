@@ -24,8 +24,12 @@ def test_auto_tries_the_cheap_methods_first_and_the_masks_after_the_whole_photos
     cfg = CamerasConfig()
     assert candidates("auto", cfg, masks=False) == [("own", False), ("colmap-global", False), ("pointmap", False)]
     assert candidates("auto", cfg, masks=True) == [
-        ("own", False), ("own", True), ("colmap-global", False), ("colmap-global", True), ("pointmap", False)
-    ]  # fmt: skip
+        ("own", False),
+        ("own", True),
+        ("colmap-global", False),
+        ("colmap-global", True),
+        ("pointmap", False),
+    ]
     assert candidates("colmap", CamerasConfig(mask_features="always"), masks=True) == [("colmap", True)]
     assert candidates("own", CamerasConfig(mask_features="never"), masks=True) == [("own", False)]
 
@@ -43,8 +47,9 @@ def fake_solvers(monkeypatch, scene):
 
     def check(rec, photos, cfg):
         ok = tried[-1] in passing
-        return PoseCheck(ok, "forced pass" if ok else "forced failure", {"disagreeing_fraction": 0.0 if ok else 0.5},
-                         contradicted)  # fmt: skip
+        return PoseCheck(
+            ok, "forced pass" if ok else "forced failure", {"disagreeing_fraction": 0.0 if ok else 0.5}, contradicted
+        )
 
     monkeypatch.setattr(cameras, "solve", solve)
     monkeypatch.setattr(cameras, "match_photos", lambda *a, **k: PairMatches([], [], {}))
@@ -76,8 +81,7 @@ def test_no_passing_model_stops_the_run_and_keeps_the_best_one(scene_dir, tmp_pa
     assert main(["run", str(scene_dir / "images"), "-o", str(out), "--quiet", "--until", "cameras"]) == 2  # not marked done
 
 
-def test_models_the_check_cannot_judge_give_the_one_with_the_most_images(scene, scene_dir, tmp_path, fake_solvers,
-                                                                          monkeypatch):  # fmt: skip
+def test_models_the_check_cannot_judge_give_the_one_with_the_most_images(scene, scene_dir, tmp_path, fake_solvers, monkeypatch):
     """Sparse views (measured on 3-5 evenly spaced views of dtu24, fox and sceaux): under 3 photo
     pairs with 40 inliers, so no model is judged either way; models of two methods that agree vouch
     for each other's images, and auto keeps the one with the most images vouched for (9 of

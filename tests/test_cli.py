@@ -138,8 +138,11 @@ def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys, monkeypatch):
     _one_line_error(capsys, ["hybrid"], "Missing from wildsplat hybrid")
     _one_line_error(capsys, ["triangulate", str(tmp_path), "--poses", str(tmp_path / "none"), "-o", str(out)], "do not exist")
     _one_line_error(capsys, ["hybrid", str(tmp_path), "-o", str(out), "--poses", str(tmp_path / "none")], "do not exist")
-    _one_line_error(capsys, ["triangulate", str(tmp_path), "--poses", str(tmp_path), "-o", str(out), "--triangulator", "colmap",
-                             "--refine-poses"], "use triangulator 'own'")  # fmt: skip
+    _one_line_error(
+        capsys,
+        ["triangulate", str(tmp_path), "--poses", str(tmp_path), "-o", str(out), "--triangulator", "colmap", "--refine-poses"],
+        "use triangulator 'own'",
+    )
     assert not out.exists()
     monkeypatch.delenv("WILDSPLAT_DUST3R_CHECKPOINT", raising=False)
     _one_line_error(capsys, ["pointmap", str(tmp_path), "-o", str(out), "--source", "dust3r", "--quiet"], "needs its weights")
@@ -214,8 +217,19 @@ def test_pointmap_cli_writes_a_run_and_reuses_it(scene_dir, tmp_path, caplog):
     for k in range(4):
         shutil.copy(scene_dir / "images" / f"view_{k:03d}.png", images)
     out = tmp_path / "pm"
-    args = ["pointmap", str(images), "-o", str(out), "--focal", "420", "--iterations", "100", "--quiet",
-            "--reference", str(scene_dir / "transforms.json")]  # fmt: skip
+    args = [
+        "pointmap",
+        str(images),
+        "-o",
+        str(out),
+        "--focal",
+        "420",
+        "--iterations",
+        "100",
+        "--quiet",
+        "--reference",
+        str(scene_dir / "transforms.json"),
+    ]
     with caplog.at_level(logging.WARNING):
         assert main(args) == 0
     assert "chain without loops" in caplog.text  # views 0-2 and 1-3 are too far apart for stereo
@@ -277,8 +291,21 @@ def test_hybrid_cli_merges_the_pointmap_cloud_and_falls_back_when_too_few_points
     open3d_or_skip()
     images = _four_views(scene_dir, tmp_path)
     out = tmp_path / "hy"
-    args = ["hybrid", str(images), "-o", str(out), "--focal", "420", "--features", "sift", "--until", "dense", "--quiet",
-            "--reference", str(scene_dir / "transforms.json")]  # fmt: skip
+    args = [
+        "hybrid",
+        str(images),
+        "-o",
+        str(out),
+        "--focal",
+        "420",
+        "--features",
+        "sift",
+        "--until",
+        "dense",
+        "--quiet",
+        "--reference",
+        str(scene_dir / "transforms.json"),
+    ]
     assert main([*args, "--min-points", "200"]) == 0  # four views far apart: measured 651 points
     summary = json.loads((out / "summary.json").read_text())
     hybrid, counts = summary["hybrid"], summary["hybrid"]["counts"]
@@ -316,8 +343,16 @@ def test_a_bench_row_carries_the_runs_figures(demo_run):
     assert row["stages"]["dense"] == summary["timings"]["dense.total"]
     assert row["stages"]["train"] == pytest.approx(sum(v for k, v in summary["timings"].items() if k.startswith("train.")))
     machine = {"cpu": "test", "cores": 2, "memory_gb": 1.0}
-    md = markdown({"command": "wildsplat bench", "commit": None, "date": "today", "machine": machine,
-                   "config": {"until": "train", "timeout": 60.0}, "cases": [row]})  # fmt: skip
+    md = markdown(
+        {
+            "command": "wildsplat bench",
+            "commit": None,
+            "date": "today",
+            "machine": machine,
+            "config": {"until": "train", "timeout": 60.0},
+            "cases": [row],
+        }
+    )
     assert "PSNR / SSIM" in md and f"| {row['psnr']:.2f} / {row['ssim']:.3f} |" in md
     assert "| all 16 | auto: own | 16/16 | pass |" in md and "no other method has an ATE" in md
 
@@ -330,8 +365,19 @@ def test_a_reference_sharing_too_few_images_costs_the_metrics_not_the_run(demo_r
     meta["frames"] = meta["frames"][:2]
     (tmp_path / "two.json").write_text(json.dumps(meta))
     scene = demo_run / "scene"
-    args = ["run", str(scene / "images"), "-o", str(run), "--until", "cameras", "--masks", str(scene / "masks"),
-            "--reference", str(tmp_path / "two.json"), "--quiet"]  # fmt: skip
+    args = [
+        "run",
+        str(scene / "images"),
+        "-o",
+        str(run),
+        "--until",
+        "cameras",
+        "--masks",
+        str(scene / "masks"),
+        "--reference",
+        str(tmp_path / "two.json"),
+        "--quiet",
+    ]
     assert main(args) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["evaluation"]["skipped"] == "only 2 image names are shared with the reference; at least 3 are needed"

@@ -25,9 +25,20 @@ from wildsplat.pointmap.dust3r import (
 )
 
 # Small, but the published structure: RoPE, two decoders, a DPT head on 12 decoder blocks.
-TINY = {"pos_embed": "RoPE100", "img_size": (512, 512), "head_type": "dpt", "output_mode": "pts3d",
-        "depth_mode": ("exp", -math.inf, math.inf), "conf_mode": ("exp", 1, math.inf), "enc_embed_dim": 64,
-        "enc_depth": 3, "enc_num_heads": 4, "dec_embed_dim": 48, "dec_depth": 12, "dec_num_heads": 4}  # fmt: skip
+TINY = {
+    "pos_embed": "RoPE100",
+    "img_size": (512, 512),
+    "head_type": "dpt",
+    "output_mode": "pts3d",
+    "depth_mode": ("exp", -math.inf, math.inf),
+    "conf_mode": ("exp", 1, math.inf),
+    "enc_embed_dim": 64,
+    "enc_depth": 3,
+    "enc_num_heads": 4,
+    "dec_embed_dim": 48,
+    "dec_depth": 12,
+    "dec_num_heads": 4,
+}
 
 
 def tiny_net(head: str = "dpt", seed: int = 0) -> Dust3rNet:

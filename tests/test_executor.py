@@ -141,8 +141,9 @@ def test_pair_chunks_hold_every_pair_once_and_touch_few_images() -> None:
 
 
 def test_an_unreachable_ray_address_is_one_line(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    code = main(["sfm", str(tmp_path), "-o", str(tmp_path / "out"), "--executor", "ray", "--ray-address", "127.0.0.1:9",
-                 "--quiet"])  # fmt: skip
+    code = main(
+        ["sfm", str(tmp_path), "-o", str(tmp_path / "out"), "--executor", "ray", "--ray-address", "127.0.0.1:9", "--quiet"]
+    )
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.startswith("wildsplat: error: cannot reach the Ray cluster at 127.0.0.1:9") and "\n" not in err
     assert not (tmp_path / "out").exists()

@@ -134,9 +134,20 @@ def _gradient(h=60, w=80):
 
 @pytest.mark.parametrize(
     ("mode", "suffix"),
-    [("L", "png"), ("I;16", "png"), ("I", "tif"), ("F", "tif"), ("1", "png"), ("P", "png"), ("P-transparent", "png"),
-     ("RGBA", "png"), ("LA", "png"), ("CMYK", "jpg"), ("RGB16", "png")],
-)  # fmt: skip
+    [
+        ("L", "png"),
+        ("I;16", "png"),
+        ("I", "tif"),
+        ("F", "tif"),
+        ("1", "png"),
+        ("P", "png"),
+        ("P-transparent", "png"),
+        ("RGBA", "png"),
+        ("LA", "png"),
+        ("CMYK", "jpg"),
+        ("RGB16", "png"),
+    ],
+)
 def test_every_image_mode_becomes_the_right_rgb(tmp_path, mode, suffix):
     """A 16-bit greyscale PNG became pure white; alpha, palette and CMYK must come out as they look."""
     src = tmp_path / "src"
@@ -195,8 +206,12 @@ def test_working_names_stay_unique(tmp_path):
     _photo(3, (80, 60)).save(src / "other.bmp")
     res = ingest(src, tmp_path / "out", IngestConfig(max_size=0), progress=False)
     by_source = {i.source.rsplit("/", 1)[1]: i.name for i in res.images}
-    assert by_source == {"view.png": "view.png", "view.tif": "view.tif.png", "view.webp": "view.webp.png",
-                         "other.bmp": "other.png"}  # fmt: skip
+    assert by_source == {
+        "view.png": "view.png",
+        "view.tif": "view.tif.png",
+        "view.webp": "view.webp.png",
+        "other.bmp": "other.png",
+    }
     for source, name in by_source.items():
         original = np.asarray(PILImage.open(src / source).convert("RGB"))
         assert np.array_equal(np.asarray(PILImage.open(tmp_path / "out" / name).convert("RGB")), original), source
@@ -212,8 +227,9 @@ def _png_header_only(path, width, height):
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
     header = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\x00" * 100))
-                     + chunk(b"IEND", b""))  # fmt: skip
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\x00" * 100)) + chunk(b"IEND", b"")
+    )
 
 
 def test_huge_images_are_skipped_by_name_or_read_reduced(tmp_path):

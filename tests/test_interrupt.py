@@ -32,8 +32,9 @@ def interrupt_when(args: list[str], marker: str, delay: float = 0.0, timeout: fl
     """Run ``wildsplat ARGS`` in a subprocess and send it SIGINT once ``marker`` shows on its
     stderr (a progress bar's name), ``delay`` seconds later; returns the exit code and stderr."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "wildsplat.cli", *args], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                            env=env)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "wildsplat.cli", *args], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, env=env
+    )
     seen = threading.Event()
     chunks: list[bytes] = []
 
@@ -82,8 +83,9 @@ def uninterrupted(photos: Path, tmp_path_factory: pytest.TempPathFactory) -> Pat
     ("marker", "finished"), [("read images", []), ("features", ["ingest"]), ("focal hypotheses", ["ingest"])]
 )
 @pytest.mark.slow
-def test_sfm_interrupted_anywhere_resumes_to_the_same_cameras(photos: Path, uninterrupted: Path, tmp_path: Path, marker: str,
-                                                             finished: list[str]) -> None:  # fmt: skip
+def test_sfm_interrupted_anywhere_resumes_to_the_same_cameras(
+    photos: Path, uninterrupted: Path, tmp_path: Path, marker: str, finished: list[str]
+) -> None:
     out = tmp_path / "run"
     code, err = interrupt_when(["sfm", str(photos), "-o", str(out), *SFM], marker)
     assert_clean_interrupt(code, err, out)
@@ -145,8 +147,11 @@ def test_run_interrupted_in_training_continues_from_its_checkpoint(photos: Path,
     stages = RunFolder(interrupted)._state()["stages"]
     assert {"ingest", "cameras", "export", "dense", "clean", "train.started"} <= set(stages) and "train" not in stages
     assert (interrupted / "splats" / "checkpoint.pt").exists()
-    resumed = subprocess.run([sys.executable, "-m", "wildsplat.cli", "run", str(photos), "-o", str(interrupted), "--quiet",
-                              *args], capture_output=True, text=True)  # fmt: skip
+    resumed = subprocess.run(
+        [sys.executable, "-m", "wildsplat.cli", "run", str(photos), "-o", str(interrupted), "--quiet", *args],
+        capture_output=True,
+        text=True,
+    )
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     for stage in ("ingest", "cameras", "export", "dense", "clean"):
         assert f"{stage}: reusing" in resumed.stderr

@@ -119,10 +119,14 @@ def test_our_wrong_model_of_8_views_passes_thin_and_the_photos_side_with_the_tru
 def test_a_model_without_an_image_keeps_the_points_two_others_see():
     cam = Camera(1, "SIMPLE_PINHOLE", 100, 100, np.array([100.0, 50.0, 50.0]))
     kp = np.zeros((2, 2))
-    images = {i: Image.from_Rt(i, f"{i}.png", 1, np.eye(3), [float(i), 0, 0], keypoints=kp, point3D_ids=ids)
-              for i, ids in ((1, [10, 11]), (2, [10, 11]), (3, [10, -1]))}  # fmt: skip
-    points = {10: Point3D(np.zeros(3), np.zeros(3), 0.5, [[1, 0], [2, 0], [3, 0]]),
-              11: Point3D(np.ones(3), np.zeros(3), 0.5, [[1, 1], [2, 1]])}  # fmt: skip
+    images = {
+        i: Image.from_Rt(i, f"{i}.png", 1, np.eye(3), [float(i), 0, 0], keypoints=kp, point3D_ids=ids)
+        for i, ids in ((1, [10, 11]), (2, [10, 11]), (3, [10, -1]))
+    }
+    points = {
+        10: Point3D(np.zeros(3), np.zeros(3), 0.5, [[1, 0], [2, 0], [3, 0]]),
+        11: Point3D(np.ones(3), np.zeros(3), 0.5, [[1, 1], [2, 1]]),
+    }
     rest = Reconstruction({1: cam}, images, points).without_images(["1.png"])
     rest.validate()
     assert sorted(rest.images) == [2, 3] and sorted(rest.points3D) == [10]

@@ -70,8 +70,9 @@ def run_dir(solved: Path, tmp_path: Path) -> Path:
 
 @pytest.mark.parametrize("layout", ["images", "input"])
 @pytest.mark.slow
-def test_the_readme_layouts_never_touch_the_photos(scene_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                   layout: str) -> None:  # fmt: skip
+def test_the_readme_layouts_never_touch_the_photos(
+    scene_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], layout: str
+) -> None:
     """``run scene/images -o scene`` (COLMAP / 3DGS) and ``run scene/input -o scene`` (3DGS
     convert.py) replaced the originals with 512 px copies; now refused before any work."""
     photos = user_scene(scene_dir, tmp_path)
@@ -92,8 +93,9 @@ def test_the_readme_layouts_never_touch_the_photos(scene_dir: Path, tmp_path: Pa
 
 
 @pytest.mark.slow
-def test_existing_folders_with_user_files_are_refused(photos: Path, run_dir: Path, tmp_path: Path,
-                                                      capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+def test_existing_folders_with_user_files_are_refused(
+    photos: Path, run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     mine = tmp_path / "mine"
     (mine / "images").mkdir(parents=True)
     (mine / "images" / "holiday.jpg").write_bytes(b"my photo")
@@ -162,8 +164,9 @@ with open_run(sys.argv[1]):
 """
 
 
-def test_a_live_lock_refuses_and_a_stale_one_is_taken_over(photos: Path, run_dir: Path, capsys: pytest.CaptureFixture[str],
-                                                          caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
+def test_a_live_lock_refuses_and_a_stale_one_is_taken_over(
+    photos: Path, run_dir: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
     out = run_dir
     holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(out)], stdout=subprocess.PIPE, text=True)
     try:
@@ -254,8 +257,15 @@ def test_outputs_get_the_users_umask(solved: Path) -> None:
     out = solved
     umask = os.umask(0o022)
     os.umask(umask)
-    for rel, expected in [("summary.json", 0o666), ("points3D.ply", 0o666), ("sparse/0/images.bin", 0o666), (MARKER, 0o666),
-                          ("images", 0o777), ("cameras", 0o777), ("input", 0o777)]:  # fmt: skip
+    for rel, expected in [
+        ("summary.json", 0o666),
+        ("points3D.ply", 0o666),
+        ("sparse/0/images.bin", 0o666),
+        (MARKER, 0o666),
+        ("images", 0o777),
+        ("cameras", 0o777),
+        ("input", 0o777),
+    ]:
         assert stat.S_IMODE((out / rel).stat().st_mode) == expected & ~umask, rel
 
 
@@ -279,8 +289,9 @@ def test_outputs_get_the_users_umask(solved: Path) -> None:
         (["eval", "OUT", "--reference", "r.json", "--reference-scale", "-1"], "--reference-scale"),
     ],
 )
-def test_numeric_options_are_checked_before_any_work(photos: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                     argv: list[str], flag: str) -> None:  # fmt: skip
+def test_numeric_options_are_checked_before_any_work(
+    photos: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str], flag: str
+) -> None:
     out = tmp_path / "out"
     argv = [str(photos) if a == "IN" else str(out) if a == "OUT" else a for a in argv]
     one_line_error(capsys, argv, flag)
@@ -299,8 +310,9 @@ def test_usage_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 @pytest.mark.parametrize("code", [errno.EROFS, errno.ENOSPC, errno.EACCES])
-def test_machine_errors_are_one_line(photos: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                     monkeypatch: pytest.MonkeyPatch, code: int) -> None:  # fmt: skip
+def test_machine_errors_are_one_line(
+    photos: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, code: int
+) -> None:
     """A read-only file system, a full disk or a denied permission were 'internal error' (exit 1)."""
     import wildsplat.io.atomic as atomic
 
@@ -315,11 +327,17 @@ def test_bad_references_and_checkpoints_name_the_file(photos: Path, tmp_path: Pa
     garbage = tmp_path / "cameras.npz"
     garbage.write_bytes(b"\x80\x04 not numpy at all")
     out = tmp_path / "out"
-    line = one_line_error(capsys, ["run", str(photos), "-o", str(out), "--reference", str(garbage), "--reference-images",
-                                   str(photos), "--quiet"], "is not a NumPy .npz archive")  # fmt: skip
+    line = one_line_error(
+        capsys,
+        ["run", str(photos), "-o", str(out), "--reference", str(garbage), "--reference-images", str(photos), "--quiet"],
+        "is not a NumPy .npz archive",
+    )
     assert "allow_pickle" not in line
-    line = one_line_error(capsys, ["pointmap", str(photos), "-o", str(out), "--source", "dust3r", "--checkpoint",
-                                   "weights/dust3r.pth", "--quiet"], "checkpoint weights/dust3r.pth does not exist")  # fmt: skip
+    line = one_line_error(
+        capsys,
+        ["pointmap", str(photos), "-o", str(out), "--source", "dust3r", "--checkpoint", "weights/dust3r.pth", "--quiet"],
+        "checkpoint weights/dust3r.pth does not exist",
+    )
     assert "hugging face" not in line.lower() and not out.exists()
 
 
@@ -334,8 +352,9 @@ def test_eval_of_a_plain_colmap_folder_writes_nothing(solved: Path, tmp_path: Pa
 
 
 @pytest.mark.slow
-def test_few_registered_images_give_a_hint(scene_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                           caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
+def test_few_registered_images_give_a_hint(
+    scene_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
     """2 of 7 nle_tower photos registered and the run said nothing."""
     images = tmp_path / "mixed"
     images.mkdir()
@@ -368,8 +387,9 @@ def test_features_inside_masks_of_downsized_photos_suggest_larger_copies() -> No
     from wildsplat.pipeline import _larger_features
 
     def photos(original: int) -> IngestResult:
-        return IngestResult([IngestedImage(f"{k}.jpg", f"{k}.jpg", (original, original), (512, 512), (1.0, 1.0), None, "none")
-                             for k in range(3)])  # fmt: skip
+        return IngestResult(
+            [IngestedImage(f"{k}.jpg", f"{k}.jpg", (original, original), (512, 512), (1.0, 1.0), None, "none") for k in range(3)]
+        )
 
     details = {"keypoints_mean": 570.0}
     hint = _larger_features(photos(1600), True, details)

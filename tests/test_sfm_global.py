@@ -81,8 +81,12 @@ def test_positions_from_track_rays_match_the_true_centres() -> None:
     sim = umeyama(C, C_true)
     assert np.linalg.norm(sim.apply(C) - C_true, axis=1).max() < 0.005 * trajectory_diameter(C_true)
     # No track spans 361 degrees: nothing fixes a distance, so no positions (and no crash).
-    assert position_cameras(n, np.arange(n), tracks, features, np.zeros(n, np.int64), intrinsics, R,
-                            GlobalMapperConfig(min_track_angle=361.0)) is None  # fmt: skip
+    assert (
+        position_cameras(
+            n, np.arange(n), tracks, features, np.zeros(n, np.int64), intrinsics, R, GlobalMapperConfig(min_track_angle=361.0)
+        )
+        is None
+    )
 
 
 @pytest.mark.slow
@@ -127,8 +131,15 @@ def test_focal_search_by_rotation_cycles_on_the_synthetic_scene(scene_dir: Path)
 
 def _model(images: int, focal: float, k: float, points: int) -> Model:
     n = 6
-    return Model(list(range(images)), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.array([[focal, 192.0, 192.0, k]]),
-                 np.zeros((points, 3)), np.ones(points, bool), np.ones(0, bool))  # fmt: skip
+    return Model(
+        list(range(images)),
+        np.tile(np.eye(3), (n, 1, 1)),
+        np.zeros((n, 3)),
+        np.array([[focal, 192.0, 192.0, k]]),
+        np.zeros((points, 3)),
+        np.ones(points, bool),
+        np.ones(0, bool),
+    )
 
 
 def test_focal_hypotheses_rank_plausible_cameras_then_agreement_before_points() -> None:
@@ -137,8 +148,13 @@ def test_focal_hypotheses_rank_plausible_cameras_then_agreement_before_points() 
     the right 4-image one that two starts reach (0.73%)."""
     features = [Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros((0, 3), np.uint8), (384, 384))] * 6
     camera_of = np.zeros(6, np.int64)
-    models = [_model(5, 386.5, 0.453, 262), _model(4, 546.3, -0.277, 493), _model(4, 882.7, -0.120, 492),
-              _model(4, 882.7, -0.120, 492), _model(5, 2628.6, 20.85, 537)]  # fmt: skip
+    models = [
+        _model(5, 386.5, 0.453, 262),
+        _model(4, 546.3, -0.277, 493),
+        _model(4, 882.7, -0.120, 492),
+        _model(4, 882.7, -0.120, 492),
+        _model(5, 2628.6, 20.85, 537),
+    ]
     assert abs(corner_distortion(models[0], features, camera_of)[0] - 0.224) < 0.001
     assert _best_hypothesis(models, features, camera_of, MapperConfig()) == 2
     # Without the bound on distortion the 5-image models would rank first, as they did.

@@ -226,14 +226,16 @@ def test_with_masks_features_are_detected_again_in_larger_copies_when_too_few_im
     assert metrics.ate_rmse_pct < 1.0 and metrics.rot_error_mean_deg < 0.5
 
 
-def _three_views(points: dict[tuple[int, ...], int]) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[Features],
-                                                                dict[tuple[int, int], TwoView]]:  # fmt: skip
+def _three_views(
+    points: dict[tuple[int, ...], int],
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[Features], dict[tuple[int, int], TwoView]]:
     """Three cameras 40 degrees apart (f = 500 px, 640 x 480) around a cube of points: per entry of
     ``points``, that many points seen (0.3 px noise) and matched by exactly those images. Returns
     the true poses (world to camera), the features and the verified pairs."""
     rng = np.random.default_rng(3)
-    poses = [look_at(4 * np.array([np.sin(a), 0.3, np.cos(a)]), np.zeros(3), np.array([0, -1.0, 0]))
-             for a in np.radians([-40, 0, 40])]  # fmt: skip
+    poses = [
+        look_at(4 * np.array([np.sin(a), 0.3, np.cos(a)]), np.zeros(3), np.array([0, -1.0, 0])) for a in np.radians([-40, 0, 40])
+    ]
     keypoints: list[list[np.ndarray]] = [[], [], []]
     matches: dict[tuple[int, int], list[tuple[int, int]]] = {}
     for images, n in points.items():
@@ -245,8 +247,10 @@ def _three_views(points: dict[tuple[int, ...], int]) -> tuple[list[tuple[np.ndar
             keypoints[i].append(500 * x[:, :2] / x[:, 2:] + [320, 240] + rng.normal(0, 0.3, (n, 2)))
         for a, b in ((a, b) for a in images for b in images if a < b):
             matches.setdefault((a, b), []).extend((first[a] + k, first[b] + k) for k in range(n))
-    features = [Features(np.concatenate(k), np.zeros((0, 128), np.float32), np.zeros((len(np.concatenate(k)), 3), np.uint8),
-                         (640, 480)) for k in keypoints]  # fmt: skip
+    features = [
+        Features(np.concatenate(k), np.zeros((0, 128), np.float32), np.zeros((len(np.concatenate(k)), 3), np.uint8), (640, 480))
+        for k in keypoints
+    ]
     return poses, features, {p: two_view(m) for p, m in matches.items()}
 
 
@@ -299,8 +303,15 @@ def test_each_unregistered_image_gets_the_reason_it_is_not_in_the_model() -> Non
     def pair(k: int, rotation: bool = False) -> TwoView:
         return TwoView(np.stack([np.arange(k), np.arange(k)], 1), np.eye(3), 0, rotation, rotation)
 
-    geometries = {(0, 1): pair(60), (1, 2): pair(60), (0, 2): pair(60), (3, 4): pair(30), (0, 5): pair(30, True),
-                  (1, 6): pair(40), (6, 7): pair(20)}  # fmt: skip
+    geometries = {
+        (0, 1): pair(60),
+        (1, 2): pair(60),
+        (0, 2): pair(60),
+        (3, 4): pair(30),
+        (0, 5): pair(30, True),
+        (1, 6): pair(40),
+        (6, 7): pair(20),
+    }
     tracks = build_tracks([60] * 9, geometries)
     names = [f"img_{k}.png" for k in range(9)]
 
@@ -308,8 +319,15 @@ def test_each_unregistered_image_gets_the_reason_it_is_not_in_the_model() -> Non
         with_6 = np.unique(tracks.track[tracks.image == 6])
         valid = np.ones(tracks.num_tracks, bool)
         valid[with_6[points_seen_by_6:]] = False
-        model = Model([0, 1, 2], np.zeros((9, 3, 3)), np.zeros((9, 3)), np.zeros((1, 4)), np.zeros((tracks.num_tracks, 3)),
-                      valid, np.ones(len(tracks.image), bool))  # fmt: skip
+        model = Model(
+            [0, 1, 2],
+            np.zeros((9, 3, 3)),
+            np.zeros((9, 3)),
+            np.zeros((1, 4)),
+            np.zeros((tracks.num_tracks, 3)),
+            valid,
+            np.ones(len(tracks.image), bool),
+        )
         return why_unregistered(model, tracks, geometries, names, OwnSfmConfig())
 
     why = reasons(40)
@@ -317,8 +335,10 @@ def test_each_unregistered_image_gets_the_reason_it_is_not_in_the_model() -> Non
     assert why["img_3.png"].startswith("the photos form separate groups: its group of 2, img_3.png, img_4.png,")
     assert why["img_4.png"] == why["img_3.png"]
     assert why["img_5.png"].startswith("its pairs with the model's photos are pure rotations")
-    assert why["img_6.png"].startswith("it sees 40 of the model's points, but no pose of it agrees with 25 of them, "
-                                       "though its best pair with the model, img_1.png, has 40 verified matches")  # fmt: skip
+    assert why["img_6.png"].startswith(
+        "it sees 40 of the model's points, but no pose of it agrees with 25 of them, "
+        "though its best pair with the model, img_1.png, has 40 verified matches"
+    )
     assert why["img_7.png"] == "its verified pairs are only with photos outside the model: img_6.png"
     assert why["img_8.png"].startswith("it overlaps no other photo")
     assert reasons(10)["img_6.png"].startswith("it sees 10 of the model's points, fewer than the 25 a pose needs")

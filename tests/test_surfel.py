@@ -24,8 +24,7 @@ def surfel_scene(seed: int = 0, n: int = 150) -> dict[str, torch.Tensor]:
 
 def both(params: dict[str, torch.Tensor], cam: RenderCamera) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
     bg = torch.tensor([0.2, 0.3, 0.4], dtype=params["means"].dtype)
-    p = project_surfels(cam, params["means"], params["log_scales"], params["quats"], params["logit_opacities"],
-                        params["sh"], 3)  # fmt: skip
+    p = project_surfels(cam, params["means"], params["log_scales"], params["quats"], params["logit_opacities"], params["sh"], 3)
     maps, alpha, _ = rasterize_surfels(p, cam.width, cam.height, bg)
     return (maps, alpha), rasterize_surfels_torch(p, cam.width, cam.height, bg)
 
@@ -73,9 +72,16 @@ def test_a_plane_renders_its_depth_and_normal() -> None:
     quat = np.array([np.cos(-angle / 2), 0.0, np.sin(-angle / 2), 0.0])
     n = len(means)
     t = torch.float64
-    out = render_surfels(camera(t), torch.tensor(means, dtype=t), torch.full((n, 2), np.log(0.2), dtype=t),
-                         torch.tensor(np.tile(quat, (n, 1)), dtype=t), torch.full((n, 1), 4.0, dtype=t),
-                         torch.zeros(n, 16, 3, dtype=t), 0, torch.zeros(3, dtype=t))  # fmt: skip
+    out = render_surfels(
+        camera(t),
+        torch.tensor(means, dtype=t),
+        torch.full((n, 2), np.log(0.2), dtype=t),
+        torch.tensor(np.tile(quat, (n, 1)), dtype=t),
+        torch.full((n, 1), 4.0, dtype=t),
+        torch.zeros(n, 16, 3, dtype=t),
+        0,
+        torch.zeros(3, dtype=t),
+    )
     cam = camera(t)
     rx = (np.arange(40) + 0.5 - cam.cx) / cam.fx * np.ones((30, 1))
     true_depth = 4 / (1 - 0.25 * rx)  # where the ray (rx, ry, 1) z meets z = 4 + 0.25 x
@@ -94,8 +100,17 @@ def test_a_plane_renders_its_depth_and_normal() -> None:
 def test_screen_gradient_is_reported_for_densification() -> None:
     params = {k: v.clone().float().requires_grad_(True) for k, v in surfel_scene().items()}
     info = RenderInfo()
-    out = render_surfels(camera(torch.float32), params["means"], params["log_scales"], params["quats"],
-                         params["logit_opacities"], params["sh"], 3, torch.zeros(3), info)  # fmt: skip
+    out = render_surfels(
+        camera(torch.float32),
+        params["means"],
+        params["log_scales"],
+        params["quats"],
+        params["logit_opacities"],
+        params["sh"],
+        3,
+        torch.zeros(3),
+        info,
+    )
     out.image.sum().backward()
     assert info.radii is not None and info.means2d_grad is not None
     assert info.means2d_grad.shape == (150, 2)

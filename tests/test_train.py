@@ -62,8 +62,26 @@ def test_ply_has_the_3dgs_layout_and_round_trips(tmp_path: Path) -> None:
     g.sh_rest = torch.randn_like(g.sh_rest)
     g.write_ply(tmp_path / "p.ply")
     names = list(read_vertices(tmp_path / "p.ply"))
-    expected = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", *[f"f_rest_{k}" for k in range(45)],
-                "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]  # fmt: skip
+    expected = [
+        "x",
+        "y",
+        "z",
+        "nx",
+        "ny",
+        "nz",
+        "f_dc_0",
+        "f_dc_1",
+        "f_dc_2",
+        *[f"f_rest_{k}" for k in range(45)],
+        "opacity",
+        "scale_0",
+        "scale_1",
+        "scale_2",
+        "rot_0",
+        "rot_1",
+        "rot_2",
+        "rot_3",
+    ]
     assert names == expected
     back = Gaussians.read_ply(tmp_path / "p.ply")
     for k, v in g.tensors().items():
@@ -107,8 +125,21 @@ def test_a_preset_sets_defaults_that_options_override(small_run: Path) -> None:
     cfg = resolve_config(TrainConfig(), "cpu", iterations=500)
     assert (cfg.iterations, cfg.resolution, cfg.max_gaussians) == (500, 256, 200_000)
     assert resolve_config(TrainConfig(), None) == TrainConfig()
-    argv = ["train", str(small_run), "--preset", "cpu", "--iterations", "4", "--resolution", "0", "--init-gaussians", "2000",
-            "--sh-degree", "0", "--quiet"]  # fmt: skip
+    argv = [
+        "train",
+        str(small_run),
+        "--preset",
+        "cpu",
+        "--iterations",
+        "4",
+        "--resolution",
+        "0",
+        "--init-gaussians",
+        "2000",
+        "--sh-degree",
+        "0",
+        "--quiet",
+    ]
     assert main(argv) == 0
     summary = json.loads((small_run / "summary.json").read_text())
     assert summary["train"]["iterations"] == 4 and summary["train"]["resolution"] == [128, 96]
@@ -234,8 +265,9 @@ def copy_run(run: Path, dest: Path) -> Path:
 @pytest.mark.slow
 def test_2dgs_training_raises_held_out_psnr_and_writes_the_2dgs_layout(small_run: Path, tmp_path: Path) -> None:
     run = copy_run(small_run, tmp_path / "run")
-    cfg = TrainConfig(model="2dgs", iterations=300, init_gaussians=8_000, max_gaussians=30_000, sh_degree=1, evaluations=0,
-                      threads=1)  # fmt: skip
+    cfg = TrainConfig(
+        model="2dgs", iterations=300, init_gaussians=8_000, max_gaussians=30_000, sh_degree=1, evaluations=0, threads=1
+    )
     views = load_views(run, 0)
     xyz = np.random.default_rng(0).uniform(-1, 1, (8_000, 3))
     blank = Gaussians.from_points(xyz, np.full((8_000, 3), 128, np.uint8), 1, surfels=True)
@@ -284,8 +316,9 @@ def test_tsdf_mesh_of_a_rendered_plane_lies_on_the_plane() -> None:
 
 
 @pytest.mark.slow
-def test_cli_trains_2dgs_with_a_mesh_and_refuses_a_3dgs_mesh(small_run: Path, tmp_path: Path,
-                                                            capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+def test_cli_trains_2dgs_with_a_mesh_and_refuses_a_3dgs_mesh(
+    small_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     open3d_or_skip()
     run = copy_run(small_run, tmp_path / "run")
     args = ["train", str(run), "--iterations", "30", "--init-gaussians", "3000", "--sh-degree", "0", "--quiet"]
@@ -323,8 +356,10 @@ def test_adam_on_the_cpu_keeps_to_a_float64_adam() -> None:
     adam, lrs = Adam(params), {"means": 1e-3, "sh_rest": 5e-2}
     for step in range(1, 21):
         # sh_rest's gradient a strided view, as the split of the SH tensor's gradient hands it over
-        grads = {"means": torch.tensor(rng.normal(size=(500, 3)), dtype=torch.float32),
-                 "sh_rest": torch.tensor(rng.normal(size=(500, 16, 3)), dtype=torch.float32)[:, 1:]}  # fmt: skip
+        grads = {
+            "means": torch.tensor(rng.normal(size=(500, 3)), dtype=torch.float32),
+            "sh_rest": torch.tensor(rng.normal(size=(500, 16, 3)), dtype=torch.float32)[:, 1:],
+        }
         for k, g in grads.items():
             params[k].grad = g
             m[k] = 0.9 * m[k] + 0.1 * g.numpy()

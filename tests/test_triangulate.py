@@ -74,9 +74,11 @@ def test_consistent_tracks_leave_out_the_match_that_would_join_two_keypoints_of_
     # Image 0's keypoint 0 matches image 1's keypoint 0 and image 2's keypoint 0; image 1's
     # keypoint 0 also matches image 2's keypoint 1 (worse): joining all would put keypoints 0
     # and 1 of image 2 in one track.
-    geometries = {(0, 1): TwoView(np.array([[0, 0]]), np.eye(3), 0, False),
-                  (0, 2): TwoView(np.array([[0, 0]]), np.eye(3), 0, False),
-                  (1, 2): TwoView(np.array([[0, 1]]), np.eye(3), 0, False)}  # fmt: skip
+    geometries = {
+        (0, 1): TwoView(np.array([[0, 0]]), np.eye(3), 0, False),
+        (0, 2): TwoView(np.array([[0, 0]]), np.eye(3), 0, False),
+        (1, 2): TwoView(np.array([[0, 1]]), np.eye(3), 0, False),
+    }
     costs = {(0, 1): np.array([0.1]), (0, 2): np.array([0.2]), (1, 2): np.array([0.9])}
     tracks = consistent_tracks([1, 1, 2], geometries, costs)
     assert tracks.num_tracks == 1 and tracks.num_conflicting == 1

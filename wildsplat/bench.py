@@ -99,8 +99,9 @@ def dataset_from_table(name: str, table: dict[str, Any], root: Path, where: str)
     details = {_REFERENCE_KEYS[k]: values.pop(k) for k in list(values) if k in _REFERENCE_KEYS}
     if "reference" not in values:
         if details:
-            raise WildsplatError(f"{where}: dataset {name} gives {', '.join(sorted(table.keys() & _REFERENCE_KEYS.keys()))} "
-                                 "but no reference")  # fmt: skip
+            raise WildsplatError(
+                f"{where}: dataset {name} gives {', '.join(sorted(table.keys() & _REFERENCE_KEYS.keys()))} but no reference"
+            )
         return Dataset(name=name, **values)
     return Dataset(name=name, **{**values, "reference": ReferenceSpec(values["reference"], **details)})
 
@@ -253,8 +254,7 @@ def measure(args: list[str], timeout: float, log_path: Path) -> Measured:
             raise
     proc.returncode = os.waitstatus_to_exitcode(status)
     lines = [ln for ln in log_path.read_text(errors="replace").splitlines() if ln.strip()]
-    return Measured(proc.returncode, time.perf_counter() - t0, usage.ru_maxrss / 2**20, timed_out,
-                    lines[-1] if lines else "")  # fmt: skip
+    return Measured(proc.returncode, time.perf_counter() - t0, usage.ru_maxrss / 2**20, timed_out, lines[-1] if lines else "")
 
 
 def _stop(pid: int) -> None:
@@ -299,18 +299,33 @@ def result_of(case: Case, measured: Measured, summary: dict[str, Any], args: lis
         error = measured.last_line.removeprefix("wildsplat: ").removeprefix("error: ")
 
     return {
-        "case": case.key, "dataset": case.dataset.name, "views": case.views, "of": case.of, "method": case.method,
-        "until": case.until, "args": args, "reference": reference, "exit": measured.exit, "error": error,
+        "case": case.key,
+        "dataset": case.dataset.name,
+        "views": case.views,
+        "of": case.of,
+        "method": case.method,
+        "until": case.until,
+        "args": args,
+        "reference": reference,
+        "exit": measured.exit,
+        "error": error,
         "no_ate": (summary.get("evaluation") or {}).get("skipped"),
-        "seconds": measured.seconds, "peak_gb": measured.peak_gb,
-        "registered": counts.get("images_registered"), "kept": cams.get("method"), "why": cams.get("why"),
+        "seconds": measured.seconds,
+        "peak_gb": measured.peak_gb,
+        "registered": counts.get("images_registered"),
+        "kept": cams.get("method"),
+        "why": cams.get("why"),
         "check": cams.get("check") or None,
-        "ate_pct": poses.get("ate_rmse_pct"), "rotation_deg": poses.get("rot_error_mean_deg"),
+        "ate_pct": poses.get("ate_rmse_pct"),
+        "rotation_deg": poses.get("rot_error_mean_deg"),
         "rotation_offset_removed_deg": poses.get("rot_error_offset_removed_mean_deg"),
-        "sparse_points": counts.get("sparse_points"), "dense_points": counts.get("dense_points"),
-        "points_cleaned": counts.get("points_cleaned"), "psnr": test.get("psnr"), "ssim": test.get("ssim"),
+        "sparse_points": counts.get("sparse_points"),
+        "dense_points": counts.get("dense_points"),
+        "points_cleaned": counts.get("points_cleaned"),
+        "psnr": test.get("psnr"),
+        "ssim": test.get("ssim"),
         "stages": stage_seconds(summary.get("timings", {})),
-    }  # fmt: skip
+    }
 
 
 def _check_cell(check: dict[str, Any] | None) -> str:
@@ -326,8 +341,9 @@ def commit() -> str | None:
     root = Path(__file__).resolve().parents[1]
     try:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True)  # fmt: skip
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+        )
     except OSError:
         return None
     if head.returncode != 0:
@@ -338,8 +354,9 @@ def commit() -> str | None:
 def machine() -> dict[str, Any]:
     cpu = platform.processor() or platform.machine()
     with contextlib.suppress(OSError, StopIteration):
-        cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                   if ln.startswith("model name"))  # fmt: skip
+        cpu = next(
+            ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name")
+        )
     memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     return {"cpu": cpu, "cores": os.cpu_count(), "memory_gb": round(memory, 1), "system": platform.platform()}
 
@@ -401,12 +418,26 @@ def _case_args(case: Case, input_path: Path, run_dir: Path, reference: list[str]
     masks = ["--masks", str(case.dataset.masks)] if case.dataset.masks is not None else []
     threads = ["--workers", str(case.threads)] if case.threads != -1 else []
     large = [] if case.feature_size is None else ["--feature-size", str(case.feature_size)]
-    return ["run", str(input_path), "-o", str(run_dir), "--method", case.method, "--until", case.until, "--quiet",
-            *masks, *threads, *large, *reference]  # fmt: skip
+    return [
+        "run",
+        str(input_path),
+        "-o",
+        str(run_dir),
+        "--method",
+        case.method,
+        "--until",
+        case.until,
+        "--quiet",
+        *masks,
+        *threads,
+        *large,
+        *reference,
+    ]
 
 
-def run_case(bench: Bench, case: Case, reference: list[str], reference_label: str, timeout: float,
-             key: str | None = None) -> dict[str, Any]:  # fmt: skip
+def run_case(
+    bench: Bench, case: Case, reference: list[str], reference_label: str, timeout: float, key: str | None = None
+) -> dict[str, Any]:
     """The result of ``case`` (in ``runs/<key>``, ``case.key`` by default): reused when finished
     before, else run in its own process."""
     key = key or case.key
@@ -423,8 +454,12 @@ def run_case(bench: Bench, case: Case, reference: list[str], reference_label: st
         measured = measure([sys.executable, "-m", "wildsplat", *args], timeout, log_path)
     summary_path = RunFolder(run_dir).summary_path
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    result = {**result_of(case, measured, summary, args, reference_label), "commit": commit(), "timeout": timeout,
-              "timed_out": measured.timed_out}  # fmt: skip
+    result = {
+        **result_of(case, measured, summary, args, reference_label),
+        "commit": commit(),
+        "timeout": timeout,
+        "timed_out": measured.timed_out,
+    }
     bench.save(key, result)
     return result
 
@@ -450,16 +485,25 @@ def run_bench(datasets: list[Dataset], out: Path, cfg: BenchConfig, command: str
     inputs = [p for d in datasets for p in d.inputs()]
     with open_run(out, inputs) as run:
         bench = Bench(run.root)
-        header = {"command": command, "commit": commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "machine": machine(),
-                  "versions": library_versions(), "config": asdict(cfg)}  # fmt: skip
+        header = {
+            "command": command,
+            "commit": commit(),
+            "date": time.strftime("%Y-%m-%d %H:%M"),
+            "machine": machine(),
+            "versions": library_versions(),
+            "config": asdict(cfg),
+        }
         results: list[dict[str, Any]] = []
         references: dict[str, tuple[list[str], str]] = {}
         for i, case in enumerate(todo, 1):
             name = case.dataset.name
             if name not in references:
                 given = case.dataset.reference
-                references[name] = ((given.options(), "given") if given is not None
-                                    else colmap_reference(bench, case.dataset, cfg.timeout, cfg.threads))  # fmt: skip
+                references[name] = (
+                    (given.options(), "given")
+                    if given is not None
+                    else colmap_reference(bench, case.dataset, cfg.timeout, cfg.threads)
+                )
             result = run_case(bench, case, *references[name], cfg.timeout)
             results.append(result)
             log.info("bench: [%d/%d] %s", i, len(todo), _one_line(result))
@@ -524,15 +568,26 @@ def markdown(report: dict[str, Any]) -> str:
         "",
         f"Commit {report['commit'] or 'unknown (not a git checkout)'}, {report['date']}; {m['cpu']}, {m['cores']} cores, "
         f"{m['memory_gb']:g} GB; last stage: {report['config']['until']}, --timeout {report['config']['timeout']:g} s.",
-    ]  # fmt: skip
+    ]
     train = report["config"]["until"] == "train"
     by_dataset: dict[str, list[dict[str, Any]]] = {}
     for r in report["cases"]:
         by_dataset.setdefault(r["dataset"], []).append(r)
     for name, rows in by_dataset.items():
         lines += ["", f"**{name}** ({rows[0]['of']} images; reference: {rows[0]['reference']})", ""]
-        head = ["views", "method", "registered", "pose check", "ATE (% diam.)", "rotation (deg)", "dense points",
-                "cameras / dense / all (s)", "peak (GB)", *(["PSNR / SSIM"] if train else []), "note"]  # fmt: skip
+        head = [
+            "views",
+            "method",
+            "registered",
+            "pose check",
+            "ATE (% diam.)",
+            "rotation (deg)",
+            "dense points",
+            "cameras / dense / all (s)",
+            "peak (GB)",
+            *(["PSNR / SSIM"] if train else []),
+            "note",
+        ]
         lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for views in sorted({r["views"] for r in rows}):
             group = [r for r in rows if r["views"] == views]
@@ -549,12 +604,19 @@ def markdown(report: dict[str, Any]) -> str:
                 note = _short(r["error"] or (f"no ATE: {r['no_ate']}" if r.get("no_ate") else ""))
                 if r["method"] == "auto":
                     note = "; ".join(filter(None, [auto_verdict(r, best), note]))
-                cells = [f"{views} of {r['of']}" if views < r["of"] else f"all {views}", method,
-                         "-" if r["registered"] is None else f"{r['registered']}/{views}", verdict,
-                         _fmt(r["ate_pct"], ".3g"), _fmt(r["rotation_deg"], ".3g"), _fmt(r["dense_points"], ","),
-                         times, _fmt(r["peak_gb"], ".2f"),
-                         *([f"{_fmt(r['psnr'], '.2f')} / {_fmt(r['ssim'], '.3f')}"] if train else []),
-                         note]  # fmt: skip
+                cells = [
+                    f"{views} of {r['of']}" if views < r["of"] else f"all {views}",
+                    method,
+                    "-" if r["registered"] is None else f"{r['registered']}/{views}",
+                    verdict,
+                    _fmt(r["ate_pct"], ".3g"),
+                    _fmt(r["rotation_deg"], ".3g"),
+                    _fmt(r["dense_points"], ","),
+                    times,
+                    _fmt(r["peak_gb"], ".2f"),
+                    *([f"{_fmt(r['psnr'], '.2f')} / {_fmt(r['ssim'], '.3f')}"] if train else []),
+                    note,
+                ]
                 lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -127,14 +127,26 @@ class Trial:
         return self.check is None or (self.check.passed and self.check.conclusive)
 
     def as_dict(self) -> dict[str, Any]:
-        return {"method": self.method, "masked_features": self.masked, "seconds": round(self.seconds, 2),
-                "registered": self.registered, "check": None if self.check is None else self.check.as_dict(),
-                "agreement": [c.as_dict() for c in self.comparisons], "error": self.error}  # fmt: skip
+        return {
+            "method": self.method,
+            "masked_features": self.masked,
+            "seconds": round(self.seconds, 2),
+            "registered": self.registered,
+            "check": None if self.check is None else self.check.as_dict(),
+            "agreement": [c.as_dict() for c in self.comparisons],
+            "error": self.error,
+        }
 
 
-def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig = CamerasConfig(),
-          prior: Prior = Prior(), progress: bool = True,
-          photos: Callable[[], PairMatches] | None = None) -> SolverResult:  # fmt: skip
+def solve(
+    method: Method,
+    image_dir: Path,
+    names: list[str],
+    cfg: CamerasConfig = CamerasConfig(),
+    prior: Prior = Prior(),
+    progress: bool = True,
+    photos: Callable[[], PairMatches] | None = None,
+) -> SolverResult:
     """Cameras for ``names`` in ``image_dir`` by one ``method``; ``photos``: the pose check's
     matches of these photos (inside ``prior.masks``), for our SfM's check between its attempts."""
     if method == "given":
@@ -144,12 +156,27 @@ def solve(method: Method, image_dir: Path, names: list[str], cfg: CamerasConfig 
         points = triangulate(given, image_dir, cfg.triangulate, progress)
         timings = {**points.timings, "total": time.perf_counter() - t0}
         unposed = sorted(set(names) - {im.name for im in given.images.values()})
-        return SolverResult(points.reconstruction, unposed, timings, details={"triangulation": points.counts},
-                            unregistered_why=dict.fromkeys(unposed, f"{cfg.poses.name} has no pose for it"))  # fmt: skip
+        return SolverResult(
+            points.reconstruction,
+            unposed,
+            timings,
+            details={"triangulation": points.counts},
+            unregistered_why=dict.fromkeys(unposed, f"{cfg.poses.name} has no pose for it"),
+        )
     if method in ("own", "global"):
         own = cfg.own if method == "own" else replace(cfg.own, mapper=replace(cfg.own.mapper, engine="global"))
-        return run_own(image_dir, names, own, prior.focals, prior.video, progress, prior.masks, prior.large,
-                       cfg.check if cfg.run_check else None, photos)  # fmt: skip
+        return run_own(
+            image_dir,
+            names,
+            own,
+            prior.focals,
+            prior.video,
+            progress,
+            prior.masks,
+            prior.large,
+            cfg.check if cfg.run_check else None,
+            photos,
+        )
     if method in ("colmap", "colmap-global"):
         colmap = replace(cfg.colmap, mapper="global" if method == "colmap-global" else "incremental")
         return run_colmap(image_dir, names, colmap, prior.focal, prior.size, prior.masks)
@@ -201,8 +228,15 @@ def candidates(method: MethodChoice, cfg: CamerasConfig, masks: bool) -> list[tu
     return out
 
 
-def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: CamerasConfig = CamerasConfig(),
-                  prior: Prior = Prior(), progress: bool = True, stop_on_two_motions: bool = False) -> Choice:  # fmt: skip
+def solve_checked(
+    method: MethodChoice,
+    image_dir: Path,
+    names: list[str],
+    cfg: CamerasConfig = CamerasConfig(),
+    prior: Prior = Prior(),
+    progress: bool = True,
+    stop_on_two_motions: bool = False,
+) -> Choice:
     """``solve`` with the pose check over the ``candidates`` of ``method``, in order, until the
     best model so far has images vouched for (for ``auto``: ``auto_min_registered`` of them). A
     conclusive pass vouches for all of a model's images; a model that passes on too few
@@ -223,8 +257,14 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
     def matched(masked: bool) -> PairMatches:
         if masked not in photos:
             t0 = time.perf_counter()
-            photos[masked] = match_photos(image_dir, names, cfg.check, progress, prior.masks if masked else None,
-                                          Executor(cfg.own.executor, cores(cfg.check.threads)))  # fmt: skip
+            photos[masked] = match_photos(
+                image_dir,
+                names,
+                cfg.check,
+                progress,
+                prior.masks if masked else None,
+                Executor(cfg.own.executor, cores(cfg.check.threads)),
+            )
             log.info("pose check: %d image pairs matched in %.1f s", len(photos[masked].matches), time.perf_counter() - t0)
         return photos[masked]
 
@@ -242,12 +282,19 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
         log.info("pose check of %s: %s", trial.label, check.reason)
         if not check.passed or not check.contradicted:
             return result
-        log.warning("cameras: %s left out %d image(s) whose poses most of their photo pairs contradict: %s", trial.label,
-                    len(check.contradicted), ", ".join(check.contradicted))  # fmt: skip
+        log.warning(
+            "cameras: %s left out %d image(s) whose poses most of their photo pairs contradict: %s",
+            trial.label,
+            len(check.contradicted),
+            ", ".join(check.contradicted),
+        )
         left_out = dict.fromkeys(check.contradicted, "left out by the pose check: most of its photo pairs contradict its pose")
-        return replace(result, reconstruction=result.reconstruction.without_images(check.contradicted),
-                       unregistered=sorted(result.unregistered + check.contradicted),
-                       unregistered_why={**result.unregistered_why, **left_out})  # fmt: skip
+        return replace(
+            result,
+            reconstruction=result.reconstruction.without_images(check.contradicted),
+            unregistered=sorted(result.unregistered + check.contradicted),
+            unregistered_why={**result.unregistered_why, **left_out},
+        )
 
     wanted = cfg.auto_min_registered * len(names) if method == "auto" else 0
     trials: list[Trial] = []
@@ -257,8 +304,15 @@ def solve_checked(method: MethodChoice, image_dir: Path, names: list[str], cfg: 
         trial = Trial(m, masked, 0.0, 0)
         log.info("cameras: trying %s", trial.label)
         try:
-            result = solve(m, image_dir, names, cfg, replace(prior, masks=prior.masks if masked else None), progress,
-                           functools.partial(matched, masked))  # fmt: skip
+            result = solve(
+                m,
+                image_dir,
+                names,
+                cfg,
+                replace(prior, masks=prior.masks if masked else None),
+                progress,
+                functools.partial(matched, masked),
+            )
         except WildsplatError as exc:
             trial.seconds, trial.error = time.perf_counter() - t0, str(exc)
             trials.append(trial)

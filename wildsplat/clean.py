@@ -109,18 +109,23 @@ def read_masks(sizes: dict[str, tuple[int, int]], folder: Path) -> tuple[dict[st
             raise WildsplatError(f"mask {path} is not a readable image")
         m = raw[..., 3] if raw.ndim == 3 and raw.shape[2] == 4 else raw if raw.ndim == 2 else raw.max(axis=2)
         if width != height and m.shape == (width, height):
-            raise WildsplatError(f"mask {path} is {m.shape[1]}x{m.shape[0]}, its image {width}x{height}: "
-                                 "transposed (rotated), not stretched")  # fmt: skip
+            raise WildsplatError(
+                f"mask {path} is {m.shape[1]}x{m.shape[0]}, its image {width}x{height}: transposed (rotated), not stretched"
+            )
         if abs(m.shape[1] / m.shape[0] - width / height) > 0.01 * width / height:
-            raise WildsplatError(f"mask {path} is {m.shape[1]}x{m.shape[0]}, its image {width}x{height}: a different "
-                                 "aspect ratio, not stretched")  # fmt: skip
+            raise WildsplatError(
+                f"mask {path} is {m.shape[1]}x{m.shape[0]}, its image {width}x{height}: a different aspect ratio, not stretched"
+            )
         if m.shape != (height, width):
             resized.append(f"{path.name} ({m.shape[1]}x{m.shape[0]} to {width}x{height})")
             m = cv2.resize(m, (width, height), interpolation=cv2.INTER_NEAREST)
         masks[name] = m > 0
     if resized:
-        log.warning("%d mask(s) resized to their images' size (nearest): %s", len(resized), ", ".join(resized[:3])
-                    + (", ..." if len(resized) > 3 else ""))  # fmt: skip
+        log.warning(
+            "%d mask(s) resized to their images' size (nearest): %s",
+            len(resized),
+            ", ".join(resized[:3]) + (", ..." if len(resized) > 3 else ""),
+        )
     return masks, missing
 
 

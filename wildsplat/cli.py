@@ -87,11 +87,21 @@ Features = Literal["auto", "sift", "asift", "orb"]
 
 
 def _run_config(
-    method: MethodChoice, max_size: int, fps: float, camera_model: str, camera_mode: CameraMode, workers: int,
-    features: Features, colmap_text: bool = False, until: Stage = "export", pointmap: PointmapConfig | None = None,
-    poses: Path | None = None, triangulate: TriangulateConfig | None = None, feature_size: int | None = None,
+    method: MethodChoice,
+    max_size: int,
+    fps: float,
+    camera_model: str,
+    camera_mode: CameraMode,
+    workers: int,
+    features: Features,
+    colmap_text: bool = False,
+    until: Stage = "export",
+    pointmap: PointmapConfig | None = None,
+    poses: Path | None = None,
+    triangulate: TriangulateConfig | None = None,
+    feature_size: int | None = None,
     executor: ExecutorConfig = ExecutorConfig(),
-) -> RunConfig:  # fmt: skip
+) -> RunConfig:
     workers = _workers(workers)
     check_executor(executor)
     if poses is not None and not poses.exists():
@@ -165,8 +175,15 @@ def demo(out: Out = Path("demo_run"), views: int = 16, iterations: int = DEMO_IT
         reference = ReferenceSpec(scene_dir / "transforms.json")
         run_cfg = _run_config("auto", 512, 2.0, "SIMPLE_RADIAL", "single", -1, "auto", until="train")
         train_cfg = resolve_config(TrainConfig(), "cpu", iterations=iterations, resolution=DEMO_RESOLUTION)
-        summary = run_pipeline(scene_dir / "images", out, replace(run_cfg, train=train_cfg), reference, scene_dir / "masks",
-                               progress=not quiet, command="demo")  # fmt: skip
+        summary = run_pipeline(
+            scene_dir / "images",
+            out,
+            replace(run_cfg, train=train_cfg),
+            reference,
+            scene_dir / "masks",
+            progress=not quiet,
+            command="demo",
+        )
     _print_summary(summary, out)
     poses, test = summary["metrics"]["poses"], summary["train"]["test"]
     print(f"\ndemo: ATE {poses['ate_rmse_pct']:.3f}% of the trajectory diameter, held-out PSNR {test['psnr']:.2f} dB")
@@ -255,13 +272,25 @@ def run(
         quiet: No progress bars.
     """
     cameras: MethodChoice = "pointmap" if method == "hybrid" else method
-    cfg = _run_config(cameras, max_size, fps, camera_model, camera_mode, workers, features, colmap_text, until,
-                      feature_size=feature_size, executor=ExecutorConfig(executor, ray_address))  # fmt: skip
+    cfg = _run_config(
+        cameras,
+        max_size,
+        fps,
+        camera_model,
+        camera_mode,
+        workers,
+        features,
+        colmap_text,
+        until,
+        feature_size=feature_size,
+        executor=ExecutorConfig(executor, ray_address),
+    )
     if method == "hybrid":
         cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate))
     mask_dir, clean_masks = _masks_option(masks)
-    train_cfg = resolve_config(TrainConfig(model=model, threads=workers), preset,
-                               **({} if iterations is None else {"iterations": iterations}))  # fmt: skip
+    train_cfg = resolve_config(
+        TrainConfig(model=model, threads=workers), preset, **({} if iterations is None else {"iterations": iterations})
+    )
     cfg = replace(cfg, clean_masks=clean_masks, train=train_cfg)
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
     summary = run_pipeline(input, out, cfg, ref, mask_dir, progress=not quiet, force=force)
@@ -312,8 +341,17 @@ def sfm(
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
-    cfg = _run_config(method, max_size, fps, camera_model, camera_mode, workers, features, feature_size=feature_size,
-                      executor=ExecutorConfig(executor, ray_address))  # fmt: skip
+    cfg = _run_config(
+        method,
+        max_size,
+        fps,
+        camera_model,
+        camera_mode,
+        workers,
+        features,
+        feature_size=feature_size,
+        executor=ExecutorConfig(executor, ray_address),
+    )
     summary = run_pipeline(input, out, cfg, masks=masks, progress=not quiet, force=force, command="sfm")
     _print_summary(summary, out)
 
@@ -384,13 +422,31 @@ def pointmap(
     check_range("focal", focal, 0, low_open=True)
     check_range("iterations", iterations, 1)
     check_range("min_confidence", min_confidence, 0)
-    cfg = PointmapConfig(source=source, graph=graph, align=AlignConfig(iterations=iterations, threads=workers),
-                         align_size=align_size, min_confidence=min_confidence, checkpoint=checkpoint, device=device,
-                         precision=precision, stereo=StereoConfig(threads=cores(workers)), focal=focal,
-                         refine=RefineConfig(enabled=not no_refine))  # fmt: skip
+    cfg = PointmapConfig(
+        source=source,
+        graph=graph,
+        align=AlignConfig(iterations=iterations, threads=workers),
+        align_size=align_size,
+        min_confidence=min_confidence,
+        checkpoint=checkpoint,
+        device=device,
+        precision=precision,
+        stereo=StereoConfig(threads=cores(workers)),
+        focal=focal,
+        refine=RefineConfig(enabled=not no_refine),
+    )
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
-    run_cfg = _run_config("pointmap", max_size, fps, "SIMPLE_RADIAL", "single", workers, "auto",
-                          until="export" if no_clean else "clean", pointmap=cfg)  # fmt: skip
+    run_cfg = _run_config(
+        "pointmap",
+        max_size,
+        fps,
+        "SIMPLE_RADIAL",
+        "single",
+        workers,
+        "auto",
+        until="export" if no_clean else "clean",
+        pointmap=cfg,
+    )
     summary = run_pipeline(input, out, run_cfg, ref, masks, progress=not quiet, force=force, command="pointmap")
     _print_summary(summary, out)
 
@@ -456,8 +512,19 @@ def hybrid(
     method: MethodChoice = poses if poses in ("pointmap", "own") else "given"  # type: ignore[assignment]
     tri = TriangulateConfig(triangulator=triangulator, matching=matching, refine_poses=refine_poses, features=features)
     pm = PointmapConfig(focal=focal, stereo=StereoConfig(threads=cores(workers)))
-    cfg = _run_config(method, max_size, fps, "SIMPLE_RADIAL", "single", workers, "auto", until=until, pointmap=pm,
-                      poses=None if method != "given" else Path(poses), triangulate=tri)  # fmt: skip
+    cfg = _run_config(
+        method,
+        max_size,
+        fps,
+        "SIMPLE_RADIAL",
+        "single",
+        workers,
+        "auto",
+        until=until,
+        pointmap=pm,
+        poses=None if method != "given" else Path(poses),
+        triangulate=tri,
+    )
     cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate, min_points=min_points))
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
     summary = run_pipeline(input, out, cfg, ref, masks, progress=not quiet, force=force, command="hybrid")
@@ -498,8 +565,9 @@ def triangulate(
         quiet: No progress bars.
     """
     tri = TriangulateConfig(triangulator=triangulator, matching=matching, refine_poses=refine_poses, features=features)
-    cfg = _run_config("given", max_size, 2.0, "SIMPLE_RADIAL", "single", workers, "auto", colmap_text, poses=poses,
-                      triangulate=tri)  # fmt: skip
+    cfg = _run_config(
+        "given", max_size, 2.0, "SIMPLE_RADIAL", "single", workers, "auto", colmap_text, poses=poses, triangulate=tri
+    )
     summary = run_pipeline(input, out, cfg, progress=not quiet, force=force, command="triangulate")
     _print_summary(summary, out)
 
@@ -614,8 +682,14 @@ def dense(
         quiet: No progress bars.
     """
     workers = _workers(workers)
-    cfg = DenseConfig(method=method, sources=sources, planes=planes, min_views=min_views, threads=cores(workers),
-                      stereo=StereoConfig(threads=cores(workers)))  # fmt: skip
+    cfg = DenseConfig(
+        method=method,
+        sources=sources,
+        planes=planes,
+        min_views=min_views,
+        threads=cores(workers),
+        stereo=StereoConfig(threads=cores(workers)),
+    )
     with open_run(run_dir, existing=True) as run:
         rec = load_run_model(run_dir)
         with recording_warnings(run, "dense"):
@@ -674,8 +748,7 @@ def train(
 
     workers = _workers(workers)
     check_range("mesh_voxels", mesh_voxels, 16)
-    given = {"iterations": iterations, "resolution": resolution, "init_gaussians": init_gaussians,
-             "max_gaussians": max_gaussians}  # fmt: skip
+    given = {"iterations": iterations, "resolution": resolution, "init_gaussians": init_gaussians, "max_gaussians": max_gaussians}
     cfg = TrainConfig(model=model, sh_degree=sh_degree, test_every=test_every, threads=workers, device=device)
     cfg = resolve_config(cfg, None if preset == "none" else preset, **{k: v for k, v in given.items() if v is not None})
     with open_run(run_dir, existing=True) as run:
@@ -740,8 +813,14 @@ def bench(
         feature_size: Long side of the copies our SfM detects features in (wildsplat run --feature-size; default: the run's).
         config: Dataset descriptions (TOML); default: the project's benchmarks/datasets.toml.
     """
-    cfg = BenchConfig(parse_views(views), tuple(m.strip() for m in methods.split(",") if m.strip()),
-                      "train" if train else until, timeout, workers, feature_size)  # fmt: skip
+    cfg = BenchConfig(
+        parse_views(views),
+        tuple(m.strip() for m in methods.split(",") if m.strip()),
+        "train" if train else until,
+        timeout,
+        workers,
+        feature_size,
+    )
     if config is None and PROJECT_DATASETS.exists():
         config = PROJECT_DATASETS
     found = find_datasets(datasets, config)
@@ -789,8 +868,9 @@ def usage_error(text: str) -> str:
         elif inner.strip():
             sections[-1].append(inner)
     body = next((section for section in sections if section), [])
-    help_hint = next((m.group(1) for ln in text.splitlines() if (m := re.search(r"(wildsplat[\w -]*--help)", ln))),
-                     "wildsplat --help")  # fmt: skip
+    help_hint = next(
+        (m.group(1) for ln in text.splitlines() if (m := re.search(r"(wildsplat[\w -]*--help)", ln))), "wildsplat --help"
+    )
     if not body:
         return f"invalid arguments (see {help_hint})"
     indents = [len(b) - len(b.lstrip()) for b in body]
@@ -855,8 +935,18 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-_ENVIRONMENT_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ENOTDIR, errno.EISDIR,
-                       errno.EEXIST, errno.ENAMETOOLONG, errno.EMFILE}  # fmt: skip
+_ENVIRONMENT_ERRNOS = {
+    errno.EACCES,
+    errno.EPERM,
+    errno.EROFS,
+    errno.ENOSPC,
+    errno.EDQUOT,
+    errno.ENOTDIR,
+    errno.EISDIR,
+    errno.EEXIST,
+    errno.ENAMETOOLONG,
+    errno.EMFILE,
+}
 """Errors of the machine or the paths given (full disk, read-only, permissions), not of wildsplat."""
 
 

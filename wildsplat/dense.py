@@ -168,8 +168,10 @@ def source_views(rec: Reconstruction, cfg: DenseConfig) -> tuple[dict[int, list[
         if best:
             sources[iid] = best
         else:
-            why[iid] = (f"no other image shares a sparse point seen {cfg.min_angle:g}-{cfg.max_angle:g} degrees apart "
-                        "at a similar distance")  # fmt: skip
+            why[iid] = (
+                f"no other image shares a sparse point seen {cfg.min_angle:g}-{cfg.max_angle:g} degrees apart "
+                "at a similar distance"
+            )
     return sources, why
 
 
@@ -203,9 +205,15 @@ def _local_stats(img: NDArray[np.float32], window: int) -> tuple[NDArray[np.floa
 
 
 def plane_sweep(
-    rec: Reconstruction, iid: int, srcs: list[int], grays: dict[int, NDArray[np.float32]], bounds: tuple[float, float],
-    cfg: DenseConfig, mask: Mask | None = None, scale: float = 1.0,
-) -> DepthMap:  # fmt: skip
+    rec: Reconstruction,
+    iid: int,
+    srcs: list[int],
+    grays: dict[int, NDArray[np.float32]],
+    bounds: tuple[float, float],
+    cfg: DenseConfig,
+    mask: Mask | None = None,
+    scale: float = 1.0,
+) -> DepthMap:
     """The depth map of image ``iid`` from its sources ``srcs`` (``grays``: intensities 0 to 1, the
     images resized by ``scale``)."""
     from wildsplat import dense_kernels
@@ -236,11 +244,24 @@ def plane_sweep(
         for n, (Ks, R, t) in enumerate(relative):
             # Pixels of the plane z = 1 / inv in the reference map to the source by this homography.
             H = Ks @ (R + np.outer(t, [0.0, 0.0, inv])) @ Kr_inv
-            warped = np.asarray(cv2.warpPerspective(grays[srcs[n]], H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                                    borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0), np.float32)  # fmt: skip
+            warped = np.asarray(
+                cv2.warpPerspective(
+                    grays[srcs[n]],
+                    H,
+                    (w, h),
+                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                    borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=-1.0,
+                ),
+                np.float32,
+            )
             # One three-channel box filter instead of three: the source's mean, its square's and the product's.
-            sums = np.asarray(cv2.boxFilter(cv2.merge([warped, warped * warped, ref * warped]), cv2.CV_32F, (win, win),
-                                            borderType=cv2.BORDER_REFLECT), np.float32)  # fmt: skip
+            sums = np.asarray(
+                cv2.boxFilter(
+                    cv2.merge([warped, warped * warped, ref * warped]), cv2.CV_32F, (win, win), borderType=cv2.BORDER_REFLECT
+                ),
+                np.float32,
+            )
             dense_kernels.insert_ncc(sums, warped, mean_r, var_r, best)
         dense_kernels.keep_best_plane(best, d, s0, sm, sp, prev, idx)
     inner = (idx > 0) & (idx < cfg.planes - 1)
@@ -253,9 +274,14 @@ def plane_sweep(
 
 
 def depth_map(
-    rec: Reconstruction, iid: int, srcs: list[int], pyramid: list[dict[int, NDArray[np.float32]]],
-    bounds: tuple[float, float], cfg: DenseConfig, mask: Mask | None = None,
-) -> DepthMap:  # fmt: skip
+    rec: Reconstruction,
+    iid: int,
+    srcs: list[int],
+    pyramid: list[dict[int, NDArray[np.float32]]],
+    bounds: tuple[float, float],
+    cfg: DenseConfig,
+    mask: Mask | None = None,
+) -> DepthMap:
     """The plane-sweep depth map of image ``iid`` over an image pyramid (``pyramid[k]``: the grey
     images halved ``k`` times): each coarser level, whose window spans twice the pixels, fills the
     pixels the finer ones left without a depth (weakly textured surfaces)."""
@@ -267,8 +293,10 @@ def depth_map(
             small = cv2.resize(mask.astype(np.uint8), grays[iid].shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
         dm = plane_sweep(rec, iid, srcs, grays, bounds, cfg, small, 0.5**level)
         if level:
-            dm = DepthMap(np.asarray(cv2.resize(dm.depth, (w, h), interpolation=cv2.INTER_NEAREST), np.float32),
-                          np.asarray(cv2.resize(dm.score, (w, h), interpolation=cv2.INTER_NEAREST), np.float32))  # fmt: skip
+            dm = DepthMap(
+                np.asarray(cv2.resize(dm.depth, (w, h), interpolation=cv2.INTER_NEAREST), np.float32),
+                np.asarray(cv2.resize(dm.score, (w, h), interpolation=cv2.INTER_NEAREST), np.float32),
+            )
             if mask is not None:
                 dm.depth[~mask] = 0.0
         if best is None:
@@ -286,9 +314,14 @@ def _camera_key(rec: Reconstruction, iid: int) -> tuple[int, int, float, float]:
 
 
 def sgbm_depths(
-    rec: Reconstruction, ids: list[int], sources: dict[int, list[int]], images: dict[int, NDArray[np.uint8]],
-    cfg: DenseConfig, masks: dict[int, Mask] | None, progress: bool,
-) -> tuple[dict[int, DepthMap], dict[int, str]]:  # fmt: skip
+    rec: Reconstruction,
+    ids: list[int],
+    sources: dict[int, list[int]],
+    images: dict[int, NDArray[np.uint8]],
+    cfg: DenseConfig,
+    masks: dict[int, Mask] | None,
+    progress: bool,
+) -> tuple[dict[int, DepthMap], dict[int, str]]:
     """Depth maps by rectified-pair SGBM along the poses (one camera for all images): per image,
     the median over its pairs with its sources; and why the images without one have none."""
     index = {iid: k for k, iid in enumerate(ids)}
@@ -334,9 +367,12 @@ def _normals(depth: NDArray[np.float32], rays: Array) -> Array:
 
 
 def fuse(
-    rec: Reconstruction, depths: dict[int, DepthMap], neighbours: dict[int, list[int]],
-    images: dict[int, NDArray[np.uint8]], cfg: DenseConfig,
-) -> tuple[DenseCloud, dict[int, float]]:  # fmt: skip
+    rec: Reconstruction,
+    depths: dict[int, DepthMap],
+    neighbours: dict[int, list[int]],
+    images: dict[int, NDArray[np.uint8]],
+    cfg: DenseConfig,
+) -> tuple[DenseCloud, dict[int, float]]:
     """The fused cloud and, per image, the fraction of its depths that ``min_views`` views agree with."""
     used = {iid: np.zeros(dm.depth.size, bool) for iid, dm in depths.items()}
     parts: list[tuple[Array, NDArray[np.uint8], Array, NDArray[np.float32], NDArray[np.uint8]]] = []
@@ -381,8 +417,15 @@ def fuse(
             used[j][flat[agree & fresh]] = True
         used[iid][sel[fresh]] = True
         normals = _normals(dm.depth, rays)[sel[fresh]] @ im.R
-        parts.append((total[fresh] / (count[fresh] + 1)[:, None], images[iid].reshape(-1, 3)[sel[fresh]], normals,
-                      dm.score.ravel()[sel[fresh]], np.minimum(count[fresh], 255).astype(np.uint8)))  # fmt: skip
+        parts.append(
+            (
+                total[fresh] / (count[fresh] + 1)[:, None],
+                images[iid].reshape(-1, 3)[sel[fresh]],
+                normals,
+                dm.score.ravel()[sel[fresh]],
+                np.minimum(count[fresh], 255).astype(np.uint8),
+            )
+        )
     if not parts:
         return DenseCloud(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)), agreement
     xyz, rgb, nrm, score, views = (np.concatenate(c) for c in zip(*parts, strict=True))
@@ -400,8 +443,13 @@ def estimate_dense_memory(rec: Reconstruction, cfg: DenseConfig) -> float:
     return (held + cfg.threads * per_map + fusion) / 1e9
 
 
-def dense_cloud(rec: Reconstruction, image_dir: Path, cfg: DenseConfig = DenseConfig(),
-                masks: dict[int, Mask] | None = None, progress: bool = True) -> DenseResult:  # fmt: skip
+def dense_cloud(
+    rec: Reconstruction,
+    image_dir: Path,
+    cfg: DenseConfig = DenseConfig(),
+    masks: dict[int, Mask] | None = None,
+    progress: bool = True,
+) -> DenseResult:
     """The fused multi-view stereo cloud of the undistorted model ``rec`` and its images in
     ``image_dir``; ``masks`` (by image id, at the images' size) restrict the depth maps."""
     t0 = time.perf_counter()
@@ -409,8 +457,10 @@ def dense_cloud(rec: Reconstruction, image_dir: Path, cfg: DenseConfig = DenseCo
         raise WildsplatError("dense stereo needs undistorted cameras: give it the exported model (sparse/0)")
     need = estimate_dense_memory(rec, cfg)
     if need > cfg.max_memory_gb:
-        raise WildsplatError(f"dense stereo of {len(rec.images)} images would need about {need:.1f} GB "
-                             f"(at most {cfg.max_memory_gb:g}): use fewer threads or smaller images")  # fmt: skip
+        raise WildsplatError(
+            f"dense stereo of {len(rec.images)} images would need about {need:.1f} GB "
+            f"(at most {cfg.max_memory_gb:g}): use fewer threads or smaller images"
+        )
     ids = sorted(rec.images, key=lambda i: rec.images[i].name)
     sources, dropped = source_views(rec, cfg)
     images = {i: read_image(image_dir / rec.images[i].name) for i in ids}
@@ -423,8 +473,9 @@ def dense_cloud(rec: Reconstruction, image_dir: Path, cfg: DenseConfig = DenseCo
             if unpaired:
                 log.info("dense: %d image(s) that no pair matched take the plane sweep", len(unpaired))
         else:
-            log.info("dense: the images have more than one camera, which rectified pairs need; "
-                     "the plane sweep makes every depth map")  # fmt: skip
+            log.info(
+                "dense: the images have more than one camera, which rectified pairs need; the plane sweep makes every depth map"
+            )
     todo = [i for i in ids if i not in depths and i not in dropped]
     if todo:
         grey = {i: np.asarray(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), np.float32) / np.float32(255) for i, im in images.items()}
@@ -449,8 +500,11 @@ def dense_cloud(rec: Reconstruction, image_dir: Path, cfg: DenseConfig = DenseCo
             dropped[iid] = "no pixel of its depth map matched (textureless, or no baseline)"
     depths = {i: dm for i, dm in depths.items() if i not in dropped}
     if dropped:
-        log.warning("dense: %d image(s) gave no depth map and are left out: %s", len(dropped),
-                    "; ".join(f"{rec.images[i].name} ({r})" for i, r in sorted(dropped.items())))  # fmt: skip
+        log.warning(
+            "dense: %d image(s) gave no depth map and are left out: %s",
+            len(dropped),
+            "; ".join(f"{rec.images[i].name} ({r})" for i, r in sorted(dropped.items())),
+        )
     if not depths:
         raise WildsplatError(f"dense stereo gave no depth map for any of the {len(ids)} images")
     t_fusion = time.perf_counter()
@@ -469,5 +523,6 @@ def dense_cloud(rec: Reconstruction, image_dir: Path, cfg: DenseConfig = DenseCo
             "agreement": round(agreement[i], 4),
         }
     counts = {"images": len(ids), "depth_maps": len(depths), "fused_points": len(fused), "dense_points": len(cloud)}
-    return DenseResult(cloud, counts, timings, {name[i]: r for i, r in dropped.items()}, per_image,
-                       {name[i]: dm for i, dm in depths.items()})  # fmt: skip
+    return DenseResult(
+        cloud, counts, timings, {name[i]: r for i, r in dropped.items()}, per_image, {name[i]: dm for i, dm in depths.items()}
+    )

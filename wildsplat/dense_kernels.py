@@ -11,8 +11,13 @@ from numpy.typing import NDArray
 
 
 @numba.njit(cache=True, nogil=True)
-def insert_ncc(sums: NDArray[np.float32], warped: NDArray[np.float32], mean_r: NDArray[np.float32],
-               var_r: NDArray[np.float32], best: NDArray[np.float32]) -> None:  # fmt: skip
+def insert_ncc(
+    sums: NDArray[np.float32],
+    warped: NDArray[np.float32],
+    mean_r: NDArray[np.float32],
+    var_r: NDArray[np.float32],
+    best: NDArray[np.float32],
+) -> None:
     """Each pixel's cross-correlation with one warped source (``sums``: the windows' mean of the
     source, of its square and of its product with the reference), inserted into the pixel's
     descending list of the best ``best.shape[0]`` sources' scores. (numba: the same in numpy
@@ -31,8 +36,15 @@ def insert_ncc(sums: NDArray[np.float32], warped: NDArray[np.float32], mean_r: N
 
 
 @numba.njit(cache=True, nogil=True)
-def keep_best_plane(best: NDArray[np.float32], d: int, s0: NDArray[np.float32], sm: NDArray[np.float32],
-                    sp: NDArray[np.float32], prev: NDArray[np.float32], idx: NDArray[np.int64]) -> None:  # fmt: skip
+def keep_best_plane(
+    best: NDArray[np.float32],
+    d: int,
+    s0: NDArray[np.float32],
+    sm: NDArray[np.float32],
+    sp: NDArray[np.float32],
+    prev: NDArray[np.float32],
+    idx: NDArray[np.int64],
+) -> None:
     """Fold plane ``d``'s score (the mean of ``best``) into each pixel's best plane ``idx``, its
     score ``s0`` and its neighbours' scores ``sm`` and ``sp``; ``prev`` holds plane ``d - 1``'s
     scores on entry and plane ``d``'s on return."""

@@ -12,8 +12,9 @@ class ResultKept(WildsplatError):
     folder keeps what was written, even in a folder the command created."""
 
 
-def check_range(option: str, value: float | None, low: float | None = None, high: float | None = None,
-                low_open: bool = False) -> None:  # fmt: skip
+def check_range(
+    option: str, value: float | None, low: float | None = None, high: float | None = None, low_open: bool = False
+) -> None:
     """Raise a one-line error naming ``option`` (as on the command line) when ``value`` is out of
     ``[low, high]`` (``(low, high]`` with ``low_open``); None passes (an unset option)."""
     if value is None:

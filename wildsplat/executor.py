@@ -78,8 +78,9 @@ class Executor:
 
         return ray.put(obj)  # type: ignore[return-value]
 
-    def map(self, fn: Callable[..., R], jobs: Sequence[tuple[Any, ...]], desc: str | None = None,
-            progress: bool = False) -> list[R]:  # fmt: skip
+    def map(
+        self, fn: Callable[..., R], jobs: Sequence[tuple[Any, ...]], desc: str | None = None, progress: bool = False
+    ) -> list[R]:
         if not self.distributed:
             return thread_map(lambda job: fn(*job), jobs, self.workers, desc, progress)
         return self._ray_map(fn, jobs, desc, progress)

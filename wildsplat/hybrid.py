@@ -103,8 +103,14 @@ class Icp:
 
     def as_dict(self) -> dict[str, float]:
         sim = self.transform
-        return {"fitness": round(self.fitness, 4), "overlap": round(self.overlap, 4), "rmse": self.rmse, "scale": sim.scale,
-                "rotation_deg": rotation_angle_deg(sim.R), "translation": float(np.linalg.norm(sim.t))}  # fmt: skip
+        return {
+            "fitness": round(self.fitness, 4),
+            "overlap": round(self.overlap, 4),
+            "rmse": self.rmse,
+            "scale": sim.scale,
+            "rotation_deg": rotation_angle_deg(sim.R),
+            "translation": float(np.linalg.norm(sim.t)),
+        }
 
 
 @dataclass
@@ -143,8 +149,9 @@ def icp(source: DenseCloud, target: DenseCloud, cfg: HybridConfig = HybridConfig
     src, dst = cloud(source), cloud(target)
     reg = o3d.pipelines.registration
     criteria = reg.ICPConvergenceCriteria(max_iteration=cfg.icp_iterations)
-    coarse = reg.registration_icp(src, dst, cfg.icp_coarse * size, np.eye(4),
-                                  reg.TransformationEstimationPointToPoint(with_scaling=True), criteria)  # fmt: skip
+    coarse = reg.registration_icp(
+        src, dst, cfg.icp_coarse * size, np.eye(4), reg.TransformationEstimationPointToPoint(with_scaling=True), criteria
+    )
     T = np.asarray(coarse.transformation)
     scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
     src.transform(T)
@@ -199,8 +206,9 @@ def _colmap_cuda() -> bool:
     return bool(getattr(pycolmap, "has_cuda", False))
 
 
-def _triangulations(rec: Reconstruction, image_dir: Path, cfg: HybridConfig,
-                    progress: bool) -> tuple[Triangulation, dict[str, dict[str, Any]]]:  # fmt: skip
+def _triangulations(
+    rec: Reconstruction, image_dir: Path, cfg: HybridConfig, progress: bool
+) -> tuple[Triangulation, dict[str, dict[str, Any]]]:
     """The triangulation the method builds on, and the counts of both triangulators (on the same
     matches) for the report."""
     timings: dict[str, float] = {}
@@ -225,8 +233,10 @@ def catastrophe(counts: dict[str, Any], cfg: HybridConfig) -> str | None:
     if counts["points"] < cfg.min_points:
         return f"only {counts['points']} points triangulated (at least {cfg.min_points} needed)"
     if counts["images_observing"] < cfg.min_view_fraction * counts["images"]:
-        return (f"only {counts['images_observing']} of {counts['images']} images observe a triangulated point "
-                f"(at least {cfg.min_view_fraction:.0%} needed)")  # fmt: skip
+        return (
+            f"only {counts['images_observing']} of {counts['images']} images observe a triangulated point "
+            f"(at least {cfg.min_view_fraction:.0%} needed)"
+        )
     return None
 
 
@@ -240,15 +250,22 @@ def disagreement(stereo: DenseResult, cfg: HybridConfig) -> str | None:
     """Why the stereo's views disagree too much to trust the poses, or None."""
     share = agreement(stereo)
     if share < cfg.min_agreement:
-        return (f"the stereo's views agree on {share:.1%} of their depths (at least {cfg.min_agreement:.0%} needed): "
-                "the poses disagree with each other")  # fmt: skip
+        return (
+            f"the stereo's views agree on {share:.1%} of their depths (at least {cfg.min_agreement:.0%} needed): "
+            "the poses disagree with each other"
+        )
     return None
 
 
 def hybrid_cloud(
-    rec: Reconstruction, image_dir: Path, pointmap: DenseCloud | None, cfg: HybridConfig = HybridConfig(),
-    dense: DenseConfig | None = None, masks: dict[int, Mask] | None = None, progress: bool = True,
-) -> HybridResult:  # fmt: skip
+    rec: Reconstruction,
+    image_dir: Path,
+    pointmap: DenseCloud | None,
+    cfg: HybridConfig = HybridConfig(),
+    dense: DenseConfig | None = None,
+    masks: dict[int, Mask] | None = None,
+    progress: bool = True,
+) -> HybridResult:
     """Triangulation and stereo along ``rec``'s (undistorted) poses, merged with ``pointmap`` (the
     pointmap cloud in ``rec``'s frame, or None); ``dense`` configures the stereo. Raises when too
     few points triangulate and no pointmap cloud is there to fall back to."""
@@ -281,8 +298,13 @@ def hybrid_cloud(
         t0 = time.perf_counter()
         match = icp(pointmap, target, cfg)
         timings["icp"] = time.perf_counter() - t0
-        log.info("hybrid: ICP of the pointmap cloud, fitness %.3f, overlap %.3f, RMSE %.4g, scale %.4f", match.fitness,
-                 match.overlap, match.rmse, match.transform.scale)  # fmt: skip
+        log.info(
+            "hybrid: ICP of the pointmap cloud, fitness %.3f, overlap %.3f, RMSE %.4g, scale %.4f",
+            match.fitness,
+            match.overlap,
+            match.rmse,
+            match.transform.scale,
+        )
         if match.overlap >= cfg.min_overlap:
             counts["aligned"] = round(match.fitness * len(pointmap))
             t0 = time.perf_counter()
@@ -291,8 +313,12 @@ def hybrid_cloud(
         elif stereo is not None and (why := disagreement(stereo, cfg)) is not None:
             why += f", and the pointmap cloud covers only {match.overlap:.0%} of the stereo cloud"
         else:
-            log.warning("hybrid: the pointmap cloud does not cover the stereo cloud (%.0f%% of it after the ICP, %.0f%% "
-                        "needed): left out", 100 * match.overlap, 100 * cfg.min_overlap)  # fmt: skip
+            log.warning(
+                "hybrid: the pointmap cloud does not cover the stereo cloud (%.0f%% of it after the ICP, %.0f%% "
+                "needed): left out",
+                100 * match.overlap,
+                100 * cfg.min_overlap,
+            )
     if why is not None:
         assert pointmap is not None
         log.warning("hybrid: %s; the cloud is the pointmap cloud alone", why)

@@ -188,9 +188,14 @@ def to_rgb(img: PILImage.Image) -> PILImage.Image:
 
 
 def _working_image(
-    img: PILImage.Image, f_exif: float | None, source: str, name: str, cfg: IngestConfig, out: Path,
+    img: PILImage.Image,
+    f_exif: float | None,
+    source: str,
+    name: str,
+    cfg: IngestConfig,
+    out: Path,
     original_size: tuple[int, int] | None = None,
-) -> IngestedImage:  # fmt: skip
+) -> IngestedImage:
     """``original_size``: the size before a reduced decode (JPEG draft), when there was one."""
     ow, oh = original_size or img.size
     rgb = to_rgb(img)
@@ -336,8 +341,14 @@ def ingest_video(path: Path, out: Path, cfg: IngestConfig, progress: bool = True
         item = _working_image(PILImage.fromarray(rgb), None, f"{path.resolve()}@{time:.3f}s", name, cfg, out)
         item.sharpness = score
         result.images.append(item)
-    log.info("video: %d frames decoded, %d windows of 1/%g s, kept %d sharp frames (%d blurry dropped)", decoded, len(best),
-             cfg.fps, len(result.images), len(result.skipped))  # fmt: skip
+    log.info(
+        "video: %d frames decoded, %d windows of 1/%g s, kept %d sharp frames (%d blurry dropped)",
+        decoded,
+        len(best),
+        cfg.fps,
+        len(result.images),
+        len(result.skipped),
+    )
     return result
 
 

@@ -85,8 +85,9 @@ def cores(threads: int) -> int:
     return threads if threads > 0 else (os.cpu_count() or 1)
 
 
-def thread_map(fn: Callable[[T], R], items: Sequence[T], threads: int, desc: str | None = None,
-               progress: bool = False) -> list[R]:  # fmt: skip
+def thread_map(
+    fn: Callable[[T], R], items: Sequence[T], threads: int, desc: str | None = None, progress: bool = False
+) -> list[R]:
     """``[fn(x) for x in items]`` over ``threads`` threads, in order, with a progress bar when
     ``desc`` is given. On an interrupt the queued items never start (a plain executor would run
     them all before the interrupt could end the command). With more than one thread, BLAS runs

@@ -117,8 +117,9 @@ def convergence(rec: Reconstruction, cfg: AutoMaskConfig = AutoMaskConfig()) -> 
         return c, "the cameras look away from where their axes meet (a room or a panorama)"
     off_axis = np.degrees(np.arctan2(np.linalg.norm(to_c - depth[:, None] * axes, axis=1), depth))
     if np.median(off_axis) > cfg.max_off_axis_deg:
-        return c, (f"their axes pass {np.median(off_axis):.0f} degrees from the point nearest to all "
-                   f"(over {cfg.max_off_axis_deg:g})")  # fmt: skip
+        return c, (
+            f"their axes pass {np.median(off_axis):.0f} degrees from the point nearest to all (over {cfg.max_off_axis_deg:g})"
+        )
     dirs = -to_c / np.linalg.norm(to_c, axis=1, keepdims=True)
     mean = dirs.mean(0) / max(np.linalg.norm(dirs.mean(0)), 1e-12)
     spread = np.degrees(np.median(np.arccos(np.clip(dirs @ mean, -1, 1))))
@@ -126,8 +127,10 @@ def convergence(rec: Reconstruction, cfg: AutoMaskConfig = AutoMaskConfig()) -> 
         return c, f"they see it from directions only {spread:.0f} degrees apart (under {cfg.min_spread_deg:g})"
     seen = _seen_depths(rec)
     if seen is not None and np.median(depth) > cfg.max_depth_ratio * seen:
-        return c, (f"their axes meet {np.median(depth) / seen:.1f} times farther than the points they see "
-                   "(parallel views of a facade or a street)")  # fmt: skip
+        return c, (
+            f"their axes meet {np.median(depth) / seen:.1f} times farther than the points they see "
+            "(parallel views of a facade or a street)"
+        )
     return c, None
 
 

@@ -84,8 +84,11 @@ class RunConfig:
     def plan(self, masks: bool, reference: bool) -> str:
         """The stages this configuration runs, in one line (``run`` says it before it starts)."""
         steps = ["ingest", *(["masks"] if masks else []), f"cameras ({self.cameras.method})"]
-        steps += [("hybrid (triangulation, stereo, ICP)" if s == "dense" and self.hybrid else s)
-                  for s in ("export", "dense", "clean") if self.runs(s)]  # fmt: skip
+        steps += [
+            ("hybrid (triangulation, stereo, ICP)" if s == "dense" and self.hybrid else s)
+            for s in ("export", "dense", "clean")
+            if self.runs(s)
+        ]
         if self.runs("train"):
             t = self.train
             steps.append(f"train ({t.model}, {t.iterations} iterations" + (f" at {t.resolution} px)" if t.resolution else ")"))
@@ -111,9 +114,11 @@ def stage_ingest(run: RunFolder, input_path: Path, cfg: IngestConfig, progress: 
         timings={"ingest": time.perf_counter() - t0},
         parameters={"ingest": cfg},
         ingest={"skipped": result.skipped, "duplicates": result.duplicates, "focal_prior_px": result.focal_prior()},
-        counts={"images_given": len(result.images) + len(result.skipped) + len(result.duplicates),
-                "images_used": len(result.images)},
-    )  # fmt: skip
+        counts={
+            "images_given": len(result.images) + len(result.skipped) + len(result.duplicates),
+            "images_used": len(result.images),
+        },
+    )
     return result
 
 
@@ -141,25 +146,35 @@ def stage_cameras(
             rec.dense = read_cloud(dense_path)
         return rec
     sizes = {i.size for i in ingested.images}
-    prior = Prior(ingested.focal_priors(), Path(ingested.source).suffix.lower() in VIDEO_SUFFIXES,
-                  next(iter(sizes)) if len(sizes) == 1 else None, run.input_masks if run.input_masks.is_dir() else None,
-                  run.input_features if any(i.feature_size for i in ingested.images) else None)  # fmt: skip
+    prior = Prior(
+        ingested.focal_priors(),
+        Path(ingested.source).suffix.lower() in VIDEO_SUFFIXES,
+        next(iter(sizes)) if len(sizes) == 1 else None,
+        run.input_masks if run.input_masks.is_dir() else None,
+        run.input_features if any(i.feature_size for i in ingested.images) else None,
+    )
     turning = turntable is not None and prior.masks is None
     choice = solve_checked(cfg.method, run.input, names, cfg, prior, progress, stop_on_two_motions=turning)
     if turning and choice.check is not None and choice.check.two_motions and choice.photos is not None:
         assert turntable is not None
         figures = choice.check.figures
-        why = (f"{100 * figures.get('second_motion_pairs_fraction', 0.0):.1f}% of {figures.get('pairs_checked', 0)} photo "
-               f"pairs of the {choice.trial.label} model hold a second rigid motion")  # fmt: skip
-        log.warning("cameras: a turntable, it seems (%s): the object is masked by its motion and the cameras solved "
-                    "again inside the masks", why)  # fmt: skip
+        why = (
+            f"{100 * figures.get('second_motion_pairs_fraction', 0.0):.1f}% of {figures.get('pairs_checked', 0)} photo "
+            f"pairs of the {choice.trial.label} model hold a second rigid motion"
+        )
+        log.warning(
+            "cameras: a turntable, it seems (%s): the object is masked by its motion and the cameras solved "
+            "again inside the masks",
+            why,
+        )
         t0 = time.perf_counter()
         moving = motion_masks(choice.photos, [i.size for i in ingested.images], turntable)
         with run.writing(run.input_masks), atomic_dir(run.input_masks) as tmp:
             write_masks(moving, tmp)
         run.mark_done("masks", {"auto": "turntable", "config": turntable}, after=["ingest"])
-        run.update_summary(masks={"source": "auto: turntable (the object's motion)", "why": why},
-                           timings={"masks": time.perf_counter() - t0})  # fmt: skip
+        run.update_summary(
+            masks={"source": "auto: turntable (the object's motion)", "why": why}, timings={"masks": time.perf_counter() - t0}
+        )
         params, after = inputs()
         prior = replace(prior, masks=run.input_masks)
         choice = solve_checked(cfg.method, run.input, names, replace(cfg, mask_features="always"), prior, progress)
@@ -177,13 +192,22 @@ def stage_cameras(
         "parameters": {"cameras": cfg},
         "unregistered": result.unregistered,
         "unregistered_why": result.unregistered_why,
-        "cameras": {**result.details, "method": choice.method, "why": choice.why,
-                    "check": None if choice.check is None else choice.check.as_dict(),
-                    "unconfirmed_images": choice.unconfirmed, "tried": [t.as_dict() for t in choice.trials]},
-        "counts": {"images_registered": len(rec.images), "sparse_points": len(rec.points3D),
-                   "mean_track_length": rec.mean_track_length(), **({"dense_points": len(rec.dense)} if rec.dense else {})},
+        "cameras": {
+            **result.details,
+            "method": choice.method,
+            "why": choice.why,
+            "check": None if choice.check is None else choice.check.as_dict(),
+            "unconfirmed_images": choice.unconfirmed,
+            "tried": [t.as_dict() for t in choice.trials],
+        },
+        "counts": {
+            "images_registered": len(rec.images),
+            "sparse_points": len(rec.points3D),
+            "mean_track_length": rec.mean_track_length(),
+            **({"dense_points": len(rec.dense)} if rec.dense else {}),
+        },
         "metrics": {"reprojection": reprojection_stats(errors)},
-    }  # fmt: skip
+    }
     run.update_summary(**summary)
     log.info("cameras: %s (%s)", choice.method, choice.why)
     if not passed and cfg.method == "auto":
@@ -198,13 +222,17 @@ def stage_cameras(
     if passed and choice.check is not None and unconfirmed:
         what = "could not judge" if not choice.check.judged else "is not conclusive about"
         listed = ", ".join(unconfirmed[:5]) + (" ..." if len(unconfirmed) > 5 else "")
-        hints.append(f"the pose check {what} the {choice.method} model ({choice.check.reason}), and no other method's "
-                     f"model agrees with {len(unconfirmed)} of its {len(rec.images)} images ({listed}): their cameras "
-                     "are unconfirmed; more photos, each overlapping its neighbours, let the check judge them")  # fmt: skip
+        hints.append(
+            f"the pose check {what} the {choice.method} model ({choice.check.reason}), and no other method's "
+            f"model agrees with {len(unconfirmed)} of its {len(rec.images)} images ({listed}): their cameras "
+            "are unconfirmed; more photos, each overlapping its neighbours, let the check judge them"
+        )
     elif not passed:
         assert choice.check is not None
-        hints.append(f"the {choice.method} model failed the pose check ({choice.check.reason}): "
-                     f"try --method auto or {ALTERNATIVES[choice.method]}")  # fmt: skip
+        hints.append(
+            f"the {choice.method} model failed the pose check ({choice.check.reason}): "
+            f"try --method auto or {ALTERNATIVES[choice.method]}"
+        )
     for hint in hints:
         log.warning("%s", hint)
     run.update_summary(hints=hints)
@@ -215,8 +243,10 @@ def stage_cameras(
 def _unregistered_lines(result: SolverResult, most: int = 10) -> str:
     """The unregistered images with the solver's reason for each, where it has one (``most`` of them;
     summary.json has all)."""
-    lines = [f"{name} ({result.unregistered_why[name]})" if name in result.unregistered_why else name
-             for name in result.unregistered[:most]]  # fmt: skip
+    lines = [
+        f"{name} ({result.unregistered_why[name]})" if name in result.unregistered_why else name
+        for name in result.unregistered[:most]
+    ]
     more = len(result.unregistered) - most
     return "; ".join(lines) + (f"; and {more} more (summary.json: unregistered_why)" if more > 0 else "")
 
@@ -230,8 +260,13 @@ def _cameras_params(cfg: CamerasConfig) -> dict[str, Any]:
         return {"method": "auto", "config": cfg}
     if cfg.method == "given":
         assert cfg.poses is not None
-        return {"method": "given", "poses": str(cfg.poses.resolve()), "files": _fingerprint(find_model(cfg.poses) or cfg.poses),
-                "config": cfg.triangulate, "check": check}  # fmt: skip
+        return {
+            "method": "given",
+            "poses": str(cfg.poses.resolve()),
+            "files": _fingerprint(find_model(cfg.poses) or cfg.poses),
+            "config": cfg.triangulate,
+            "check": check,
+        }
     settings = {"own": cfg.own, "global": cfg.own, "colmap": cfg.colmap, "colmap-global": cfg.colmap, "pointmap": cfg.pointmap}
     return {"method": cfg.method, "config": settings[cfg.method], "check": check, "mask_features": cfg.mask_features}
 
@@ -251,8 +286,10 @@ def _registration_hints(registered: int, used: int, method: str) -> list[str]:
     if registered >= 0.8 * used:
         return []
     others = ALTERNATIVES[method] + ("" if method == "pointmap" else ", or --method pointmap for few or sparse views")
-    return [f"only {registered} of {used} images registered ({100 * registered / used:.0f}%): try {others}; "
-            f"photos that overlap more (each part of the object in 3 or more) help every method"]  # fmt: skip
+    return [
+        f"only {registered} of {used} images registered ({100 * registered / used:.0f}%): try {others}; "
+        f"photos that overlap more (each part of the object in 3 or more) help every method"
+    ]
 
 
 def _larger_features(ingested: IngestResult, masked: bool, details: dict[str, Any]) -> str | None:
@@ -388,8 +425,11 @@ def _forget_hybrid(run: RunFolder, ideal: Reconstruction) -> None:
     """After a hybrid run in the same folder: its section, and the sparse count and reprojection
     of its points, give way to the export's."""
     if run.summary().get("hybrid"):
-        run.update_summary(hybrid=None, counts={"sparse_points": len(ideal.points3D)},
-                           metrics={"reprojection": reprojection_stats(ideal.reprojection_errors())})  # fmt: skip
+        run.update_summary(
+            hybrid=None,
+            counts={"sparse_points": len(ideal.points3D)},
+            metrics={"reprojection": reprojection_stats(ideal.reprojection_errors())},
+        )
 
 
 def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progress: bool = True) -> DenseCloud | None:
@@ -415,8 +455,10 @@ def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progres
             result = dense_cloud(ideal, run.images, cfg, masks, progress)
             least = max(cfg.min_points, len(ideal.points3D))
             if len(result.cloud) < least:
-                raise WildsplatError(f"multi-view stereo fused {len(result.cloud)} points, fewer than the {least} "
-                                     "the splats need (and than the sparse points)")  # fmt: skip
+                raise WildsplatError(
+                    f"multi-view stereo fused {len(result.cloud)} points, fewer than the {least} "
+                    "the splats need (and than the sparse points)"
+                )
         except WildsplatError as exc:
             log.warning("dense: %s; the splats start from the sparse points", exc)
             with run.writing(run.dense, run.ply, run.sparse / "points3D.ply"):
@@ -430,10 +472,17 @@ def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progres
         timings = {f"dense.{k}": v for k, v in result.timings.items()}
     write_dense(run, cloud, result)
     run.mark_done("dense", params, after)
-    run.update_summary(timings=timings, dense={
-        "counts": counts, "dropped_images": dropped, "failed": None, "images": {} if result is None else result.images,
-        "source": "the method's cloud" if ideal.dense is not None else f"multi-view stereo ({cfg.method})"},
-        counts={"dense_points": len(cloud)})  # fmt: skip
+    run.update_summary(
+        timings=timings,
+        dense={
+            "counts": counts,
+            "dropped_images": dropped,
+            "failed": None,
+            "images": {} if result is None else result.images,
+            "source": "the method's cloud" if ideal.dense is not None else f"multi-view stereo ({cfg.method})",
+        },
+        counts={"dense_points": len(cloud)},
+    )
     _forget_hybrid(run, ideal)
     log.info("dense: %d points", len(cloud))
     return cloud
@@ -445,24 +494,34 @@ def _pointmap_cloud(run: RunFolder, ideal: Reconstruction, cfg: PointmapConfig, 
     names = sorted(im.name for im in ideal.images.values())
     focals = {float(np.mean(c.focal)) for c in ideal.cameras.values()}
     try:
-        result = run_pointmaps([read_image(run.images / n) for n in names], names,
-                               replace(cfg, focal=focals.pop() if len(focals) == 1 else None), None, progress)  # fmt: skip
+        result = run_pointmaps(
+            [read_image(run.images / n) for n in names],
+            names,
+            replace(cfg, focal=focals.pop() if len(focals) == 1 else None),
+            None,
+            progress,
+        )
         return into_frame(result.reconstruction, ideal)
     except WildsplatError as exc:
         log.warning("hybrid: no pointmap cloud to merge (%s)", exc)
         return None
 
 
-def stage_hybrid(run: RunFolder, ideal: Reconstruction, cfg: HybridConfig, dense: DenseConfig, pointmap: PointmapConfig,
-                 progress: bool = True) -> Reconstruction:  # fmt: skip
+def stage_hybrid(
+    run: RunFolder, ideal: Reconstruction, cfg: HybridConfig, dense: DenseConfig, pointmap: PointmapConfig, progress: bool = True
+) -> Reconstruction:
     """The hybrid method as the dense stage (``hybrid.hybrid_cloud``): the exported cameras with the
     points triangulated at them in ``dense/sparse/`` (``sparse/0`` stays the export's, which a
     later run without the hybrid reuses), the stereo's depth maps in ``dense/depth/``, the merged
     cloud (or, when it breaks, the pointmap cloud alone) in ``dense/points.ply`` and as the
     splats' start. The pointmap cloud is the camera method's own, or the pointmap pipeline's run
     on the exported images. Returns the exported model with the points and the merged cloud."""
-    params = {"hybrid": cfg, "dense": dense, "method_cloud": ideal.dense is not None,
-              "pointmap": None if ideal.dense is not None else pointmap}  # fmt: skip
+    params = {
+        "hybrid": cfg,
+        "dense": dense,
+        "method_cloud": ideal.dense is not None,
+        "pointmap": None if ideal.dense is not None else pointmap,
+    }
     after = ["export", *(["masks"] if run.masks.is_dir() else [])]
     if run.is_done("dense", params, [run.dense_ply, run.ply, run.dense / "sparse"], after):
         log.info("hybrid: reusing the finished stage")
@@ -481,16 +540,30 @@ def stage_hybrid(run: RunFolder, ideal: Reconstruction, cfg: HybridConfig, dense
     source = "the pointmap cloud alone (the hybrid fell back)" if result.fallback else "hybrid: stereo + pointmap cloud"
     run.update_summary(
         timings={"hybrid": time.perf_counter() - t0, **{f"hybrid.{k}": v for k, v in result.timings.items()}},
-        hybrid={"counts": result.counts, "fallback": result.fallback, "icp": None if result.icp is None else result.icp.as_dict(),
-                "triangulations": result.triangulations, "stereo_agreement": None if stereo is None else agreement(stereo),
-                "min_agreement": cfg.min_agreement},
-        dense={"counts": result.counts, "failed": None, "dropped_images": {} if stereo is None else stereo.dropped,
-               "images": {} if stereo is None else stereo.images, "source": source},
+        hybrid={
+            "counts": result.counts,
+            "fallback": result.fallback,
+            "icp": None if result.icp is None else result.icp.as_dict(),
+            "triangulations": result.triangulations,
+            "stereo_agreement": None if stereo is None else agreement(stereo),
+            "min_agreement": cfg.min_agreement,
+        },
+        dense={
+            "counts": result.counts,
+            "failed": None,
+            "dropped_images": {} if stereo is None else stereo.dropped,
+            "images": {} if stereo is None else stereo.images,
+            "source": source,
+        },
         counts={"dense_points": len(rec.dense), "sparse_points": len(rec.points3D), "mean_track_length": rec.mean_track_length()},
         metrics={"reprojection": reprojection_stats(rec.reprojection_errors())},
-    )  # fmt: skip
-    log.info("hybrid: %d points triangulated, %d in the merged cloud%s", len(rec.points3D), len(rec.dense),
-             f" (fell back: {result.fallback})" if result.fallback else "")  # fmt: skip
+    )
+    log.info(
+        "hybrid: %d points triangulated, %d in the merged cloud%s",
+        len(rec.points3D),
+        len(rec.dense),
+        f" (fell back: {result.fallback})" if result.fallback else "",
+    )
     return rec
 
 
@@ -517,8 +590,12 @@ def _auto_masks(
     with run.writing(run.masks_auto), atomic_dir(run.masks_auto) as tmp:
         write_masks({rec.images[iid].name: m for iid, m in result.masks.items()}, tmp)
     log.info("clean: auto masks of %d images in masks_auto/ (%d object points)", len(result.masks), result.object_points)
-    return result.masks, {"skipped": None, "object_points": result.object_points, "plane": result.plane is not None,
-                          "timings": result.timings}  # fmt: skip
+    return result.masks, {
+        "skipped": None,
+        "object_points": result.object_points,
+        "plane": result.plane is not None,
+        "timings": result.timings,
+    }
 
 
 def stage_clean(
@@ -569,16 +646,24 @@ def stage_clean(
     return result
 
 
-def stage_train(run: RunFolder, cfg: TrainConfig, after: str | None = None, progress: bool = True, resume: bool = False,
-                mesh: MeshConfig | None = None) -> TrainResult | None:  # fmt: skip
+def stage_train(
+    run: RunFolder,
+    cfg: TrainConfig,
+    after: str | None = None,
+    progress: bool = True,
+    resume: bool = False,
+    mesh: MeshConfig | None = None,
+) -> TrainResult | None:
     """Splats in ``splats/`` (``splat.train.train``); None when the stage is reused (the cloud
     stage ``after`` and the settings unchanged; ``after`` defaults to the run's last cloud stage).
     An interrupted training with the same inputs and settings continues from its checkpoint, as
     does ``resume`` (with the checkpoint's own settings)."""
     from wildsplat.splat.train import train  # PyTorch and numba load only for training
 
-    inputs = [after or next((s for s in ("clean", "dense", "export") if run.finished(s)), "export"),
-              *(["masks"] if run.masks.is_dir() else [])]  # fmt: skip
+    inputs = [
+        after or next((s for s in ("clean", "dense", "export") if run.finished(s)), "export"),
+        *(["masks"] if run.masks.is_dir() else []),
+    ]
 
     def key(c: TrainConfig) -> dict[str, Any]:  # threads and device do not change the result
         return {"config": replace(c, threads=-1, device="auto"), "masks": run.masks.is_dir(), "mesh": mesh}
@@ -592,8 +677,9 @@ def stage_train(run: RunFolder, cfg: TrainConfig, after: str | None = None, prog
         run.mark_done("train.started", key(cfg), inputs)
     result = train(run.root, cfg, resume=resume, progress=progress, mesh=mesh)
     run.mark_done("train", key(result.config or cfg), inputs)
-    run.update_summary(train=result.metrics, timings={f"train.{k}": v for k, v in result.timings.items()},
-                       parameters={"train": result.config})  # fmt: skip
+    run.update_summary(
+        train=result.metrics, timings={f"train.{k}": v for k, v in result.timings.items()}, parameters={"train": result.config}
+    )
     return result
 
 

@@ -134,8 +134,14 @@ class PoseCheck:
     (``PoseCheckConfig.conclusive_pairs_per_image``)."""
 
     def as_dict(self) -> dict[str, Any]:
-        return {"passed": self.passed, "judged": self.judged, "conclusive": self.passed and self.conclusive,
-                "reason": self.reason, **self.figures, "contradicted_images": self.contradicted}  # fmt: skip
+        return {
+            "passed": self.passed,
+            "judged": self.judged,
+            "conclusive": self.passed and self.conclusive,
+            "reason": self.reason,
+            **self.figures,
+            "contradicted_images": self.contradicted,
+        }
 
 
 CHECK_FEATURES = FeatureConfig(kind="sift")
@@ -152,8 +158,14 @@ def check_pairs(n: int, cfg: PoseCheckConfig) -> list[tuple[int, int]]:
     return pairs
 
 
-def match_photos(image_dir: Path, names: list[str], cfg: PoseCheckConfig = PoseCheckConfig(), progress: bool = True,
-                 mask_dir: Path | None = None, executor: Executor | None = None) -> PairMatches:  # fmt: skip
+def match_photos(
+    image_dir: Path,
+    names: list[str],
+    cfg: PoseCheckConfig = PoseCheckConfig(),
+    progress: bool = True,
+    mask_dir: Path | None = None,
+    executor: Executor | None = None,
+) -> PairMatches:
     """SIFT features (inside the masks of ``mask_dir``, when given) and ratio-test matches of
     ``names`` (``check_pairs``), on ``executor`` (None: ``cfg.threads`` here)."""
     executor = executor or Executor(workers=cores(cfg.threads))
@@ -162,9 +174,15 @@ def match_photos(image_dir: Path, names: list[str], cfg: PoseCheckConfig = PoseC
     return PairMatches(names, features, match_pairs(features, pairs, CHECK_MATCHING, progress=progress, executor=executor))
 
 
-def photos_of_solver(names: list[str], features: list[Features], matched: list[tuple[int, int]],
-                     matches: dict[tuple[int, int], NDArray[np.int64]], feature_cfg: FeatureConfig, match_cfg: MatchConfig,
-                     cfg: PoseCheckConfig = PoseCheckConfig()) -> PairMatches | None:  # fmt: skip
+def photos_of_solver(
+    names: list[str],
+    features: list[Features],
+    matched: list[tuple[int, int]],
+    matches: dict[tuple[int, int], NDArray[np.int64]],
+    feature_cfg: FeatureConfig,
+    match_cfg: MatchConfig,
+    cfg: PoseCheckConfig = PoseCheckConfig(),
+) -> PairMatches | None:
     """What ``match_photos`` would make, taken from a solver that extracted ``features`` of the
     same images (the same masks) and matched the pairs ``matched`` into ``matches``, when it did so
     with the check's settings and matched every pair the check needs; None otherwise. Our SfM on
@@ -177,8 +195,9 @@ def photos_of_solver(names: list[str], features: list[Features], matched: list[t
     return PairMatches(names, features, {p: matches[p] for p in wanted if p in matches})
 
 
-def _pair_rays(rec: Reconstruction, by_name: dict[str, Image], photos: PairMatches, p: tuple[int, int],
-               cfg: PoseCheckConfig) -> tuple[Array, Array, float, Array, Array]:  # fmt: skip
+def _pair_rays(
+    rec: Reconstruction, by_name: dict[str, Image], photos: PairMatches, p: tuple[int, int], cfg: PoseCheckConfig
+) -> tuple[Array, Array, float, Array, Array]:
     """The matches of pair ``p`` as rays of the model's cameras (``by_name``: its images by name),
     the epipolar threshold in ray units, and the model's relative pose (R, t) from the first image
     to the second."""
@@ -203,8 +222,9 @@ def _explained(R: Array, t: Array, r1: Array, r2: Array, threshold: float) -> ND
     return np.abs(sampson_distances(R, t, r1, r2)) <= threshold
 
 
-def _explained_count(rec: Reconstruction, by_name: dict[str, Image], photos: PairMatches, p: tuple[int, int],
-                     cfg: PoseCheckConfig) -> int:  # fmt: skip
+def _explained_count(
+    rec: Reconstruction, by_name: dict[str, Image], photos: PairMatches, p: tuple[int, int], cfg: PoseCheckConfig
+) -> int:
     r1, r2, threshold, R, t = _pair_rays(rec, by_name, photos, p, cfg)
     return int(_explained(R, t, r1, r2, threshold).sum())
 
@@ -226,8 +246,7 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
         left = np.abs(sampson_distances(R, t, r1, r2)) > threshold
         enough = max(cfg.second_motion_inliers, cfg.second_motion_share * inl.sum())
         second = relative_pose(r1[left], r2[left], threshold) if left.sum() >= enough else None
-        two = (second is not None and second[2].sum() >= enough
-               and rotation_angle_deg(second[0] @ R.T) > cfg.second_motion_deg)  # fmt: skip
+        two = second is not None and second[2].sum() >= enough and rotation_angle_deg(second[0] @ R.T) > cfg.second_motion_deg
         turn = rotation_angle_deg(R @ R_model.T)
         if np.linalg.norm(t_model) < 1e-12:  # the model says pure rotation: only the rotation can be compared
             return float(turn <= 2.0), turn, two
@@ -237,17 +256,27 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
     results = thread_map(one, todo, cores(cfg.threads))
     checked = [(p, r) for p, r in zip(todo, results, strict=True) if r is not None]
     two_motions = float(np.mean([r[2] for _, r in checked])) if checked else 0.0
-    figures: dict[str, Any] = {"pairs_matched": len(todo), "pairs_checked": len(checked),
-                               "second_motion_pairs_fraction": round(two_motions, 4)}  # fmt: skip
+    figures: dict[str, Any] = {
+        "pairs_matched": len(todo),
+        "pairs_checked": len(checked),
+        "second_motion_pairs_fraction": round(two_motions, 4),
+    }
     if two_motions > cfg.max_second_motion_pairs:
-        reason = (f"{100 * two_motions:.1f}% of {len(checked)} image pairs hold a second rigid motion (at most "
-                  f"{100 * cfg.max_second_motion_pairs:.0f}% may), such as a turntable's object and its background, that "
-                  "no single set of poses explains; give object masks (--masks DIR, or --masks auto to mask the object by its "
-                  "motion) so that only the object is matched")  # fmt: skip
+        reason = (
+            f"{100 * two_motions:.1f}% of {len(checked)} image pairs hold a second rigid motion (at most "
+            f"{100 * cfg.max_second_motion_pairs:.0f}% may), such as a turntable's object and its background, that "
+            "no single set of poses explains; give object masks (--masks DIR, or --masks auto to mask the object by its "
+            "motion) so that only the object is matched"
+        )
         return PoseCheck(False, reason, figures, two_motions=True)
     if len(checked) < cfg.min_pairs:
-        return PoseCheck(False, f"only {len(checked)} image pairs have {cfg.min_inliers} essential-matrix inliers to check "
-                                f"the poses with (at least {cfg.min_pairs} needed)", figures, judged=False)  # fmt: skip
+        return PoseCheck(
+            False,
+            f"only {len(checked)} image pairs have {cfg.min_inliers} essential-matrix inliers to check "
+            f"the poses with (at least {cfg.min_pairs} needed)",
+            figures,
+            judged=False,
+        )
     explained = np.array([r[0] for _, r in checked])
     rotation = np.array([r[1] for _, r in checked])
     bad = explained < cfg.min_explained
@@ -259,24 +288,35 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
     wrong = set(contradicted)
     among_rest = np.array([not ({photos.names[k] for k in p} & wrong) for p, _ in checked])
     rest_bad = float(bad[among_rest].mean()) if among_rest.any() else 1.0
-    figures.update({
-        "explained_median": round(float(np.median(explained)), 4),
-        "disagreeing_fraction": round(float(bad.mean()), 4),
-        "disagreeing_fraction_uncontradicted": round(rest_bad, 4),
-        "rotation_difference_deg_median": round(float(np.median(rotation)), 3),
-        "images_checked": len(votes),
-        "images_unchecked": len(by_name) - len(votes),
-        "images_contradicted": len(contradicted),
-    })  # fmt: skip
+    figures.update(
+        {
+            "explained_median": round(float(np.median(explained)), 4),
+            "disagreeing_fraction": round(float(bad.mean()), 4),
+            "disagreeing_fraction_uncontradicted": round(rest_bad, 4),
+            "rotation_difference_deg_median": round(float(np.median(rotation)), 3),
+            "images_checked": len(votes),
+            "images_unchecked": len(by_name) - len(votes),
+            "images_contradicted": len(contradicted),
+        }
+    )
     listed = f"{', '.join(contradicted[:5])}{' ...' if len(contradicted) > 5 else ''}"
     if len(contradicted) > cfg.max_contradicted * len(votes):
-        return PoseCheck(False, f"{len(contradicted)} of {len(votes)} images are contradicted by most of their pairs: "
-                                f"{listed}", figures, contradicted)  # fmt: skip
+        return PoseCheck(
+            False,
+            f"{len(contradicted)} of {len(votes)} images are contradicted by most of their pairs: {listed}",
+            figures,
+            contradicted,
+        )
     if rest_bad > cfg.max_disagreeing:
-        return PoseCheck(False, f"{100 * bad.mean():.1f}% of {len(checked)} image pairs disagree with the poses "
-                                f"({100 * rest_bad:.1f}% of those between uncontradicted images; the poses explain less "
-                                f"than {100 * cfg.min_explained:.0f}% of their two-view inliers; at most "
-                                f"{100 * cfg.max_disagreeing:.0f}% may)", figures, contradicted)  # fmt: skip
+        return PoseCheck(
+            False,
+            f"{100 * bad.mean():.1f}% of {len(checked)} image pairs disagree with the poses "
+            f"({100 * rest_bad:.1f}% of those between uncontradicted images; the poses explain less "
+            f"than {100 * cfg.min_explained:.0f}% of their two-view inliers; at most "
+            f"{100 * cfg.max_disagreeing:.0f}% may)",
+            figures,
+            contradicted,
+        )
     reason = f"{100 * (1 - rest_bad):.1f}% of {int(among_rest.sum())} image pairs agree with the poses"
     if contradicted:
         reason += f", once the {len(contradicted)} image(s) that most of their pairs contradict are left out: {listed}"
@@ -296,16 +336,27 @@ def both_checks(whole: PoseCheck, inside: PoseCheck) -> PoseCheck:
     capture hold more pairs: 37 of the demo's 16 views against 9 inside the masks); not when the
     masks cannot judge (a turntable's whole photos pass by their background)."""
     if not whole.judged and inside.judged:
-        return replace(inside, reason=f"inside the masks: {inside.reason}; whole photos: not judged ({whole.reason})",
-                       figures={**inside.figures, "whole_photos": whole.figures})  # fmt: skip
+        return replace(
+            inside,
+            reason=f"inside the masks: {inside.reason}; whole photos: not judged ({whole.reason})",
+            figures={**inside.figures, "whole_photos": whole.figures},
+        )
     if not inside.judged:
         # The object's own geometry is unchecked: a turntable's whole photos pass by their background.
-        return replace(whole, reason=f"{whole.reason}; inside the masks: not judged ({inside.reason})",
-                       figures={**whole.figures, "inside_masks": inside.figures}, conclusive=False)  # fmt: skip
+        return replace(
+            whole,
+            reason=f"{whole.reason}; inside the masks: not judged ({inside.reason})",
+            figures={**whole.figures, "inside_masks": inside.figures},
+            conclusive=False,
+        )
     contradicted = set(whole.contradicted) | set(inside.contradicted)
-    return PoseCheck(whole.passed and inside.passed, f"{whole.reason}; inside the masks: {inside.reason}",
-                     {**whole.figures, "inside_masks": inside.figures}, sorted(contradicted),
-                     conclusive=whole.conclusive or inside.conclusive)  # fmt: skip
+    return PoseCheck(
+        whole.passed and inside.passed,
+        f"{whole.reason}; inside the masks: {inside.reason}",
+        {**whole.figures, "inside_masks": inside.figures},
+        sorted(contradicted),
+        conclusive=whole.conclusive or inside.conclusive,
+    )
 
 
 @dataclass(frozen=True)
@@ -327,14 +378,20 @@ class ModelComparison:
     direction_deg_median: float
 
     def as_dict(self) -> dict[str, Any]:
-        return {"other": self.other, "images_shared": len(self.agreeing) + len(self.won) + len(self.lost),
-                "images_agreeing": len(self.agreeing), "disagreeing_won": self.won, "disagreeing_lost": self.lost,
-                "rotation_difference_deg_median": round(self.rotation_deg_median, 3),
-                "direction_difference_deg_median": round(self.direction_deg_median, 3)}  # fmt: skip
+        return {
+            "other": self.other,
+            "images_shared": len(self.agreeing) + len(self.won) + len(self.lost),
+            "images_agreeing": len(self.agreeing),
+            "disagreeing_won": self.won,
+            "disagreeing_lost": self.lost,
+            "rotation_difference_deg_median": round(self.rotation_deg_median, 3),
+            "direction_difference_deg_median": round(self.direction_deg_median, 3),
+        }
 
 
-def compare_models(a: Reconstruction, b: Reconstruction, other: str, photos: PairMatches,
-                   cfg: PoseCheckConfig = PoseCheckConfig()) -> ModelComparison | None:  # fmt: skip
+def compare_models(
+    a: Reconstruction, b: Reconstruction, other: str, photos: PairMatches, cfg: PoseCheckConfig = PoseCheckConfig()
+) -> ModelComparison | None:
     """How ``b`` (labelled ``other``) agrees with ``a`` over the images both pose, the images they
     disagree on settled by the matches of ``photos``; None when they share fewer than two images.
     On 8 synthetic views our SfM placed 3 views 111-122 degrees off and passed the check on 5
@@ -344,9 +401,11 @@ def compare_models(a: Reconstruction, b: Reconstruction, other: str, photos: Pai
     if len(names) < 2:
         return None
     rotation, direction = relative_pose_errors(
-        np.stack([A[n].R for n in names]), np.stack([A[n].center for n in names]),
-        np.stack([B[n].R for n in names]), np.stack([B[n].center for n in names]),
-    )  # fmt: skip
+        np.stack([A[n].R for n in names]),
+        np.stack([A[n].center for n in names]),
+        np.stack([B[n].R for n in names]),
+        np.stack([B[n].center for n in names]),
+    )
     agree = (rotation <= cfg.agree_rotation_deg) & (direction <= cfg.agree_direction_deg)
     votes = np.zeros((len(names), 2))
     for (i, j), ok in zip(itertools.combinations(range(len(names)), 2), agree, strict=True):

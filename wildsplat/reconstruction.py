@@ -296,10 +296,17 @@ class Reconstruction:
                 points[pid] = Point3D(pt.xyz, pt.rgb, pt.error, track)
         alive = np.fromiter(points, dtype=np.int64, count=len(points))
         kept = {
-            i: Image(im.id, im.name, im.camera_id, im.qvec, im.tvec, im.keypoints,
-                     np.where(np.isin(im.point3D_ids, alive), im.point3D_ids, -1))
+            i: Image(
+                im.id,
+                im.name,
+                im.camera_id,
+                im.qvec,
+                im.tvec,
+                im.keypoints,
+                np.where(np.isin(im.point3D_ids, alive), im.point3D_ids, -1),
+            )
             for i, im in images.items()
-        }  # fmt: skip
+        }
         cameras = {c: cam for c, cam in self.cameras.items() if any(im.camera_id == c for im in kept.values())}
         return Reconstruction(cameras, kept, points, self.dense)
 

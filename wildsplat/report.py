@@ -144,16 +144,25 @@ def input_gallery(root: Path, summary: dict[str, Any], est: Reconstruction, long
         im.thumbnail((long_side, long_side))
         buf = io.BytesIO()
         im.save(buf, format="JPEG", quality=80)
-        mark, colour = (("registered", "#2a2") if name in registered else
-                        ("left out by the pose check", "#e80") if name in left_out else ("not registered", "#d22"))  # fmt: skip
+        mark, colour = (
+            ("registered", "#2a2")
+            if name in registered
+            else ("left out by the pose check", "#e80")
+            if name in left_out
+            else ("not registered", "#d22")
+        )
         title = f"{name}: {mark}" + (f": {why[name]}" if name in why and name not in left_out else "")
-        cells.append(f"<figure style='margin:2px;border:3px solid {colour}' title='{html.escape(title)}'>"
-                     f"<img alt='{html.escape(name)}' src='data:image/jpeg;base64,{base64.b64encode(buf.getvalue()).decode()}'>"
-                     f"<figcaption style='font-size:10px;max-width:{long_side}px;overflow:hidden'>{html.escape(name)}"
-                     f"{'' if name in registered else ': ' + mark}</figcaption></figure>")  # fmt: skip
+        cells.append(
+            f"<figure style='margin:2px;border:3px solid {colour}' title='{html.escape(title)}'>"
+            f"<img alt='{html.escape(name)}' src='data:image/jpeg;base64,{base64.b64encode(buf.getvalue()).decode()}'>"
+            f"<figcaption style='font-size:10px;max-width:{long_side}px;overflow:hidden'>{html.escape(name)}"
+            f"{'' if name in registered else ': ' + mark}</figcaption></figure>"
+        )
     frames = " (frames picked from the video)" if Path(ingested["source"]).is_file() else ""
-    return (f"<h2>What went in: {len(names)} images{frames}, {len(registered & set(names))} registered</h2>"
-            "<div style='display:flex;flex-wrap:wrap'>" + "".join(cells) + "</div>")  # fmt: skip
+    return (
+        f"<h2>What went in: {len(names)} images{frames}, {len(registered & set(names))} registered</h2>"
+        "<div style='display:flex;flex-wrap:wrap'>" + "".join(cells) + "</div>"
+    )
 
 
 def summary_tables(summary: dict[str, Any]) -> list[Table]:
@@ -175,11 +184,15 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
                 outcome = "passed" if check["passed"] else "FAILED" if check.get("judged", True) else "could not judge it"
                 verdict = f"{t['registered']} images, pose check {outcome}: {check['reason']}"
             for a in t.get("agreement", []):
-                verdict += (f"; agrees with {a['other']} on {a['images_agreeing']} of {a['images_shared']} shared images "
-                            f"(relative rotations {a['rotation_difference_deg_median']:.1f} deg apart, median)")  # fmt: skip
+                verdict += (
+                    f"; agrees with {a['other']} on {a['images_agreeing']} of {a['images_shared']} shared images "
+                    f"(relative rotations {a['rotation_difference_deg_median']:.1f} deg apart, median)"
+                )
                 if a["disagreeing_won"] or a["disagreeing_lost"]:
-                    verdict += (f", the photos favour it on {len(a['disagreeing_won'])} of the other "
-                                f"{len(a['disagreeing_won']) + len(a['disagreeing_lost'])}")  # fmt: skip
+                    verdict += (
+                        f", the photos favour it on {len(a['disagreeing_won'])} of the other "
+                        f"{len(a['disagreeing_won']) + len(a['disagreeing_lost'])}"
+                    )
             rows.append([f"{label} ({t['seconds']:.0f} s)", verdict])
         tables.append(("Cameras: the methods tried and the pose check", ["method", "result"], rows))
     dense = summary.get("dense", {})
@@ -199,18 +212,33 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
         rows = [["fell back to the pointmap cloud", hybrid["fallback"] or "no"]]
         for name, t in hybrid["triangulations"].items():
             used = " (used)" if t.get("used") else " (for comparison)"
-            rows.append([f"triangulator {name}{used}", t["error"] if "error" in t else
-                         f"{t['points']} points seen by {t['images_observing']} of {t['images']} images, "
-                         f"mean reprojection {_fmt(t['reprojection_px_mean'])} px"])  # fmt: skip
+            rows.append(
+                [
+                    f"triangulator {name}{used}",
+                    t["error"]
+                    if "error" in t
+                    else f"{t['points']} points seen by {t['images_observing']} of {t['images']} images, "
+                    f"mean reprojection {_fmt(t['reprojection_px_mean'])} px",
+                ]
+            )
         if hybrid.get("stereo_agreement") is not None:
             # Where these poses sit on the fragility curve of docs/BENCHMARKS.md (dtu24, 10 views).
-            rows.append(["stereo: depths that other views agree with (mean)",
-                         f"{hybrid['stereo_agreement']:.1%} (falls back below {hybrid['min_agreement']:.0%}; dtu24, 10 views: "
-                         "39% at the true poses, 10% with 0.1 deg of noise on them, 3% with 0.5 deg)"])  # fmt: skip
+            rows.append(
+                [
+                    "stereo: depths that other views agree with (mean)",
+                    f"{hybrid['stereo_agreement']:.1%} (falls back below {hybrid['min_agreement']:.0%}; dtu24, 10 views: "
+                    "39% at the true poses, 10% with 0.1 deg of noise on them, 3% with 0.5 deg)",
+                ]
+            )
         icp = hybrid.get("icp")
         if icp:
-            rows.append(["ICP of the pointmap cloud", f"covers {icp['overlap']:.1%} of the stereo cloud, {icp['fitness']:.1%} "
-                         f"of it matched, scale {icp['scale']:.4f}, {icp['rotation_deg']:.3f} deg"])  # fmt: skip
+            rows.append(
+                [
+                    "ICP of the pointmap cloud",
+                    f"covers {icp['overlap']:.1%} of the stereo cloud, {icp['fitness']:.1%} "
+                    f"of it matched, scale {icp['scale']:.4f}, {icp['rotation_deg']:.3f} deg",
+                ]
+            )
         tables.append(("Hybrid method", ["quantity", "value"], rows))
     clean = summary.get("clean", {}).get("counts")
     if clean:
@@ -221,14 +249,19 @@ def summary_tables(summary: dict[str, Any]) -> list[Table]:
         rows = [
             ["images matched to the reference", f"{poses['num_matched']} / {poses['num_reference']}"],
             ["ATE RMSE", f"{_fmt(poses['ate_rmse'], 5)} ({poses['ate_rmse_pct']:.3f}% of the trajectory diameter)"],
-            ["ATE mean / max", f"{_fmt(poses['ate_mean'], 5)} / {_fmt(poses['ate_max'], 5)} "
-                               f"({poses['ate_mean_pct']:.3f}% / {poses['ate_max_pct']:.3f}%)"],
-            ["rotation error mean / median / max", f"{poses['rot_error_mean_deg']:.3f} / {poses['rot_error_median_deg']:.3f} / "
-                                                   f"{poses['rot_error_max_deg']:.3f} deg"],
+            [
+                "ATE mean / max",
+                f"{_fmt(poses['ate_mean'], 5)} / {_fmt(poses['ate_max'], 5)} "
+                f"({poses['ate_mean_pct']:.3f}% / {poses['ate_max_pct']:.3f}%)",
+            ],
+            [
+                "rotation error mean / median / max",
+                f"{poses['rot_error_mean_deg']:.3f} / {poses['rot_error_median_deg']:.3f} / {poses['rot_error_max_deg']:.3f} deg",
+            ],
             ["rotation error, constant offset removed", f"{poses['rot_error_offset_removed_mean_deg']:.3f} deg"],
             ["RRA@15 / RTA@15 / AUC@30", f"{poses['rra15']:.3f} / {poses['rta15']:.3f} / {poses['auc30']:.3f}"],
             ["trajectory diameter (reference units)", _fmt(poses["trajectory_diameter"])],
-        ]  # fmt: skip
+        ]
         tables.append(("Poses against the reference (after Sim(3) alignment)", ["metric", "value"], rows))
     reproj = summary.get("metrics", {}).get("reprojection")
     if reproj and reproj.get("count"):
@@ -321,8 +354,9 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
     if train:
         test = train["test"]
         split = f"held-out PSNR on {test['views']} views" if test["held_out"] else "PSNR on the training views"
-        headline.append(f"Splats ({train['model']}, {train['gaussians']} Gaussians): {split} {test['psnr']:.2f} dB, "
-                        f"SSIM {test['ssim']:.3f}.")  # fmt: skip
+        headline.append(
+            f"Splats ({train['model']}, {train['gaussians']} Gaussians): {split} {test['psnr']:.2f} dB, SSIM {test['ssim']:.3f}."
+        )
     poses = summary.get("metrics", {}).get("poses")
     if poses:
         headline.append(
@@ -336,8 +370,10 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
         headline.append("Unregistered images: " + ", ".join(summary["unregistered"]))
     check = summary.get("cameras", {}).get("check") or {}
     if check.get("passed") and check.get("contradicted_images"):
-        headline.append("Of these, left out by the pose check (most of their photo pairs contradict their poses): "
-                        + ", ".join(check["contradicted_images"]))  # fmt: skip
+        headline.append(
+            "Of these, left out by the pose check (most of their photo pairs contradict their poses): "
+            + ", ".join(check["contradicted_images"])
+        )
 
     warnings = [f"{stage}: {m}" for stage, messages in (summary.get("warnings") or {}).items() for m in messages]
     md = [f"# {title}", "", *headline, ""]
@@ -350,10 +386,12 @@ def write_report(root: Path, summary: dict[str, Any], est: Reconstruction, ref: 
     md += ["The 3D view of the cameras, clouds and splats is in report.html; `wildsplat view` serves it live.", ""]
     write_text(root / "report.md", "\n".join(md))
 
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
-             "<style>body{font-family:sans-serif;max-width:960px;margin:2em auto}table{border-collapse:collapse}"
-             "td,th{border:1px solid #ccc;padding:4px 8px;text-align:left}</style></head><body>",
-             f"<h1>{html.escape(title)}</h1>"]  # fmt: skip
+    parts = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
+        "<style>body{font-family:sans-serif;max-width:960px;margin:2em auto}table{border-collapse:collapse}"
+        "td,th{border:1px solid #ccc;padding:4px 8px;text-align:left}</style></head><body>",
+        f"<h1>{html.escape(title)}</h1>",
+    ]
     parts += [f"<p>{html.escape(h)}</p>" for h in headline]
     if warnings:
         parts.append("<h2>Warnings</h2><ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in warnings) + "</ul>")

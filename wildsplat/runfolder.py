@@ -55,9 +55,25 @@ log = logging.getLogger(__name__)
 
 MARKER = ".wildsplat-run.json"
 LOCK = ".wildsplat.lock"
-OUTPUTS = ("input", "input_masks", "cameras", "cameras-failed-check", "dense", "images", "masks", "masks_auto", "sparse",
-           "splats", "points3D.ply", "points3D.raw.ply", "transforms.json", "summary.json", "report.md", "report.html",
-           "report")  # fmt: skip
+OUTPUTS = (
+    "input",
+    "input_masks",
+    "cameras",
+    "cameras-failed-check",
+    "dense",
+    "images",
+    "masks",
+    "masks_auto",
+    "sparse",
+    "splats",
+    "points3D.ply",
+    "points3D.raw.ply",
+    "transforms.json",
+    "summary.json",
+    "report.md",
+    "report.html",
+    "report",
+)
 """Top-level names of a run folder's outputs: an input found there would be overwritten."""
 
 
@@ -150,8 +166,10 @@ class RunFolder:
         if source is not None:
             new = str(source.resolve())
             if state["input"] not in (None, new) and not force:
-                raise WildsplatError(f"{self.root} is the run folder of {state['input']}: pass --force to replace its outputs "
-                                     f"with a run of {new}, or choose another output folder")  # fmt: skip
+                raise WildsplatError(
+                    f"{self.root} is the run folder of {state['input']}: pass --force to replace its outputs "
+                    f"with a run of {new}, or choose another output folder"
+                )
             state["input"] = new
         self._save_state(state)
 
@@ -170,8 +188,10 @@ class RunFolder:
             for f in _files_under(path):
                 rel = self._rel(f)
                 if rel not in owned and not any(is_temporary(part) for part in Path(rel).parts):
-                    raise WildsplatError(f"{f} is in the way: wildsplat did not write it and never replaces a file it did "
-                                         f"not make; move it out of {self.root}, or choose another output folder")  # fmt: skip
+                    raise WildsplatError(
+                        f"{f} is in the way: wildsplat did not write it and never replaces a file it did "
+                        f"not make; move it out of {self.root}, or choose another output folder"
+                    )
 
     def record(self, *paths: Path) -> None:
         """Record the files now under ``paths`` as wildsplat's (and forget those that are gone)."""
@@ -291,13 +311,17 @@ def _check_claimable(root: Path) -> None:
         raise WildsplatError(f"the output {root} is a file, not a folder: choose a folder")
     if root.is_dir() and not (root / MARKER).exists():
         if (root / ".wildsplat-stages.json").exists():
-            raise WildsplatError(f"{root} was made by a wildsplat before 0.2, which kept no list of the files it wrote: "
-                                 f"move out what you want to keep and delete it, or choose another output folder")  # fmt: skip
+            raise WildsplatError(
+                f"{root} was made by a wildsplat before 0.2, which kept no list of the files it wrote: "
+                f"move out what you want to keep and delete it, or choose another output folder"
+            )
         entries = sorted(p.name for p in root.iterdir() if p.name != LOCK)
         if entries:
             more = f" and {len(entries) - 1} more" if len(entries) > 1 else ""
-            raise WildsplatError(f"{root} is not a wildsplat run folder and holds {entries[0]}{more}: wildsplat writes only "
-                                 f"into a new or empty folder or one it made; choose another output folder")  # fmt: skip
+            raise WildsplatError(
+                f"{root} is not a wildsplat run folder and holds {entries[0]}{more}: wildsplat writes only "
+                f"into a new or empty folder or one it made; choose another output folder"
+            )
 
 
 def _lock_holder(path: Path) -> str:
@@ -322,8 +346,9 @@ def _locked(root: Path) -> Iterator[None]:
             os.close(fd)
             if exc.errno not in (errno.EAGAIN, errno.EACCES):
                 raise
-            raise WildsplatError(f"{root} is in use by wildsplat {_lock_holder(path)}: wait for it to finish, "
-                                 f"or stop it") from None  # fmt: skip
+            raise WildsplatError(
+                f"{root} is in use by wildsplat {_lock_holder(path)}: wait for it to finish, or stop it"
+            ) from None
         try:
             same = os.fstat(fd).st_ino == os.stat(path).st_ino
         except FileNotFoundError:
@@ -349,9 +374,12 @@ def _locked(root: Path) -> Iterator[None]:
 
 @contextlib.contextmanager
 def open_run(
-    root: str | Path, inputs: Iterable[Path | None] = (), source: Path | None = None, force: bool = False,
+    root: str | Path,
+    inputs: Iterable[Path | None] = (),
+    source: Path | None = None,
+    force: bool = False,
     existing: bool = False,
-) -> Iterator[RunFolder]:  # fmt: skip
+) -> Iterator[RunFolder]:
     """Open ``root`` for writing: check that no output lands on ``inputs``, that the folder is new,
     empty or a run folder (``existing``: must already be one), take its lock, write the marker.
 

@@ -74,10 +74,28 @@ def _textures() -> dict[str, NDArray[np.float32]]:
     retina, hubble = data.retina(), data.hubble_deep_field()
     wall_parts = [data.astronaut(), data.coffee(), data.rocket(), hubble[:436], retina[:705, :705]]
     wall = np.concatenate([_fit(_rgb(p), round(p.shape[1] * 256 / p.shape[0]), 256) for p in wall_parts], axis=1)
-    tints = [(1.0, 0.8, 0.6), (0.7, 1.0, 0.7), (1.0, 0.6, 0.6), (0.8, 0.8, 1.0), (1.0, 1.0, 0.6),
-             (0.6, 1.0, 1.0), (1.0, 0.7, 1.0), (0.9, 0.9, 0.9), (0.7, 0.8, 1.0)]  # fmt: skip
-    ground_parts = [data.gravel(), data.grass(), data.brick(), data.moon(), data.coins(), data.cell(),
-                    data.camera(), data.clock(), data.page()]  # fmt: skip
+    tints = [
+        (1.0, 0.8, 0.6),
+        (0.7, 1.0, 0.7),
+        (1.0, 0.6, 0.6),
+        (0.8, 0.8, 1.0),
+        (1.0, 1.0, 0.6),
+        (0.6, 1.0, 1.0),
+        (1.0, 0.7, 1.0),
+        (0.9, 0.9, 0.9),
+        (0.7, 0.8, 1.0),
+    ]
+    ground_parts = [
+        data.gravel(),
+        data.grass(),
+        data.brick(),
+        data.moon(),
+        data.coins(),
+        data.cell(),
+        data.camera(),
+        data.clock(),
+        data.page(),
+    ]
     tiles = [_fit(_rgb(p, t), 256, 256) for p, t in zip(ground_parts, tints, strict=True)]
     ground = np.concatenate([np.concatenate(tiles[r * 3 : r * 3 + 3], axis=1) for r in range(3)], axis=0)
     face = [data.chelsea(), data.immunohistochemistry(), retina[705:, :705], retina[705:, 705:], hubble[436:, 500:]]
@@ -185,18 +203,32 @@ class SyntheticScene:
             sign = np.sign(local[np.arange(len(m)), axis])
             normal[m, axis] = sign
             q = (local + 1) / 2
-            faces = {0: (axis == 0) & (sign > 0), 1: (axis == 1) & (sign > 0), 2: (axis == 0) & (sign < 0),
-                     3: (axis == 1) & (sign < 0), 4: axis == 2}  # fmt: skip
-            uv = {0: (q[:, 1], 1 - q[:, 2]), 1: (1 - q[:, 0], 1 - q[:, 2]), 2: (1 - q[:, 1], 1 - q[:, 2]),
-                  3: (q[:, 0], 1 - q[:, 2]), 4: (q[:, 0], 1 - q[:, 1])}  # fmt: skip
+            faces = {
+                0: (axis == 0) & (sign > 0),
+                1: (axis == 1) & (sign > 0),
+                2: (axis == 0) & (sign < 0),
+                3: (axis == 1) & (sign < 0),
+                4: axis == 2,
+            }
+            uv = {
+                0: (q[:, 1], 1 - q[:, 2]),
+                1: (1 - q[:, 0], 1 - q[:, 2]),
+                2: (1 - q[:, 1], 1 - q[:, 2]),
+                3: (q[:, 0], 1 - q[:, 2]),
+                4: (q[:, 0], 1 - q[:, 1]),
+            }
             for f, sel in faces.items():
                 u, v = uv[f]
                 col[m[sel]] = _sample(tex[f"face{f}"], u[sel], v[sel])
         m = surf == 3
         nrm = (p[m] - self.sphere_center) / c.sphere_radius
         normal[m] = nrm
-        col[m] = _sample(tex["sphere"], (np.arctan2(nrm[:, 1], nrm[:, 0]) + np.pi) / (2 * np.pi),
-                         np.arccos(np.clip(nrm[:, 2], -1, 1)) / np.pi, wrap=True)  # fmt: skip
+        col[m] = _sample(
+            tex["sphere"],
+            (np.arctan2(nrm[:, 1], nrm[:, 0]) + np.pi) / (2 * np.pi),
+            np.arccos(np.clip(nrm[:, 2], -1, 1)) / np.pi,
+            wrap=True,
+        )
         shade = 0.55 + 0.45 * np.clip(normal @ _LIGHT, 0, 1)
         col *= shade[:, None].astype(np.float32)
         col[surf < 0] = _SKY
@@ -416,6 +448,9 @@ def synthetic_pointmaps(
             p = world[k] @ im.R.T + im.tvec
             p = p + rng.normal(0, 1, p.shape) * noise * np.linalg.norm(p, axis=1, keepdims=True)
             maps.append((s * p).reshape(h, w, 3).astype(np.float32))
-        out.append(PairPointmaps(i, j, maps[0], maps[1], valid[i].reshape(h, w).astype(np.float32),
-                                 valid[j].reshape(h, w).astype(np.float32)))  # fmt: skip
+        out.append(
+            PairPointmaps(
+                i, j, maps[0], maps[1], valid[i].reshape(h, w).astype(np.float32), valid[j].reshape(h, w).astype(np.float32)
+            )
+        )
     return out, np.stack(images)

@@ -133,8 +133,9 @@ def _scaled_lines(lines: Array, focal: float, limit: float) -> NDArray[np.float3
     return (lines / norm * (focal / limit)).astype(np.float32)
 
 
-def guided_matches(d1: Array, d2: Array, r1: Array, r2: Array, E: Array, f1: float, f2: float,
-                   cfg: TriangulateConfig) -> tuple[NDArray[np.int64], Array]:  # fmt: skip
+def guided_matches(
+    d1: Array, d2: Array, r1: Array, r2: Array, E: Array, f1: float, f2: float, cfg: TriangulateConfig
+) -> tuple[NDArray[np.int64], Array]:
     """Mutual nearest descriptors among the keypoints that lie within ``cfg.epipolar_max`` pixels
     of each other's epipolar lines, passing the ratio test among those candidates, and their
     descriptor distances. ``d1``, ``d2``: L2-normalised descriptors; ``r1``, ``r2``: normalised
@@ -178,9 +179,11 @@ def _intrinsics(cam: Camera) -> Array:
     """Our triangulator's per-camera row ``[f, cx, cy, k]``: one focal, radial distortion at most."""
     (fx, fy), (cx, cy) = cam.focal, cam.principal_point
     if cam.model not in ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL") or abs(fx - fy) > 5e-3 * fx:
-        raise WildsplatError(f"camera {cam.id} ({cam.model}, fx {fx:.1f}, fy {fy:.1f}): our triangulator takes one focal "
-                             "and at most radial distortion; give it the undistorted export (sparse/0), or use "
-                             "--triangulator colmap")  # fmt: skip
+        raise WildsplatError(
+            f"camera {cam.id} ({cam.model}, fx {fx:.1f}, fy {fy:.1f}): our triangulator takes one focal "
+            "and at most radial distortion; give it the undistorted export (sparse/0), or use "
+            "--triangulator colmap"
+        )
     return np.array([(fx + fy) / 2, cx, cy, cam.params[3] if cam.model == "SIMPLE_RADIAL" else 0.0])
 
 
@@ -204,16 +207,18 @@ class Matched:
         return consistent_tracks(sizes, self.geometries, self.costs)
 
 
-def match_images(rec: Reconstruction, image_dir: Path, cfg: TriangulateConfig, progress: bool,
-                 timings: dict[str, float]) -> Matched:  # fmt: skip
+def match_images(
+    rec: Reconstruction, image_dir: Path, cfg: TriangulateConfig, progress: bool, timings: dict[str, float]
+) -> Matched:
     """Our features of ``rec``'s images and their matches, guided by the poses or verified."""
     t0 = time.perf_counter()
     images = _ordered(rec)
     threads = _threads(cfg)
     cv2.setNumThreads(threads)
     kind = cfg.features if cfg.features != "auto" else "asift" if len(images) <= FeatureConfig.asift_max_images else "sift"
-    features = extract_features(image_dir, [im.name for im in images], FeatureConfig(kind=kind, max_features=cfg.max_features),
-                                threads, progress)  # fmt: skip
+    features = extract_features(
+        image_dir, [im.name for im in images], FeatureConfig(kind=kind, max_features=cfg.max_features), threads, progress
+    )
     timings["features"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     match = MatchConfig(pairs="exhaustive")
@@ -239,8 +244,13 @@ def match_images(rec: Reconstruction, image_dir: Path, cfg: TriangulateConfig, p
     return matched
 
 
-def triangulate_own(rec: Reconstruction, image_dir: Path, cfg: TriangulateConfig = TriangulateConfig(),
-                    progress: bool = True, matched: Matched | None = None) -> Triangulation:  # fmt: skip
+def triangulate_own(
+    rec: Reconstruction,
+    image_dir: Path,
+    cfg: TriangulateConfig = TriangulateConfig(),
+    progress: bool = True,
+    matched: Matched | None = None,
+) -> Triangulation:
     """Our triangulator; ``rec``'s cameras and poses are kept (unless ``cfg.refine_poses``).
     ``matched``: ``match_images``' result for ``rec`` and ``cfg``, when the caller has it."""
     images = _ordered(rec)
@@ -259,8 +269,9 @@ def triangulate_own(rec: Reconstruction, image_dir: Path, cfg: TriangulateConfig
     # calibrations, dtu24): a focal per image that two-view tracks barely constrain trades
     # against its pose (refined from the true poses, 11 degrees off), so they stay fixed.
     intrinsics = (("f", "k") if radial else ("f",)) if len(cam_ids) == 1 else ()
-    mapper_cfg = MapperConfig(camera_model=model_name, min_angle=cfg.min_angle, max_error=cfg.max_error,
-                              bundle=BundleConfig(refine=intrinsics))  # fmt: skip
+    mapper_cfg = MapperConfig(
+        camera_model=model_name, min_angle=cfg.min_angle, max_error=cfg.max_error, bundle=BundleConfig(refine=intrinsics)
+    )
     mapper = IncrementalMapper(matched.features, tracks, matched.geometries, camera_of, intr, mapper_cfg)
     if cfg.refine_poses:
         errors = (*(e for e in (32.0, 16.0) if e > cfg.max_error), cfg.max_error)
@@ -270,8 +281,12 @@ def triangulate_own(rec: Reconstruction, image_dir: Path, cfg: TriangulateConfig
     timings["triangulation"] = time.perf_counter() - t0
     solved = to_reconstruction(model, matched.features, tracks, camera_of, [im.name for im in images], model_name)
     out = _with_points(rec, solved, keep_poses=not cfg.refine_poses)
-    counts = {**_counts(out), "matches": int(sum(g.num_inliers for g in matched.geometries.values())),
-              "pairs_matched": len(matched.geometries), "tracks": tracks.num_tracks}  # fmt: skip
+    counts = {
+        **_counts(out),
+        "matches": int(sum(g.num_inliers for g in matched.geometries.values())),
+        "pairs_matched": len(matched.geometries),
+        "tracks": tracks.num_tracks,
+    }
     if cfg.refine_poses:
         after = out.image_by_name()
         moved = [rotation_angle_deg(after[im.name].R @ im.R.T) for im in images if im.name in after]
@@ -313,13 +328,23 @@ def _refocused(old: Camera, new: Camera) -> Camera:
 def _counts(rec: Reconstruction) -> dict[str, Any]:
     observing = sum(bool((im.point3D_ids >= 0).any()) for im in rec.images.values())
     errors = rec.reprojection_errors()
-    return {"points": len(rec.points3D), "observations": len(errors), "images_observing": observing,
-            "images": len(rec.images), "mean_track_length": round(rec.mean_track_length(), 3),
-            "reprojection_px_mean": round(float(errors.mean()), 3) if len(errors) else None}  # fmt: skip
+    return {
+        "points": len(rec.points3D),
+        "observations": len(errors),
+        "images_observing": observing,
+        "images": len(rec.images),
+        "mean_track_length": round(rec.mean_track_length(), 3),
+        "reprojection_px_mean": round(float(errors.mean()), 3) if len(errors) else None,
+    }
 
 
-def triangulate_colmap(rec: Reconstruction, image_dir: Path, cfg: TriangulateConfig = TriangulateConfig(),
-                       progress: bool = True, matched: Matched | None = None) -> Triangulation:  # fmt: skip
+def triangulate_colmap(
+    rec: Reconstruction,
+    image_dir: Path,
+    cfg: TriangulateConfig = TriangulateConfig(),
+    progress: bool = True,
+    matched: Matched | None = None,
+) -> Triangulation:
     """COLMAP's point triangulator (pycolmap) at ``rec``'s cameras and poses. ``verified``: on
     COLMAP's own SIFT, exhaustive matching and two-view geometries (COLMAP's pipeline as it is);
     ``guided``: on our features and pose-guided matches written into its database (as hloc feeds
@@ -340,8 +365,15 @@ def triangulate_colmap(rec: Reconstruction, image_dir: Path, cfg: TriangulateCon
         t0 = time.perf_counter()
         # Extraction registers the images and cameras in the database (COLMAP 4's rigs and
         # frames with them); guided matching then puts our keypoints in place of its own.
-        pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.PER_IMAGE,
-                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)  # fmt: skip
+        pycolmap.extract_features(
+            db,
+            image_dir,
+            image_names=names,
+            camera_mode=pycolmap.CameraMode.PER_IMAGE,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
         timings["colmap_features"] = time.perf_counter() - t0
         if cfg.matching == "verified":
             t0 = time.perf_counter()
@@ -372,8 +404,9 @@ def triangulate_colmap(rec: Reconstruction, image_dir: Path, cfg: TriangulateCon
         options.triangulation.ignore_two_view_tracks = False
         (work / "out").mkdir()
         t0 = time.perf_counter()
-        model = pycolmap.triangulate_points(pycolmap.Reconstruction(str(work / "given")), db, image_dir, work / "out",
-                                            options=options)  # fmt: skip
+        model = pycolmap.triangulate_points(
+            pycolmap.Reconstruction(str(work / "given")), db, image_dir, work / "out", options=options
+        )
         timings["triangulation"] = time.perf_counter() - t0
         model.write_binary(str(work / "out"))
         solved = read_model(work / "out")
@@ -401,8 +434,13 @@ def _write_matches(database: Any, ids: list[int], matched: Matched) -> None:
         database.write_two_view_geometry(i, j, geometry)
 
 
-def triangulate(rec: Reconstruction, image_dir: Path, cfg: TriangulateConfig = TriangulateConfig(),
-                progress: bool = True, matched: Matched | None = None) -> Triangulation:  # fmt: skip
+def triangulate(
+    rec: Reconstruction,
+    image_dir: Path,
+    cfg: TriangulateConfig = TriangulateConfig(),
+    progress: bool = True,
+    matched: Matched | None = None,
+) -> Triangulation:
     """Points for ``rec``'s posed images in ``image_dir`` by ``cfg.triangulator``; ``matched``:
     ``match_images``' result for them, to share between triangulators."""
     if not rec.images:
@@ -411,8 +449,13 @@ def triangulate(rec: Reconstruction, image_dir: Path, cfg: TriangulateConfig = T
         raise WildsplatError("triangulation needs at least 2 posed images")
     run = triangulate_own if cfg.triangulator == "own" else triangulate_colmap
     result = run(rec, image_dir, cfg, progress, matched)
-    log.info("triangulate (%s, %s matching): %d points from %d images", cfg.triangulator, cfg.matching,
-             result.counts["points"], result.counts["images_observing"])  # fmt: skip
+    log.info(
+        "triangulate (%s, %s matching): %d points from %d images",
+        cfg.triangulator,
+        cfg.matching,
+        result.counts["points"],
+        result.counts["images_observing"],
+    )
     return result
 
 
@@ -430,8 +473,10 @@ def read_poses(path: Path, image_dir: Path, names: list[str]) -> Reconstruction:
         w, h = image_size(image_dir, im.name)
         sx, sy = w / cam.width, h / cam.height
         if abs(sx / sy - 1) > 0.01:
-            raise WildsplatError(f"{path}: camera {cam.id} is {cam.width}x{cam.height}, image {im.name} {w}x{h}: "
-                                 "another aspect ratio (a crop?), so the poses do not describe these images")  # fmt: skip
+            raise WildsplatError(
+                f"{path}: camera {cam.id} is {cam.width}x{cam.height}, image {im.name} {w}x{h}: "
+                "another aspect ratio (a crop?), so the poses do not describe these images"
+            )
         if (w, h) != (cam.width, cam.height):
             cam = cam.scaled(sx, sy, w, h)
         seen = rec.cameras.get(cam.id)
@@ -440,6 +485,8 @@ def read_poses(path: Path, image_dir: Path, names: list[str]) -> Reconstruction:
         rec.cameras[cam.id] = cam
         rec.images[im.id] = Image(im.id, im.name, im.camera_id, im.qvec, im.tvec)
     if not rec.images:
-        raise WildsplatError(f"{path}: none of its {len(model.images)} posed images is among the {len(names)} input images "
-                             "(they are matched by file name)")  # fmt: skip
+        raise WildsplatError(
+            f"{path}: none of its {len(model.images)} posed images is among the {len(names)} input images "
+            "(they are matched by file name)"
+        )
     return rec

@@ -142,8 +142,10 @@ def read_run(root: Path, splats: bool = True) -> RunContents:
     clouds: dict[str, DenseCloud] = {}
     if rec is not None and rec.points3D:
         clouds["sparse points"] = DenseCloud(rec.points_xyz().astype(np.float32), rec.points_rgb())
-    for name, path, what in (("dense cloud", run.dense_ply, "dense cloud: the dense stage has not run"),
-                             ("splat start", run.ply, "splat start (points3D.ply): export has not run")):  # fmt: skip
+    for name, path, what in (
+        ("dense cloud", run.dense_ply, "dense cloud: the dense stage has not run"),
+        ("splat start", run.ply, "splat start (points3D.ply): export has not run"),
+    ):
         if path.is_file():
             clouds[name] = read_cloud(path)
         else:
@@ -180,8 +182,9 @@ class CameraView:
 def camera_view(image: Image, camera: Camera, depth: float) -> CameraView:
     R_wc = image.R.T
     fov = 2 * np.arctan(camera.height / (2 * camera.focal[1]))
-    return CameraView(image.name, R_wc, image.center, image.center + depth * R_wc[:, 2], -R_wc[:, 1], float(fov),
-                      camera.width / camera.height)  # fmt: skip
+    return CameraView(
+        image.name, R_wc, image.center, image.center + depth * R_wc[:, 2], -R_wc[:, 1], float(fov), camera.width / camera.height
+    )
 
 
 def _scene_scale(contents: RunContents) -> tuple[NDArray[np.float64], float]:
@@ -271,9 +274,17 @@ def add_scene(server: viser.ViserServer, contents: RunContents, cfg: ViewConfig,
         frustum = _frustum_scale(views, size)
         for v in views:
             image = thumbnail(contents.image_dir / v.name, cfg.thumbnail) if contents.image_dir else None
-            node = server.scene.add_camera_frustum(f"/cameras/{v.name}", fov=v.fov, aspect=v.aspect, scale=frustum,
-                                                   thickness=frustum / 40, color=(230, 120, 30), image=image,
-                                                   wxyz=vtf.SO3.from_matrix(v.rotation).wxyz, position=v.position)  # fmt: skip
+            node = server.scene.add_camera_frustum(
+                f"/cameras/{v.name}",
+                fov=v.fov,
+                aspect=v.aspect,
+                scale=frustum,
+                thickness=frustum / 40,
+                color=(230, 120, 30),
+                image=image,
+                wxyz=vtf.SO3.from_matrix(v.rotation).wxyz,
+                position=v.position,
+            )
             layers.nodes.setdefault("cameras", []).append(node)
         first = views[0]
         server.initial_camera.position, server.initial_camera.look_at = first.position, first.look_at
@@ -286,10 +297,15 @@ def add_scene(server: viser.ViserServer, contents: RunContents, cfg: ViewConfig,
         keep = _subsample(len(cloud), cfg.max_points)
         visible = contents.splats is None and i == len(contents.clouds) - 1
         layers.nodes[name] = [
-            server.scene.add_point_cloud(f"/{name.replace(' ', '_')}", points=np.asarray(cloud.xyz[keep], np.float32),
-                                         colors=np.asarray(cloud.rgb[keep], np.uint8), precision="float32",
-                                         point_size=size / (300 if name == "sparse points" else 900), visible=visible)
-        ]  # fmt: skip
+            server.scene.add_point_cloud(
+                f"/{name.replace(' ', '_')}",
+                points=np.asarray(cloud.xyz[keep], np.float32),
+                colors=np.asarray(cloud.rgb[keep], np.uint8),
+                precision="float32",
+                point_size=size / (300 if name == "sparse points" else 900),
+                visible=visible,
+            )
+        ]
     if contents.splats is not None:
         order = np.argsort(-contents.splats.opacities[:, 0], kind="stable")[: cfg.max_splats]
         shown = len(order) if first_splats is None else first_splats
@@ -304,8 +320,14 @@ def _splat_layer(splats: Splats) -> str:
 
 def _add_splats(server: viser.ViserServer, name: str, s: Splats, keep: NDArray[np.int64], visible: bool = True) -> Any:
     keep = np.sort(keep)
-    return server.scene.add_gaussian_splats(name, centers=s.centers[keep], covariances=s.covariances[keep],
-                                            rgbs=s.rgbs[keep], opacities=s.opacities[keep], visible=visible)  # fmt: skip
+    return server.scene.add_gaussian_splats(
+        name,
+        centers=s.centers[keep],
+        covariances=s.covariances[keep],
+        rgbs=s.rgbs[keep],
+        opacities=s.opacities[keep],
+        visible=visible,
+    )
 
 
 def add_held_back_splats(server: viser.ViserServer, contents: RunContents, layers: Layers) -> None:

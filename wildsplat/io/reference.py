@@ -173,8 +173,12 @@ class ReferenceSpec:
         return out
 
     def to_json(self) -> dict[str, Any]:
-        return {"path": str(self.path), "image_dir": None if self.image_dir is None else str(self.image_dir),
-                "crop": list(self.crop), "scale": self.scale}  # fmt: skip
+        return {
+            "path": str(self.path),
+            "image_dir": None if self.image_dir is None else str(self.image_dir),
+            "crop": list(self.crop),
+            "scale": self.scale,
+        }
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> ReferenceSpec:

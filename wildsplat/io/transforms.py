@@ -38,10 +38,17 @@ def _intrinsics_json(cam: Camera) -> dict[str, Any]:
         k1, k2, p1, p2 = map(float, cam.params[4:8])
     return {
         "camera_model": "OPENCV",
-        "w": cam.width, "h": cam.height,
-        "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy,
-        "k1": k1, "k2": k2, "p1": p1, "p2": p2,
-    }  # fmt: skip
+        "w": cam.width,
+        "h": cam.height,
+        "fl_x": fx,
+        "fl_y": fy,
+        "cx": cx,
+        "cy": cy,
+        "k1": k1,
+        "k2": k2,
+        "p1": p1,
+        "p2": p2,
+    }
 
 
 def write_transforms(
@@ -140,8 +147,14 @@ def _frame_intrinsics(meta: dict[str, Any], frame: dict[str, Any], image_path: P
         angle_y = get("camera_angle_y")
         fl_y = 0.5 * h / np.tan(0.5 * float(angle_y)) if angle_y is not None else fl_x
     return {
-        "w": int(w), "h": int(h), "fl_x": float(fl_x), "fl_y": float(fl_y),
-        "cx": float(get("cx", w / 2)), "cy": float(get("cy", h / 2)),
-        "k1": float(get("k1", 0.0)), "k2": float(get("k2", 0.0)),
-        "p1": float(get("p1", 0.0)), "p2": float(get("p2", 0.0)),
-    }  # fmt: skip
+        "w": int(w),
+        "h": int(h),
+        "fl_x": float(fl_x),
+        "fl_y": float(fl_y),
+        "cx": float(get("cx", w / 2)),
+        "cy": float(get("cy", h / 2)),
+        "k1": float(get("k1", 0.0)),
+        "k2": float(get("k2", 0.0)),
+        "p1": float(get("p1", 0.0)),
+        "p2": float(get("p2", 0.0)),
+    }

@@ -120,8 +120,9 @@ def _pnp(
     obj, img = points[idx], _rays(h, w).numpy()[idx]
     K = np.array([[focal, 0.0, 0.0], [0.0, focal, 0.0], [0.0, 0.0, 1.0]])
     threshold = max(1.0, 0.005 * max(h, w))
-    found, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=300, reprojectionError=threshold,
-                                                    flags=cv2.SOLVEPNP_EPNP)  # fmt: skip
+    found, rvec, tvec, inliers = cv2.solvePnPRansac(
+        obj, img, K, None, iterationsCount=300, reprojectionError=threshold, flags=cv2.SOLVEPNP_EPNP
+    )
     if not found or inliers is None or len(inliers) < 12:
         return None
     rvec, tvec = cv2.solvePnPRefineLM(obj[inliers[:, 0]], img[inliers[:, 0]], K, None, rvec, tvec)
@@ -199,10 +200,12 @@ def global_align(pairs: list[PairPointmaps], num_images: int, cfg: AlignConfig |
     f64 = torch.float64
     ei = torch.tensor([p.i for p in pairs])
     ej = torch.tensor([p.j for p in pairs])
-    pts = torch.stack([torch.stack([torch.from_numpy(p.pts_i.reshape(-1, 3)), torch.from_numpy(p.pts_j.reshape(-1, 3))])
-                       for p in pairs]).to(f64)  # fmt: skip
-    conf = torch.stack([torch.stack([torch.from_numpy(p.conf_i.reshape(-1)), torch.from_numpy(p.conf_j.reshape(-1))])
-                        for p in pairs]).to(f64)  # fmt: skip
+    pts = torch.stack(
+        [torch.stack([torch.from_numpy(p.pts_i.reshape(-1, 3)), torch.from_numpy(p.pts_j.reshape(-1, 3))]) for p in pairs]
+    ).to(f64)
+    conf = torch.stack(
+        [torch.stack([torch.from_numpy(p.conf_i.reshape(-1)), torch.from_numpy(p.conf_j.reshape(-1))]) for p in pairs]
+    ).to(f64)
     pts = torch.nan_to_num(pts)
     ft = torch.float32  # the optimisation runs in float32: twice as fast, and ample for pixel-level fits
     # ---- initialisation along a maximum spanning tree
@@ -221,8 +224,10 @@ def global_align(pairs: list[PairPointmaps], num_images: int, cfg: AlignConfig |
         if k not in own:
             raise WildsplatError(f"image {k} is never the first image of a pair: use a symmetric pair graph")
     order = _mst_order(num_images, scores)
-    focals = [cfg.focal if cfg.focal is not None else focal_from_pointmap(pts[own[k], 0].numpy(), conf[own[k], 0].numpy(), h, w)
-              for k in range(num_images)]  # fmt: skip
+    focals = [
+        cfg.focal if cfg.focal is not None else focal_from_pointmap(pts[own[k], 0].numpy(), conf[own[k], 0].numpy(), h, w)
+        for k in range(num_images)
+    ]
     log_f = [math.log(max(f, 1e-3)) for f in focals]
 
     def pose_in_pair(e: int, v: int, k: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -284,11 +289,14 @@ def global_align(pairs: list[PairPointmaps], num_images: int, cfg: AlignConfig |
     cam_c = [x / g for x in cam_c]
     log_depth = np.log(np.clip(depth / g, 1e-6, None))
     params = {
-        "cam_q": torch.tensor(np.array(cam_q), dtype=ft), "cam_c": torch.tensor(np.array(cam_c), dtype=ft),
-        "log_depth": torch.tensor(np.array(log_depth), dtype=ft), "log_f": torch.tensor(log_f, dtype=ft),
-        "edge_q": torch.tensor(np.array(edge_q), dtype=ft), "edge_t": torch.tensor(np.array(edge_t), dtype=ft),
+        "cam_q": torch.tensor(np.array(cam_q), dtype=ft),
+        "cam_c": torch.tensor(np.array(cam_c), dtype=ft),
+        "log_depth": torch.tensor(np.array(log_depth), dtype=ft),
+        "log_f": torch.tensor(log_f, dtype=ft),
+        "edge_q": torch.tensor(np.array(edge_q), dtype=ft),
+        "edge_t": torch.tensor(np.array(edge_t), dtype=ft),
         "edge_s": torch.tensor(edge_s, dtype=ft),
-    }  # fmt: skip
+    }
     timings = {"init": time.perf_counter() - t0}
     # ---- optimisation
     trainable = [name for name in params if not (name == "log_f" and cfg.focal is not None)]
@@ -346,6 +354,15 @@ def global_align(pairs: list[PairPointmaps], num_images: int, cfg: AlignConfig |
         Re = quat_to_rotmat(params["edge_q"]).numpy()
         te = params["edge_t"].numpy().astype(np.float64)
         edges = [(float(scales[e]), Re[e].astype(np.float64), te[e]) for e in range(len(pairs))]
-    return Alignment(R, t, focals, depths.astype(np.float32), X.astype(np.float32),
-                     best_conf.reshape(num_images, h, w).astype(np.float32), edges, losses, timings,
-                     [own[k] for k in range(num_images)])  # fmt: skip
+    return Alignment(
+        R,
+        t,
+        focals,
+        depths.astype(np.float32),
+        X.astype(np.float32),
+        best_conf.reshape(num_images, h, w).astype(np.float32),
+        edges,
+        losses,
+        timings,
+        [own[k] for k in range(num_images)],
+    )

@@ -96,8 +96,14 @@ class Dust3rArch:
     def to_kwargs(self) -> dict[str, Any]:
         """The official constructor arguments (config.json of the Hugging Face layout)."""
         kw: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "rope_freq"}
-        kw.update(pos_embed=f"RoPE{self.rope_freq:g}", output_mode="pts3d", patch_embed_cls="PatchEmbedDust3R",
-                  depth_mode=list(self.depth_mode), conf_mode=list(self.conf_mode), img_size=[512, 512])  # fmt: skip
+        kw.update(
+            pos_embed=f"RoPE{self.rope_freq:g}",
+            output_mode="pts3d",
+            patch_embed_cls="PatchEmbedDust3R",
+            depth_mode=list(self.depth_mode),
+            conf_mode=list(self.conf_mode),
+            img_size=[512, 512],
+        )
         return kw
 
 
@@ -305,14 +311,17 @@ class _DptAdapter(nn.Module):
         c, ld = self.FEATURES, self.LAYER_DIMS
         self.patch = arch.patch_size
         self.scratch = _Scratch(ld, c)
-        self.head = nn.Sequential(nn.Conv2d(c, c // 2, 3, padding=1), _Upsample(), nn.Conv2d(c // 2, 128, 3, padding=1),
-                                  nn.ReLU(), nn.Conv2d(128, 4, 1))  # fmt: skip
-        self.act_postprocess = nn.ModuleList([
-            nn.Sequential(nn.Conv2d(dims[0], ld[0], 1), nn.ConvTranspose2d(ld[0], ld[0], 4, stride=4)),
-            nn.Sequential(nn.Conv2d(dims[1], ld[1], 1), nn.ConvTranspose2d(ld[1], ld[1], 2, stride=2)),
-            nn.Sequential(nn.Conv2d(dims[2], ld[2], 1)),
-            nn.Sequential(nn.Conv2d(dims[3], ld[3], 1), nn.Conv2d(ld[3], ld[3], 3, stride=2, padding=1)),
-        ])  # fmt: skip
+        self.head = nn.Sequential(
+            nn.Conv2d(c, c // 2, 3, padding=1), _Upsample(), nn.Conv2d(c // 2, 128, 3, padding=1), nn.ReLU(), nn.Conv2d(128, 4, 1)
+        )
+        self.act_postprocess = nn.ModuleList(
+            [
+                nn.Sequential(nn.Conv2d(dims[0], ld[0], 1), nn.ConvTranspose2d(ld[0], ld[0], 4, stride=4)),
+                nn.Sequential(nn.Conv2d(dims[1], ld[1], 1), nn.ConvTranspose2d(ld[1], ld[1], 2, stride=2)),
+                nn.Sequential(nn.Conv2d(dims[2], ld[2], 1)),
+                nn.Sequential(nn.Conv2d(dims[3], ld[3], 1), nn.Conv2d(ld[3], ld[3], 3, stride=2, padding=1)),
+            ]
+        )
 
     def forward(self, tokens: list[torch.Tensor], hw: tuple[int, int]) -> torch.Tensor:
         gh, gw = hw[0] // self.patch, hw[1] // self.patch
@@ -489,9 +498,14 @@ def is_hub_id(value: str) -> bool:
     """``owner/name`` as the Hugging Face hub spells it; a path with a file suffix, or whose first
     part is a local folder, is a mistyped local path instead."""
     owner, _, name = value.partition("/")
-    return (value.count("/") == 1 and bool(owner) and bool(name) and not value.startswith((".", "~"))
-            and Path(name).suffix.lower() not in (".pth", ".pt", ".bin", ".safetensors", ".ckpt")
-            and not Path(owner).is_dir())  # fmt: skip
+    return (
+        value.count("/") == 1
+        and bool(owner)
+        and bool(name)
+        and not value.startswith((".", "~"))
+        and Path(name).suffix.lower() not in (".pth", ".pt", ".bin", ".safetensors", ".ckpt")
+        and not Path(owner).is_dir()
+    )
 
 
 def load_dust3r(checkpoint: str | Path, device: str | torch.device = "cpu") -> Dust3rNet:
@@ -524,8 +538,11 @@ def load_state(net: Dust3rNet, state: dict[str, torch.Tensor]) -> None:
     unexpected = [k for k in state if k not in own]
     wrong = [k for k, v in state.items() if k in own and tuple(v.shape) != tuple(own[k].shape)]
     if missing or unexpected or wrong:
-        parts = [f"{len(x)} {what} (e.g. {', '.join(x[:3])})" for x, what in
-                 ((missing, "missing"), (unexpected, "unexpected"), (wrong, "of another shape")) if x]  # fmt: skip
+        parts = [
+            f"{len(x)} {what} (e.g. {', '.join(x[:3])})"
+            for x, what in ((missing, "missing"), (unexpected, "unexpected"), (wrong, "of another shape"))
+            if x
+        ]
         raise WildsplatError("the checkpoint does not match its stated DUSt3R architecture: " + "; ".join(parts))
     full = {}
     for names in groups.values():

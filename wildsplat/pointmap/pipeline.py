@@ -112,8 +112,14 @@ def estimate_pointmap_memory(num_pairs: int, source_hw: tuple[int, int], align_h
 
 def _subsample(p: PairPointmaps, f: int) -> PairPointmaps:
     s = slice(f // 2, None, f)
-    return PairPointmaps(p.i, p.j, np.ascontiguousarray(p.pts_i[s, s]), np.ascontiguousarray(p.pts_j[s, s]),
-                         np.ascontiguousarray(p.conf_i[s, s]), np.ascontiguousarray(p.conf_j[s, s]))  # fmt: skip
+    return PairPointmaps(
+        p.i,
+        p.j,
+        np.ascontiguousarray(p.pts_i[s, s]),
+        np.ascontiguousarray(p.pts_j[s, s]),
+        np.ascontiguousarray(p.conf_i[s, s]),
+        np.ascontiguousarray(p.conf_j[s, s]),
+    )
 
 
 def _largest_component(n: int, pairs: list[PairPointmaps]) -> NDArray[np.bool_]:
@@ -140,9 +146,13 @@ class _Graph:
 
 
 def _usable_graph(
-    predicted: list[PairPointmaps], source_dropped: dict[tuple[int, int], str], names: list[str], min_conf: float,
-    min_coverage: float, warn: bool,
-) -> _Graph:  # fmt: skip
+    predicted: list[PairPointmaps],
+    source_dropped: dict[tuple[int, int], str],
+    names: list[str],
+    min_conf: float,
+    min_coverage: float,
+    warn: bool,
+) -> _Graph:
     """Drop pairs confident on too little of an image, keep the largest connected part; warn of
     both when ``warn``."""
     n = len(names)
@@ -168,16 +178,22 @@ def _usable_graph(
     if member.sum() < 2:
         raise WildsplatError("no two images share a usable pair of pointmaps: the views do not overlap enough")
     if unconnected and warn:
-        log.warning("%d image(s) left out, no chain of usable pairs joins them to the largest group (%d images): %s",
-                    len(unconnected), int(member.sum()), ", ".join(unconnected))  # fmt: skip
+        log.warning(
+            "%d image(s) left out, no chain of usable pairs joins them to the largest group (%d images): %s",
+            len(unconnected),
+            int(member.sum()),
+            ", ".join(unconnected),
+        )
     images = [int(k) for k in np.flatnonzero(member)]
     index = {k: m for m, k in enumerate(images)}
     local = [
         PairPointmaps(index[p.i], index[p.j], p.pts_i, p.pts_j, p.conf_i, p.conf_j) for p in kept if member[p.i] and member[p.j]
     ]
     if warn and len(images) > 2 and len({(min(p.i, p.j), max(p.i, p.j)) for p in local}) == len(images) - 1:
-        log.warning("the usable pairs form a chain without loops: no pair's relative pose is checked by another, "
-                    "so an error in one goes unnoticed (more overlapping views help)")  # fmt: skip
+        log.warning(
+            "the usable pairs form a chain without loops: no pair's relative pose is checked by another, "
+            "so an error in one goes unnoticed (more overlapping views help)"
+        )
     return _Graph(local, images, dropped, unconnected)
 
 
@@ -218,9 +234,12 @@ def resolve_graph(cfg: PointmapConfig, n: int) -> str:
 
 
 def run_pointmaps(
-    images: list[NDArray[np.uint8]], names: list[str], cfg: PointmapConfig = PointmapConfig(),
-    focal_prior: float | None = None, progress: bool = True,
-) -> PointmapResult:  # fmt: skip
+    images: list[NDArray[np.uint8]],
+    names: list[str],
+    cfg: PointmapConfig = PointmapConfig(),
+    focal_prior: float | None = None,
+    progress: bool = True,
+) -> PointmapResult:
     """Cameras (PINHOLE, at the images' size) and a dense coloured cloud from ``images``."""
     n = len(images)
     if n < 2:
@@ -278,8 +297,10 @@ def run_pointmaps(
             graph = _usable_graph(predicted, source.dropped, names, min_conf, cfg.min_pair_coverage, True)
         else:
             details["refine"] = refined.stats
-            stages = {"aligned": {names[k]: p for k, p in aligned.items()},
-                      "refined": {names[k]: p for k, p in refined.poses.items()}}  # fmt: skip
+            stages = {
+                "aligned": {names[k]: p for k, p in aligned.items()},
+                "refined": {names[k]: p for k, p in refined.poses.items()},
+            }
             timings["refine"] = refined.stats["seconds"]
             source.focal = refined.focal
             first = al.timings
@@ -318,18 +339,23 @@ def run_pointmaps(
     rec.dense = DenseCloud(np.concatenate(xyz), np.concatenate(rgb), np.concatenate(conf).astype(np.float32))
     timings["dense"] = time.perf_counter() - t0
     counts = {
-        "pairs_requested": len(pairs), "pairs_used": len(local), "pairs_dropped": len(pairs) - len(local),
-        "images_registered": len(rec.images), "pointmap_pixels": int(sum(p.conf_i.size + p.conf_j.size for p in predicted)),
+        "pairs_requested": len(pairs),
+        "pairs_used": len(local),
+        "pairs_dropped": len(pairs) - len(local),
+        "images_registered": len(rec.images),
+        "pointmap_pixels": int(sum(p.conf_i.size + p.conf_j.size for p in predicted)),
         "dense_points": len(rec.dense),
-    }  # fmt: skip
-    details.update(source=cfg.source, align_grid=[aw, ah], source_grid=[sw, sh],
-                   final_loss=al.losses[-1] if al.losses else None)  # fmt: skip
+    }
+    details.update(source=cfg.source, align_grid=[aw, ah], source_grid=[sw, sh], final_loss=al.losses[-1] if al.losses else None)
     if cfg.source == "stereo":
         details["focal_px"] = source.focal
         details["focal_source"] = source.focal_source
     if extra:
         details["posed_without_pointmaps"] = sorted(extra)
-        log.warning("%d image(s) posed by the refinement but in no usable pair (no dense points from them): %s",
-                    len(extra), ", ".join(sorted(extra)))  # fmt: skip
+        log.warning(
+            "%d image(s) posed by the refinement but in no usable pair (no dense points from them): %s",
+            len(extra),
+            ", ".join(sorted(extra)),
+        )
     unconnected = [name for name in graph.unconnected if name not in extra]
     return PointmapResult(rec, counts, timings, graph.dropped, unconnected, details, stages)

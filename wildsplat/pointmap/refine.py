@@ -51,9 +51,13 @@ class RefinedPoses:
 
 
 def refine_poses(
-    features: list[Features], geometries: dict[tuple[int, int], TwoView], poses: dict[int, tuple[Array, Array]],
-    focal: float, refine_focal: bool, cfg: RefineConfig = RefineConfig(),
-) -> RefinedPoses:  # fmt: skip
+    features: list[Features],
+    geometries: dict[tuple[int, int], TwoView],
+    poses: dict[int, tuple[Array, Array]],
+    focal: float,
+    refine_focal: bool,
+    cfg: RefineConfig = RefineConfig(),
+) -> RefinedPoses:
     """Bundle adjustment of the ``poses`` (by index into ``features``) over the tracks of all
     verified matches; images without a pose join when PnP registers them. The focal length is
     shared and refined when ``refine_focal``. Raises when too few tracks triangulate to trust
@@ -67,10 +71,12 @@ def refine_poses(
     R, t = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3))
     for k, (Rk, tk) in poses.items():
         R[k], t[k] = Rk, tk
-    mapper_cfg = MapperConfig(camera_model="SIMPLE_PINHOLE", min_angle=cfg.min_angle,
-                              bundle=BundleConfig(refine=("f",) if refine_focal else ()))  # fmt: skip
-    mapper = IncrementalMapper(features, tracks, geometries, np.zeros(n, np.int64),
-                               np.array([[focal, w / 2, h / 2, 0.0]]), mapper_cfg)  # fmt: skip
+    mapper_cfg = MapperConfig(
+        camera_model="SIMPLE_PINHOLE", min_angle=cfg.min_angle, bundle=BundleConfig(refine=("f",) if refine_focal else ())
+    )
+    mapper = IncrementalMapper(
+        features, tracks, geometries, np.zeros(n, np.int64), np.array([[focal, w / 2, h / 2, 0.0]]), mapper_cfg
+    )
     model = mapper.adjust_given(R, t, posed, cfg.max_errors)
     keep = model.usable & model.valid[tracks.track]
     points = int(model.valid.sum())
@@ -78,13 +84,18 @@ def refine_poses(
         raise WildsplatError(f"only {points} tracks triangulate at the aligned poses (at least {cfg.min_points} needed)")
     obs = np.flatnonzero(keep)
     pts, obs_point = np.unique(tracks.track[obs], return_inverse=True)
-    problem = BundleProblem(model.R, model.t, np.zeros(n, np.int64), model.intrinsics, model.X[pts],
-                            tracks.image[obs], obs_point, mapper.obs_xy[obs])  # fmt: skip
+    problem = BundleProblem(
+        model.R, model.t, np.zeros(n, np.int64), model.intrinsics, model.X[pts], tracks.image[obs], obs_point, mapper.obs_xy[obs]
+    )
     err = np.linalg.norm(residuals(problem), axis=1)
     turned = [rotation_angle_deg(model.R[k] @ Rk.T) for k, (Rk, _) in poses.items()]
     stats = {
-        "tracks": float(points), "observations": float(len(obs)), "reprojection_px_median": float(np.median(err)),
-        "rotation_change_deg_median": float(np.median(turned)), "rotation_change_deg_max": float(np.max(turned)),
-        "images_added": float(len(model.registered) - len(poses)), "seconds": time.perf_counter() - t0,
-    }  # fmt: skip
+        "tracks": float(points),
+        "observations": float(len(obs)),
+        "reprojection_px_median": float(np.median(err)),
+        "rotation_change_deg_median": float(np.median(turned)),
+        "rotation_change_deg_max": float(np.max(turned)),
+        "images_added": float(len(model.registered) - len(poses)),
+        "seconds": time.perf_counter() - t0,
+    }
     return RefinedPoses({int(k): (model.R[k], model.t[k]) for k in model.registered}, float(model.intrinsics[0, 0]), stats)

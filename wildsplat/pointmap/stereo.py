@@ -160,9 +160,12 @@ class StereoSource:
             self.timings["focal_search"] = time.perf_counter() - t0
 
     def predict(
-        self, images: list[NDArray[np.uint8]], pairs: list[tuple[int, int]], progress: bool = True,
+        self,
+        images: list[NDArray[np.uint8]],
+        pairs: list[tuple[int, int]],
+        progress: bool = True,
         poses: dict[int, tuple[Array, Array]] | None = None,
-    ) -> list[PairPointmaps]:  # fmt: skip
+    ) -> list[PairPointmaps]:
         """Pointmaps at the images' resolution for the pairs in ``pairs`` that stereo can match;
         the others are recorded in ``self.dropped`` with the reason. ``poses`` (world-to-camera
         ``R``, ``t`` by image) replace each pair's relative pose from its essential matrix; pairs
@@ -210,9 +213,18 @@ class StereoSource:
         return [out[p] for p in pairs if p in out]
 
     def _pair(
-        self, p: tuple[int, int], g: TwoView, kp1: Array, kp2: Array, grays: list[NDArray[np.uint8]],
-        textures: list[NDArray[np.float32]], K: Array, pix: Array, rays: Array, given: tuple[Array, Array] | None,
-    ) -> tuple[PairPointmaps, PairPointmaps] | str:  # fmt: skip
+        self,
+        p: tuple[int, int],
+        g: TwoView,
+        kp1: Array,
+        kp2: Array,
+        grays: list[NDArray[np.uint8]],
+        textures: list[NDArray[np.float32]],
+        K: Array,
+        pix: Array,
+        rays: Array,
+        given: tuple[Array, Array] | None,
+    ) -> tuple[PairPointmaps, PairPointmaps] | str:
         cfg = self.cfg
         i, j = p
         if g.rotation_only and given is None:  # a plane also fits one homography; given poses say which it is
@@ -267,8 +279,14 @@ class StereoSource:
         X1_in_2 = X1 @ R.T + t
 
         def pm(a: int, b: int, pa: Array, pb: Array, ca: NDArray[np.float32], cb: NDArray[np.float32]) -> PairPointmaps:
-            return PairPointmaps(a, b, pa.reshape(h, w, 3).astype(np.float32), pb.reshape(h, w, 3).astype(np.float32),
-                                 ca.reshape(h, w), cb.reshape(h, w))  # fmt: skip
+            return PairPointmaps(
+                a,
+                b,
+                pa.reshape(h, w, 3).astype(np.float32),
+                pb.reshape(h, w, 3).astype(np.float32),
+                ca.reshape(h, w),
+                cb.reshape(h, w),
+            )
 
         return pm(i, j, X1, X2_in_1, conf1, conf2), pm(j, i, X2, X1_in_2, conf2, conf1)
 
@@ -313,9 +331,17 @@ class StereoSource:
     def _sgbm(self, left: NDArray[np.uint8], right: NDArray[np.uint8], dmin: int, num: int) -> tuple[Array, Array]:
         """Disparities of the left and of the right image (NaN where SGBM found none)."""
         bs = self.cfg.block_size
-        sgbm = cv2.StereoSGBM.create(minDisparity=dmin, numDisparities=num, blockSize=bs, P1=8 * bs * bs, P2=32 * bs * bs,
-                                     uniquenessRatio=self.cfg.uniqueness, speckleWindowSize=100, speckleRange=2,
-                                     mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)  # fmt: skip
+        sgbm = cv2.StereoSGBM.create(
+            minDisparity=dmin,
+            numDisparities=num,
+            blockSize=bs,
+            P1=8 * bs * bs,
+            P2=32 * bs * bs,
+            uniquenessRatio=self.cfg.uniqueness,
+            speckleWindowSize=100,
+            speckleRange=2,
+            mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+        )
         raw_l = sgbm.compute(left, right).astype(np.float64)
         # The right image's disparities: the same matcher on the mirrored pair (right becomes left).
         raw_r = sgbm.compute(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]))[:, ::-1].astype(

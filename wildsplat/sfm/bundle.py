@@ -171,8 +171,19 @@ def _apply(p: BundleProblem, pose_col: NDArray[np.int64], intr_col: NDArray[np.i
         t[var] += d[:, 3:]
     has = intr_col >= 0
     intr[has] += dc[intr_col[has]]
-    return BundleProblem(R, t, p.camera, intr, p.points + dp.reshape(-1, 3), p.obs_image, p.obs_point, p.obs_xy,
-                         p.image_fixed, p.camera_fixed, p.focal_prior)  # fmt: skip
+    return BundleProblem(
+        R,
+        t,
+        p.camera,
+        intr,
+        p.points + dp.reshape(-1, 3),
+        p.obs_image,
+        p.obs_point,
+        p.obs_xy,
+        p.image_fixed,
+        p.camera_fixed,
+        p.focal_prior,
+    )
 
 
 def _cost(p: BundleProblem, cfg: BundleConfig) -> float:
@@ -180,8 +191,9 @@ def _cost(p: BundleProblem, cfg: BundleConfig) -> float:
     return float(_robust((res**2).sum(1), cfg)[0].sum() + (_prior_residuals(p, cfg)[1] ** 2).sum())
 
 
-def _observation_layout(p: BundleProblem, pose_col: NDArray[np.int64], intr_col: NDArray[np.int64]
-                        ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:  # fmt: skip
+def _observation_layout(
+    p: BundleProblem, pose_col: NDArray[np.int64], intr_col: NDArray[np.int64]
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """What the kernels index by: the column of each observation's 10 camera parameters ``(N, 10)``
     (-1 where fixed), its free ones' slots first ``(N, 10)`` (then -1), and the observations with a
     free parameter sorted by point with each point's offsets ``(P + 1,)``."""
@@ -269,13 +281,23 @@ def _solve_scipy(p: BundleProblem, cfg: BundleConfig) -> tuple[BundleProblem, fl
     pattern = sp.coo_matrix((np.ones(keep.sum()), (rows[keep], cols.ravel()[keep])), shape=(n_obs, nc + 3 * n_pts)).tocsr()
     sparsity = sp.vstack([pattern, pattern]).tocsr()[np.argsort(np.concatenate([2 * np.arange(n_obs), 2 * np.arange(n_obs) + 1]))]
     f_cols = intr_col[cams, 0]
-    prior_rows = sp.coo_matrix((np.ones(int((f_cols >= 0).sum())), (np.flatnonzero(f_cols >= 0), f_cols[f_cols >= 0])),
-                               shape=(len(cams), nc + 3 * n_pts))  # fmt: skip
+    prior_rows = sp.coo_matrix(
+        (np.ones(int((f_cols >= 0).sum())), (np.flatnonzero(f_cols >= 0), f_cols[f_cols >= 0])), shape=(len(cams), nc + 3 * n_pts)
+    )
     sparsity = sp.vstack([sparsity, prior_rows]).tocsr()
     loss = "linear" if cfg.loss == "linear" else cfg.loss
     x0 = np.zeros(nc + 3 * n_pts)
-    sol = least_squares(fun, x0, jac_sparsity=sparsity, method="trf", loss=loss, f_scale=cfg.loss_scale, x_scale="jac",
-                        ftol=cfg.function_tolerance, max_nfev=cfg.max_iterations)  # fmt: skip
+    sol = least_squares(
+        fun,
+        x0,
+        jac_sparsity=sparsity,
+        method="trf",
+        loss=loss,
+        f_scale=cfg.loss_scale,
+        x_scale="jac",
+        ftol=cfg.function_tolerance,
+        max_nfev=cfg.max_iterations,
+    )
     out = unpack(sol.x)
     return out, _cost(out, cfg), int(sol.nfev)
 

@@ -15,8 +15,11 @@ import numpy as np
 def _rotated(R, points, obs_image, obs_point, o):  # type: ignore[no-untyped-def]
     """``R X`` of observation ``o``'s point in its image, as scalars (no allocation per observation)."""
     Ri, X = R[obs_image[o]], points[obs_point[o]]
-    return (Ri[0, 0] * X[0] + Ri[0, 1] * X[1] + Ri[0, 2] * X[2], Ri[1, 0] * X[0] + Ri[1, 1] * X[1] + Ri[1, 2] * X[2],
-            Ri[2, 0] * X[0] + Ri[2, 1] * X[1] + Ri[2, 2] * X[2])  # fmt: skip
+    return (
+        Ri[0, 0] * X[0] + Ri[0, 1] * X[1] + Ri[0, 2] * X[2],
+        Ri[1, 0] * X[0] + Ri[1, 1] * X[1] + Ri[1, 2] * X[2],
+        Ri[2, 0] * X[0] + Ri[2, 1] * X[1] + Ri[2, 2] * X[2],
+    )
 
 
 @numba.njit(cache=True)

@@ -95,9 +95,14 @@ def run_colmap(
             mode = pycolmap.CameraMode.SINGLE
         t0 = time.perf_counter()
         pycolmap.extract_features(
-            db, image_dir, image_names=names, camera_mode=mode, reader_options=reader,
-            extraction_options=extraction, device=pycolmap.Device.cpu,
-        )  # fmt: skip
+            db,
+            image_dir,
+            image_names=names,
+            camera_mode=mode,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
         timings["features"] = time.perf_counter() - t0
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = cfg.num_threads

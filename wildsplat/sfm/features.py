@@ -126,9 +126,15 @@ def _detect(rgb: NDArray[np.uint8], kind: str, cfg: FeatureConfig, mask: NDArray
 
 
 def extract_features(
-    image_dir: Path, names: list[str], cfg: FeatureConfig = FeatureConfig(), threads: int = 1, progress: bool = True,
-    mask_dir: Path | None = None, large_dir: Path | None = None, executor: Executor | None = None,
-) -> list[Features]:  # fmt: skip
+    image_dir: Path,
+    names: list[str],
+    cfg: FeatureConfig = FeatureConfig(),
+    threads: int = 1,
+    progress: bool = True,
+    mask_dir: Path | None = None,
+    large_dir: Path | None = None,
+    executor: Executor | None = None,
+) -> list[Features]:
     """Features of the images ``image_dir / name``, each read in the job that detects on it;
     only inside ``mask_dir / <name>.png`` (COLMAP's convention, non-zero = keep) where it exists.
 
@@ -141,8 +147,9 @@ def extract_features(
     return (executor or Executor(workers=threads)).map(_features_job, jobs, "features", progress)
 
 
-def _features_job(image_dir: Path, name: str, kind: str, cfg: FeatureConfig, mask_dir: Path | None,
-                  large_dir: Path | None) -> Features:  # fmt: skip
+def _features_job(
+    image_dir: Path, name: str, kind: str, cfg: FeatureConfig, mask_dir: Path | None, large_dir: Path | None
+) -> Features:
     mask = None if mask_dir is None else read_mask(mask_dir / f"{name}.png")
     large = None if large_dir is None else large_dir / name
     if large is None or not large.exists():
@@ -318,9 +325,13 @@ def _match(matcher: Matcher, p: Pair) -> NDArray[np.int64]:
 
 
 def match_pairs(
-    features: list[Features], pairs: list[Pair], cfg: MatchConfig = MatchConfig(), threads: int = 1, progress: bool = True,
+    features: list[Features],
+    pairs: list[Pair],
+    cfg: MatchConfig = MatchConfig(),
+    threads: int = 1,
+    progress: bool = True,
     executor: Executor | None = None,
-) -> dict[Pair, NDArray[np.int64]]:  # fmt: skip
+) -> dict[Pair, NDArray[np.int64]]:
     """Putative matches of every pair with at least ``cfg.min_matches``; on ``executor`` (None:
     ``threads`` threads here)."""
     executor = executor or Executor(workers=threads)
@@ -350,9 +361,15 @@ def chunk_images(pairs: list[Pair]) -> list[int]:
     return sorted({k for p in pairs for k in p})
 
 
-def map_pair_chunks(executor: Executor, fn: Callable[..., list[R]], pairs: list[Pair], features: list[Features],
-                    args: Callable[[list[Pair]], tuple[Any, ...]], desc: str | None = None,
-                    progress: bool = False) -> list[R]:  # fmt: skip
+def map_pair_chunks(
+    executor: Executor,
+    fn: Callable[..., list[R]],
+    pairs: list[Pair],
+    features: list[Features],
+    args: Callable[[list[Pair]], tuple[Any, ...]],
+    desc: str | None = None,
+    progress: bool = False,
+) -> list[R]:
     """``fn(*args(chunk), *features of chunk_images(chunk))`` for each chunk of ``pairs``
     (``pair_chunks``) on ``executor``, each call giving one result per pair of its chunk; the
     results in the order of ``pairs``. Every image's features go to the executor once."""

@@ -104,8 +104,15 @@ def _rays(kp: Array, intr: Array) -> Array:
     return unproject(kp, np.broadcast_to(intr, (len(kp), 4)))
 
 
-def view_graph(features: list[Features], geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-               intrinsics: Array, cfg: GlobalMapperConfig, refine: bool, threads: int = 1) -> ViewGraph:  # fmt: skip
+def view_graph(
+    features: list[Features],
+    geometries: dict[tuple[int, int], TwoView],
+    camera_of: NDArray[np.int64],
+    intrinsics: Array,
+    cfg: GlobalMapperConfig,
+    refine: bool,
+    threads: int = 1,
+) -> ViewGraph:
     """Relative rotations of the verified pairs at the given intrinsics (their essential matrices'
     poses, ``refine``d on the Sampson error); pure rotations and pairs with fewer than
     ``min_pair_inliers`` essential-matrix inliers are left out."""
@@ -127,8 +134,9 @@ def view_graph(features: list[Features], geometries: dict[tuple[int, int], TwoVi
         return R, int(inl.sum())
 
     found = [(p, r) for p, r in zip(candidates, thread_map(one, candidates, threads), strict=True) if r is not None]
-    return ViewGraph([p for p, _ in found], np.array([r[0] for _, r in found]).reshape(-1, 3, 3),
-                     np.array([r[1] for _, r in found], np.int64))  # fmt: skip
+    return ViewGraph(
+        [p for p, _ in found], np.array([r[0] for _, r in found]).reshape(-1, 3, 3), np.array([r[1] for _, r in found], np.int64)
+    )
 
 
 def components(n: int, pairs: list[tuple[int, int]]) -> NDArray[np.int64]:
@@ -219,8 +227,14 @@ def average_rotations(n: int, graph: ViewGraph, root: int, cfg: GlobalMapperConf
     return R
 
 
-def _cycle_residual(features: list[Features], geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-                    intrinsics: Array, cfg: GlobalMapperConfig, threads: int) -> float:  # fmt: skip
+def _cycle_residual(
+    features: list[Features],
+    geometries: dict[tuple[int, int], TwoView],
+    camera_of: NDArray[np.int64],
+    intrinsics: Array,
+    cfg: GlobalMapperConfig,
+    threads: int,
+) -> float:
     """Mean degrees, each capped at ``max_rotation_error``, by which the averaged rotations miss
     the pairs' relative rotations; a pair that gives no relative pose at these intrinsics or lies
     outside the largest component counts as the cap, so that a focal cannot win by leaving only
@@ -234,9 +248,15 @@ def _cycle_residual(features: list[Features], geometries: dict[tuple[int, int], 
     return float((residual.sum() + cap * (len(geometries) - len(residual))) / len(geometries))
 
 
-def search_focal(features: list[Features], geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-                 intrinsics: Array, free: NDArray[np.bool_], cfg: GlobalMapperConfig,
-                 threads: int = 1) -> tuple[Array, float]:  # fmt: skip
+def search_focal(
+    features: list[Features],
+    geometries: dict[tuple[int, int], TwoView],
+    camera_of: NDArray[np.int64],
+    intrinsics: Array,
+    free: NDArray[np.bool_],
+    cfg: GlobalMapperConfig,
+    threads: int = 1,
+) -> tuple[Array, float]:
     """``intrinsics`` with every ``free`` camera's focal set to the ratio of its long side whose
     averaged rotations best agree with the strongest pairs' (a grid, then a golden-section search
     around its best), and its residual (``_cycle_residual``, degrees)."""
@@ -268,8 +288,9 @@ def search_focal(features: list[Features], geometries: dict[tuple[int, int], Two
     return at(log_ratio), cache[log_ratio]
 
 
-def _world_rays(tracks: Tracks, obs: NDArray[np.int64], features: list[Features], camera_of: NDArray[np.int64],
-                intrinsics: Array, R: Array) -> Array:  # fmt: skip
+def _world_rays(
+    tracks: Tracks, obs: NDArray[np.int64], features: list[Features], camera_of: NDArray[np.int64], intrinsics: Array, R: Array
+) -> Array:
     img = tracks.image[obs]
     xy = np.stack([features[int(i)].keypoints[int(k)] for i, k in zip(img, tracks.keypoint[obs], strict=True)])
     rays = unproject(xy, intrinsics[camera_of[img]])
@@ -278,9 +299,15 @@ def _world_rays(tracks: Tracks, obs: NDArray[np.int64], features: list[Features]
 
 
 def position_cameras(
-    n: int, images: NDArray[np.int64], tracks: Tracks, features: list[Features], camera_of: NDArray[np.int64],
-    intrinsics: Array, R: Array, cfg: GlobalMapperConfig,
-) -> Array | None:  # fmt: skip
+    n: int,
+    images: NDArray[np.int64],
+    tracks: Tracks,
+    features: list[Features],
+    camera_of: NDArray[np.int64],
+    intrinsics: Array,
+    R: Array,
+    cfg: GlobalMapperConfig,
+) -> Array | None:
     """Camera centres ``(n, 3)`` of ``images`` from the track rays at known rotations ``R``; None
     when no track is seen from directions ``min_track_angle`` apart (nothing fixes a distance)."""
     in_set = np.zeros(n, bool)
@@ -325,8 +352,9 @@ def position_cameras(
     return C
 
 
-def _positions_step(n: int, m: int, cam: NDArray[np.int64], pt: NDArray[np.int64], P: Array, v: Array, weight: Array,
-                    root: int) -> tuple[Array, Array]:  # fmt: skip
+def _positions_step(
+    n: int, m: int, cam: NDArray[np.int64], pt: NDArray[np.int64], P: Array, v: Array, weight: Array, root: int
+) -> tuple[Array, Array]:
     """Minimise sum w |P_k (X_pt - C_cam)|^2 subject to sum v_k . (X_pt - C_cam) = number of rays, C_root = 0."""
     wP = P * weight[:, None, None]
     Hcc = np.zeros((n, 3, 3))
@@ -341,8 +369,9 @@ def _positions_step(n: int, m: int, cam: NDArray[np.int64], pt: NDArray[np.int64
     np.add.at(gx, pt, v)
     rows = 3 * cam[:, None, None] + np.arange(3)[None, :, None]
     cols = 3 * pt[:, None, None] + np.arange(3)[None, None, :]
-    B = sp.csr_matrix(((-wP).ravel(), (np.broadcast_to(rows, wP.shape).ravel(), np.broadcast_to(cols, wP.shape).ravel())),
-                      shape=(3 * n, 3 * m))  # fmt: skip
+    B = sp.csr_matrix(
+        ((-wP).ravel(), (np.broadcast_to(rows, wP.shape).ravel(), np.broadcast_to(cols, wP.shape).ravel())), shape=(3 * n, 3 * m)
+    )
     Vblk = sp.block_diag(list(Vinv), format="csr")
     S = sp.block_diag(list(Hcc), format="csr") - B @ Vblk @ B.T
     rhs = gc.ravel() - B @ (Vblk @ gx.ravel())
@@ -367,9 +396,15 @@ class GlobalPoses:
     pairs_dropped: int
 
 
-def global_poses(features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView],
-                 camera_of: NDArray[np.int64], intrinsics: Array, cfg: GlobalMapperConfig,
-                 threads: int = 1) -> GlobalPoses | None:  # fmt: skip
+def global_poses(
+    features: list[Features],
+    tracks: Tracks,
+    geometries: dict[tuple[int, int], TwoView],
+    camera_of: NDArray[np.int64],
+    intrinsics: Array,
+    cfg: GlobalMapperConfig,
+    threads: int = 1,
+) -> GlobalPoses | None:
     """Rotation averaging then global positioning of the view graph's largest component; None
     when it has fewer than two images or no track to position them by."""
     n = len(features)

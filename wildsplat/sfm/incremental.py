@@ -165,9 +165,15 @@ class IncrementalMapper:
     so it is retried only once it sees more."""
 
     def __init__(
-        self, features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-        intrinsics: Array, cfg: MapperConfig, focal_prior: Array | None = None,
-    ) -> None:  # fmt: skip
+        self,
+        features: list[Features],
+        tracks: Tracks,
+        geometries: dict[tuple[int, int], TwoView],
+        camera_of: NDArray[np.int64],
+        intrinsics: Array,
+        cfg: MapperConfig,
+        focal_prior: Array | None = None,
+    ) -> None:
         """``focal_prior``: per camera, the focal (EXIF) its adjustments hold it near, NaN where none."""
         self.features, self.tracks, self.geometries, self.cfg = features, tracks, geometries, cfg
         self.camera_of = camera_of
@@ -318,8 +324,19 @@ class IncrementalMapper:
         bcfg = self.cfg.bundle
         if self.cfg.camera_model == "SIMPLE_PINHOLE":
             bcfg = replace(bcfg, refine=tuple(p for p in bcfg.refine if p != "k"))
-        problem = BundleProblem(self.R[imgs], self.t[imgs], img_cam, self.intr[cams], self.X[pts], obs_img, obs_pt,
-                                self.obs_xy[obs], fixed, cam_fixed, self.focal_prior[cams])  # fmt: skip
+        problem = BundleProblem(
+            self.R[imgs],
+            self.t[imgs],
+            img_cam,
+            self.intr[cams],
+            self.X[pts],
+            obs_img,
+            obs_pt,
+            self.obs_xy[obs],
+            fixed,
+            cam_fixed,
+            self.focal_prior[cams],
+        )
         out, _ = bundle_adjust(problem, replace(bcfg, max_iterations=max_iterations))
         self.R[imgs], self.t[imgs], self.intr[cams], self.X[pts] = out.R, out.t, out.intrinsics, out.points
 
@@ -397,9 +414,15 @@ class IncrementalMapper:
             intr[0] = f
             rays = unproject(self.obs_xy[obs], np.broadcast_to(intr, (len(obs), 4)))
             ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-                X, rays[:, :2], np.eye(3), None, iterationsCount=2000, reprojectionError=cfg.pnp_max_error / f,
-                confidence=0.9999, flags=cv2.SOLVEPNP_AP3P,
-            )  # fmt: skip
+                X,
+                rays[:, :2],
+                np.eye(3),
+                None,
+                iterationsCount=2000,
+                reprojectionError=cfg.pnp_max_error / f,
+                confidence=0.9999,
+                flags=cv2.SOLVEPNP_AP3P,
+            )
             if not ok or inliers is None:
                 continue
             if best is None or len(inliers) > best[0]:
@@ -458,8 +481,11 @@ class IncrementalMapper:
             if pose is None or pose[2].sum() < cfg.pair_min_inliers:
                 continue
             R_ji, t_ji, _ = pose  # camera i from camera j: x_i = R_ji x_j + t_ji, |t_ji| = 1
-            others = [(int(k), *self._pair_rays(i, int(k))) for k in np.flatnonzero(self.registered)
-                      if k != j and ((i, k) in self.geometries or (k, i) in self.geometries)]  # fmt: skip
+            others = [
+                (int(k), *self._pair_rays(i, int(k)))
+                for k in np.flatnonzero(self.registered)
+                if k != j and ((i, k) in self.geometries or (k, i) in self.geometries)
+            ]
             centres = -np.einsum("nji,nj->ni", self.R[self.registered], self.t[self.registered])
             baselines = np.linalg.norm(centres + self.R[j].T @ self.t[j], axis=1)
             R = R_ji @ self.R[j]
@@ -469,8 +495,11 @@ class IncrementalMapper:
             k = int(np.argmax(support))
             # A distance the observations do not pin down (a peak at the ends, or none) is a guess.
             available = len(obs) + sum(len(r) for _, r, _ in others)
-            if (support[k] < max(cfg.pair_min_support, cfg.pair_min_support_ratio * available)
-                    or support[k] < 2 * np.median(support) or k in (0, len(distances) - 1)):  # fmt: skip
+            if (
+                support[k] < max(cfg.pair_min_support, cfg.pair_min_support_ratio * available)
+                or support[k] < 2 * np.median(support)
+                or k in (0, len(distances) - 1)
+            ):
                 continue
             t = R_ji @ self.t[j] + distances[k] * t_ji
             n, outliers = self._support(i, obs, R, t, others)
@@ -493,16 +522,21 @@ class IncrementalMapper:
             rays.append(unproject(self.features[k].keypoints[m[:, col]], intr))
         return rays[0], rays[1]
 
-    def _support(self, i: int, obs: NDArray[np.int64], R: Array, t: Array,
-                 pairs: list[tuple[int, Array, Array]]) -> tuple[int, NDArray[np.int64]]:  # fmt: skip
+    def _support(
+        self, i: int, obs: NDArray[np.int64], R: Array, t: Array, pairs: list[tuple[int, Array, Array]]
+    ) -> tuple[int, NDArray[np.int64]]:
         """How many observations agree with image ``i`` at pose ``R``, ``t``: its observations
         ``obs`` of triangulated tracks within ``max_error`` (in front of it), and the matches of its
         ``pairs`` (registered image, rays of ``i``, rays of that image) within ``max_error`` of their
         epipolar lines; and those of ``obs`` that do not."""
         cfg = self.cfg
         n_obs = len(obs)
-        xy, z = project(np.broadcast_to(R, (n_obs, 3, 3)), np.broadcast_to(t, (n_obs, 3)),
-                        np.broadcast_to(self.intr[self.camera_of[i]], (n_obs, 4)), self.X[self.tracks.track[obs]])  # fmt: skip
+        xy, z = project(
+            np.broadcast_to(R, (n_obs, 3, 3)),
+            np.broadcast_to(t, (n_obs, 3)),
+            np.broadcast_to(self.intr[self.camera_of[i]], (n_obs, 4)),
+            self.X[self.tracks.track[obs]],
+        )
         fits = (np.linalg.norm(xy - self.obs_xy[obs], axis=1) <= cfg.max_error) & (z > 0)
         n = int(fits.sum())
         f = self.intr[self.camera_of[i], 0]
@@ -674,8 +708,17 @@ class IncrementalMapper:
         return moved
 
     def _model(self) -> Model:
-        return Model(list(self.order), self.R.copy(), self.t.copy(), self.intr.copy(), self.X.copy(), self.valid.copy(),
-                     self._usable(), list(self.from_pairs), self.relaxed)  # fmt: skip
+        return Model(
+            list(self.order),
+            self.R.copy(),
+            self.t.copy(),
+            self.intr.copy(),
+            self.X.copy(),
+            self.valid.copy(),
+            self._usable(),
+            list(self.from_pairs),
+            self.relaxed,
+        )
 
 
 def _camera_groups(sizes: list[tuple[int, int]], mode: str, priors: Array) -> NDArray[np.int64]:
@@ -735,8 +778,9 @@ def initial_intrinsics(
     return np.array(intr), sources
 
 
-def to_reconstruction(model: Model, features: list[Features], tracks: Tracks, camera_of: NDArray[np.int64],
-                      names: list[str], camera_model: str) -> Reconstruction:  # fmt: skip
+def to_reconstruction(
+    model: Model, features: list[Features], tracks: Tracks, camera_of: NDArray[np.int64], names: list[str], camera_model: str
+) -> Reconstruction:
     """``model`` as a ``Reconstruction`` with the ``features`` as extracted (``model`` is on
     ``on_camera_centres``'s): a turned image gets a camera of its own size, numbered after the
     mapper's, with its camera's focal and distortion."""
@@ -759,8 +803,9 @@ def to_reconstruction(model: Model, features: list[Features], tracks: Tracks, ca
         ids = -np.ones(len(features[i].keypoints), np.int64)
         obs = np.flatnonzero(keep & (tracks.image == i))
         ids[tracks.keypoint[obs]] = point_id[tracks.track[obs]]
-        rec.images[i + 1] = Image.from_Rt(i + 1, names[i], camera_id[i], model.R[i], model.t[i],
-                                          keypoints=features[i].keypoints, point3D_ids=ids)  # fmt: skip
+        rec.images[i + 1] = Image.from_Rt(
+            i + 1, names[i], camera_id[i], model.R[i], model.t[i], keypoints=features[i].keypoints, point3D_ids=ids
+        )
     obs = np.flatnonzero(keep)
     by_track = np.argsort(tracks.track[obs], kind="stable")
     obs = obs[by_track]
@@ -811,8 +856,9 @@ def _build_models(
     return sorted(models, key=_score, reverse=True), seed
 
 
-def focal_hypotheses(features: list[Features], camera_of: NDArray[np.int64], intrinsics: Array,
-                     free: NDArray[np.bool_]) -> list[Array]:  # fmt: skip
+def focal_hypotheses(
+    features: list[Features], camera_of: NDArray[np.int64], intrinsics: Array, free: NDArray[np.bool_]
+) -> list[Array]:
     """``intrinsics`` with the focal of every ``free`` camera set to 0.6 to 3.4 times its long side."""
     sizes = camera_sizes(features, camera_of)
     out = []
@@ -852,9 +898,15 @@ def _best_hypothesis(models: list[Model], features: list[Features], camera_of: N
 
 
 def map_hypotheses(
-    features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-    hypotheses: list[Array], cfg: MapperConfig, progress: bool, focal_prior: Array | None = None,
-) -> list[Model]:  # fmt: skip
+    features: list[Features],
+    tracks: Tracks,
+    geometries: dict[tuple[int, int], TwoView],
+    camera_of: NDArray[np.int64],
+    hypotheses: list[Array],
+    cfg: MapperConfig,
+    progress: bool,
+    focal_prior: Array | None = None,
+) -> list[Model]:
     """The models (largest first) of the intrinsics hypothesis whose largest model
     ``_best_hypothesis`` ranks first, that largest model extended by ``IncrementalMapper.extend``;
     empty when no hypothesis makes a model. ``focal_prior``: per camera, NaN where none
@@ -884,9 +936,16 @@ def map_hypotheses(
 
 
 def global_models(
-    features: list[Features], tracks: Tracks, geometries: dict[tuple[int, int], TwoView], camera_of: NDArray[np.int64],
-    hypotheses: list[Array], cfg: MapperConfig, progress: bool, threads: int, focal_prior: Array | None = None,
-) -> tuple[list[Model], dict[str, int]]:  # fmt: skip
+    features: list[Features],
+    tracks: Tracks,
+    geometries: dict[tuple[int, int], TwoView],
+    camera_of: NDArray[np.int64],
+    hypotheses: list[Array],
+    cfg: MapperConfig,
+    progress: bool,
+    threads: int,
+    focal_prior: Array | None = None,
+) -> tuple[list[Model], dict[str, int]]:
     """The global engine's model (a list of one, or empty) of the intrinsics hypothesis that
     ``_best_hypothesis`` ranks first: rotation averaging and positioning of the view graph's
     largest component, then the adjustment rounds of ``adjust_given``; and that view graph's counts."""
@@ -902,8 +961,11 @@ def global_models(
         # it leaves the model, as one that PnP could not register leaves the incremental one.
         seen = _points_seen(model, tracks, len(features), supported=True)
         model.registered = [i for i in model.registered if seen[i] >= cfg.pnp_min_inliers]
-        counts = {"view_graph_pairs": poses.pairs_used, "view_graph_pairs_dropped": poses.pairs_dropped,
-                  "view_graph_images": int(poses.posed.sum())}  # fmt: skip
+        counts = {
+            "view_graph_pairs": poses.pairs_used,
+            "view_graph_pairs_dropped": poses.pairs_dropped,
+            "view_graph_images": int(poses.posed.sum()),
+        }
         found.append((model, counts))
     if not found:
         return [], {}
@@ -918,8 +980,9 @@ def _points_seen(model: Model, tracks: Tracks, n: int, supported: bool) -> NDArr
     return np.bincount(tracks.image[kept], minlength=n)
 
 
-def why_unregistered(model: Model, tracks: Tracks, geometries: dict[tuple[int, int], TwoView], names: list[str],
-                     cfg: OwnSfmConfig) -> dict[str, str]:  # fmt: skip
+def why_unregistered(
+    model: Model, tracks: Tracks, geometries: dict[tuple[int, int], TwoView], names: list[str], cfg: OwnSfmConfig
+) -> dict[str, str]:
     """Why each image outside ``model`` is not in it, in the terms a photographer can act on: the
     photo overlaps no other, its group of photos overlaps none of the model's (the view graph is
     split: the group is named), its overlap with the model's photos is a pure rotation, or it sees
@@ -945,17 +1008,25 @@ def why_unregistered(model: Model, tracks: Tracks, geometries: dict[tuple[int, i
         if not mine:
             why = f"it overlaps no other photo: no pair with it has {cfg.verify.min_inliers} verified matches"
         elif not registered[group].any():
-            why = (f"the photos form separate groups: its group of {len(group)}, {listed(group)}, has no verified pair "
-                   "with the model's photos")  # fmt: skip
+            why = (
+                f"the photos form separate groups: its group of {len(group)}, {listed(group)}, has no verified pair "
+                "with the model's photos"
+            )
         elif not with_model:
             why = f"its verified pairs are only with photos outside the model: {listed(sorted(j for _, j, _ in mine))}"
         elif all(rotation for _, _, rotation in with_model):
             why = "its pairs with the model's photos are pure rotations: there is no parallax to place it by"
         else:
             matches, j, _ = max(m for m in with_model if not m[2])
-            why = (f"it sees {seen[i]} of the model's points, " + (f"fewer than the {cfg.mapper.pnp_min_inliers} a pose needs"
-                   if seen[i] < cfg.mapper.pnp_min_inliers else f"but no pose of it agrees with {cfg.mapper.pnp_min_inliers} "
-                   "of them") + f", though its best pair with the model, {names[j]}, has {matches} verified matches")  # fmt: skip
+            why = (
+                f"it sees {seen[i]} of the model's points, "
+                + (
+                    f"fewer than the {cfg.mapper.pnp_min_inliers} a pose needs"
+                    if seen[i] < cfg.mapper.pnp_min_inliers
+                    else f"but no pose of it agrees with {cfg.mapper.pnp_min_inliers} of them"
+                )
+                + f", though its best pair with the model, {names[j]}, has {matches} verified matches"
+            )
         reasons[names[i]] = why
     return reasons
 
@@ -1023,8 +1094,11 @@ def run_own(
         if large is not None and best is not None:
             if len(best.reconstruction.images) >= cfg.larger_retry_below * len(names):
                 break
-            log.info("own SfM: %d of %d images registered; features again from the larger copies",
-                     len(best.reconstruction.images), len(names))  # fmt: skip
+            log.info(
+                "own SfM: %d of %d images registered; features again from the larger copies",
+                len(best.reconstruction.images),
+                len(names),
+            )
         for kind in kinds:
             if kind == "asift" and (len(names) > cfg.features.asift_max_images or (best is not None and not best.unregistered)):
                 break
@@ -1033,8 +1107,19 @@ def run_own(
             asift_next = kind == "sift" and kinds == ["sift", "asift"] and len(names) <= cfg.features.asift_max_images
             mapper = replace(cfg.mapper, relaxed_start=cfg.mapper.relaxed_start and not asift_next)
             try:
-                result = _solve(image_dir, names, replace(cfg, features=replace(cfg.features, kind=kind), mapper=mapper),
-                                focal_priors or {}, video, executor, progress, timings, mask_dir, large, check)  # fmt: skip
+                result = _solve(
+                    image_dir,
+                    names,
+                    replace(cfg, features=replace(cfg.features, kind=kind), mapper=mapper),
+                    focal_priors or {},
+                    video,
+                    executor,
+                    progress,
+                    timings,
+                    mask_dir,
+                    large,
+                    check,
+                )
             except WildsplatError as exc:
                 error = exc
                 continue
@@ -1045,17 +1130,22 @@ def run_own(
         raise error
     if verdicts:
         best.details["feature_attempts"] = [
-            {"features": r.details["features"], "larger_copies": r.details["larger_copies"],
-             "registered": len(r.reconstruction.images), "check": verdicts[id(r)].reason if id(r) in verdicts else None}
+            {
+                "features": r.details["features"],
+                "larger_copies": r.details["larger_copies"],
+                "registered": len(r.reconstruction.images),
+                "check": verdicts[id(r)].reason if id(r) in verdicts else None,
+            }
             for r in attempts
-        ]  # fmt: skip
+        ]
     best.timings = timings
     best.photos = made()
     return best
 
 
-def _checked_better(first: SolverResult, second: SolverResult, judge: Callable[[SolverResult], PoseCheck] | None,
-                    timings: dict[str, float]) -> SolverResult:  # fmt: skip
+def _checked_better(
+    first: SolverResult, second: SolverResult, judge: Callable[[SolverResult], PoseCheck] | None, timings: dict[str, float]
+) -> SolverResult:
     """Of two attempts' models, the one with more images (of as many, more registered by PnP:
     nle_tower's 7 photos give SIFT 4 images, 2 of them from their pairs, and ASIFT the same 4 by
     PnP with 5 times the points), unless the pose check (``judge``; None: none) fails it and not
@@ -1075,15 +1165,25 @@ def _checked_better(first: SolverResult, second: SolverResult, judge: Callable[[
     timings["feature_check"] = timings.get("feature_check", 0.0) + time.perf_counter() - t0
     fails = [v.judged and not v.passed for v in checks]
     if fails[1] and not fails[0]:
-        log.info("own SfM: kept the %d images of %s, as the %d of %s fail the pose check (%s)",
-                 len(first.reconstruction.images), _features_label(first), len(second.reconstruction.images),
-                 _features_label(second), checks[1].reason)  # fmt: skip
+        log.info(
+            "own SfM: kept the %d images of %s, as the %d of %s fail the pose check (%s)",
+            len(first.reconstruction.images),
+            _features_label(first),
+            len(second.reconstruction.images),
+            _features_label(second),
+            checks[1].reason,
+        )
         return first
     kept = [len(v.contradicted) if v.passed else 0 for v in checks]
     if not fails[1] and size(second, kept[1]) <= size(first, kept[0]):
-        log.info("own SfM: kept the %d images of %s, as %d of the %d of %s are contradicted by their pairs",
-                 len(first.reconstruction.images), _features_label(first), kept[1], len(second.reconstruction.images),
-                 _features_label(second))  # fmt: skip
+        log.info(
+            "own SfM: kept the %d images of %s, as %d of the %d of %s are contradicted by their pairs",
+            len(first.reconstruction.images),
+            _features_label(first),
+            kept[1],
+            len(second.reconstruction.images),
+            _features_label(second),
+        )
         return first
     return second
 
@@ -1093,10 +1193,18 @@ def _features_label(r: SolverResult) -> str:
 
 
 def _solve(
-    image_dir: Path, names: list[str], cfg: OwnSfmConfig, focal_priors: dict[str, float], video: bool,
-    executor: Executor, progress: bool, timings: dict[str, float], mask_dir: Path | None, large_dir: Path | None,
+    image_dir: Path,
+    names: list[str],
+    cfg: OwnSfmConfig,
+    focal_priors: dict[str, float],
+    video: bool,
+    executor: Executor,
+    progress: bool,
+    timings: dict[str, float],
+    mask_dir: Path | None,
+    large_dir: Path | None,
     check: PoseCheckConfig | None,
-) -> SolverResult:  # fmt: skip
+) -> SolverResult:
     """One attempt of ``run_own``; its result carries the ``check``'s matches where it made them (``photos_of_solver``)."""
 
     def lap(stage: str, t0: float) -> float:
@@ -1105,8 +1213,9 @@ def _solve(
         return now
 
     t0 = time.perf_counter()
-    features = extract_features(image_dir, names, cfg.features, progress=progress, mask_dir=mask_dir, large_dir=large_dir,
-                                executor=executor)  # fmt: skip
+    features = extract_features(
+        image_dir, names, cfg.features, progress=progress, mask_dir=mask_dir, large_dir=large_dir, executor=executor
+    )
     t0 = lap("features", t0)
     pairs = select_pairs(features, cfg.matching, video)
     matches = match_pairs(features, pairs, cfg.matching, progress=progress, executor=executor)
@@ -1136,8 +1245,9 @@ def _solve(
         focal_sources = ["rotation cycles" if f else s for s, f in zip(focal_sources, free, strict=True)]
         engine["focal_cycle_residual_deg"] = round(residual, 3)
     if cfg.mapper.engine == "global":
-        models, counts = global_models(seen, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress, threads,
-                                       focal_prior)  # fmt: skip
+        models, counts = global_models(
+            seen, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress, threads, focal_prior
+        )
         engine.update(counts)
     else:
         models = map_hypotheses(seen, tracks, geometries, camera_of, hypotheses, cfg.mapper, progress, focal_prior)
@@ -1146,9 +1256,11 @@ def _solve(
     rotations = sum(g.rotation_only for g in geometries.values())
     if not models and cfg.mapper.engine == "global":
         glob = cfg.mapper.global_mapper
-        raise WildsplatError(f"no view graph: none of the {len(geometries)} verified pairs has {glob.min_pair_inliers} "
-                             f"essential-matrix inliers and parallax, or no track is seen from directions "
-                             f"{glob.min_track_angle} degrees apart")  # fmt: skip
+        raise WildsplatError(
+            f"no view graph: none of the {len(geometries)} verified pairs has {glob.min_pair_inliers} "
+            f"essential-matrix inliers and parallax, or no track is seen from directions "
+            f"{glob.min_track_angle} degrees apart"
+        )
     if not models:
         # A pair that no third image joins is no model (``_build_models``): say which of the two failed.
         what, joins = (
@@ -1160,31 +1272,58 @@ def _solve(
             f"homography, {rotations} of them a pure rotation: identical views, a camera turning on the spot, or a flat scene)"
         )
     if degenerate > len(geometries) / 2:
-        log.warning("%d of %d verified pairs fit a homography (a flat scene or a rotating camera): the cameras may be "
-                    "poorly constrained", degenerate, len(geometries))  # fmt: skip
+        log.warning(
+            "%d of %d verified pairs fit a homography (a flat scene or a rotating camera): the cameras may be poorly constrained",
+            degenerate,
+            len(geometries),
+        )
     best = models[0]
     if best.relaxed_start:
-        log.warning("no image pair has %d verified matches seen under %.1f degrees of parallax: the model starts from one "
-                    "with %d and %.1f, so its poses are less certain", cfg.mapper.init_min_inliers, cfg.mapper.init_min_angle,
-                    cfg.mapper.relaxed_init_min_inliers, cfg.mapper.relaxed_init_min_angle)  # fmt: skip
+        log.warning(
+            "no image pair has %d verified matches seen under %.1f degrees of parallax: the model starts from one "
+            "with %d and %.1f, so its poses are less certain",
+            cfg.mapper.init_min_inliers,
+            cfg.mapper.init_min_angle,
+            cfg.mapper.relaxed_init_min_inliers,
+            cfg.mapper.relaxed_init_min_angle,
+        )
     distortion = corner_distortion(best, seen, camera_of)
     if np.any(np.abs(distortion) > cfg.mapper.max_corner_distortion):
-        log.warning("the camera's distortion moves the image corners by %.0f%%: the views do not pin its focal down and "
-                    "the poses are doubtful", 100 * np.abs(distortion).max())  # fmt: skip
+        log.warning(
+            "the camera's distortion moves the image corners by %.0f%%: the views do not pin its focal down and "
+            "the poses are doubtful",
+            100 * np.abs(distortion).max(),
+        )
     rec = to_reconstruction(best, features, tracks, camera_of, names, cfg.mapper.camera_model)
     unregistered = sorted(set(names) - {names[i] for i in best.registered})
     details = {
-        "features": cfg.features.kind, "larger_copies": large_dir is not None,
+        "features": cfg.features.kind,
+        "larger_copies": large_dir is not None,
         "keypoints_mean": float(np.mean([len(f.keypoints) for f in features])),
-        "pairs_matched": len(pairs), "pairs_verified": len(geometries), "pairs_degenerate": degenerate,
-        "pairs_rotation_only": rotations, "images_turned": sum(s is not f for s, f in zip(seen, features, strict=True)),
-        "tracks": tracks.num_tracks, "tracks_conflicting": tracks.num_conflicting, "focal_source": focal_sources,
-        "focal_hypotheses": len(hypotheses), "models": [len(m.registered) for m in models],
-        "corner_distortion": [round(float(d), 4) for d in distortion], "relaxed_start": best.relaxed_start,
-        "registered_from_pairs": [names[i] for i in best.from_pairs], **engine,
-    }  # fmt: skip
+        "pairs_matched": len(pairs),
+        "pairs_verified": len(geometries),
+        "pairs_degenerate": degenerate,
+        "pairs_rotation_only": rotations,
+        "images_turned": sum(s is not f for s, f in zip(seen, features, strict=True)),
+        "tracks": tracks.num_tracks,
+        "tracks_conflicting": tracks.num_conflicting,
+        "focal_source": focal_sources,
+        "focal_hypotheses": len(hypotheses),
+        "models": [len(m.registered) for m in models],
+        "corner_distortion": [round(float(d), 4) for d in distortion],
+        "relaxed_start": best.relaxed_start,
+        "registered_from_pairs": [names[i] for i in best.from_pairs],
+        **engine,
+    }
     photos = None
     if check is not None and large_dir is None:
         photos = photos_of_solver(names, features, pairs, matches, cfg.features, cfg.matching, check)
-    return SolverResult(rec, unregistered, timings, num_models=len(models), details=details,
-                        unregistered_why=why_unregistered(best, tracks, geometries, names, cfg), photos=photos)  # fmt: skip
+    return SolverResult(
+        rec,
+        unregistered,
+        timings,
+        num_models=len(models),
+        details=details,
+        unregistered_why=why_unregistered(best, tracks, geometries, names, cfg),
+        photos=photos,
+    )

@@ -85,9 +85,12 @@ def verify_pair(f1: Features, f2: Features, matches: NDArray[np.int64], cfg: Ver
 
 
 def verify_pairs(
-    features: list[Features], matches: dict[Pair, NDArray[np.int64]], cfg: VerifyConfig = VerifyConfig(), threads: int = 1,
+    features: list[Features],
+    matches: dict[Pair, NDArray[np.int64]],
+    cfg: VerifyConfig = VerifyConfig(),
+    threads: int = 1,
     executor: Executor | None = None,
-) -> dict[Pair, TwoView]:  # fmt: skip
+) -> dict[Pair, TwoView]:
     """The verified geometry of every pair that has one, in the order of ``matches``; on
     ``executor`` (None: ``threads`` threads here)."""
     pairs = list(matches)
@@ -104,8 +107,9 @@ def _verify(p: Pair, f1: Features, f2: Features, matches: NDArray[np.int64], cfg
     return verify_pair(f1, f2, matches, cfg)
 
 
-def _verify_chunk(cfg: VerifyConfig, pairs: list[Pair], matches: list[NDArray[np.int64]],
-                  *features: Features) -> list[TwoView | None]:  # fmt: skip
+def _verify_chunk(
+    cfg: VerifyConfig, pairs: list[Pair], matches: list[NDArray[np.int64]], *features: Features
+) -> list[TwoView | None]:
     by_image = dict(zip(chunk_images(pairs), features, strict=True))
     return [_verify(p, by_image[p[0]], by_image[p[1]], m, cfg) for p, m in zip(pairs, matches, strict=True)]
 

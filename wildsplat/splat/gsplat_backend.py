@@ -61,33 +61,71 @@ def _track(info: RenderInfo, meta: dict[str, Any], means2d: torch.Tensor) -> Non
 
 
 def render_gsplat(
-    cam: RenderCamera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
-    sh: torch.Tensor, sh_degree: int, background: torch.Tensor, info: RenderInfo,
-) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    cam: RenderCamera,
+    means: torch.Tensor,
+    log_scales: torch.Tensor,
+    quats: torch.Tensor,
+    logit_opacities: torch.Tensor,
+    sh: torch.Tensor,
+    sh_degree: int,
+    background: torch.Tensor,
+    info: RenderInfo,
+) -> tuple[torch.Tensor, torch.Tensor]:
     viewmats, Ks = _view(cam, means.device)
     colors, alphas, meta = gsplat().rasterization(
-        means, quats, torch.exp(log_scales), torch.sigmoid(logit_opacities).reshape(-1), sh, viewmats, Ks, cam.width,
-        cam.height, near_plane=NEAR, eps2d=LOW_PASS, sh_degree=sh_degree, backgrounds=background.to(means.device)[None],
+        means,
+        quats,
+        torch.exp(log_scales),
+        torch.sigmoid(logit_opacities).reshape(-1),
+        sh,
+        viewmats,
+        Ks,
+        cam.width,
+        cam.height,
+        near_plane=NEAR,
+        eps2d=LOW_PASS,
+        sh_degree=sh_degree,
+        backgrounds=background.to(means.device)[None],
         packed=False,
-    )  # fmt: skip
+    )
     _track(info, meta, meta["means2d"])
     return colors[0], alphas[0, ..., 0]
 
 
 def render_surfels_gsplat(
-    cam: RenderCamera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
-    sh: torch.Tensor, sh_degree: int, background: torch.Tensor, info: RenderInfo,
-) -> SurfelRender:  # fmt: skip
+    cam: RenderCamera,
+    means: torch.Tensor,
+    log_scales: torch.Tensor,
+    quats: torch.Tensor,
+    logit_opacities: torch.Tensor,
+    sh: torch.Tensor,
+    sh_degree: int,
+    background: torch.Tensor,
+    info: RenderInfo,
+) -> SurfelRender:
     from wildsplat.splat.surfel import SurfelRender
 
     device = means.device
     viewmats, Ks = _view(cam, device)
     scales = torch.nn.functional.pad(torch.exp(log_scales), (0, 1))  # gsplat takes three; the third is unused
     colors, alphas, normals, _, distort, median, meta = gsplat().rasterization_2dgs(
-        means, quats, scales, torch.sigmoid(logit_opacities).reshape(-1), sh, viewmats, Ks, cam.width, cam.height,
-        near_plane=NEAR, eps2d=LOW_PASS, sh_degree=sh_degree, backgrounds=background.to(device)[None], render_mode="RGB+ED",
-        distloss=True, packed=False,
-    )  # fmt: skip
+        means,
+        quats,
+        scales,
+        torch.sigmoid(logit_opacities).reshape(-1),
+        sh,
+        viewmats,
+        Ks,
+        cam.width,
+        cam.height,
+        near_plane=NEAR,
+        eps2d=LOW_PASS,
+        sh_degree=sh_degree,
+        backgrounds=background.to(device)[None],
+        render_mode="RGB+ED",
+        distloss=True,
+        packed=False,
+    )
     # gsplat's 2DGS densification gradient lives in its own tensor (the means2d have none).
     _track(info, meta, meta["gradient_2dgs"])
     # Back to the camera frame, as the CPU kernels render normals.

@@ -43,8 +43,9 @@ class Mesh:
 
     def write_ply(self, path: str | Path) -> None:
         v, c = self.vertices, self.colors
-        write_vertices(path, {"x": v[:, 0], "y": v[:, 1], "z": v[:, 2], "red": c[:, 0], "green": c[:, 1], "blue": c[:, 2]},
-                       self.faces)  # fmt: skip
+        write_vertices(
+            path, {"x": v[:, 0], "y": v[:, 1], "z": v[:, 2], "red": c[:, 0], "green": c[:, 1], "blue": c[:, 2]}, self.faces
+        )
 
     def sample(self, n: int, seed: int = 0) -> NDArray[np.float64]:
         """``n`` points spread uniformly by area over the triangles."""
@@ -86,9 +87,12 @@ def extract_mesh(
     for cam in tqdm(cameras, desc="TSDF", disable=not progress):
         rgb, depth = render(cam)
         rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-            o3d.geometry.Image(np.ascontiguousarray(rgb)), o3d.geometry.Image(np.ascontiguousarray(depth, np.float32)),
-            depth_scale=1.0, depth_trunc=depth_range, convert_rgb_to_intensity=False,
-        )  # fmt: skip
+            o3d.geometry.Image(np.ascontiguousarray(rgb)),
+            o3d.geometry.Image(np.ascontiguousarray(depth, np.float32)),
+            depth_scale=1.0,
+            depth_trunc=depth_range,
+            convert_rgb_to_intensity=False,
+        )
         # Open3D's pixel centres are integers; ours (COLMAP's) are at + 0.5.
         intrinsic = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx - 0.5, cam.cy - 0.5)
         extrinsic = np.eye(4)

@@ -56,8 +56,15 @@ class Gaussians:
         return cls(**{k: t[k] for k in PARAMS})
 
     @classmethod
-    def from_points(cls, xyz: NDArray[np.floating], rgb: NDArray[np.uint8], degree: int = 3, opacity: float = 0.1,
-                    surfels: bool = False, seed: int = 0) -> Gaussians:  # fmt: skip
+    def from_points(
+        cls,
+        xyz: NDArray[np.floating],
+        rgb: NDArray[np.uint8],
+        degree: int = 3,
+        opacity: float = 0.1,
+        surfels: bool = False,
+        seed: int = 0,
+    ) -> Gaussians:
         """One Gaussian per point: colour from the point, isotropic scale from the mean distance to
         the three nearest neighbours (3DGS's rule), opacity ``opacity``. ``surfels`` (2DGS): two
         scales and uniformly random orientations, so the normals start unbiased."""
@@ -128,5 +135,11 @@ class Gaussians:
             )
 
         rest = stack(rest_names).reshape(n, 3, -1).transpose(1, 2).contiguous()
-        return cls(stack(["x", "y", "z"]), stack(scale_names), stack([f"rot_{k}" for k in range(4)]),
-                   stack(["opacity"]), stack([f"f_dc_{k}" for k in range(3)]).reshape(n, 1, 3), rest)  # fmt: skip
+        return cls(
+            stack(["x", "y", "z"]),
+            stack(scale_names),
+            stack([f"rot_{k}" for k in range(4)]),
+            stack(["opacity"]),
+            stack([f"f_dc_{k}" for k in range(3)]).reshape(n, 1, 3),
+            rest,
+        )

@@ -15,8 +15,15 @@ import numpy as np
 SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
 SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154, -0.4570457994644658,
-         1.445305721320277, -0.5900435899266435)  # fmt: skip
+SH_C3 = (
+    -0.5900435899266435,
+    2.890611442640554,
+    -0.4570457994644658,
+    0.3731763325901154,
+    -0.4570457994644658,
+    1.445305721320277,
+    -0.5900435899266435,
+)
 
 NEAR = 0.2
 """Gaussians closer to the camera than this (scene units) are culled, as in 3DGS."""
@@ -86,12 +93,15 @@ def _rotation(q, R):  # type: ignore[no-untyped-def]
 def _rotation_backward(G, qn, w, x, y, z, d_quats, g):  # type: ignore[no-untyped-def]
     """``d_quats[g]`` from ``G = d L / d R`` (3x3) of ``R = _rotation(q)`` (unit ``w x y z``, ``|q| = qn``)."""
     dw = 2 * (-z * G[0, 1] + y * G[0, 2] + z * G[1, 0] - x * G[1, 2] - y * G[2, 0] + x * G[2, 1])
-    dx = 2 * (y * G[0, 1] + z * G[0, 2] + y * G[1, 0] - 2 * x * G[1, 1] - w * G[1, 2] + z * G[2, 0] + w * G[2, 1]
-              - 2 * x * G[2, 2])  # fmt: skip
-    dy = 2 * (-2 * y * G[0, 0] + x * G[0, 1] + w * G[0, 2] + x * G[1, 0] + z * G[1, 2] - w * G[2, 0] + z * G[2, 1]
-              - 2 * y * G[2, 2])  # fmt: skip
-    dz = 2 * (-2 * z * G[0, 0] - w * G[0, 1] + x * G[0, 2] + w * G[1, 0] - 2 * z * G[1, 1] + y * G[1, 2] + x * G[2, 0]
-              + y * G[2, 1])  # fmt: skip
+    dx = 2 * (
+        y * G[0, 1] + z * G[0, 2] + y * G[1, 0] - 2 * x * G[1, 1] - w * G[1, 2] + z * G[2, 0] + w * G[2, 1] - 2 * x * G[2, 2]
+    )
+    dy = 2 * (
+        -2 * y * G[0, 0] + x * G[0, 1] + w * G[0, 2] + x * G[1, 0] + z * G[1, 2] - w * G[2, 0] + z * G[2, 1] - 2 * y * G[2, 2]
+    )
+    dz = 2 * (
+        -2 * z * G[0, 0] - w * G[0, 1] + x * G[0, 2] + w * G[1, 0] - 2 * z * G[1, 1] + y * G[1, 2] + x * G[2, 0] + y * G[2, 1]
+    )
     qdot = dw * w + dx * x + dy * y + dz * z
     d_quats[g, 0] = (dw - w * qdot) / qn
     d_quats[g, 1] = (dx - x * qdot) / qn
@@ -209,8 +219,28 @@ def project_forward(means, log_scales, quats, logits, sh, degree, Rc, tc, fx, fy
 
 
 @numba.njit(parallel=True, cache=True)
-def project_backward(means, log_scales, quats, logits, sh, degree, Rc, tc, fx, fy, cx, cy, width, height,  # type: ignore[no-untyped-def]
-                     radii, colors, g_means2d, g_conics, g_colors, g_opac):  # fmt: skip
+def project_backward(
+    means,
+    log_scales,
+    quats,
+    logits,
+    sh,
+    degree,
+    Rc,
+    tc,
+    fx,
+    fy,
+    cx,
+    cy,
+    width,
+    height,  # type: ignore[no-untyped-def]
+    radii,
+    colors,
+    g_means2d,
+    g_conics,
+    g_colors,
+    g_opac,
+):
     n = means.shape[0]
     d_means = np.zeros((n, 3), np.float32)
     d_scales = np.zeros((n, 3), np.float32)

@@ -102,8 +102,26 @@ def project_surfels_forward(means, log_scales, quats, logits, sh, degree, Rc, tc
 
 
 @numba.njit(parallel=True, cache=True)
-def project_surfels_backward(means, log_scales, quats, logits, sh, degree, Rc, tc, fx, fy, cx, cy,  # type: ignore[no-untyped-def]
-                             tmat, feats, g_tmat, g_center, g_opac, g_feats):  # fmt: skip
+def project_surfels_backward(
+    means,
+    log_scales,
+    quats,
+    logits,
+    sh,
+    degree,
+    Rc,
+    tc,
+    fx,
+    fy,
+    cx,
+    cy,  # type: ignore[no-untyped-def]
+    tmat,
+    feats,
+    g_tmat,
+    g_center,
+    g_opac,
+    g_feats,
+):
     n = means.shape[0]
     d_means = np.zeros((n, 3), np.float32)
     d_scales = np.zeros((n, 2), np.float32)

@@ -260,23 +260,51 @@ def reduce_entries(ids, grads, n):  # type: ignore[no-untyped-def]
 
 
 def rasterize_forward(
-    means2d: F32, conics: F32, colors: F32, opacities: F32, depths: F32, radii: NDArray[np.int32],
-    width: int, height: int, background: F32,
-) -> tuple[F32, F32, NDArray[np.int64], Binning]:  # fmt: skip
+    means2d: F32,
+    conics: F32,
+    colors: F32,
+    opacities: F32,
+    depths: F32,
+    radii: NDArray[np.int32],
+    width: int,
+    height: int,
+    background: F32,
+) -> tuple[F32, F32, NDArray[np.int64], Binning]:
     """Image ``(H, W, 3)``, final transmittance, per-pixel list ends, and the binning (for backward)."""
     binning = bin_gaussians(means2d, radii, depths, width, height)
-    image, final_t, last = _forward(binning.ids, binning.ranges, binning.tiles_x, width, height, means2d, conics, colors,
-                                    opacities, background)  # fmt: skip
+    image, final_t, last = _forward(
+        binning.ids, binning.ranges, binning.tiles_x, width, height, means2d, conics, colors, opacities, background
+    )
     return image, final_t, last, binning
 
 
 def rasterize_backward(
-    binning: Binning, means2d: F32, conics: F32, colors: F32, opacities: F32, background: F32, final_t: F32,
-    last: NDArray[np.int64], grad_image: F32,
-) -> tuple[F32, F32, F32, F32]:  # fmt: skip
+    binning: Binning,
+    means2d: F32,
+    conics: F32,
+    colors: F32,
+    opacities: F32,
+    background: F32,
+    final_t: F32,
+    last: NDArray[np.int64],
+    grad_image: F32,
+) -> tuple[F32, F32, F32, F32]:
     """Gradients w.r.t. means2d ``(N, 2)``, conics ``(N, 3)``, colours ``(N, 3)``, opacities ``(N,)``."""
     h, w = final_t.shape
-    grads = _backward(binning.ids, binning.ranges, binning.tiles_x, w, h, means2d, conics, colors, opacities, background,
-                      final_t, last, grad_image)  # fmt: skip
+    grads = _backward(
+        binning.ids,
+        binning.ranges,
+        binning.tiles_x,
+        w,
+        h,
+        means2d,
+        conics,
+        colors,
+        opacities,
+        background,
+        final_t,
+        last,
+        grad_image,
+    )
     total = reduce_entries(binning.ids, grads, len(means2d))
     return total[:, 0:2], total[:, 2:5], total[:, 5:8], total[:, 8]

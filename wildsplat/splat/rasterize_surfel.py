@@ -122,8 +122,23 @@ def _forward(ids, ranges, tiles_x, width, height, tmat, center, rects, opacities
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _backward(ids, ranges, tiles_x, width, height, tmat, center, rects, opacities, feats, background,  # type: ignore[no-untyped-def]
-              final_t, last, grad_maps, grad_alpha):  # fmt: skip
+def _backward(
+    ids,
+    ranges,
+    tiles_x,
+    width,
+    height,
+    tmat,
+    center,
+    rects,
+    opacities,
+    feats,
+    background,  # type: ignore[no-untyped-def]
+    final_t,
+    last,
+    grad_maps,
+    grad_alpha,
+):
     # Per entry: d T (9), d centre (2), d opacity (1), d features (6).
     grads = np.zeros((ids.shape[0], 18), np.float32)
     for t in numba.prange(ranges.shape[0]):
@@ -244,23 +259,53 @@ def bin_rects(rects: NDArray[np.int32], depths: F32, width: int, height: int) ->
 
 
 def rasterize_surfels_forward(
-    tmat: F32, center: F32, rects: NDArray[np.int32], opacities: F32, feats: F32, depths: F32, width: int, height: int,
+    tmat: F32,
+    center: F32,
+    rects: NDArray[np.int32],
+    opacities: F32,
+    feats: F32,
+    depths: F32,
+    width: int,
+    height: int,
     background: F32,
-) -> SurfelRaster:  # fmt: skip
+) -> SurfelRaster:
     binning = bin_rects(rects, depths, width, height)
-    maps, final_t, last, median = _forward(binning.ids, binning.ranges, binning.tiles_x, width, height, tmat, center, rects,
-                                           opacities, feats, background)  # fmt: skip
+    maps, final_t, last, median = _forward(
+        binning.ids, binning.ranges, binning.tiles_x, width, height, tmat, center, rects, opacities, feats, background
+    )
     return SurfelRaster(maps, final_t, median, last, binning)
 
 
 def rasterize_surfels_backward(
-    r: SurfelRaster, tmat: F32, center: F32, rects: NDArray[np.int32], opacities: F32, feats: F32, background: F32,
-    grad_maps: F32, grad_alpha: F32,
-) -> tuple[F32, F32, F32, F32]:  # fmt: skip
+    r: SurfelRaster,
+    tmat: F32,
+    center: F32,
+    rects: NDArray[np.int32],
+    opacities: F32,
+    feats: F32,
+    background: F32,
+    grad_maps: F32,
+    grad_alpha: F32,
+) -> tuple[F32, F32, F32, F32]:
     """Gradients w.r.t. ``tmat`` ``(N, 9)``, ``center`` ``(N, 2)``, opacities ``(N,)``, features ``(N, 6)``."""
     h, w = r.final_t.shape
     b = r.binning
-    grads = _backward(b.ids, b.ranges, b.tiles_x, w, h, tmat, center, rects, opacities, feats, background, r.final_t,
-                      r.last, grad_maps, grad_alpha)  # fmt: skip
+    grads = _backward(
+        b.ids,
+        b.ranges,
+        b.tiles_x,
+        w,
+        h,
+        tmat,
+        center,
+        rects,
+        opacities,
+        feats,
+        background,
+        r.final_t,
+        r.last,
+        grad_maps,
+        grad_alpha,
+    )
     total = reduce_entries(b.ids, grads, len(tmat))
     return total[:, 0:9], total[:, 9:11], total[:, 11], total[:, 12:18]

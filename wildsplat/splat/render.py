@@ -42,10 +42,19 @@ def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
     q = q / q.norm(dim=-1, keepdim=True)
     w, x, y, z = q.unbind(-1)
     return torch.stack(
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], dim=-1,
-    ).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(*q.shape[:-1], 3, 3)
 
 
 def sh_basis(degree: int, dirs: torch.Tensor) -> torch.Tensor:
@@ -58,9 +67,15 @@ def sh_basis(degree: int, dirs: torch.Tensor) -> torch.Tensor:
         xx, yy, zz = x * x, y * y, z * z
         out += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy), SH_C2[3] * x * z, SH_C2[4] * (xx - yy)]
     if degree >= 3:
-        out += [SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z, SH_C3[2] * y * (4 * zz - xx - yy),
-                SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy), SH_C3[4] * x * (4 * zz - xx - yy), SH_C3[5] * z * (xx - yy),
-                SH_C3[6] * x * (xx - 3 * yy)]  # fmt: skip
+        out += [
+            SH_C3[0] * y * (3 * xx - yy),
+            SH_C3[1] * x * y * z,
+            SH_C3[2] * y * (4 * zz - xx - yy),
+            SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+            SH_C3[4] * x * (4 * zz - xx - yy),
+            SH_C3[5] * z * (xx - yy),
+            SH_C3[6] * x * (xx - 3 * yy),
+        ]
     return torch.stack(out, 1)
 
 
@@ -85,9 +100,14 @@ class Projected:
 
 
 def project_torch(
-    cam: RenderCamera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
-    sh: torch.Tensor, sh_degree: int,
-) -> Projected:  # fmt: skip
+    cam: RenderCamera,
+    means: torch.Tensor,
+    log_scales: torch.Tensor,
+    quats: torch.Tensor,
+    logit_opacities: torch.Tensor,
+    sh: torch.Tensor,
+    sh_degree: int,
+) -> Projected:
     """EWA splatting (Zwicker et al. 2001) of world-space Gaussians into ``cam``."""
     xc = means @ cam.R.T + cam.t
     z = xc[:, 2]
@@ -96,10 +116,20 @@ def project_torch(
     # Clamp the projected position as 3DGS does, so far off-screen splats keep a sane Jacobian.
     lim_x = 1.3 * 0.5 * cam.width / cam.fx
     lim_y = 1.3 * 0.5 * cam.height / cam.fy
-    tx = torch.clamp(xc[:, 0] / zs, -lim_x - cam.cx / cam.fx + 0.5 * cam.width / cam.fx,
-                     lim_x - cam.cx / cam.fx + 0.5 * cam.width / cam.fx) * zs  # fmt: skip
-    ty = torch.clamp(xc[:, 1] / zs, -lim_y - cam.cy / cam.fy + 0.5 * cam.height / cam.fy,
-                     lim_y - cam.cy / cam.fy + 0.5 * cam.height / cam.fy) * zs  # fmt: skip
+    tx = (
+        torch.clamp(
+            xc[:, 0] / zs, -lim_x - cam.cx / cam.fx + 0.5 * cam.width / cam.fx, lim_x - cam.cx / cam.fx + 0.5 * cam.width / cam.fx
+        )
+        * zs
+    )
+    ty = (
+        torch.clamp(
+            xc[:, 1] / zs,
+            -lim_y - cam.cy / cam.fy + 0.5 * cam.height / cam.fy,
+            lim_y - cam.cy / cam.fy + 0.5 * cam.height / cam.fy,
+        )
+        * zs
+    )
     zero = torch.zeros_like(zs)
     J = torch.stack([cam.fx / zs, zero, -cam.fx * tx / (zs * zs), zero, cam.fy / zs, -cam.fy * ty / (zs * zs)], -1).reshape(
         -1, 2, 3
@@ -129,9 +159,17 @@ class _Rasterize(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, colors, opacities, depths, radii, width, height, background):  # type: ignore[no-untyped-def, override]
         arrays = [x.detach().contiguous().numpy().astype(np.float32) for x in (means2d, conics, colors, opacities, background)]
-        image, final_t, last, binning = rasterize_forward(arrays[0], arrays[1], arrays[2], arrays[3],
-                                                          depths.detach().numpy().astype(np.float32),
-                                                          radii.numpy().astype(np.int32), width, height, arrays[4])  # fmt: skip
+        image, final_t, last, binning = rasterize_forward(
+            arrays[0],
+            arrays[1],
+            arrays[2],
+            arrays[3],
+            depths.detach().numpy().astype(np.float32),
+            radii.numpy().astype(np.int32),
+            width,
+            height,
+            arrays[4],
+        )
         ctx.saved = (arrays, final_t, last, binning)
         ctx.dtypes = [x.dtype for x in (means2d, conics, colors, opacities)]
         alpha = torch.from_numpy(1.0 - final_t).to(means2d.dtype)
@@ -182,8 +220,16 @@ class _Render(torch.autograd.Function):
         arrays = [
             np.ascontiguousarray(x.detach().numpy(), dtype=np.float32) for x in (means, log_scales, quats, logits.reshape(-1), sh)
         ]
-        view = (cam.R.detach().numpy().astype(np.float64), cam.t.detach().numpy().astype(np.float64),
-                float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy), cam.width, cam.height)  # fmt: skip
+        view = (
+            cam.R.detach().numpy().astype(np.float64),
+            cam.t.detach().numpy().astype(np.float64),
+            float(cam.fx),
+            float(cam.fy),
+            float(cam.cx),
+            float(cam.cy),
+            cam.width,
+            cam.height,
+        )
         means2d, conics, colors, opac, depths, radii = project_forward(*arrays, degree, *view)  # type: ignore[call-arg]
         bg = background.detach().numpy().astype(np.float32)
         image, final_t, last, binning = rasterize_forward(means2d, conics, colors, opac, depths, radii, cam.width, cam.height, bg)
@@ -196,8 +242,9 @@ class _Render(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_image, _grad_alpha):  # type: ignore[no-untyped-def, override]
         arrays, view, degree, means2d, conics, colors, opac, radii, bg, final_t, last, binning, info = ctx.saved
-        g2d, gcon, gcol, gop = rasterize_backward(binning, means2d, conics, colors, opac, bg, final_t, last,
-                                                  np.ascontiguousarray(grad_image.numpy(), dtype=np.float32))  # fmt: skip
+        g2d, gcon, gcol, gop = rasterize_backward(
+            binning, means2d, conics, colors, opac, bg, final_t, last, np.ascontiguousarray(grad_image.numpy(), dtype=np.float32)
+        )
         info.means2d_grad = g2d
         d_means, d_scales, d_quats, d_logits, d_sh = project_backward(  # type: ignore[call-arg]
             *arrays, degree, *view, radii, colors, g2d, gcon, gcol, gop
@@ -207,9 +254,16 @@ class _Render(torch.autograd.Function):
 
 
 def render(
-    cam: RenderCamera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
-    sh: torch.Tensor, sh_degree: int, background: torch.Tensor, info: RenderInfo | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    cam: RenderCamera,
+    means: torch.Tensor,
+    log_scales: torch.Tensor,
+    quats: torch.Tensor,
+    logit_opacities: torch.Tensor,
+    sh: torch.Tensor,
+    sh_degree: int,
+    background: torch.Tensor,
+    info: RenderInfo | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Image ``(H, W, 3)`` and alpha of float32 Gaussians, projection and compositing both in the
     compiled kernels (``project.py``, ``rasterize.py``); CUDA tensors go to gsplat."""
     if means.is_cuda:

@@ -75,8 +75,9 @@ class DensifyStats:
 
 
 @torch.no_grad()
-def densify(params: dict[str, torch.Tensor], adam: Adam, stats: DensifyStats, cfg: TrainConfig, extent: float,
-            prune_big: bool) -> None:  # fmt: skip
+def densify(
+    params: dict[str, torch.Tensor], adam: Adam, stats: DensifyStats, cfg: TrainConfig, extent: float, prune_big: bool
+) -> None:
     """Clone the small Gaussians whose mean gradient reaches ``cfg.densify_grad_threshold`` and split
     the large ones (the hottest first while ``cfg.max_gaussians`` leaves room), then prune the
     transparent and (``prune_big``) the large ones. ``params``, ``adam`` and ``stats`` change in

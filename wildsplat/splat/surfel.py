@@ -44,9 +44,14 @@ class ProjectedSurfels:
 
 
 def project_surfels(
-    cam: RenderCamera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
-    sh: torch.Tensor, sh_degree: int,
-) -> ProjectedSurfels:  # fmt: skip
+    cam: RenderCamera,
+    means: torch.Tensor,
+    log_scales: torch.Tensor,
+    quats: torch.Tensor,
+    logit_opacities: torch.Tensor,
+    sh: torch.Tensor,
+    sh_degree: int,
+) -> ProjectedSurfels:
     """The per-surfel quantities the rasterizer composites, in PyTorch ops (differentiated by
     autograd): the reference of ``project_surfel.py``'s kernels."""
     dt = means.dtype
@@ -97,12 +102,14 @@ class _RasterizeSurfels(torch.autograd.Function):
         return out[0], out[1], out[2], out[3], None, None, None, None, None
 
 
-def rasterize_surfels(p: ProjectedSurfels, width: int, height: int, background: torch.Tensor
-                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
+def rasterize_surfels(
+    p: ProjectedSurfels, width: int, height: int, background: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Channel maps ``(H, W, 9)`` (see ``rasterize_surfel``), alpha ``(H, W)``, median depth ``(H, W)``
     of surfels projected by PyTorch ops (the reference path of the tests)."""
-    maps, alpha, median = _RasterizeSurfels.apply(p.tmat, p.center, p.opacities, p.feats, p.rects, p.depths, width, height,
-                                                  background)  # fmt: skip
+    maps, alpha, median = _RasterizeSurfels.apply(
+        p.tmat, p.center, p.opacities, p.feats, p.rects, p.depths, width, height, background
+    )
     return maps, alpha, median
 
 
@@ -110,8 +117,14 @@ class _RenderSurfels(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, log_scales, quats, logits, sh, cam, degree, background, info):  # type: ignore[no-untyped-def, override]
         arrays = _arrays(means, log_scales, quats, logits.reshape(-1), sh)
-        view = (cam.R.detach().numpy().astype(np.float64), cam.t.detach().numpy().astype(np.float64),
-                float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy))  # fmt: skip
+        view = (
+            cam.R.detach().numpy().astype(np.float64),
+            cam.t.detach().numpy().astype(np.float64),
+            float(cam.fx),
+            float(cam.fy),
+            float(cam.cx),
+            float(cam.cy),
+        )
         tmat, center, rects, opac, feats, depths = project_surfels_forward(*arrays, degree, *view, cam.width, cam.height)  # type: ignore[call-arg]
         bg = _arrays(background)[0]
         r = rasterize_surfels_forward(tmat, center, rects, opac, feats, depths, cam.width, cam.height, bg)
@@ -125,8 +138,7 @@ class _RenderSurfels(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_maps, grad_alpha, _grad_median):  # type: ignore[no-untyped-def, override]
         arrays, view, degree, tmat, center, rects, opac, feats, bg, r, info = ctx.saved
-        g_t, g_c, g_o, g_f = rasterize_surfels_backward(r, tmat, center, rects, opac, feats, bg,
-                                                        *_arrays(grad_maps, grad_alpha))  # fmt: skip
+        g_t, g_c, g_o, g_f = rasterize_surfels_backward(r, tmat, center, rects, opac, feats, bg, *_arrays(grad_maps, grad_alpha))
         # What densification thresholds: the gradient w.r.t. a screen-space shift (dx, dy) of the
         # surfel, which adds dx Tw to Tu, dy Tw to Tv and moves the centre.
         tw = tmat[:, 6:9]
@@ -151,16 +163,25 @@ class SurfelRender:
 
 
 def render_surfels(
-    cam: RenderCamera, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor, logit_opacities: torch.Tensor,
-    sh: torch.Tensor, sh_degree: int, background: torch.Tensor, info: RenderInfo | None = None,
-) -> SurfelRender:  # fmt: skip
+    cam: RenderCamera,
+    means: torch.Tensor,
+    log_scales: torch.Tensor,
+    quats: torch.Tensor,
+    logit_opacities: torch.Tensor,
+    sh: torch.Tensor,
+    sh_degree: int,
+    background: torch.Tensor,
+    info: RenderInfo | None = None,
+) -> SurfelRender:
     """The maps of float32 surfels, projection and compositing both in the compiled kernels
     (``project_surfel.py``, ``rasterize_surfel.py``); CUDA tensors go to gsplat."""
     if means.is_cuda:
-        return render_surfels_gsplat(cam, means, log_scales, quats, logit_opacities, sh, sh_degree, background,
-                                     info or RenderInfo())  # fmt: skip
-    maps, alpha, median = _RenderSurfels.apply(means, log_scales, quats, logit_opacities, sh, cam, sh_degree, background,
-                                               info or RenderInfo())  # fmt: skip
+        return render_surfels_gsplat(
+            cam, means, log_scales, quats, logit_opacities, sh, sh_degree, background, info or RenderInfo()
+        )
+    maps, alpha, median = _RenderSurfels.apply(
+        means, log_scales, quats, logit_opacities, sh, cam, sh_degree, background, info or RenderInfo()
+    )
     return surfel_maps(maps, alpha, median)
 
 
@@ -176,8 +197,11 @@ def depth_to_normal(cam: RenderCamera, depth: torch.Tensor) -> torch.Tensor:
     """Camera-frame unit normals ``(H, W, 3)``, facing the camera, of the surface a depth map
     describes (central differences of the back-projected points, as 2DGS); zero on the border."""
     h, w = depth.shape
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=depth.dtype, device=depth.device) + 0.5,
-                            torch.arange(w, dtype=depth.dtype, device=depth.device) + 0.5, indexing="ij")  # fmt: skip
+    ys, xs = torch.meshgrid(
+        torch.arange(h, dtype=depth.dtype, device=depth.device) + 0.5,
+        torch.arange(w, dtype=depth.dtype, device=depth.device) + 0.5,
+        indexing="ij",
+    )
     pts = torch.stack([(xs - cam.cx) / cam.fx * depth, (ys - cam.cy) / cam.fy * depth, depth], -1)
     right = pts[1:-1, 2:] - pts[1:-1, :-2]
     down = pts[2:, 1:-1] - pts[:-2, 1:-1]

@@ -23,8 +23,11 @@ def rasterize_torch(p: Projected, width: int, height: int, background: torch.Ten
             t = ty * binning.tiles_x + tx
             y0, x0 = ty * TILE, tx * TILE
             h, w = min(TILE, height - y0), min(TILE, width - x0)
-            ys, xs = torch.meshgrid(torch.arange(h, dtype=p.means2d.dtype) + y0 + 0.5,
-                                    torch.arange(w, dtype=p.means2d.dtype) + x0 + 0.5, indexing="ij")  # fmt: skip
+            ys, xs = torch.meshgrid(
+                torch.arange(h, dtype=p.means2d.dtype) + y0 + 0.5,
+                torch.arange(w, dtype=p.means2d.dtype) + x0 + 0.5,
+                indexing="ij",
+            )
             pix = torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)
             start, end = binning.ranges[t]
             if end == start:

@@ -78,8 +78,10 @@ def load_views(run_dir: Path, resolution: int, background: tuple[float, float, f
     rec = read_model(sparse)
     for cam in rec.cameras.values():
         if cam.has_distortion or cam.model not in ("PINHOLE", "SIMPLE_PINHOLE"):
-            raise WildsplatError(f"camera {cam.id} is {cam.model} with lens distortion; splats train on undistorted cameras: "
-                                 "run 'wildsplat export' on the run folder first")  # fmt: skip
+            raise WildsplatError(
+                f"camera {cam.id} is {cam.model} with lens distortion; splats train on undistorted cameras: "
+                "run 'wildsplat export' on the run folder first"
+            )
     views = []
     for iid in sorted(rec.images, key=lambda i: rec.images[i].name):
         im = rec.images[iid]
@@ -183,8 +185,14 @@ class Trainer:
         c = self.cfg
         t = min(self.iteration / max(c.iterations, 1), 1.0)
         lr_means = math.exp((1 - t) * math.log(c.lr_means) + t * math.log(c.lr_means_final)) * self.extent
-        return {"means": lr_means, "log_scales": c.lr_scales, "quats": c.lr_quats, "logit_opacities": c.lr_opacity,
-                "sh_dc": c.lr_sh_dc, "sh_rest": c.lr_sh_rest}  # fmt: skip
+        return {
+            "means": lr_means,
+            "log_scales": c.lr_scales,
+            "quats": c.lr_quats,
+            "logit_opacities": c.lr_opacity,
+            "sh_dc": c.lr_sh_dc,
+            "sh_rest": c.lr_sh_rest,
+        }
 
     def step(self) -> dict[str, float]:
         cfg = self.cfg
@@ -231,16 +239,24 @@ class Trainer:
                 side = (np.concatenate(panels, 1) * 255).round().astype(np.uint8)
                 out_dir.mkdir(parents=True, exist_ok=True)
                 cv2.imwrite(str(out_dir / f"{Path(v.name).stem}.png"), side[:, :, ::-1])
-        return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "views": len(views),
-                "held_out": bool(self.test)}  # fmt: skip
+        return {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)), "views": len(views), "held_out": bool(self.test)}
 
     def state(self) -> dict[str, Any]:
-        return {"params": {k: v.detach() for k, v in self.params.items()}, "m": self.adam.m, "v": self.adam.v,
-                "adam_step": self.adam.step_count, "iteration": self.iteration, "sh_active": self.sh_active,
-                "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "history": self.history,
-                "curve": self.curve, "curve_window": self.curve_window,
-                "densify_stats": asdict(self.stats),
-                "config": asdict(self.cfg)}  # fmt: skip
+        return {
+            "params": {k: v.detach() for k, v in self.params.items()},
+            "m": self.adam.m,
+            "v": self.adam.v,
+            "adam_step": self.adam.step_count,
+            "iteration": self.iteration,
+            "sh_active": self.sh_active,
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "history": self.history,
+            "curve": self.curve,
+            "curve_window": self.curve_window,
+            "densify_stats": asdict(self.stats),
+            "config": asdict(self.cfg),
+        }
 
     def load_state(self, state: dict[str, Any]) -> None:
         self.params = {k: v.to(self.device).clone().requires_grad_(True) for k, v in state["params"].items()}
@@ -276,8 +292,16 @@ def render_orbit(trainer: Trainer, views: list[View], path: Path, frames: int = 
         k, f = int(s), s - int(s)
         R = slerp([s]).as_matrix()[0]
         center = (1 - f) * loop[k] + f * loop[k + 1]
-        cam = RenderCamera(torch.tensor(R, dtype=torch.float32), torch.tensor(-R @ center, dtype=torch.float32), ref.fx, ref.fy,
-                     ref.cx, ref.cy, ref.width, ref.height)  # fmt: skip
+        cam = RenderCamera(
+            torch.tensor(R, dtype=torch.float32),
+            torch.tensor(-R @ center, dtype=torch.float32),
+            ref.fx,
+            ref.fy,
+            ref.cx,
+            ref.cy,
+            ref.width,
+            ref.height,
+        )
         image, _, _ = trainer.render(cam)
         images.append(PILImage.fromarray((image.clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)))
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -310,8 +334,9 @@ def scene_extent(views: list[View]) -> float:
     return max(1.1 * float((centers - centers.mean(0)).norm(dim=1).max()), 1e-6)
 
 
-def train(run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False, progress: bool = True,
-          mesh: MeshConfig | None = None) -> TrainResult:  # fmt: skip
+def train(
+    run_dir: Path, cfg: TrainConfig = TrainConfig(), resume: bool = False, progress: bool = True, mesh: MeshConfig | None = None
+) -> TrainResult:
     """Train Gaussians on an exported run folder; writes ``splats/`` and returns the metrics.
     ``resume``: continue the run in ``splats/checkpoint.pt`` with its own settings (only
     ``threads`` and ``device`` come from ``cfg``). ``mesh`` (2DGS only): also fuse the rendered
@@ -330,8 +355,10 @@ def _load_checkpoint(path: Path, cfg: TrainConfig) -> dict[str, Any]:
         raise WildsplatError(f"nothing to resume: {path} does not exist")
     state: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=False)
     if state["config"]["model"] != cfg.model:
-        raise WildsplatError(f"{path} holds a {state['config']['model']} model, not {cfg.model}: "
-                             f"train with --model {state['config']['model']}, or without --resume")  # fmt: skip
+        raise WildsplatError(
+            f"{path} holds a {state['config']['model']} model, not {cfg.model}: "
+            f"train with --model {state['config']['model']}, or without --resume"
+        )
     return state
 
 
@@ -341,8 +368,7 @@ def _config_of(state: dict[str, Any]) -> TrainConfig:
     return TrainConfig(**saved)
 
 
-def _train(run_dir: Path, cfg: TrainConfig, state: dict[str, Any] | None, progress: bool,
-           mesh: MeshConfig | None) -> TrainResult:  # fmt: skip
+def _train(run_dir: Path, cfg: TrainConfig, state: dict[str, Any] | None, progress: bool, mesh: MeshConfig | None) -> TrainResult:
     if mesh is not None:
         if cfg.model != "2dgs":
             raise WildsplatError("mesh extraction fuses surfel depths: it needs --model 2dgs")
@@ -391,8 +417,12 @@ def _train(run_dir: Path, cfg: TrainConfig, state: dict[str, Any] | None, progre
                     if trainer.iteration in eval_at:
                         trainer.history.append({"iteration": trainer.iteration, **trainer.evaluate()})
                 if trainer.iteration % 10 == 0 or trainer.iteration == cfg.iterations:
-                    bar.set_postfix(loss=f"{stats['loss']:.4f}", psnr=f"{stats['psnr']:.2f}", n=len(trainer.params["means"]),
-                                    s_it=f"{time.perf_counter() - t_step:.2f}")  # fmt: skip
+                    bar.set_postfix(
+                        loss=f"{stats['loss']:.4f}",
+                        psnr=f"{stats['psnr']:.2f}",
+                        n=len(trainer.params["means"]),
+                        s_it=f"{time.perf_counter() - t_step:.2f}",
+                    )
                 bar.update(1)
                 if trainer.iteration in eval_at or time.perf_counter() - saved_at > cfg.checkpoint_every_s:
                     _save(checkpoint, trainer.state())
@@ -414,9 +444,17 @@ def _train(run_dir: Path, cfg: TrainConfig, state: dict[str, Any] | None, progre
         t0 = time.perf_counter()
         render_orbit(trainer, trainer.train, out / "orbit.gif")
         timings["orbit"] = time.perf_counter() - t0
-    metrics = {"model": cfg.model, "test": final, "history": trainer.history, "curve": trainer.curve, "gaussians": len(gaussians),
-               "iterations": trainer.iteration, "resolution": [w, h], "train_views": len(trainer.train),
-               "test_views": len(trainer.test)}  # fmt: skip
+    metrics = {
+        "model": cfg.model,
+        "test": final,
+        "history": trainer.history,
+        "curve": trainer.curve,
+        "gaussians": len(gaussians),
+        "iterations": trainer.iteration,
+        "resolution": [w, h],
+        "train_views": len(trainer.train),
+        "test_views": len(trainer.test),
+    }
     if mesh is not None:
         t0 = time.perf_counter()
         with deferred():
