@@ -19,7 +19,8 @@ import time
 import numpy as np
 import torch
 
-from wildsplat.pointmap.dust3r import Dust3rArch, Dust3rConfig, Dust3rNet, Dust3rSource
+from wildsplat.pointmap.dust3r import Dust3rConfig, Dust3rSource
+from wildsplat.pointmap.dust3r_net import Dust3rArch, Dust3rNet
 from wildsplat.pointmap.graph import make_pairs
 
 

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_focal_hypotheses.py ../shared/data dtu24 5 --engine global
 
 Sets of up to ``focal_search_max_images`` images without EXIF are mapped once per focal
-hypothesis and ``_best_hypothesis`` keeps one model; this prints, per start, the focal and radial
+hypothesis and ``best_hypothesis`` keeps one model; this prints, per start, the focal and radial
 term it ends at, how far that moves the image corners, the images and points, how many starts reach
 the same model, the ATE and rotation error against the reference, and which model is kept. Views
 are evenly spaced in name order, as in ``wildsplat bench``; the images are ingested at 512 px.
@@ -20,7 +20,7 @@ import numpy as np
 from wildsplat.bench import find_datasets, select_views
 from wildsplat.ingest import IngestConfig, ingest_folder
 from wildsplat.metrics import pose_metrics
-from wildsplat.sfm import incremental as inc
+from wildsplat.sfm import focal_search, mapper, model
 from wildsplat.sfm.features import FeatureConfig, MatchConfig, extract_features, match_pairs, select_pairs
 from wildsplat.sfm.tracks import build_tracks
 from wildsplat.sfm.verify import VerifyConfig, verify_pairs
@@ -51,33 +51,33 @@ def main() -> None:
         features, match_pairs(features, select_pairs(features, MatchConfig()), MatchConfig(), 2, False), VerifyConfig(), 2
     )
     tracks = build_tracks([len(f.keypoints) for f in features], geometries)
-    cfg = inc.MapperConfig(engine=args.engine)
-    camera_of = inc._camera_groups([f.size for f in features], cfg.camera_mode, np.full(len(names), np.nan))
-    seen = inc.on_camera_centres(features, camera_of)
-    intrinsics, _ = inc.initial_intrinsics(seen, camera_of, geometries, np.full(len(names), np.nan))
+    cfg = mapper.MapperConfig(engine=args.engine)
+    camera_of = model.camera_groups([f.size for f in features], cfg.camera_mode, np.full(len(names), np.nan))
+    seen = model.on_camera_centres(features, camera_of)
+    intrinsics, _ = focal_search.initial_intrinsics(seen, camera_of, geometries, np.full(len(names), np.nan))
     reference = dataset.reference.load()
     starts, models = [], []
-    for h in [intrinsics, *inc.focal_hypotheses(seen, camera_of, intrinsics, np.ones(len(intrinsics), bool))]:
+    for h in [intrinsics, *focal_search.focal_hypotheses(seen, camera_of, intrinsics, np.ones(len(intrinsics), bool))]:
         if args.engine == "global":
-            found = inc.global_models(seen, tracks, geometries, camera_of, [h], cfg, False, 2)[0]
+            found = focal_search.global_models(seen, tracks, geometries, camera_of, [h], cfg, False, 2)[0]
         else:
-            found = inc.map_hypotheses(seen, tracks, geometries, camera_of, [h], cfg, False)
+            found = focal_search.map_hypotheses(seen, tracks, geometries, camera_of, [h], cfg, False)
         if found:
             starts.append(float(h[0, 0]))
             models.append(found[0])
-    kept = inc._best_hypothesis(models, seen, camera_of, cfg) if models else -1
+    kept = focal_search.best_hypothesis(models, seen, camera_of, cfg) if models else -1
     print(f"{dataset.name}, {args.views} views, {args.engine}, {args.features}: {len(models)} starts gave a model")
     print("| start f | f | k | corners moved | images | points | starts reaching it | ATE (% diam.) | rotation (deg) | kept |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for i, (start, m) in enumerate(zip(starts, models, strict=True)):
-        rec = inc.to_reconstruction(m, features, tracks, camera_of, names, cfg.camera_model)
-        same = sum(inc.same_model(m, o) for o in models)
+        rec = model.to_reconstruction(m, features, tracks, camera_of, names, cfg.camera_model)
+        same = sum(focal_search.same_model(m, o) for o in models)
         if len(m.registered) >= 3:
             pm = pose_metrics(rec, reference)
             ate, rot = f"{pm.ate_rmse_pct:.3g}", f"{pm.rot_error_mean_deg:.3g}"
         else:
             ate = rot = "-"
-        corner = 100 * float(np.abs(inc.corner_distortion(m, seen, camera_of)).max())
+        corner = 100 * float(np.abs(focal_search.corner_distortion(m, seen, camera_of)).max())
         print(
             f"| {start:.0f} | {m.intrinsics[0, 0]:.0f} | {m.intrinsics[0, 3]:+.3f} | {corner:.1f}% | {len(m.registered)} | "
             f"{int(m.valid.sum())} | {same} | {ate} | {rot} | {'yes' if i == kept else ''} |"

@@ -19,7 +19,7 @@ from pathlib import Path
 from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import pose_metrics
 from wildsplat.sfm.features import FeatureConfig, MatchConfig
-from wildsplat.sfm.incremental import OwnSfmConfig, run_own
+from wildsplat.sfm.own import OwnSfmConfig, run_own
 from wildsplat.synthetic import SceneConfig, write_scene
 
 

@@ -26,7 +26,7 @@ from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import pose_metrics
 from wildsplat.reconstruction import Reconstruction
 from wildsplat.sfm.colmap import ColmapConfig, SolverResult
-from wildsplat.sfm.incremental import OwnSfmConfig
+from wildsplat.sfm.own import OwnSfmConfig
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 THREADS = 1

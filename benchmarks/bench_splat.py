@@ -219,7 +219,7 @@ def surfel_geometry(run: Path, gaussians: Gaussians, cfg: TrainConfig, scene: Sy
 
 def dtu_run(out: Path) -> Path:
     """dtu24 with its true cameras, and our SfM's points moved into their frame."""
-    from wildsplat.sfm.incremental import OwnSfmConfig, run_own
+    from wildsplat.sfm.own import OwnSfmConfig, run_own
 
     image_dir = DATA / "dtu24" / "image"
     ref = read_reference(DATA / "dtu24" / "cameras.npz", image_dir, (200.0, 0.0), 0.32)

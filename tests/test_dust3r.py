@@ -11,18 +11,9 @@ import pytest
 import torch
 
 from wildsplat.errors import WildsplatError
-from wildsplat.pointmap.dust3r import (
-    Dust3rArch,
-    Dust3rConfig,
-    Dust3rNet,
-    Dust3rSource,
-    load_dust3r,
-    parse_model_string,
-    prepare_image,
-    resolve_checkpoint,
-    save_hf,
-    save_pth,
-)
+from wildsplat.pointmap.dust3r import Dust3rConfig, Dust3rSource, prepare_image
+from wildsplat.pointmap.dust3r_checkpoint import load_dust3r, parse_model_string, resolve_checkpoint, save_hf, save_pth
+from wildsplat.pointmap.dust3r_net import Dust3rArch, Dust3rNet
 
 # Small, but the published structure: RoPE, two decoders, a DPT head on 12 decoder blocks.
 TINY = {

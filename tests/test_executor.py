@@ -29,7 +29,7 @@ from wildsplat.sfm.features import (
     pair_chunks,
     select_pairs,
 )
-from wildsplat.sfm.incremental import OwnSfmConfig, run_own
+from wildsplat.sfm.own import OwnSfmConfig, run_own
 from wildsplat.sfm.verify import TwoView, verify_pairs
 
 ray = pytest.importorskip("ray", reason="Ray is not installed (the [distributed] extra)")

@@ -19,7 +19,7 @@ from wildsplat.posecheck import PairMatches, PoseCheck, both_checks, check_poses
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
 from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.features import Features
-from wildsplat.sfm.incremental import OwnSfmConfig
+from wildsplat.sfm.own import OwnSfmConfig
 from wildsplat.synthetic import SceneConfig, write_scene
 
 
@@ -240,7 +240,7 @@ def test_our_sfm_hands_the_check_the_matches_it_made(tmp_path, monkeypatch):
     """On 16 views our SfM matches every pair with SIFT at the check's settings: the check takes
     those (the same features and matches ``match_photos`` makes) and matches nothing again."""
     import wildsplat.cameras as cameras
-    import wildsplat.sfm.incremental as incremental
+    import wildsplat.sfm.own as own
 
     write_scene(tmp_path / "scene", SceneConfig(num_views=16), progress=False)
     image_dir = tmp_path / "scene" / "images"
@@ -253,7 +253,7 @@ def test_our_sfm_hands_the_check_the_matches_it_made(tmp_path, monkeypatch):
         return made
 
     monkeypatch.setattr(cameras, "match_photos", counted)
-    monkeypatch.setattr(incremental, "match_photos", counted)
+    monkeypatch.setattr(own, "match_photos", counted)
     choice = solve_checked("own", image_dir, names, CamerasConfig(), progress=False)
     assert calls == []
     assert choice.check is not None and choice.check.passed and len(choice.result.reconstruction.images) == 16

@@ -17,8 +17,11 @@ from wildsplat.io.colmap import read_model
 from wildsplat.io.reference import read_reference, sorted_image_names
 from wildsplat.metrics import pose_metrics, trajectory_diameter
 from wildsplat.sfm.features import Features
+from wildsplat.sfm.focal_search import best_hypothesis, corner_distortion
 from wildsplat.sfm.global_mapper import GlobalMapperConfig, ViewGraph, average_rotations, position_cameras
-from wildsplat.sfm.incremental import MapperConfig, Model, OwnSfmConfig, _best_hypothesis, corner_distortion, run_own
+from wildsplat.sfm.mapper import MapperConfig
+from wildsplat.sfm.model import Model
+from wildsplat.sfm.own import OwnSfmConfig, run_own
 from wildsplat.sfm.tracks import Tracks
 
 
@@ -156,9 +159,9 @@ def test_focal_hypotheses_rank_plausible_cameras_then_agreement_before_points() 
         _model(5, 2628.6, 20.85, 537),
     ]
     assert abs(corner_distortion(models[0], features, camera_of)[0] - 0.224) < 0.001
-    assert _best_hypothesis(models, features, camera_of, MapperConfig()) == 2
+    assert best_hypothesis(models, features, camera_of, MapperConfig()) == 2
     # Without the bound on distortion the 5-image models would rank first, as they did.
-    assert _best_hypothesis(models, features, camera_of, MapperConfig(max_corner_distortion=1.0)) == 4
+    assert best_hypothesis(models, features, camera_of, MapperConfig(max_corner_distortion=1.0)) == 4
 
 
 @pytest.mark.slow

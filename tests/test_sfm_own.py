@@ -32,8 +32,11 @@ from wildsplat.sfm.features import (
     retrieval_pairs,
     select_pairs,
 )
-from wildsplat.sfm.incremental import MapperConfig, Model, OwnSfmConfig, map_hypotheses, run_own, why_unregistered
+from wildsplat.sfm.focal_search import map_hypotheses
+from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.sfm.match_kernels import nearest_two
+from wildsplat.sfm.model import Model
+from wildsplat.sfm.own import OwnSfmConfig, run_own, why_unregistered
 from wildsplat.sfm.tracks import build_tracks
 from wildsplat.sfm.verify import TwoView, estimate_focal, refine_relative_pose, relative_pose
 from wildsplat.synthetic import SceneConfig, SyntheticScene, write_scene

@@ -39,7 +39,7 @@ from wildsplat.posecheck import (
 )
 from wildsplat.sfm.colmap import ColmapConfig, SolverResult, run_colmap
 from wildsplat.sfm.features import read_image
-from wildsplat.sfm.incremental import OwnSfmConfig, run_own
+from wildsplat.sfm.own import OwnSfmConfig, run_own
 from wildsplat.triangulate import TriangulateConfig, read_poses, triangulate
 
 log = logging.getLogger(__name__)

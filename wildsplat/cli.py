@@ -53,7 +53,8 @@ from wildsplat.report import summary_tables
 from wildsplat.runfolder import RunFolder, library_versions, open_run
 from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.features import FeatureConfig
-from wildsplat.sfm.incremental import MapperConfig, OwnSfmConfig
+from wildsplat.sfm.mapper import MapperConfig
+from wildsplat.sfm.own import OwnSfmConfig
 from wildsplat.splat.config import TrainConfig, resolve_config
 from wildsplat.synthetic import SceneConfig, write_scene
 from wildsplat.triangulate import TriangulateConfig, Triangulator
@@ -414,7 +415,7 @@ def pointmap(
         quiet: No progress bars.
     """
     if source == "dust3r":  # before any work: the weights are the one thing we cannot make
-        from wildsplat.pointmap.dust3r import resolve_checkpoint
+        from wildsplat.pointmap.dust3r_checkpoint import resolve_checkpoint
 
         checkpoint = str(resolve_checkpoint(checkpoint))
     workers = _workers(workers)

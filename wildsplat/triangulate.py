@@ -52,7 +52,8 @@ from wildsplat.io.reference import image_size
 from wildsplat.reconstruction import Camera, Image, Reconstruction
 from wildsplat.sfm.bundle import BundleConfig
 from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, extract_features, match_pairs, select_pairs
-from wildsplat.sfm.incremental import IncrementalMapper, MapperConfig, to_reconstruction
+from wildsplat.sfm.mapper import IncrementalMapper, MapperConfig
+from wildsplat.sfm.model import to_reconstruction
 from wildsplat.sfm.tracks import Tracks, build_tracks, consistent_tracks
 from wildsplat.sfm.verify import TwoView, VerifyConfig, verify_pairs
 

@@ -1,7 +1,7 @@
 """Pointmaps + global alignment (the DUSt3R pipeline): pair graphs, pairwise pointmaps, alignment.
 
 The types here load without PyTorch, so that the CLI can build configurations cheaply; the
-alignment (``align.py``) and the DUSt3R network (``dust3r.py``) import it.
+alignment (``align.py``) and the DUSt3R inference (``dust3r.py``) import it.
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ from wildsplat.errors import WildsplatError
 from wildsplat.geometry import rotation_angle_deg
 from wildsplat.sfm.bundle import BundleConfig, BundleProblem, residuals
 from wildsplat.sfm.features import Features
-from wildsplat.sfm.incremental import IncrementalMapper, MapperConfig
+from wildsplat.sfm.mapper import IncrementalMapper, MapperConfig
 from wildsplat.sfm.tracks import build_tracks
 from wildsplat.sfm.verify import TwoView
 

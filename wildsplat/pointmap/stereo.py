@@ -24,7 +24,8 @@ from wildsplat.interrupt import thread_map
 from wildsplat.pointmap import PairPointmaps, SourceFrame
 from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL
 from wildsplat.sfm.features import FeatureConfig, Features, MatchConfig, detect_features, match_pairs, seed_opencv
-from wildsplat.sfm.incremental import MapperConfig, focal_hypotheses, map_hypotheses
+from wildsplat.sfm.focal_search import focal_hypotheses, map_hypotheses
+from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.sfm.tracks import build_tracks
 from wildsplat.sfm.verify import (
     TwoView,
