@@ -56,6 +56,17 @@ def test_global_alignment_recovers_poses_and_focal(small_scene: SyntheticScene) 
     assert rec.dense is not None and len(rec.dense) == 6 * 64 * 48 - 12 * 64
 
 
+def test_global_alignment_on_two_threads_repeats_exactly() -> None:
+    """Two runs on two threads give the same poses and depths (advanced indexing's backward
+    accumulated in a varying order: 4 runs of 5 dtu24 views gave 4 different alignments)."""
+    scene = SyntheticScene(SceneConfig(num_views=8, width=96, height=72, focal=80.0))
+    pairs, _ = synthetic_pointmaps(scene, make_pairs(8), noise=0.02, seed=3)
+    runs = [global_align(pairs, 8, AlignConfig(iterations=60, threads=2), progress=False) for _ in range(3)]
+    for r in runs[1:]:
+        assert r.losses == runs[0].losses
+        assert np.array_equal(r.R, runs[0].R) and np.array_equal(r.depths, runs[0].depths)
+
+
 def test_known_focal_stays_fixed_and_disconnected_graphs_are_refused(small_scene: SyntheticScene) -> None:
     pairs, _ = synthetic_pointmaps(small_scene, make_pairs(6, "oneref"), noise=0.0)
     result = global_align(pairs, 6, AlignConfig(iterations=20, focal=52.5, threads=1), progress=False)

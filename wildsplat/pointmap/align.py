@@ -120,13 +120,16 @@ def global_align(pairs: list[PairPointmaps], num_images: int, cfg: AlignConfig |
         local = rays * torch.exp(params["log_depth"])[:, :, None]
         return local @ quat_to_rotmat(params["cam_q"]).transpose(1, 2) + params["cam_c"][:, None]
 
-    pair_images = torch.stack([ei, ej], 1)  # (E, 2)
+    # index_select, not ``[pairs]``: the backward of advanced indexing accumulates in an order
+    # that varies between runs on more than one thread (PyTorch's reproducibility notes), so
+    # two runs of one alignment gave other poses; index_add's order is fixed.
+    pair_index = torch.stack([ei, ej], 1).reshape(-1)  # (2E,): i0, j0, i1, j1, ...
     weights = (conf_t / wsum).reshape(len(pairs), 2 * h * w)
     flat = pts_t.reshape(len(pairs), 2 * h * w, 3)
 
     def loss_fn() -> torch.Tensor:
         # Few large tensor operations per step: one gather, one batched affine map, one norm.
-        X = world_points()[pair_images].reshape(len(pairs), 2 * h * w, 3)
+        X = world_points().index_select(0, pair_index).reshape(len(pairs), 2 * h * w, 3)
         s = torch.exp(params["edge_s"] - params["edge_s"].mean())
         A = (s[:, None, None] * quat_to_rotmat(params["edge_q"])).transpose(1, 2)
         mapped = torch.baddbmm(params["edge_t"][:, None, :], flat, A)
