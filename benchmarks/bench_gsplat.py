@@ -18,7 +18,8 @@ import torch
 
 from wildsplat.metrics import psnr
 from wildsplat.splat.config import PRESETS, TrainConfig
-from wildsplat.splat.render import RenderInfo, render
+from wildsplat.splat.core import RenderInfo
+from wildsplat.splat.render import render
 from wildsplat.splat.surfel import render_surfels
 from wildsplat.splat.train import Trainer, train
 from wildsplat.synthetic import SceneConfig, write_training_run

@@ -6,10 +6,13 @@ from __future__ import annotations
 
 import torch
 
-from wildsplat.splat.project import NEAR
-from wildsplat.splat.rasterize import ALPHA_MAX, ALPHA_MIN, T_MIN
-from wildsplat.splat.rasterize_surfel import FILTER, M_SCALE
 from wildsplat.splat.surfel import ProjectedSurfels
+
+# The rules of the 2DGS code, stated here rather than read from the module under test.
+NEAR, FAR = 0.2, 100.0
+M_SCALE = FAR / (FAR - NEAR)
+FILTER = 2.0
+ALPHA_MIN, ALPHA_MAX, T_MIN = 1.0 / 255.0, 0.99, 1e-4
 
 
 def rasterize_surfels_torch(

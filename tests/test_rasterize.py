@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from wildsplat.geometry import rotation_about_axis
-from wildsplat.splat.render import RenderCamera, project_torch, rasterize, render, sh_basis
+from wildsplat.splat.core import RenderCamera, sh_basis
+from wildsplat.splat.render import project_torch, rasterize, render
 from wildsplat.splat.torch_raster import rasterize_torch
 
 
@@ -103,3 +104,35 @@ def test_sh_basis_is_orthonormal() -> None:
     b = sh_basis(3, d)
     gram = 4 * np.pi * (b.T @ b) / len(d)
     assert torch.allclose(gram, torch.eye(16, dtype=torch.float64), atol=0.02)
+
+
+def test_splat_modules_import_one_another_without_a_cycle_and_core_imports_none() -> None:
+    """Every import between ``wildsplat/splat/`` modules, at the top, inside functions or for type
+    checking, forms no cycle, and ``core`` (the shared types, maths and constants) is a leaf: a
+    renderer that needs a camera type imports it, not another renderer."""
+    import ast
+    from pathlib import Path
+
+    import wildsplat.splat
+
+    folder = Path(wildsplat.splat.__file__).parent
+    modules = {p.stem: p for p in folder.glob("*.py") if p.stem != "__init__"}
+    edges: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        imported = {
+            n.module.split(".")[2]
+            for n in ast.walk(ast.parse(path.read_text()))
+            if isinstance(n, ast.ImportFrom) and n.module and n.module.startswith("wildsplat.splat.")
+        }
+        edges[name] = imported & set(modules)
+    wildsplat_imports = {
+        n.module
+        for n in ast.walk(ast.parse(modules["core"].read_text()))
+        if isinstance(n, ast.ImportFrom) and n.module and n.module.startswith("wildsplat")
+    }
+    assert wildsplat_imports == set()
+
+    def reaches(start: str, goal: str, seen: set[str]) -> bool:
+        return any(v == goal or (v not in seen and reaches(v, goal, seen | {v})) for v in edges[start])
+
+    assert [m for m in modules if reaches(m, m, {m})] == []

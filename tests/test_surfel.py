@@ -12,7 +12,7 @@ from surfel_reference import rasterize_surfels_torch
 from test_rasterize import camera, tiny_scene
 
 from wildsplat.geometry import rotation_about_axis
-from wildsplat.splat.render import RenderCamera, RenderInfo
+from wildsplat.splat.core import RenderCamera, RenderInfo
 from wildsplat.splat.surfel import depth_to_normal, project_surfels, rasterize_surfels, render_surfels
 
 

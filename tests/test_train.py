@@ -23,9 +23,9 @@ from wildsplat.runfolder import open_run
 from wildsplat.splat import strategy
 from wildsplat.splat.adam import Adam
 from wildsplat.splat.config import TrainConfig, resolve_config
+from wildsplat.splat.core import RenderCamera
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import Gaussians
-from wildsplat.splat.render import RenderCamera
 from wildsplat.splat.strategy import schedule
 from wildsplat.splat.surfel import render_surfels
 from wildsplat.splat.train import Trainer, View, load_views, resolve_device, ssim_torch, train

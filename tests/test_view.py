@@ -15,8 +15,8 @@ from wildsplat.cli import main
 from wildsplat.errors import WildsplatError
 from wildsplat.io.ply import read_cloud
 from wildsplat.runfolder import open_run
+from wildsplat.splat.core import quat_to_rotmat
 from wildsplat.splat.model import Gaussians
-from wildsplat.splat.render import quat_to_rotmat
 from wildsplat.synthetic import SceneConfig, SyntheticScene, write_training_run
 from wildsplat.view import camera_view, read_run, read_splats
 

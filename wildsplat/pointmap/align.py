@@ -26,7 +26,7 @@ from wildsplat.errors import WildsplatError
 from wildsplat.pointmap import AlignConfig, PairPointmaps
 from wildsplat.pointmap.align_init import initial_parameters, pixel_offsets
 from wildsplat.reconstruction import Camera, DenseCloud, Image, Reconstruction
-from wildsplat.splat.render import quat_to_rotmat
+from wildsplat.splat.core import quat_to_rotmat
 
 
 @dataclass

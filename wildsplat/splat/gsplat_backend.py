@@ -11,16 +11,12 @@ gsplat is optional (``pip install gsplat``; its CUDA kernels compile on first us
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
 from wildsplat.errors import WildsplatError
-from wildsplat.splat.project import LOW_PASS, NEAR
-
-if TYPE_CHECKING:
-    from wildsplat.splat.render import RenderCamera, RenderInfo
-    from wildsplat.splat.surfel import SurfelRender
+from wildsplat.splat.core import LOW_PASS, NEAR, RenderCamera, RenderInfo, SurfelRender
 
 
 def gsplat() -> Any:
@@ -103,8 +99,6 @@ def render_surfels_gsplat(
     background: torch.Tensor,
     info: RenderInfo,
 ) -> SurfelRender:
-    from wildsplat.splat.surfel import SurfelRender
-
     device = means.device
     viewmats, Ks = _view(cam, device)
     scales = torch.nn.functional.pad(torch.exp(log_scales), (0, 1))  # gsplat takes three; the third is unused

@@ -19,8 +19,8 @@ from tqdm import tqdm
 from wildsplat.errors import WildsplatError
 from wildsplat.io.ply import write_vertices
 
-if TYPE_CHECKING:  # the render module loads PyTorch, which the hybrid method's import of open3d() need not
-    from wildsplat.splat.render import RenderCamera
+if TYPE_CHECKING:  # core loads PyTorch, which the hybrid method's import of open3d() need not
+    from wildsplat.splat.core import RenderCamera
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 
 from wildsplat.errors import WildsplatError
 from wildsplat.io.ply import read_vertices, write_vertices
-from wildsplat.splat.render import SH_C0
+from wildsplat.splat.core import SH_C0
 
 PARAMS = ("means", "log_scales", "quats", "logit_opacities", "sh_dc", "sh_rest")
 

@@ -11,24 +11,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-# The real spherical-harmonics basis constants and signs of the 3DGS code.
-SH_C0 = 0.28209479177387814
-SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-SH_C3 = (
-    -0.5900435899266435,
-    2.890611442640554,
-    -0.4570457994644658,
-    0.3731763325901154,
-    -0.4570457994644658,
-    1.445305721320277,
-    -0.5900435899266435,
-)
-
-NEAR = 0.2
-"""Gaussians closer to the camera than this (scene units) are culled, as in 3DGS."""
-LOW_PASS = 0.3
-"""Pixels^2 added to the 2D covariance's diagonal: no splat is thinner than about a pixel."""
+from wildsplat.splat.core import LOW_PASS, NEAR, SH_C0, SH_C1, SH_C2, SH_C3
 
 C2_0, C2_1, C2_2, C2_3, C2_4 = SH_C2
 C3_0, C3_1, C3_2, C3_3, C3_4, C3_5, C3_6 = SH_C3

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from wildsplat.splat.project import NEAR, _rotation, _rotation_backward, _sh_color, _sh_color_backward
-from wildsplat.splat.rasterize_surfel import FILTER
+from wildsplat.splat.core import FILTER, NEAR
+from wildsplat.splat.project import _rotation, _rotation_backward, _sh_color, _sh_color_backward
 
 
 @numba.njit(cache=True, inline="always")

@@ -22,10 +22,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-TILE = 16
-ALPHA_MIN = 1.0 / 255.0
-ALPHA_MAX = 0.99
-T_MIN = 1e-4
+from wildsplat.splat.core import ALPHA_MAX, ALPHA_MIN, T_MIN, TILE
 
 F32 = NDArray[np.float32]
 

@@ -26,13 +26,11 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from wildsplat.splat.project import NEAR
-from wildsplat.splat.rasterize import ALPHA_MAX, ALPHA_MIN, T_MIN, TILE, Binning, bin_tiles, reduce_entries, tile_box
+from wildsplat.splat.core import ALPHA_MAX, ALPHA_MIN, FILTER, NEAR, T_MIN, TILE
+from wildsplat.splat.rasterize import Binning, bin_tiles, reduce_entries, tile_box
 
 FAR = 100.0
 """Far plane of the NDC depth mapping ``m = FAR / (FAR - NEAR) (1 - NEAR / z)`` (2DGS's values)."""
-FILTER = 2.0
-"""``rho2d = FILTER |pixel - centre|^2``: the screen-space filter, as 2DGS."""
 FEATS = 6
 """Per-surfel channels: colour and camera-space normal."""
 CHANNELS = FEATS + 3

@@ -14,78 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from wildsplat.splat.core import LOW_PASS, NEAR, RenderCamera, RenderInfo, eval_sh, quat_to_rotmat
 from wildsplat.splat.gsplat_backend import render_gsplat
-from wildsplat.splat.project import LOW_PASS, NEAR, SH_C1, SH_C2, SH_C3, project_backward, project_forward
-from wildsplat.splat.project import SH_C0 as SH_C0
+from wildsplat.splat.project import project_backward, project_forward
 from wildsplat.splat.rasterize import Binning, rasterize_backward, rasterize_forward
-
-
-@dataclass
-class RenderCamera:
-    """A pinhole camera for rendering: world-to-camera ``R``, ``t``; COLMAP pixel convention."""
-
-    R: torch.Tensor
-    t: torch.Tensor
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    @property
-    def center(self) -> torch.Tensor:
-        return -self.R.T @ self.t
-
-
-def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
-    q = q / q.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z),
-            2 * (x * y - w * z),
-            2 * (x * z + w * y),
-            2 * (x * y + w * z),
-            1 - 2 * (x * x + z * z),
-            2 * (y * z - w * x),
-            2 * (x * z - w * y),
-            2 * (y * z + w * x),
-            1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(*q.shape[:-1], 3, 3)
-
-
-def sh_basis(degree: int, dirs: torch.Tensor) -> torch.Tensor:
-    """Real spherical-harmonics basis ``(N, (degree + 1)^2)`` at unit ``dirs`` (3DGS's signs)."""
-    x, y, z = dirs[:, 0], dirs[:, 1], dirs[:, 2]
-    out = [torch.full_like(x, SH_C0)]
-    if degree >= 1:
-        out += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
-    if degree >= 2:
-        xx, yy, zz = x * x, y * y, z * z
-        out += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy), SH_C2[3] * x * z, SH_C2[4] * (xx - yy)]
-    if degree >= 3:
-        out += [
-            SH_C3[0] * y * (3 * xx - yy),
-            SH_C3[1] * x * y * z,
-            SH_C3[2] * y * (4 * zz - xx - yy),
-            SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
-            SH_C3[4] * x * (4 * zz - xx - yy),
-            SH_C3[5] * z * (xx - yy),
-            SH_C3[6] * x * (xx - 3 * yy),
-        ]
-    return torch.stack(out, 1)
-
-
-def eval_sh(degree: int, sh: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
-    """Colour of ``sh`` ``(N, K, 3)`` coefficients along unit ``dirs`` ``(N, 3)``.
-
-    One broadcast product with the basis: slicing ``sh`` per coefficient would make autograd
-    build a full-size zero gradient for every slice, and ``bmm`` is slow on tiny matrices."""
-    basis = sh_basis(degree, dirs)
-    return (basis[:, :, None] * sh[:, : basis.shape[1]]).sum(1)
 
 
 @dataclass
@@ -194,24 +126,6 @@ def rasterize(p: Projected, width: int, height: int, background: torch.Tensor) -
     """Image ``(H, W, 3)`` and accumulated opacity ``(H, W)``."""
     image, alpha = _Rasterize.apply(p.means2d, p.conics, p.colors, p.opacities, p.depths, p.radii, width, height, background)
     return image, alpha
-
-
-@dataclass
-class RenderInfo:
-    """What a training step needs besides the image: filled by the forward and backward passes."""
-
-    radii: np.ndarray | None = None
-    means2d_grad: np.ndarray | None = None
-    means2d: torch.Tensor | None = None
-    """gsplat: the screen positions, whose gradient backward leaves in ``.grad``."""
-
-    def screen_grad(self) -> np.ndarray:
-        """``(N, 2)`` gradient w.r.t. the projected positions (pixels), after backward."""
-        if self.means2d_grad is not None:
-            return self.means2d_grad
-        if self.means2d is None or self.means2d.grad is None:
-            raise RuntimeError("no screen-space gradient: render with an info and call backward first")
-        return self.means2d.grad[0].cpu().numpy()
 
 
 class _Render(torch.autograd.Function):

@@ -16,8 +16,8 @@ import torch
 
 from wildsplat.splat.adam import Adam
 from wildsplat.splat.config import TrainConfig
+from wildsplat.splat.core import quat_to_rotmat
 from wildsplat.splat.model import PARAMS
-from wildsplat.splat.render import quat_to_rotmat
 
 SCREEN_RADIUS_MAX = 20
 """Pixels: when large Gaussians are pruned, those drawn with a larger radius in any view since the

@@ -20,12 +20,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from wildsplat.splat.core import ALPHA_MIN, NEAR, RenderCamera, RenderInfo, SurfelRender, eval_sh, quat_to_rotmat
 from wildsplat.splat.gsplat_backend import render_surfels_gsplat
-from wildsplat.splat.project import NEAR
 from wildsplat.splat.project_surfel import pixel_boxes, project_surfels_backward, project_surfels_forward
-from wildsplat.splat.rasterize import ALPHA_MIN
 from wildsplat.splat.rasterize_surfel import FEATS, rasterize_surfels_backward, rasterize_surfels_forward
-from wildsplat.splat.render import RenderCamera, RenderInfo, eval_sh, quat_to_rotmat
 
 
 @dataclass
@@ -146,20 +144,6 @@ class _RenderSurfels(torch.autograd.Function):
         grads = project_surfels_backward(*arrays, degree, *view, tmat, feats, g_t, g_c, g_o, g_f)  # type: ignore[call-arg]
         d_means, d_scales, d_quats, d_logits, d_sh = (torch.from_numpy(g) for g in grads)
         return d_means, d_scales, d_quats, d_logits.reshape(-1, 1), d_sh, None, None, None, None
-
-
-@dataclass
-class SurfelRender:
-    image: torch.Tensor
-    """``(H, W, 3)``."""
-    alpha: torch.Tensor
-    normal: torch.Tensor
-    """``(H, W, 3)`` camera frame, weighted by alpha (not unit length)."""
-    depth: torch.Tensor
-    """``(H, W)`` expected depth (the weighted mean; 0 where nothing was rendered)."""
-    median_depth: torch.Tensor
-    distortion: torch.Tensor
-    """``(H, W)`` ``sum_ij w_i w_j (m_i - m_j)^2 / 2`` over NDC-mapped depths."""
 
 
 def render_surfels(

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import torch
 
-from wildsplat.splat.rasterize import ALPHA_MAX, ALPHA_MIN, T_MIN, TILE, bin_gaussians
+from wildsplat.splat.core import ALPHA_MAX, ALPHA_MIN, T_MIN, TILE
+from wildsplat.splat.rasterize import bin_gaussians
 from wildsplat.splat.render import Projected
 
 

@@ -32,13 +32,14 @@ from wildsplat.reconstruction import Reconstruction
 from wildsplat.runfolder import RunFolder, open_run
 from wildsplat.splat.adam import Adam
 from wildsplat.splat.config import TrainConfig
+from wildsplat.splat.core import RenderCamera, RenderInfo, SurfelRender
 from wildsplat.splat.gsplat_backend import available as gsplat_available
 from wildsplat.splat.gsplat_backend import gsplat
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import Gaussians
-from wildsplat.splat.render import RenderCamera, RenderInfo, render
+from wildsplat.splat.render import render
 from wildsplat.splat.strategy import DensifyStats, densify, reset_opacity, scaled, schedule
-from wildsplat.splat.surfel import SurfelRender, normal_consistency, render_surfels
+from wildsplat.splat.surfel import normal_consistency, render_surfels
 
 log = logging.getLogger(__name__)
 
