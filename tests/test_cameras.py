@@ -173,7 +173,7 @@ def test_a_passing_model_loses_the_images_the_check_contradicts(scene_dir, tmp_p
 def test_auto_masks_mask_a_turntable_by_its_motion_and_solve_again_inside(scene_dir, tmp_path, fake_solvers, monkeypatch):
     """The whole photos' model holds two rigid motions: auto stops trying other methods on the
     whole photos, masks the object by its motion into input_masks/ and solves inside them."""
-    from wildsplat import pipeline
+    from wildsplat import pipeline_cameras
 
     tried, _, _ = fake_solvers
 
@@ -189,7 +189,7 @@ def test_auto_masks_mask_a_turntable_by_its_motion_and_solve_again_inside(scene_
         drawn.append(len(sizes))
         return {f"view_{i:03d}.png": np.ones((h, w), bool) for i, (w, h) in enumerate(sizes)}
 
-    monkeypatch.setattr(pipeline, "motion_masks", motion)
+    monkeypatch.setattr(pipeline_cameras, "motion_masks", motion)
     out = tmp_path / "run"
     args = ["run", str(scene_dir / "images"), "-o", str(out), "--until", "cameras", "--masks", "auto", "--quiet"]
     assert main(args) == 0

@@ -14,7 +14,7 @@ from wildsplat.dense import DenseConfig, DepthMap, dense_cloud, fuse, source_vie
 from wildsplat.errors import WildsplatError
 from wildsplat.io.colmap import write_model
 from wildsplat.io.ply import read_cloud
-from wildsplat.pipeline import stage_dense
+from wildsplat.pipeline_clouds import stage_dense
 from wildsplat.runfolder import open_run
 from wildsplat.synthetic import SceneConfig, SyntheticScene
 

@@ -384,7 +384,7 @@ def test_features_inside_masks_of_downsized_photos_suggest_larger_copies() -> No
     photo at 512 px of 1600 px photos); the hint names a feature size twice the working one, never
     above the photos' own, and says nothing without masks or larger photos."""
     from wildsplat.ingest import IngestedImage, IngestResult
-    from wildsplat.pipeline import _larger_features
+    from wildsplat.pipeline_cameras import _larger_features
 
     def photos(original: int) -> IngestResult:
         return IngestResult(

@@ -33,17 +33,15 @@ from wildsplat.io.reference import ReferenceSpec
 from wildsplat.pipeline import (
     RunConfig,
     Stage,
-    clean_mask_folder,
     evaluate,
     export_run,
     load_run_model,
     recording_warnings,
     run_pipeline,
-    stage_clean,
-    stage_dense,
     stage_train,
     write_run_report,
 )
+from wildsplat.pipeline_clouds import clean_mask_folder, stage_clean, stage_dense
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.pipeline import PointmapConfig, Source
 from wildsplat.pointmap.refine import RefineConfig

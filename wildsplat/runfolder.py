@@ -107,6 +107,12 @@ def params_key(params: Any) -> str:
     return hashlib.sha1(json.dumps(_jsonable(params), sort_keys=True).encode()).hexdigest()
 
 
+def input_fingerprint(path: Path) -> list[Any]:
+    """Cheap identity of the input: names, sizes and modification times."""
+    files = sorted(path.iterdir()) if path.is_dir() else [path]
+    return [[p.name, p.stat().st_size, int(p.stat().st_mtime)] for p in files if p.is_file()]
+
+
 def _files_under(path: Path) -> Iterator[Path]:
     """``path`` itself when it is a file (or a link), else every file below it."""
     if path.is_symlink() or path.is_file():
