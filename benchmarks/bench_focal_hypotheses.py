@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from wildsplat.bench import find_datasets, select_views
+from wildsplat.bench import select_views
+from wildsplat.bench_datasets import find_datasets
 from wildsplat.ingest import IngestConfig, ingest_folder
 from wildsplat.metrics import pose_metrics
 from wildsplat.sfm import focal_search, mapper, model

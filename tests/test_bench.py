@@ -9,7 +9,9 @@ from pathlib import Path
 import pytest
 from conftest import DATA, dataset
 
-from wildsplat.bench import PROJECT_DATASETS, BenchConfig, find_datasets, markdown, run_bench, select_views
+from wildsplat.bench import BenchConfig, run_bench, select_views
+from wildsplat.bench_datasets import PROJECT_DATASETS, find_datasets
+from wildsplat.bench_table import markdown
 from wildsplat.cli import main
 from wildsplat.errors import WildsplatError
 from wildsplat.io.reference import ReferenceSpec

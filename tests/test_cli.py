@@ -331,7 +331,9 @@ def test_hybrid_cli_merges_the_pointmap_cloud_and_falls_back_when_too_few_points
 
 
 def test_a_bench_row_carries_the_runs_figures(demo_run):
-    from wildsplat.bench import Case, Dataset, Measured, markdown, result_of
+    from wildsplat.bench import Case, Measured, result_of
+    from wildsplat.bench_datasets import Dataset
+    from wildsplat.bench_table import markdown
 
     summary = json.loads((demo_run / "summary.json").read_text())
     case = Case(Dataset("demo", demo_run / "scene" / "images"), 16, 16, "auto", "train")

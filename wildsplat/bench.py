@@ -5,13 +5,8 @@ memory is its own and a crash or a timeout ends that case alone; its result goes
 ``cases/<case>.json`` as soon as it ends, and a rerun of the bench (the same code and
 command) reuses it, so an interrupted bench resumes where it stopped. Views are evenly spaced in
 name order. A dataset without a reference is measured against COLMAP on all its images, as a
-user would, and the table says so.
-
-Datasets are described by TOML tables (``benchmarks/datasets.toml`` holds the project's, with
-paths relative to a data root); a folder of one's own is described by a ``dataset.toml`` in it
-with the same keys, or found as it is: images in ``images/`` or ``image/`` (or the folder
-itself), a reference ``transforms.json``, ``poses_bounds.npy`` or ``sparse/0``, masks in
-``masks/``.
+user would, and the table says so. The datasets are read by ``bench_datasets``, the table
+written by ``bench_table``.
 """
 
 from __future__ import annotations
@@ -26,133 +21,22 @@ import signal
 import subprocess
 import sys
 import time
-import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from PIL import Image
 
+from wildsplat.bench_datasets import Dataset
+from wildsplat.bench_table import markdown
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.io.atomic import atomic_dir, write_text
-from wildsplat.io.reference import ReferenceSpec
 from wildsplat.runfolder import RunFolder, library_versions, open_run
 
 log = logging.getLogger("wildsplat")
 
 METHODS = ("own", "global", "colmap", "colmap-global", "pointmap", "hybrid", "auto")
 """The camera methods of ``wildsplat run --method``, in the order the bench runs them."""
-PROJECT_DATASETS = Path(__file__).resolve().parents[1] / "benchmarks" / "datasets.toml"
-"""The project's datasets (present in a clone of the repository)."""
-AUTO_MARGIN = 0.2
-"""``auto`` is within this fraction of the best method's ATE, or the table says why not."""
-
-
-@dataclass(frozen=True)
-class Dataset:
-    """Images, and the reference and masks that ``wildsplat run`` takes for them."""
-
-    name: str
-    images: Path
-    reference: ReferenceSpec | None = None
-    """Reference cameras (COLMAP model folder, transforms.json, cameras.npz, poses_bounds.npy);
-    None: COLMAP on all the images is the reference."""
-    masks: Path | None = None
-    """Object masks, ``<image name>.png`` or ``<image stem>.png``."""
-
-    def image_names(self) -> list[str]:
-        suffixes = Image.registered_extensions()
-        names = sorted(p.name for p in self.images.iterdir() if p.suffix.lower() in suffixes and not p.name.startswith("."))
-        if not names:
-            raise WildsplatError(f"dataset {self.name}: {self.images} holds no images")
-        return names
-
-    def inputs(self) -> list[Path]:
-        """The folders and files the bench reads and never writes."""
-        return [self.images, *(self.reference.paths() if self.reference else []), *([self.masks] if self.masks else [])]
-
-
-_PATH_KEYS = ("images", "reference", "reference_images", "masks")
-_REFERENCE_KEYS = {"reference_images": "image_dir", "reference_crop": "crop", "reference_scale": "scale"}
-
-
-def dataset_from_table(name: str, table: dict[str, Any], root: Path, where: str) -> Dataset:
-    """A ``Dataset`` from a TOML table whose paths are relative to ``root``."""
-    known = {"images", "masks", "reference", *_REFERENCE_KEYS}
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise WildsplatError(f"{where}: unknown key {unknown[0]!r} in dataset {name} (known: {', '.join(sorted(known))})")
-    if "images" not in table:
-        raise WildsplatError(f'{where}: dataset {name} names no images folder (images = "...")')
-    values: dict[str, Any] = {k: (root / v if k in _PATH_KEYS else v) for k, v in table.items()}
-    for key, path in values.items():
-        if key in _PATH_KEYS and not path.exists():
-            raise WildsplatError(f"{where}: {key} of dataset {name}, {path}, does not exist")
-    if "reference_crop" in values:
-        crop = values["reference_crop"]
-        if not (isinstance(crop, list) and len(crop) == 2):
-            raise WildsplatError(f"{where}: reference_crop of dataset {name} must be [left, top]")
-        values["reference_crop"] = (float(crop[0]), float(crop[1]))
-    if "reference_scale" in values:
-        values["reference_scale"] = float(values["reference_scale"])
-    details = {_REFERENCE_KEYS[k]: values.pop(k) for k in list(values) if k in _REFERENCE_KEYS}
-    if "reference" not in values:
-        if details:
-            raise WildsplatError(
-                f"{where}: dataset {name} gives {', '.join(sorted(table.keys() & _REFERENCE_KEYS.keys()))} but no reference"
-            )
-        return Dataset(name=name, **values)
-    return Dataset(name=name, **{**values, "reference": ReferenceSpec(values["reference"], **details)})
-
-
-def _read_toml(path: Path) -> dict[str, Any]:
-    try:
-        return tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise WildsplatError(f"{path} is not valid TOML: {exc}") from None
-
-
-def _found(folder: Path) -> Dataset:
-    """A dataset folder as it is (see the module docstring)."""
-    images = next((folder / d for d in ("images", "image") if (folder / d).is_dir()), folder)
-    reference: Path | None = None
-    for candidate in ("transforms.json", "poses_bounds.npy", "sparse/0", "cameras.npz"):
-        if (folder / candidate).exists():
-            reference = folder / candidate
-            break
-    masks = folder / "masks" if (folder / "masks").is_dir() else None
-    if reference is None:
-        return Dataset(folder.name, images, masks=masks)
-    numbered = reference.suffix in (".npy", ".npz")
-    return Dataset(folder.name, images, ReferenceSpec(reference, images if numbered else None), masks)
-
-
-def find_datasets(paths: list[Path], config: Path | None) -> list[Dataset]:
-    """The datasets at ``paths``: a folder with a ``dataset.toml``; a data root holding datasets of
-    ``config`` (those present); a folder that ``config`` names; or a dataset folder as it is."""
-    if not paths:
-        raise WildsplatError("no dataset given: name a data root (such as ../shared/data) or dataset folders")
-    described = _read_toml(config) if config is not None else {}
-    out: list[Dataset] = []
-    for path in paths:
-        if not path.is_dir():
-            raise WildsplatError(f"{path} is not a folder (a dataset folder or a data root)")
-        own = path / "dataset.toml"
-        if own.exists():
-            out.append(dataset_from_table(path.name, _read_toml(own), path, str(own)))
-            continue
-        present = [name for name, table in described.items() if (path / str(table.get("images", ""))).is_dir()]
-        if present:
-            out += [dataset_from_table(name, described[name], path, str(config)) for name in present]
-        elif path.name in described and (path.parent / str(described[path.name].get("images", ""))).is_dir():
-            out.append(dataset_from_table(path.name, described[path.name], path.parent, str(config)))
-        else:
-            out.append(_found(path))
-    names = [d.name for d in out]
-    if len(set(names)) < len(names):
-        raise WildsplatError(f"two datasets are named {next(n for n in names if names.count(n) > 1)}: give each once")
-    return out
 
 
 @dataclass(frozen=True)
@@ -326,14 +210,6 @@ def result_of(case: Case, measured: Measured, summary: dict[str, Any], args: lis
         "ssim": test.get("ssim"),
         "stages": stage_seconds(summary.get("timings", {})),
     }
-
-
-def _check_cell(check: dict[str, Any] | None) -> str:
-    if not check:
-        return "-"
-    if check["passed"]:
-        return "pass" if check.get("conclusive", True) else "pass, not conclusive"
-    return _short(f"{'fail' if check.get('judged', True) else 'not judged'}: {check['reason']}", 100)
 
 
 def commit() -> str | None:
@@ -524,101 +400,6 @@ def write_outputs(bench: Bench, report: dict[str, Any]) -> None:
     with bench.run.writing(json_path, md_path):
         write_text(json_path, json.dumps(report, indent=1))
         write_text(md_path, markdown(report))
-
-
-def _fmt(value: float | None, spec: str, suffix: str = "") -> str:
-    return "-" if value is None else f"{value:{spec}}{suffix}"
-
-
-def _short(text: str, limit: int = 160) -> str:
-    """A table cell's text: one line, at most ``limit`` characters (bench.json keeps it whole)."""
-    text = " ".join(text.split()).replace("|", "/")
-    return text if len(text) <= limit else text[: limit - 3].rstrip() + "..."
-
-
-def best_of(rows: list[dict[str, Any]]) -> dict[str, Any] | None:
-    """The method with the lowest ATE among those (not auto) that registered the most images."""
-    scored = [r for r in rows if r["method"] != "auto" and r["ate_pct"] is not None and r["registered"]]
-    if not scored:
-        return None
-    most = max(r["registered"] for r in scored)
-    return min((r for r in scored if r["registered"] == most), key=lambda r: r["ate_pct"])
-
-
-def auto_verdict(auto: dict[str, Any], best: dict[str, Any] | None) -> str:
-    """Whether ``auto`` is within AUTO_MARGIN of the best method's ATE, and why not when it is not."""
-    if best is None:
-        return "no other method has an ATE"
-    if auto["ate_pct"] is None:
-        return f"no ATE ({auto['error'] or 'no model'}); best {best['method']} {best['ate_pct']:.3g}%"
-    ratio = auto["ate_pct"] / best["ate_pct"] if best["ate_pct"] > 0 else float("inf")
-    within = auto["ate_pct"] <= (1 + AUTO_MARGIN) * best["ate_pct"]
-    if within:
-        return f"within {100 * AUTO_MARGIN:.0f}% of the best ({best['method']} {best['ate_pct']:.3g}%)"
-    short = (auto["registered"] or 0) < best["registered"]
-    fewer = f", and registers {auto['registered']} against {best['registered']}" if short else ""
-    return f"{ratio:.2g}x the best ({best['method']} {best['ate_pct']:.3g}%){fewer}; kept because: {auto['why']}"
-
-
-def markdown(report: dict[str, Any]) -> str:
-    """bench.json as Markdown: the machine, commit and command, then one table per dataset."""
-    m = report["machine"]
-    lines = [
-        f"`{report['command']}`",
-        "",
-        f"Commit {report['commit'] or 'unknown (not a git checkout)'}, {report['date']}; {m['cpu']}, {m['cores']} cores, "
-        f"{m['memory_gb']:g} GB; last stage: {report['config']['until']}, --timeout {report['config']['timeout']:g} s.",
-    ]
-    train = report["config"]["until"] == "train"
-    by_dataset: dict[str, list[dict[str, Any]]] = {}
-    for r in report["cases"]:
-        by_dataset.setdefault(r["dataset"], []).append(r)
-    for name, rows in by_dataset.items():
-        lines += ["", f"**{name}** ({rows[0]['of']} images; reference: {rows[0]['reference']})", ""]
-        head = [
-            "views",
-            "method",
-            "registered",
-            "pose check",
-            "ATE (% diam.)",
-            "rotation (deg)",
-            "dense points",
-            "cameras / dense / all (s)",
-            "peak (GB)",
-            *(["PSNR / SSIM"] if train else []),
-            "note",
-        ]
-        lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        for views in sorted({r["views"] for r in rows}):
-            group = [r for r in rows if r["views"] == views]
-            best = best_of(group)
-            for r in group:
-                check = r["check"]
-                verdict = _check_cell(check)
-                stages = r["stages"]
-                dense = stages.get("dense", stages.get("hybrid"))
-                times = f"{_fmt(stages.get('cameras'), '.0f')} / {_fmt(dense, '.0f')} / {r['seconds']:.0f}"
-                method = r["method"]
-                if method == "auto":
-                    method = "auto: none kept" if r["error"] or not r["kept"] else f"auto: {r['kept']}"
-                note = _short(r["error"] or (f"no ATE: {r['no_ate']}" if r.get("no_ate") else ""))
-                if r["method"] == "auto":
-                    note = "; ".join(filter(None, [auto_verdict(r, best), note]))
-                cells = [
-                    f"{views} of {r['of']}" if views < r["of"] else f"all {views}",
-                    method,
-                    "-" if r["registered"] is None else f"{r['registered']}/{views}",
-                    verdict,
-                    _fmt(r["ate_pct"], ".3g"),
-                    _fmt(r["rotation_deg"], ".3g"),
-                    _fmt(r["dense_points"], ","),
-                    times,
-                    _fmt(r["peak_gb"], ".2f"),
-                    *([f"{_fmt(r['psnr'], '.2f')} / {_fmt(r['ssim'], '.3f')}"] if train else []),
-                    note,
-                ]
-                lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
 
 
 def parse_views(text: str) -> tuple[int | None, ...]:

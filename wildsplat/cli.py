@@ -19,7 +19,9 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from wildsplat import interrupt
-from wildsplat.bench import METHODS, PROJECT_DATASETS, BenchConfig, command_line, find_datasets, markdown, parse_views, run_bench
+from wildsplat.bench import METHODS, BenchConfig, command_line, parse_views, run_bench
+from wildsplat.bench_datasets import PROJECT_DATASETS, find_datasets
+from wildsplat.bench_table import markdown
 from wildsplat.cameras import CamerasConfig, Method, MethodChoice
 from wildsplat.clean import CleanConfig, removal_table
 from wildsplat.dense import DenseConfig, DepthMethod
