@@ -169,3 +169,13 @@ def test_more_workers_than_cores_are_clamped_with_a_warning(caplog: pytest.LogCa
     assert f"--workers {cores + 3} is more than this machine's {cores} cores" in caplog.text
     with pytest.raises(WildsplatError, match="--workers must be -1"):
         _workers(0)
+
+
+def test_workers_set_the_threads_of_every_stage_of_the_camera_methods() -> None:
+    """``--workers 1`` reaches our SfM, COLMAP, the pose check, the stereo pointmaps and their
+    alignment (the alignment's PyTorch threads once took every core whatever --workers said)."""
+    from wildsplat.cli import _run_config
+
+    cfg = _run_config("pointmap", 512, 2.0, "SIMPLE_RADIAL", "single", 1, "auto").cameras
+    assert cfg.own.num_threads == cfg.colmap.num_threads == cfg.check.threads == 1
+    assert cfg.pointmap.stereo.threads == cfg.pointmap.align.threads == 1

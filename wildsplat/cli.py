@@ -125,7 +125,7 @@ def _run_config(
             executor=executor,
             larger_features="retry" if feature_size is None else "first",
         ),
-        pointmap=pointmap or PointmapConfig(stereo=StereoConfig(threads=cores(workers))),
+        pointmap=pointmap or PointmapConfig(stereo=StereoConfig(threads=cores(workers)), align=AlignConfig(threads=workers)),
         check=PoseCheckConfig(threads=workers),
     )
     return RunConfig(
@@ -512,7 +512,7 @@ def hybrid(
     check_range("focal", focal, 0, low_open=True)
     method: MethodChoice = poses if poses in ("pointmap", "own") else "given"  # type: ignore[assignment]
     tri = TriangulateConfig(triangulator=triangulator, matching=matching, refine_poses=refine_poses, features=features)
-    pm = PointmapConfig(focal=focal, stereo=StereoConfig(threads=cores(workers)))
+    pm = PointmapConfig(focal=focal, stereo=StereoConfig(threads=cores(workers)), align=AlignConfig(threads=workers))
     cfg = _run_config(
         method,
         max_size,
