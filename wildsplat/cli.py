@@ -1,4 +1,9 @@
-"""``wildsplat``: a thin command line over the Python API (tyro subcommands)."""
+"""``wildsplat``: a thin command line over the Python API (tyro subcommands).
+
+Over 400 lines: one function per command, whose signature and docstring are that command's
+flags and their help (tyro reads them). Moving the flags into the config dataclasses (issue 21,
+item 1) would leave the commands a few lines each.
+"""
 
 from __future__ import annotations
 

@@ -19,6 +19,10 @@
    agree and the matching score as its confidence. Pixels another image has already fused are
    skipped, so a surface seen by many images is not repeated as many times.
 Masks, when given, restrict the depth maps to the object.
+
+Over 400 lines: the two depth sources (plane sweep, rectified SGBM pairs), the check across
+views and the fusion share ``DenseConfig`` and ``DepthMap``; apart, each part would import the
+others' types.
 """
 
 from __future__ import annotations

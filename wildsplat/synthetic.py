@@ -5,6 +5,9 @@ cylindrical wall (the background). Textures are real photographs shipped with sc
 SIFT finds features; every surface gets its own images, so there are no repeated patterns to
 mismatch. Rendering is analytic ray casting: exact depth maps and object masks come with it.
 World frame: z up, object near the origin, units of about a metre.
+
+Over 400 lines: the scene (mesh, texture, cameras, renders, masks) and the inputs made from it
+for tests and benchmarks (a run folder to train, pairwise pointmaps) share its geometry.
 """
 
 from __future__ import annotations

@@ -27,6 +27,9 @@ The thresholds are the relaxed ones of the sparse-view method this project start
 global alignment are pixels off, and a strict filter would throw away every point.
 ``refine_poses`` lets a bundle adjustment move the poses (our triangulator; the outlier
 threshold tightens from 32 px to ``max_error`` round by round).
+
+Over 400 lines: our triangulator and COLMAP's share the guided matching along the known poses
+(``match_images``) and the assembly of the result (``_with_points``).
 """
 
 from __future__ import annotations

@@ -3,6 +3,9 @@ nerfstudio's and gsplat's viewers), served live (``wildsplat view``) or written 
 that opens offline (the report's 3D view).
 
 Only reads the run folder. viser is the optional ``view`` extra: ``pip install -e '.[view]'``.
+
+Over 400 lines: the live viewer and the report's static scene (``scene_html``) build one scene
+(``add_scene``) from one reading of the run folder (``read_run``).
 """
 
 from __future__ import annotations

@@ -2,6 +2,9 @@
 depth-distortion losses), Adam with 3DGS's per-parameter learning rates (``adam.py``), adaptive
 density control on 3DGS's schedule scaled to the iteration count (``strategy.py``), held-out
 evaluation, checkpoints.
+
+Over 400 lines: the trainer's loop, its views, checkpoints, held-out evaluation and outputs;
+the schedule and densification are in ``strategy``, Adam in ``adam``.
 """
 
 from __future__ import annotations
