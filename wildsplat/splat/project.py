@@ -62,7 +62,7 @@ def _basis_grad(x, y, z, degree, gx, gy, gz):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, inline="always")
-def _rotation(q, R):  # type: ignore[no-untyped-def]
+def quat_rotation(q, R):  # type: ignore[no-untyped-def]
     """Rotation of the (unnormalised) quaternion ``q`` into ``R``; returns |q| and the unit one."""
     n = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     w, x, y, z = q[0] / n, q[1] / n, q[2] / n, q[3] / n
@@ -73,8 +73,8 @@ def _rotation(q, R):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, inline="always")
-def _rotation_backward(G, qn, w, x, y, z, d_quats, g):  # type: ignore[no-untyped-def]
-    """``d_quats[g]`` from ``G = d L / d R`` (3x3) of ``R = _rotation(q)`` (unit ``w x y z``, ``|q| = qn``)."""
+def quat_rotation_backward(G, qn, w, x, y, z, d_quats, g):  # type: ignore[no-untyped-def]
+    """``d_quats[g]`` from ``G = d L / d R`` (3x3) of ``R = quat_rotation(q)`` (unit ``w x y z``, ``|q| = qn``)."""
     dw = 2 * (-z * G[0, 1] + y * G[0, 2] + z * G[1, 0] - x * G[1, 2] - y * G[2, 0] + x * G[2, 1])
     dx = 2 * (
         y * G[0, 1] + z * G[0, 2] + y * G[1, 0] - 2 * x * G[1, 1] - w * G[1, 2] + z * G[2, 0] + w * G[2, 1] - 2 * x * G[2, 2]
@@ -93,7 +93,7 @@ def _rotation_backward(G, qn, w, x, y, z, d_quats, g):  # type: ignore[no-untype
 
 
 @numba.njit(cache=True, inline="always")
-def _sh_color(g, means, sh, center, degree, basis, colors):  # type: ignore[no-untyped-def]
+def sh_color(g, means, sh, center, degree, basis, colors):  # type: ignore[no-untyped-def]
     """``colors[g]``: the SH colour towards ``means[g]`` from the camera ``center``, + 0.5, clamped at 0."""
     vx, vy, vz = means[g, 0] - center[0], means[g, 1] - center[1], means[g, 2] - center[2]
     dn = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-12)
@@ -107,7 +107,7 @@ def _sh_color(g, means, sh, center, degree, basis, colors):  # type: ignore[no-u
 
 
 @numba.njit(cache=True, inline="always")
-def _sh_color_backward(g, means, sh, center, degree, colors, g_colors, basis, gx, gy, gz, d_sh, d_means):  # type: ignore[no-untyped-def]
+def sh_color_backward(g, means, sh, center, degree, colors, g_colors, basis, gx, gy, gz, d_sh, d_means):  # type: ignore[no-untyped-def]
     """``d_sh[g]`` and the view direction's part of ``d_means[g]``; clamped channels pass nothing."""
     vx, vy, vz = means[g, 0] - center[0], means[g, 1] - center[1], means[g, 2] - center[2]
     dn = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-12)
@@ -143,7 +143,7 @@ def _clamp_limits(fx, fy, cx, cy, width, height):  # type: ignore[no-untyped-def
 def _covariance(g, xc, z, ux, uy, fx, fy, Rc, quats, log_scales, Rg, S, M, T, TM):  # type: ignore[no-untyped-def]
     """Fill Rg, S, M = Rg diag(S), T = J Rc and TM = T M of Gaussian ``g`` (scratch rows ``g``);
     returns the 2D covariance (a, b, c) with the low-pass added, and the quaternion terms."""
-    qn, w, qx, qy, qz = _rotation(quats[g], Rg[g])
+    qn, w, qx, qy, qz = quat_rotation(quats[g], Rg[g])
     for j in range(3):
         S[g, j] = np.exp(log_scales[g, j])
     for i in range(3):
@@ -183,7 +183,7 @@ def project_forward(means, log_scales, quats, logits, sh, degree, Rc, tc, fx, fy
         z = Rc[2, 0] * means[g, 0] + Rc[2, 1] * means[g, 1] + Rc[2, 2] * means[g, 2] + tc[2]
         depths[g] = z
         opacities[g] = 1.0 / (1.0 + np.exp(-logits[g]))
-        _sh_color(g, means, sh, center, degree, basis, colors)
+        sh_color(g, means, sh, center, degree, basis, colors)
         if z <= NEAR:
             continue
         ux = min(max(x / z, lo_x), hi_x)
@@ -239,7 +239,7 @@ def project_backward(
     for g in numba.prange(n):
         op = 1.0 / (1.0 + np.exp(-logits[g]))
         d_logits[g] = g_opac[g] * op * (1.0 - op)
-        _sh_color_backward(g, means, sh, center, degree, colors, g_colors, basis, gx, gy, gz, d_sh, d_means)
+        sh_color_backward(g, means, sh, center, degree, colors, g_colors, basis, gx, gy, gz, d_sh, d_means)
         if radii[g] <= 0:
             continue
         x = Rc[0, 0] * means[g, 0] + Rc[0, 1] * means[g, 1] + Rc[0, 2] * means[g, 2] + tc[0]
@@ -281,7 +281,7 @@ def project_backward(
         for i in range(3):
             for j in range(3):
                 G[g, i, j] = dM[g, i, j] * S[g, j]
-        _rotation_backward(G[g], qn, w, qx, qy, qz, d_quats, g)
+        quat_rotation_backward(G[g], qn, w, qx, qy, qz, d_quats, g)
         # J = [[fx/z, 0, -fx u/z], [0, fy/z, -fy v/z]] with u, v the clamped x/z, y/z.
         free_x = 1.0 if lo_x < ux_raw < hi_x else 0.0
         free_y = 1.0 if lo_y < uy_raw < hi_y else 0.0

@@ -12,7 +12,7 @@ import numba
 import numpy as np
 
 from wildsplat.splat.core import FILTER, NEAR
-from wildsplat.splat.project import _rotation, _rotation_backward, _sh_color, _sh_color_backward
+from wildsplat.splat.project import quat_rotation, quat_rotation_backward, sh_color, sh_color_backward
 
 
 @numba.njit(cache=True, inline="always")
@@ -69,7 +69,7 @@ def project_surfels_forward(means, log_scales, quats, logits, sh, degree, Rc, tc
     tm = np.empty((n, 9))
     cam_center = -(Rc.T @ tc)
     for g in numba.prange(n):
-        _rotation(quats[g], Rg[g])
+        quat_rotation(quats[g], Rg[g])
         su, sv = np.exp(log_scales[g, 0]), np.exp(log_scales[g, 1])
         for i in range(3):
             xc = Rc[i, 0] * means[g, 0] + Rc[i, 1] * means[g, 1] + Rc[i, 2] * means[g, 2] + tc[i]
@@ -94,7 +94,7 @@ def project_surfels_forward(means, log_scales, quats, logits, sh, degree, Rc, tc
         center2d[g, 0], center2d[g, 1] = tm[g, 2] / zs, tm[g, 5] / zs
         op = 1.0 / (1.0 + np.exp(-logits[g]))
         opacities[g] = op
-        _sh_color(g, means, sh, cam_center, degree, basis, colors)
+        sh_color(g, means, sh, cam_center, degree, basis, colors)
         for c in range(3):
             feats[g, c] = colors[g, c]
         _pixel_box(tm[g], center2d[g, 0], center2d[g, 1], op, width, height, rects[g])
@@ -137,8 +137,8 @@ def project_surfels_backward(
         d_logits[g] = g_opac[g] * op * (1.0 - op)
         for c in range(3):
             colors[g, c], g_colors[g, c] = feats[g, c], g_feats[g, c]
-        _sh_color_backward(g, means, sh, cam_center, degree, colors, g_colors, basis, gx, gy, gz, d_sh, d_means)
-        qn, w, qx, qy, qz = _rotation(quats[g], Rg[g])
+        sh_color_backward(g, means, sh, cam_center, degree, colors, g_colors, basis, gx, gy, gz, d_sh, d_means)
+        qn, w, qx, qy, qz = quat_rotation(quats[g], Rg[g])
         su, sv = np.exp(log_scales[g, 0]), np.exp(log_scales[g, 1])
         # The matrix's rows x, y are f * (camera row) + c * (depth row); dcol[column, camera axis]
         # collects the gradients of the camera-frame columns tu, tv and the centre xc.
@@ -168,5 +168,5 @@ def project_surfels_backward(
         # d log s = s (d s) and d s = d tu . (Rc Rg[:, 0]) = G[:, 0] . Rg[:, 0] / s
         d_scales[g, 0] = G[g, 0, 0] * Rg[g, 0, 0] + G[g, 1, 0] * Rg[g, 1, 0] + G[g, 2, 0] * Rg[g, 2, 0]
         d_scales[g, 1] = G[g, 0, 1] * Rg[g, 0, 1] + G[g, 1, 1] * Rg[g, 1, 1] + G[g, 2, 1] * Rg[g, 2, 1]
-        _rotation_backward(G[g], qn, w, qx, qy, qz, d_quats, g)
+        quat_rotation_backward(G[g], qn, w, qx, qy, qz, d_quats, g)
     return d_means, d_scales, d_quats, d_logits, d_sh
