@@ -88,7 +88,7 @@ class Features:
 
 def camera_sizes(features: list[Features], camera_of: NDArray[np.int64]) -> NDArray[np.int64]:
     """``(cameras, 2)`` width and height of each camera: its first image's (on the features of
-    ``incremental.on_camera_centres``, every image's)."""
+    ``model.on_camera_centres``, every image's)."""
     return np.array([features[int(np.flatnonzero(camera_of == c)[0])].size for c in range(int(camera_of.max()) + 1)])
 
 

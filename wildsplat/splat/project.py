@@ -1,7 +1,7 @@
 """Fused CPU projection of 3D Gaussians (EWA splatting + spherical harmonics) with its
 hand-written backward pass, compiled with numba, one Gaussian per task.
 
-It computes exactly what ``render.project`` computes with PyTorch ops (which is its test
+It computes exactly what ``render.project_torch`` computes with PyTorch ops (which is its test
 reference), without autograd's hundreds of small tensor operations per step: on 100k Gaussians
 the PyTorch version costs more than the rasterizer.
 """
