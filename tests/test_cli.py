@@ -404,3 +404,18 @@ def test_the_command_line_loads_neither_pytorch_nor_viser_nor_numba():
     probe = "import sys, wildsplat.cli; print(sorted({'torch', 'viser', 'numba'} & set(sys.modules)))"
     loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout.strip()
     assert loaded == "[]"
+
+
+def test_every_commands_help_reads_whole_sentences_and_no_flag_is_doubly_negated(capsys, monkeypatch):
+    """On a wide terminal (no wrapping) a flag's help is one line: the docstrings' line breaks
+    do not reach it; booleans that default to true read --refine/--no-refine."""
+    monkeypatch.setenv("COLUMNS", "1000")
+    commands = ["run", "demo", "sfm", "pointmap", "hybrid", "triangulate", "dense", "clean", "train", "eval", "export"]
+    outputs = {}
+    for command in [*commands, "view", "bench"]:
+        assert main([command, "--help"]) == 0
+        outputs[command] = capsys.readouterr().out
+        assert "--no-no-" not in outputs[command]
+    assert "then a second stereo pass and alignment along them (--no-refine keeps" in outputs["pointmap"]
+    assert "--refine, --no-refine" in outputs["pointmap"] and "--clean, --no-clean" in outputs["pointmap"]
+    assert "(3dgs 11-14 min here, 2dgs about 20). A preset sets defaults" in outputs["train"]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import errno
 import functools
+import inspect
 import io
 import json
 import logging
@@ -376,8 +377,8 @@ def pointmap(
     precision: Literal["auto", "float32", "bfloat16"] = "auto",
     max_size: int = 512,
     fps: float = 2.0,
-    no_refine: bool = False,
-    no_clean: bool = False,
+    refine: bool = True,
+    clean: bool = True,
     masks: Path | None = None,
     reference: Path | None = None,
     reference_images: Path | None = None,
@@ -407,8 +408,9 @@ def pointmap(
         precision: DUSt3R arithmetic (auto: bfloat16 where the hardware has it).
         max_size: Long side of the working images.
         fps: Frames per second sampled from a video.
-        no_refine: Stereo: keep the aligned poses (no bundle adjustment on the matches, no second stereo pass).
-        no_clean: Skip statistical outlier removal (and mask filtering) of the dense cloud.
+        refine: Stereo: bundle adjustment of the aligned poses on the matches, then a second stereo pass and
+            alignment along them (--no-refine keeps the aligned poses).
+        clean: Statistical outlier removal (and mask filtering) of the dense cloud (--no-clean skips it).
         masks: Folder of object masks named <image name>.png or <image stem>.png (the cleaning and the training use them).
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
@@ -439,7 +441,7 @@ def pointmap(
         precision=precision,
         stereo=StereoConfig(threads=cores(workers)),
         focal=focal,
-        refine=RefineConfig(enabled=not no_refine),
+        refine=RefineConfig(enabled=refine),
     )
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
     run_cfg = _run_config(
@@ -450,7 +452,7 @@ def pointmap(
         "single",
         workers,
         "auto",
-        until="export" if no_clean else "clean",
+        until="clean" if clean else "export",
         pointmap=cfg,
     )
     summary = run_pipeline(input, out, run_cfg, ref, masks, progress=not quiet, force=force, command="pointmap")
@@ -853,12 +855,17 @@ COMMANDS: dict[str, Callable[..., None]] = {
 
 
 def _deferred(command: Callable[..., None]) -> Callable[..., Callable[[], None]]:
-    """``command`` with its call put off: tyro parses the arguments, ``main`` runs it after."""
+    """``command`` with its call put off: tyro parses the arguments, ``main`` runs it after. Its
+    docstring's ``Args:`` descriptions are joined into one line each, since tyro keeps the source's
+    line breaks and a flag's help would break mid-sentence."""
 
-    @functools.wraps(command)
     def parse_only(*args: Any, **kwargs: Any) -> Callable[[], None]:
         return functools.partial(command, *args, **kwargs)
 
+    functools.update_wrapper(parse_only, command)
+    del parse_only.__wrapped__  # type: ignore[attr-defined]  # tyro would read the wrapped docstring
+    parse_only.__signature__ = inspect.signature(command)  # type: ignore[attr-defined]
+    parse_only.__doc__ = re.sub(r"\n {12}(?=\S)", " ", command.__doc__ or "")
     return parse_only
 
 
