@@ -418,4 +418,5 @@ def test_every_commands_help_reads_whole_sentences_and_no_flag_is_doubly_negated
         assert "--no-no-" not in outputs[command]
     assert "then a second stereo pass and alignment along them (--no-refine keeps" in outputs["pointmap"]
     assert "--refine, --no-refine" in outputs["pointmap"] and "--clean, --no-clean" in outputs["pointmap"]
-    assert "(3dgs 11-14 min here, 2dgs about 20). A preset sets defaults" in outputs["train"]
+    preset = "with at most 200k Gaussians (fox's 50 photos: 3DGS in 6.3 min on a 2-core machine); quality: the papers'"
+    assert preset in outputs["train"] and preset in outputs["run"]

@@ -252,14 +252,15 @@ def run(
             points triangulated and stereo along them, merged with its cloud by ICP (see 'wildsplat hybrid').
         until: The last stage to run.
         model: 3dgs (Gaussians) or 2dgs (surfels).
-        preset: Training preset. cpu: 3,000 iterations at long side 256 (about 12-14 min here); quality: the
-            papers' 30,000 at the run's resolution.
-        iterations: Training iterations (overrides the preset's).
+        preset: cpu: 3,000 iterations at long side 256 with at most 200k Gaussians (fox's 50 photos: 3DGS
+            in 6.3 min on a 2-core machine); quality: the papers' 30,000 at the run's resolution.
+            --iterations given with it overrides it.
+        iterations: Training iterations; the 3DGS schedule is scaled to this (default: 30,000, or the preset's).
         masks: Object masks: a folder of <image name>.png, auto (drawn from the cameras and the cloud, for the cleaning), or none.
         max_size: Long side of the working images (0 keeps the original size).
         fps: Frames per second sampled from a video.
-        camera_model: COLMAP camera model to estimate (our SfM: SIMPLE_RADIAL or SIMPLE_PINHOLE).
-        camera_mode: One camera for all images, or one per image.
+        camera_model: Camera model to estimate (own: SIMPLE_RADIAL or SIMPLE_PINHOLE).
+        camera_mode: One camera for all images (one per image size; ours: per size, either way up, and lens), or one per image.
         workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for every stage.
         executor: Where our SfM's features, matching and verification run: local (threads of this process) or ray
             (Ray tasks, the [distributed] extra: a cluster on this machine with --workers CPUs, or --ray-address).
@@ -592,8 +593,8 @@ def eval(
 
     Args:
         run_dir: Run folder, or a COLMAP model folder.
-        reference: Reference cameras (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
-        reference_images: Image folder that a numbered reference refers to, in sorted order.
+        reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
+        reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
         reference_scale: For cameras.npz: scale from original to reference_images.
         json_output: Print the metrics as JSON.
@@ -734,9 +735,9 @@ def train(
     Args:
         run_dir: Run folder written by 'wildsplat run' or 'wildsplat sfm' (then optionally 'clean').
         model: 3dgs (Gaussians) or 2dgs (surfels, with 2DGS's normal and depth-distortion losses).
-        preset: cpu: 3,000 iterations at long side 256 with at most 200k Gaussians (3dgs 11-14 min here, 2dgs
-            about 20). A preset sets defaults: --iterations, --resolution and the Gaussian budgets given
-            with it override them.
+        preset: cpu: 3,000 iterations at long side 256 with at most 200k Gaussians (fox's 50 photos: 3DGS
+            in 6.3 min on a 2-core machine); quality: the papers' 30,000 at the run's resolution.
+            --iterations, --resolution and the Gaussian budgets given with it override it.
         iterations: Training iterations; the 3DGS schedule is scaled to this (default: 30,000, or the preset's).
         resolution: Long side of the training images (default: 0, the run's images, or the preset's).
         init_gaussians: The initial cloud is voxel-downsampled to about this many points (default: 100,000, or
@@ -750,7 +751,7 @@ def train(
             budgets); only --workers and --device apply.
         device: auto: CUDA through gsplat when PyTorch sees a GPU and gsplat is installed, else the CPU kernels.
         workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for the rasterizer and PyTorch.
-        quiet: No progress bar.
+        quiet: No progress bars.
     """
     from wildsplat.splat.mesh import MeshConfig
 
