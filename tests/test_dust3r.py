@@ -161,9 +161,11 @@ def test_parity_with_the_reference_implementation(tmp_path, head):
 
 
 @pytest.mark.slow
-def test_pipeline_runs_the_network_source_end_to_end(tmp_path):
+def test_pipeline_runs_the_network_source_end_to_end(tmp_path, monkeypatch):
     """The pipeline's DUSt3R branch on a tiny random network: cameras at the input size and a
-    dense cloud from every image (the poses mean nothing with random weights), no refinement."""
+    dense cloud from every image (the poses mean nothing with random weights), no refinement;
+    the network runs on the threads the configuration gives."""
+    torch_threads = torch.get_num_threads()
     from wildsplat.pointmap import AlignConfig
     from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
 
@@ -171,8 +173,21 @@ def test_pipeline_runs_the_network_source_end_to_end(tmp_path):
     save_pth(tiny_net(), path)
     rng = np.random.default_rng(0)
     rgbs = [rng.integers(0, 255, (300, 400, 3), dtype=np.uint8) for _ in range(3)]
-    cfg = PointmapConfig(source="dust3r", checkpoint=str(path), min_confidence=0.0, align=AlignConfig(iterations=10))
-    result = run_pointmaps(rgbs, ["a.png", "b.png", "c.png"], cfg, progress=False)
+    cfg = PointmapConfig(source="dust3r", checkpoint=str(path), min_confidence=0.0, align=AlignConfig(iterations=10, threads=1))
+    threads_seen: list[int] = []
+    encode = Dust3rNet.encode
+
+    def counted(self, img):
+        threads_seen.append(torch.get_num_threads())
+        return encode(self, img)
+
+    monkeypatch.setattr(Dust3rNet, "encode", counted)
+    torch.set_num_threads(2)
+    try:
+        result = run_pointmaps(rgbs, ["a.png", "b.png", "c.png"], cfg, progress=False)
+    finally:
+        torch.set_num_threads(torch_threads)
+    assert threads_seen == [1, 1, 1]  # the workers of the alignment reach the network
     assert result.counts["images_registered"] == 3 and result.counts["pairs_used"] == 6
     cams = list(result.reconstruction.cameras.values())
     assert all((c.width, c.height) == (400, 300) for c in cams)

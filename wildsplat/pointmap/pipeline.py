@@ -258,7 +258,9 @@ def run_pointmaps(
     if cfg.source == "dust3r":
         from wildsplat.pointmap.dust3r import Dust3rConfig, Dust3rSource  # torch-heavy and optional
 
-        source = Dust3rSource(Dust3rConfig(checkpoint=cfg.checkpoint, device=cfg.device, precision=cfg.precision))
+        # PyTorch's thread count is the process's: the network takes the alignment's (--workers).
+        net_cfg = Dust3rConfig(checkpoint=cfg.checkpoint, device=cfg.device, precision=cfg.precision, threads=cfg.align.threads)
+        source = Dust3rSource(net_cfg)
     else:
         source = StereoSource(cfg.stereo, cfg.focal or focal_prior)
     timings["load"] = time.perf_counter() - t0
