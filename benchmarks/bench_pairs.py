@@ -50,8 +50,8 @@ def main() -> None:
             cfg = OwnSfmConfig(
                 features=FeatureConfig(kind="sift"),
                 num_threads=args.workers,
-                matching=MatchConfig(pairs=mode, retrieval_neighbours=args.neighbours),
-            )  # type: ignore[arg-type]
+                matching=MatchConfig(pairs=mode, retrieval_neighbours=args.neighbours),  # type: ignore[arg-type]
+            )
             t0 = time.perf_counter()
             result = run_own(scene / "images", names, cfg, progress=False, check=None)
             total = time.perf_counter() - t0

@@ -202,7 +202,7 @@ def project_forward(means, log_scales, quats, logits, sh, degree, Rc, tc, fx, fy
 
 
 @numba.njit(parallel=True, cache=True)
-def project_backward(
+def project_backward(  # type: ignore[no-untyped-def]
     means,
     log_scales,
     quats,
@@ -216,7 +216,7 @@ def project_backward(
     cx,
     cy,
     width,
-    height,  # type: ignore[no-untyped-def]
+    height,
     radii,
     colors,
     g_means2d,

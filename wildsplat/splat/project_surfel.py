@@ -102,7 +102,7 @@ def project_surfels_forward(means, log_scales, quats, logits, sh, degree, Rc, tc
 
 
 @numba.njit(parallel=True, cache=True)
-def project_surfels_backward(
+def project_surfels_backward(  # type: ignore[no-untyped-def]
     means,
     log_scales,
     quats,
@@ -114,7 +114,7 @@ def project_surfels_backward(
     fx,
     fy,
     cx,
-    cy,  # type: ignore[no-untyped-def]
+    cy,
     tmat,
     feats,
     g_tmat,

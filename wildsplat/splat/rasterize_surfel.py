@@ -120,7 +120,7 @@ def _forward(ids, ranges, tiles_x, width, height, tmat, center, rects, opacities
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _backward(
+def _backward(  # type: ignore[no-untyped-def]
     ids,
     ranges,
     tiles_x,
@@ -131,7 +131,7 @@ def _backward(
     rects,
     opacities,
     feats,
-    background,  # type: ignore[no-untyped-def]
+    background,
     final_t,
     last,
     grad_maps,
