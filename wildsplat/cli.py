@@ -111,6 +111,7 @@ def _run_config(
 ) -> RunConfig:
     workers = _workers(workers)
     check_executor(executor)
+    pm = pointmap or PointmapConfig()
     if poses is not None and not poses.exists():
         raise WildsplatError(f"poses {poses} do not exist")
     if method in ("own", "global", "auto") and camera_model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
@@ -131,7 +132,7 @@ def _run_config(
             executor=executor,
             larger_features="retry" if feature_size is None else "first",
         ),
-        pointmap=pointmap or PointmapConfig(stereo=StereoConfig(threads=cores(workers)), align=AlignConfig(threads=workers)),
+        pointmap=replace(pm, stereo=replace(pm.stereo, threads=cores(workers)), align=replace(pm.align, threads=workers)),
         check=PoseCheckConfig(threads=workers),
     )
     return RunConfig(
@@ -434,13 +435,12 @@ def pointmap(
     cfg = PointmapConfig(
         source=source,
         graph=graph,
-        align=AlignConfig(iterations=iterations, threads=workers),
+        align=AlignConfig(iterations=iterations),
         align_size=align_size,
         min_confidence=min_confidence,
         checkpoint=checkpoint,
         device=device,
         precision=precision,
-        stereo=StereoConfig(threads=cores(workers)),
         focal=focal,
         refine=RefineConfig(enabled=refine),
     )
@@ -520,7 +520,7 @@ def hybrid(
     check_range("focal", focal, 0, low_open=True)
     method: MethodChoice = poses if poses in ("pointmap", "own") else "given"  # type: ignore[assignment]
     tri = TriangulateConfig(triangulator=triangulator, matching=matching, refine_poses=refine_poses, features=features)
-    pm = PointmapConfig(focal=focal, stereo=StereoConfig(threads=cores(workers)), align=AlignConfig(threads=workers))
+    pm = PointmapConfig(focal=focal)
     cfg = _run_config(
         method,
         max_size,
