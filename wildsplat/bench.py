@@ -44,6 +44,7 @@ class BenchConfig:
     views: tuple[int | None, ...] = (3, 5, 10, None)
     """View counts to run, evenly spaced in name order; None: all the images."""
     methods: tuple[str, ...] = METHODS
+    """Camera methods compared (``wildsplat run --method``), in table order."""
     until: Literal["cameras", "dense", "train"] = "dense"
     """The last stage of every run: cameras, dense (the dense cloud's points) or train (the CPU
     preset's held-out PSNR and SSIM)."""

@@ -60,9 +60,13 @@ class CamerasConfig:
     triangulate: TriangulateConfig = field(default_factory=TriangulateConfig)
     """``given``: how the points are triangulated at the given poses."""
     own: OwnSfmConfig = field(default_factory=OwnSfmConfig)
+    """Our SfM's features, matching, verification and mapper (``own`` and ``global``, and auto's first try)."""
     colmap: ColmapConfig = field(default_factory=ColmapConfig)
+    """COLMAP through pycolmap (``colmap`` and ``colmap-global``)."""
     pointmap: PointmapConfig = field(default_factory=PointmapConfig)
+    """The pointmap pipeline (``pointmap``, and the hybrid's cameras)."""
     check: PoseCheckConfig = field(default_factory=PoseCheckConfig)
+    """The reference-free pose check every model goes through (``run_check``)."""
     run_check: bool = True
     """Check every model against the photos' own two-view geometries (``posecheck``)."""
     auto_min_registered: float = 0.8

@@ -47,6 +47,7 @@ class CleanConfig:
     """Radius outlier removal: points with fewer than radius_min_points within this radius
     are removed; 0 turns it off."""
     radius_min_points: int = 4
+    """Radius outlier removal: neighbours within ``radius`` a point needs to stay."""
     voxel: float = 0.0
     """Voxel size for downsampling after cleaning (points averaged per voxel); 0 keeps all."""
 

@@ -49,6 +49,7 @@ Array = NDArray[np.float64]
 @dataclass(frozen=True)
 class HybridConfig:
     triangulate: TriangulateConfig = field(default_factory=TriangulateConfig)
+    """How the points are triangulated at the pointmap poses (min angle 0.5 degrees, max reprojection error 12 px by default)."""
     compare: bool = True
     """Run the other triangulator too and report its counts (its points are not used)."""
     min_points: int = 1000
@@ -68,6 +69,7 @@ class HybridConfig:
     icp_fine: float = 0.005
     """Correspondence distance of the point-to-plane ICP that follows, same unit."""
     icp_iterations: int = 50
+    """Iterations of each of the two ICP stages at most."""
     icp_points: int = 100_000
     """Both clouds are voxel-downsampled to about this many points for the ICP."""
     min_overlap: float = 0.5

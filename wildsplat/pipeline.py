@@ -61,10 +61,15 @@ class RunConfig:
     """The last stage to run: cameras, export (a splat-ready folder with the method's own cloud),
     dense, clean or train."""
     ingest: IngestConfig = field(default_factory=IngestConfig)
+    """Frames from a video, working images, larger copies for the features, EXIF focals."""
     cameras: CamerasConfig = field(default_factory=CamerasConfig)
+    """The camera method and each method's settings."""
     export: ExportConfig = field(default_factory=ExportConfig)
+    """The splat-ready folder: COLMAP binary (and text), transforms.json, PLY."""
     dense: DenseConfig = field(default_factory=DenseConfig)
+    """Multi-view stereo along the exported cameras."""
     clean: CleanConfig = field(default_factory=CleanConfig)
+    """Mask filtering and outlier removal of the cloud the splats start from."""
     clean_masks: str | None = None
     """Masks of the cleaning: None (the run's masks/, when given), ``auto`` (from the geometry) or
     ``none``. ``auto`` without given masks also masks a turntable's object for the cameras."""

@@ -102,7 +102,9 @@ class PoseCheckConfig:
     max_pairs: int = 1500
     """Pairs matched at most (a seeded random sample of all pairs beyond it)."""
     threads: int = -1
+    """Threads of the pairs' matching and verification; -1 uses every core."""
     seed: int = 0
+    """Seed of the sample of pairs beyond ``max_pairs``."""
 
     def __post_init__(self) -> None:
         check_range("max_pairs", self.max_pairs, 1)

@@ -39,19 +39,27 @@ class SceneConfig:
     """Cameras evenly spaced on a full orbit around the object. COLMAP registers all 16 (22.5
     degrees apart) and all 20, but only 4 of 10 (36 degrees): SIFT stops matching the box faces."""
     width: int = 512
+    """Image width in pixels."""
     height: int = 384
+    """Image height in pixels."""
     focal: float = 420.0
     """Focal length in pixels (a 63 degree horizontal field of view at 512 px)."""
     orbit_radius: float = 3.2
+    """Distance of the cameras from the vertical axis through the object."""
     orbit_height: float = 1.7
+    """Mean height of the cameras above the ground."""
     height_wobble: float = 0.25
     """Camera heights vary by this much along the orbit, so the cameras are not coplanar."""
     arc_degrees: float = 360.0
     """Length of the orbit; views are spread over it (a full circle by default)."""
     box_size: float = 1.0
+    """Side of the textured box standing at the origin (the object)."""
     sphere_radius: float = 0.35
+    """Radius of the sphere on top of the box."""
     wall_radius: float = 6.0
+    """Radius of the cylindrical wall around the scene (the background)."""
     wall_height: float = 4.0
+    """Height of that wall."""
 
 
 _LIGHT = np.array([0.4, 0.3, 1.0]) / np.linalg.norm([0.4, 0.3, 1.0])

@@ -48,8 +48,12 @@ class SourceFrame:
 @dataclass(frozen=True)
 class AlignConfig:
     iterations: int = 300
+    """Adam steps of the global alignment."""
     lr: float = 0.01
+    """Adam's learning rate at the start; the schedule takes it down to 1e-6."""
     schedule: Literal["cosine", "linear"] = "cosine"
+    """How the learning rate falls over the iterations: half a cosine, or a straight line."""
     focal: float | None = None
     """Known focal length in pixels (fixed); None estimates one per image."""
     threads: int = -1
+    """PyTorch threads of the alignment (and of the DUSt3R network, which shares the process's count); -1 leaves PyTorch's own."""

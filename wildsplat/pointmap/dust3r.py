@@ -35,6 +35,7 @@ class Dust3rConfig:
     """auto: bfloat16 on CUDA and on CPUs with AMX or AVX-512 BF16 (4x faster here, pointmaps
     within about 0.3% of float32's), else float32."""
     threads: int = -1
+    """PyTorch threads on the CPU; -1 leaves PyTorch's own."""
 
 
 def _bf16_ok(device: torch.device) -> bool:

@@ -51,6 +51,7 @@ class PointmapConfig:
     complete up to ``AUTO_COMPLETE`` images, beyond (the complete graph's pairs grow as n^2: fox's
     50 frames would need 12.8 GB) matches-5 with the stereo source and swin-5 with DUSt3R."""
     align: AlignConfig = field(default_factory=AlignConfig)
+    """The global alignment's optimisation (iterations, learning rate, schedule)."""
     align_size: int = 128
     """Long side of the grid the alignment runs on (the pointmaps are subsampled to it)."""
     focal: float | None = None
@@ -65,12 +66,14 @@ class PointmapConfig:
     max_memory_gb: float = 8.0
     """Refuse graphs whose pointmaps and alignment would need more than this."""
     stereo: StereoConfig = field(default_factory=StereoConfig)
+    """The stereo source: features, matching, verification and semi-global block matching of each pair."""
     refine: RefineConfig = field(default_factory=RefineConfig)
     """Stereo only: bundle adjustment of the aligned poses on the verified matches, then stereo
     and alignment again along the refined poses."""
     checkpoint: str | None = None
     """DUSt3R weights (.pth, Hugging Face folder or hub id); None reads WILDSPLAT_DUST3R_CHECKPOINT."""
     device: str = "auto"
+    """DUSt3R's device: auto (CUDA when available), cpu or cuda."""
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
     """DUSt3R's arithmetic; auto: bfloat16 on CUDA and on CPUs with AMX or AVX-512 BF16, else float32."""
 

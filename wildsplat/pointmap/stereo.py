@@ -47,8 +47,11 @@ NOT_POSED = "an image of the pair has no refined pose"
 @dataclass(frozen=True)
 class StereoConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
+    """Local features of the pairs' verification."""
     matching: MatchConfig = field(default_factory=MatchConfig)
+    """How the features of a pair are matched."""
     verify: VerifyConfig = field(default_factory=VerifyConfig)
+    """The geometric verification of each pair's matches."""
     min_inliers: int = 30
     """Verified matches a pair needs before it is rectified."""
     max_angle: float = 45.0
@@ -57,6 +60,7 @@ class StereoConfig:
     min_parallax: float = 1.0
     """Median triangulation angle (degrees) a pair needs; below it depth is noise."""
     block_size: int = 5
+    """SGBM's matched block side in pixels (odd); its smoothness penalties scale with its area."""
     uniqueness: int = 10
     """SGBM's uniqueness margin in percent."""
     lr_tolerance: float = 1.0
@@ -69,6 +73,7 @@ class StereoConfig:
     points wins): the fundamental matrices alone fail on narrow lenses (dtu24: about 200 px for
     926)."""
     threads: int = 1
+    """Threads of the features, matching and verification, and pairs matched densely at once."""
 
 
 @dataclass

@@ -39,10 +39,14 @@ INTRINSICS = ("f", "cx", "cy", "k")
 @dataclass(frozen=True)
 class BundleConfig:
     solver: Literal["schur", "scipy"] = "schur"
+    """schur: Levenberg-Marquardt with the points eliminated by the Schur complement; scipy:
+    ``scipy.optimize.least_squares``, the reference it is checked against."""
     loss: Literal["cauchy", "huber", "linear"] = "cauchy"
+    """Robust loss on the reprojection errors."""
     loss_scale: float = 1.0
     """Pixels at which the robust loss starts to down-weight a residual."""
     max_iterations: int = 50
+    """Levenberg-Marquardt iterations at most."""
     function_tolerance: float = 1e-4
     """Stop when an accepted step lowers the cost by less than this fraction."""
     refine: tuple[str, ...] = ("f", "k")

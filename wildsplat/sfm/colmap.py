@@ -33,9 +33,11 @@ class ColmapConfig:
     camera_mode: Literal["single", "per-image"] = "single"
     """One camera shared by all images (one device), or one per image."""
     max_num_features: int = 8192
+    """SIFT features per image at most."""
     num_threads: int = -1
     """Threads for extraction, matching and mapping; -1 uses every core."""
     seed: int = 0
+    """pycolmap's random seed (its mappers repeat their results exactly only on one thread)."""
 
 
 @dataclass

@@ -38,6 +38,7 @@ class FeatureConfig:
     AffineFeature), which matches across wide baselines at several times the cost; ORB (binary,
     faster, less accurate). ``auto``: ASIFT up to ``asift_max_images`` images, SIFT beyond."""
     asift_max_images: int = 12
+    """``auto`` takes ASIFT up to this many images: beyond, its cost outgrows what it adds to sets whose neighbours are close."""
     asift_max_tilt: int = 2
     """Largest simulated tilt; 2 gives about 8x the features of SIFT and 4-6x the verified matches
     between DTU views 20-40 degrees apart."""

@@ -69,6 +69,7 @@ class GlobalMapperConfig:
     """Tracks whose world rays (known once the rotations are) span a smaller angle, degrees, do
     not position cameras: their depth is barely observable."""
     positioning_iterations: int = 8
+    """Rounds of global positioning, each reweighting the observations by their angle to the ray (Cauchy)."""
     positioning_loss_deg: float = 3.0
     """Scale of the Cauchy weights of global positioning on the angle between ray and point, degrees."""
     max_positioning_tracks: int = 30_000

@@ -41,12 +41,14 @@ class MapperConfig:
     """One camera per device and lens (images of one size, upright or sideways:
     ``on_camera_centres``, and one EXIF focal: ``camera_groups``), or one camera per image."""
     camera_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE"] = "SIMPLE_RADIAL"
+    """SIMPLE_RADIAL (focal, principal point, one radial term) or SIMPLE_PINHOLE (no distortion)."""
     engine: Literal["incremental", "global"] = "incremental"
     """incremental: grow a model from a seed pair; global: pose every image of the view graph at
     once (``global_mapper``), then adjust."""
     global_mapper: GlobalMapperConfig = field(default_factory=GlobalMapperConfig)
     """The global engine's rotation averaging and positioning."""
     init_min_inliers: int = 50
+    """Verified matches the initial pair needs."""
     init_min_angle: float = 4.0
     """Median triangulation angle (degrees) the initial pair needs."""
     relaxed_start: bool = True
@@ -54,11 +56,15 @@ class MapperConfig:
     ``relaxed_init_min_inliers`` and ``relaxed_init_min_angle``: such a model says so
     (``Model.relaxed_start``)."""
     relaxed_init_min_inliers: int = 25
+    """``relaxed_start``: verified matches the initial pair needs."""
     relaxed_init_min_angle: float = 2.0
+    """``relaxed_start``: median triangulation angle (degrees) the initial pair needs."""
     pnp_max_error: float = 6.0
     """PnP RANSAC inlier threshold in pixels."""
     pnp_min_inliers: int = 25
+    """Observations of triangulated tracks, and PnP inliers among them, an image needs to register."""
     pnp_min_inlier_ratio: float = 0.25
+    """Fraction of those observations that must be PnP inliers."""
     pair_min_inliers: int = 12
     """When no image sees enough triangulated tracks for PnP, one is registered from its verified pair
     with a registered image (``_register_from_pair``) if the pair's relative pose has this many
@@ -76,9 +82,11 @@ class MapperConfig:
     max_error: float = 4.0
     """Observations reprojecting worse than this (pixels) are dropped after every adjustment."""
     local_ba_images: int = 6
+    """Images of a local adjustment: the new one and those that share the most tracks with it."""
     global_ba_ratio: float = 1.1
     """Global adjustment whenever the number of registered images grew by this factor."""
     max_models: int = 5
+    """Models grown at most, each from the images that the earlier ones left out."""
     max_corner_distortion: float = 0.2
     """A focal hypothesis's model whose radial term moves its image corners by more than this
     fraction of their distance from the centre ranks below the others: few views let the
@@ -91,6 +99,7 @@ class MapperConfig:
     picks a model: few views rarely pin the focal down from pairs alone, and views that all look
     at one object are the degenerate case of pairwise self-calibration."""
     bundle: BundleConfig = field(default_factory=BundleConfig)
+    """The bundle adjustment's solver, loss and refined intrinsics."""
 
 
 class IncrementalMapper:

@@ -43,9 +43,13 @@ Array = NDArray[np.float64]
 @dataclass(frozen=True)
 class OwnSfmConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
+    """Local features (SIFT, ASIFT or ORB) and their budget."""
     matching: MatchConfig = field(default_factory=MatchConfig)
+    """Which pairs are matched (exhaustive, sequential, retrieval) and how (FLANN, Lowe's ratio)."""
     verify: VerifyConfig = field(default_factory=VerifyConfig)
+    """Geometric verification of the matches (essential or fundamental matrix, homography)."""
     mapper: MapperConfig = field(default_factory=MapperConfig)
+    """The incremental or global engine and its bundle adjustment."""
     num_threads: int = -1
     """Threads for features, matching and verification; -1 uses every core."""
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
@@ -59,6 +63,7 @@ class OwnSfmConfig:
     5 views 0.22 -> 5.5% and 0.46 -> 10.4% ATE, sceaux 3 views 0.16 -> 0.92%, ethiopian_head
     inside its masks 46 of 66 at 0.19% -> 66 at 4.7%); first: from the copies only, both engines."""
     larger_retry_below: float = 0.8
+    """``retry``: the share of the images registered below which the copies' features are tried."""
 
     def __post_init__(self) -> None:
         check_range("larger_retry_below", self.larger_retry_below, 0, 1)

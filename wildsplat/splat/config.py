@@ -19,30 +19,43 @@ class TrainConfig:
     model: Literal["3dgs", "2dgs"] = "3dgs"
     """3dgs: Gaussians (Kerbl et al. 2023); 2dgs: surfels (Huang et al. 2024)."""
     iterations: int = 30_000
+    """Training steps, one view each; the schedule below is scaled to them."""
     resolution: int = 0
     """Long side of the training images in pixels; 0 keeps the run's images."""
     sh_degree: int = 3
+    """Spherical-harmonics degree of the colours (0-3), raised one step every ``sh_up_every``."""
     init_gaussians: int = 100_000
     """The initial cloud is voxel-downsampled to about this many points."""
     max_gaussians: int = 1_000_000
     """Densification never grows the model beyond this (memory)."""
     lambda_dssim: float = 0.2
+    """Weight of the D-SSIM term against L1 in the photometric loss (3DGS's 0.2)."""
     lambda_normal: float = LAMBDA_NORMAL
     """2DGS normal consistency, from ``normal_from``."""
     lambda_distortion: float = LAMBDA_DISTORTION
     """2DGS depth distortion, from ``distortion_from``."""
     normal_from: int = 7_000
+    """Iteration from which the 2DGS normal loss counts (of 30,000; scaled)."""
     distortion_from: int = 3_000
+    """Iteration from which the 2DGS distortion loss counts (of 30,000; scaled)."""
     lr_means: float = 1.6e-4
     """Times the scene extent; decays exponentially to ``lr_means_final``."""
     lr_means_final: float = 1.6e-6
+    """Learning rate of the positions at the last iteration, times the scene extent."""
     lr_sh_dc: float = 2.5e-3
+    """Learning rate of the base colour (3DGS's values for every rate below)."""
     lr_sh_rest: float = 2.5e-3 / 20
+    """Learning rate of the higher spherical-harmonics coefficients (1/20 of the base colour's)."""
     lr_opacity: float = 0.05
+    """Learning rate of the opacities (as logits)."""
     lr_scales: float = 5e-3
+    """Learning rate of the scales (as logarithms)."""
     lr_quats: float = 1e-3
+    """Learning rate of the rotations (quaternions)."""
     densify_from: int = 500
+    """Iteration at which densification starts (of 30,000; scaled)."""
     densify_until: int = 15_000
+    """Iteration at which densification stops (of 30,000; scaled)."""
     densify_every: int = 100
     """Not scaled: the positional-gradient statistics need this many views to mean anything."""
     opacity_reset_every: int = 3_000
@@ -56,13 +69,17 @@ class TrainConfig:
     percent_dense: float = 0.01
     """Clone below, split above this fraction of the scene extent."""
     prune_opacity: float = 0.005
+    """Gaussians below this opacity are removed at every densification step."""
     test_every: int = 8
     """Every n-th image (sorted by name) is held out for evaluation."""
     evaluations: int = 3
     """Held-out evaluations during training, besides the final one."""
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Colour (RGB, 0-1) behind the splats, and of the masked-out pixels of the training images."""
     seed: int = 0
+    """Seed of the view order, the initial cloud's subsampling and PyTorch."""
     threads: int = -1
+    """Threads of the rasterizer and PyTorch; -1 uses every core."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """auto: CUDA through gsplat when both are there, else the CPU kernels."""
     checkpoint_every_s: float = 300.0
