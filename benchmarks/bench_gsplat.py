@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from wildsplat.metrics import psnr
-from wildsplat.splat.config import PRESETS, TrainConfig
+from wildsplat.splat.config import PRESETS
 from wildsplat.splat.core import RenderInfo
 from wildsplat.splat.render import render
 from wildsplat.splat.surfel import render_surfels
@@ -85,7 +85,7 @@ def preset(model: str) -> None:
         run = Path(tmp) / "synthetic"
         write_training_run(run, SceneConfig(num_views=24), num_points=200_000)
         t0 = time.perf_counter()
-        result = train(run, TrainConfig(**PRESETS["cpu"], model=model, device="cuda"), progress=False)  # type: ignore[arg-type]
+        result = train(run, replace(PRESETS["cpu"], model=model, device="cuda"), progress=False)
         m = result.metrics
         print(
             f"| {model} CPU preset on CUDA, synthetic | test PSNR {m['test']['psnr']:.2f} dB, SSIM {m['test']['ssim']:.4f}, "

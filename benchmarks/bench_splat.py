@@ -145,7 +145,7 @@ def bench_memory(model: str) -> None:
 
 
 def bench_train(name: str, run: Path, model: str, scene: SyntheticScene | None = None) -> None:
-    cfg = TrainConfig(**PRESETS["cpu"], model=model, threads=1)  # type: ignore[arg-type]
+    cfg = replace(PRESETS["cpu"], model=model, threads=1)
     t0 = time.perf_counter()
     result = train(run, cfg, progress=False)
     dt = time.perf_counter() - t0

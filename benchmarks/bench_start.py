@@ -30,7 +30,7 @@ from wildsplat.io.reference import read_reference
 from wildsplat.metrics import align_reconstruction
 from wildsplat.reconstruction import DenseCloud
 from wildsplat.runfolder import open_run
-from wildsplat.splat.config import TrainConfig, resolve_config
+from wildsplat.splat.config import PRESETS
 from wildsplat.splat.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,7 +84,7 @@ def main() -> None:
         inputs = [str(DATA / a) if "/" in a else a for a in RUNS[args.dataset]]
         wildsplat = str(ROOT / ".venv" / "bin" / "wildsplat")
         subprocess.run([wildsplat, "run", *inputs, "-o", str(ours), "--until", "clean", "--quiet"], check=True)
-    cfg = replace(resolve_config(TrainConfig(), "cpu", iterations=args.iterations), evaluations=0)
+    cfg = replace(PRESETS["cpu"], iterations=args.iterations, evaluations=0)
     print(f"{args.dataset}, CPU preset at {args.iterations} iterations\n")
     print("| cameras | start | points | Gaussians | held-out PSNR (dB) | SSIM | time (s) |\n|---|---|---|---|---|---|---|")
     starts = [("ours", "dense, cleaned", lambda: ours)]

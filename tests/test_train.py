@@ -22,7 +22,7 @@ from wildsplat.reconstruction import DenseCloud
 from wildsplat.runfolder import open_run
 from wildsplat.splat import strategy
 from wildsplat.splat.adam import Adam
-from wildsplat.splat.config import TrainConfig, resolve_config
+from wildsplat.splat.config import TrainConfig
 from wildsplat.splat.core import RenderCamera
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import Gaussians
@@ -121,15 +121,12 @@ def test_bad_run_folders_are_refused(small_run: Path, tmp_path: Path, capsys: py
 
 
 def test_a_preset_sets_defaults_that_options_override(small_run: Path) -> None:
-    """``--preset cpu --iterations 500`` trained the preset's 3,000 iterations."""
-    cfg = resolve_config(TrainConfig(), "cpu", iterations=500)
-    assert (cfg.iterations, cfg.resolution, cfg.max_gaussians) == (500, 256, 200_000)
-    assert resolve_config(TrainConfig(), None) == TrainConfig()
+    """``--preset cpu --iterations 500`` trained the preset's 3,000 iterations. The preset is the
+    config the flags start from wherever it stands among them, and every TrainConfig field is a
+    flag (``--lr-means``)."""
     argv = [
         "train",
         str(small_run),
-        "--preset",
-        "cpu",
         "--iterations",
         "4",
         "--resolution",
@@ -138,14 +135,16 @@ def test_a_preset_sets_defaults_that_options_override(small_run: Path) -> None:
         "2000",
         "--sh-degree",
         "0",
+        "--lr-means",
+        "0.00032",
         "--quiet",
+        "--preset=cpu",
     ]
     assert main(argv) == 0
     summary = json.loads((small_run / "summary.json").read_text())
     assert summary["train"]["iterations"] == 4 and summary["train"]["resolution"] == [128, 96]
-    assert (
-        summary["parameters"]["train"]["max_gaussians"] == 200_000 and summary["parameters"]["train"]["opacity_reset_every"] == 0
-    )
+    given = summary["parameters"]["train"]
+    assert (given["max_gaussians"], given["opacity_reset_every"], given["lr_means"]) == (200_000, 0, 0.00032)
 
 
 @pytest.mark.slow

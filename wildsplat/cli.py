@@ -20,7 +20,7 @@ from collections.abc import Callable
 from contextlib import redirect_stderr
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 import tyro
 
@@ -30,7 +30,8 @@ from wildsplat.bench_datasets import PROJECT_DATASETS, find_datasets
 from wildsplat.bench_table import markdown
 from wildsplat.cameras import CamerasConfig, Method, MethodChoice
 from wildsplat.clean import CleanConfig, removal_table
-from wildsplat.dense import DenseConfig, DepthMethod
+from wildsplat.cli_configs import REGISTRY
+from wildsplat.dense import DenseConfig
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.executor import ExecutorConfig, ExecutorKind, check_executor
 from wildsplat.export import ExportConfig
@@ -61,7 +62,7 @@ from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.features import FeatureConfig
 from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.sfm.own import OwnSfmConfig
-from wildsplat.splat.config import TrainConfig, resolve_config
+from wildsplat.splat.config import PRESETS, TrainConfig
 from wildsplat.synthetic import SceneConfig, write_scene
 from wildsplat.triangulate import TriangulateConfig, Triangulator
 
@@ -71,6 +72,10 @@ Out = Annotated[Path, tyro.conf.arg(aliases=("-o",))]
 Input = tyro.conf.Positional[Path]
 Workers = Annotated[int, tyro.conf.arg(aliases=("--threads",))]
 """``--workers``; ``--threads``, its name before, keeps the commands in the docs' older tables working."""
+Config = TypeVar("Config")
+Flat = Annotated[Config, tyro.conf.arg(name="")]
+"""A config whose fields are the command's own flags (``--lr-means``, not ``--cfg.lr-means``); its
+nested configs keep their prefix (``--stereo.block-size``)."""
 
 
 def _reference(path: Path | None, images: Path | None, crop: tuple[float, float], scale: float) -> ReferenceSpec | None:
@@ -108,6 +113,7 @@ def _run_config(
     triangulate: TriangulateConfig | None = None,
     feature_size: int | None = None,
     executor: ExecutorConfig = ExecutorConfig(),
+    mapper: MapperConfig = MapperConfig(),
 ) -> RunConfig:
     workers = _workers(workers)
     check_executor(executor)
@@ -119,7 +125,7 @@ def _run_config(
     own_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE"] = "SIMPLE_RADIAL"
     if camera_model == "SIMPLE_PINHOLE":
         own_model = "SIMPLE_PINHOLE"
-    mapper = MapperConfig(camera_mode=camera_mode, camera_model=own_model)
+    mapper = replace(mapper, camera_mode=camera_mode, camera_model=own_model)
     cameras = CamerasConfig(
         method=method,
         poses=poses,
@@ -182,7 +188,7 @@ def demo(out: Out = Path("demo_run"), views: int = 16, iterations: int = DEMO_IT
                 write_scene(scene_dir, cfg, progress=not quiet)
         reference = ReferenceSpec(scene_dir / "transforms.json")
         run_cfg = _run_config("auto", 512, 2.0, "SIMPLE_RADIAL", "single", -1, "auto", until="train")
-        train_cfg = resolve_config(TrainConfig(), "cpu", iterations=iterations, resolution=DEMO_RESOLUTION)
+        train_cfg = replace(PRESETS["cpu"], iterations=iterations, resolution=DEMO_RESOLUTION)
         summary = run_pipeline(
             scene_dir / "images",
             out,
@@ -229,6 +235,7 @@ def run(
     ray_address: str | None = None,
     features: Features = "auto",
     feature_size: int | None = None,
+    mapper: MapperConfig = MapperConfig(),
     reference: Path | None = None,
     reference_images: Path | None = None,
     reference_crop: tuple[float, float] = (0.0, 0.0),
@@ -272,6 +279,8 @@ def run(
             above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
             keypoints are scaled to the working images). 0: the working images. Default: with --masks DIR, copies at
             twice max_size, which our incremental SfM detects in again when the working images register under 80%.
+        mapper: Our SfM's mapper (own, global, and auto's first try): the start, registration, triangulation and
+            adjustment thresholds, the global engine's and the bundle adjustment's settings.
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
@@ -293,13 +302,14 @@ def run(
         until,
         feature_size=feature_size,
         executor=ExecutorConfig(executor, ray_address),
+        mapper=mapper,
     )
     if method == "hybrid":
         cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate))
     mask_dir, clean_masks = _masks_option(masks)
-    train_cfg = resolve_config(
-        TrainConfig(model=model, threads=workers), preset, **({} if iterations is None else {"iterations": iterations})
-    )
+    train_cfg = replace(PRESETS[preset], model=model, threads=workers)
+    if iterations is not None:
+        train_cfg = replace(train_cfg, iterations=iterations)
     cfg = replace(cfg, clean_masks=clean_masks, train=train_cfg)
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
     summary = run_pipeline(input, out, cfg, ref, mask_dir, progress=not quiet, force=force)
@@ -319,6 +329,7 @@ def sfm(
     ray_address: str | None = None,
     features: Features = "auto",
     feature_size: int | None = None,
+    mapper: MapperConfig = MapperConfig(),
     masks: Path | None = None,
     force: bool = False,
     quiet: bool = False,
@@ -345,6 +356,8 @@ def sfm(
             above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
             keypoints are scaled to the working images). 0: the working images. Default: with --masks DIR, copies at
             twice max_size, which our incremental SfM detects in again when the working images register under 80%.
+        mapper: Our SfM's mapper (own, global, and auto's first try): the start, registration, triangulation and
+            adjustment thresholds, the global engine's and the bundle adjustment's settings.
         masks: Folder of object masks named <image name>.png or <image stem>.png (a model that fails the pose
             check is solved again with features inside them).
         force: Replace the outputs of a run folder that holds a run of another input.
@@ -360,6 +373,7 @@ def sfm(
         features,
         feature_size=feature_size,
         executor=ExecutorConfig(executor, ray_address),
+        mapper=mapper,
     )
     summary = run_pipeline(input, out, cfg, masks=masks, progress=not quiet, force=force, command="sfm")
     _print_summary(summary, out)
@@ -428,10 +442,6 @@ def pointmap(
 
         checkpoint = str(resolve_checkpoint(checkpoint))
     workers = _workers(workers)
-    check_range("align_size", align_size, 16)
-    check_range("focal", focal, 0, low_open=True)
-    check_range("iterations", iterations, 1)
-    check_range("min_confidence", min_confidence, 0)
     cfg = PointmapConfig(
         source=source,
         graph=graph,
@@ -517,7 +527,6 @@ def hybrid(
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
-    check_range("focal", focal, 0, low_open=True)
     method: MethodChoice = poses if poses in ("pointmap", "own") else "given"  # type: ignore[assignment]
     tri = TriangulateConfig(triangulator=triangulator, matching=matching, refine_poses=refine_poses, features=features)
     pm = PointmapConfig(focal=focal)
@@ -633,29 +642,13 @@ def export_cmd(
     print(f"exported {len(rec.images)} cameras to {out or run_dir}")
 
 
-def clean(
-    run_dir: Input,
-    masks: str | None = None,
-    dilate: int = 5,
-    sor_k: int = 30,
-    sor_std: float = 2.0,
-    adaptive: bool = False,
-    radius: float = 0.0,
-    voxel: float = 0.0,
-) -> None:
+def clean(run_dir: Input, cfg: Flat[CleanConfig] = CleanConfig(), masks: str | None = None) -> None:
     """Remove background and floaters from a run's point cloud (points3D.ply, in place).
 
     Args:
         run_dir: Run folder with sparse/0 and points3D.ply.
         masks: Mask folder (<image name>.png), 'auto' (drawn from the cameras and the cloud), 'none'; default: the run's.
-        dilate: 3x3 dilation iterations applied to every mask.
-        sor_k: Neighbours for statistical outlier removal (0: off).
-        sor_std: Standard deviations above the mean neighbour distance that are kept.
-        adaptive: Threshold from the cloud's median and MAD instead of mean and std.
-        radius: Radius outlier removal radius in scene units (0: off).
-        voxel: Voxel size for downsampling in scene units (0: off).
     """
-    cfg = CleanConfig(dilate=dilate, sor_k=sor_k, sor_std=sor_std, adaptive=adaptive, radius=radius, voxel=voxel)
     mask_folder = clean_mask_folder(RunFolder(run_dir), masks)
     own = RunFolder(run_dir)
     if mask_folder is not None and mask_folder.resolve() in (own.masks.resolve(), own.masks_auto.resolve()):
@@ -669,36 +662,17 @@ def clean(
         print(f"  {stage:<14} {points:>10}  {removed:6.2f}% removed")
 
 
-def dense(
-    run_dir: Input,
-    method: DepthMethod = "sgbm",
-    sources: int = 4,
-    planes: int = 192,
-    min_views: int = 2,
-    workers: Workers = -1,
-    quiet: bool = False,
-) -> None:
+def dense(run_dir: Input, cfg: Flat[DenseConfig] = DenseConfig(), workers: Workers = -1, quiet: bool = False) -> None:
     """Multi-view stereo along a run's exported cameras: a depth map per image (dense/depth/) and
     the fused cloud (dense/points.ply, also the splats' start points3D.ply). The run command's dense stage.
 
     Args:
         run_dir: Run folder with the exported model (sparse/0) and its images (images/).
-        method: sgbm (rectified pairs; images it cannot match take the plane sweep) or planesweep (normalised cross-correlation).
-        sources: Source views per image.
-        planes: Depth hypotheses of the plane sweep.
-        min_views: Other views that must agree with a depth for it to enter the cloud.
         workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): depth maps computed at once.
         quiet: No progress bars.
     """
-    workers = _workers(workers)
-    cfg = DenseConfig(
-        method=method,
-        sources=sources,
-        planes=planes,
-        min_views=min_views,
-        threads=cores(workers),
-        stereo=StereoConfig(threads=cores(workers)),
-    )
+    threads = cores(_workers(workers))
+    cfg = replace(cfg, threads=threads, stereo=replace(cfg.stereo, threads=threads))
     with open_run(run_dir, existing=True) as run:
         rec = load_run_model(run_dir)
         with recording_warnings(run, "dense"):
@@ -711,18 +685,11 @@ def dense(
 
 def train(
     run_dir: Input,
-    model: Literal["3dgs", "2dgs"] = "3dgs",
     preset: Literal["none", "cpu", "quality"] = "none",
-    iterations: int | None = None,
-    resolution: int | None = None,
-    init_gaussians: int | None = None,
-    max_gaussians: int | None = None,
-    sh_degree: int = 3,
-    test_every: int = 8,
+    cfg: Flat[TrainConfig] = TrainConfig(),
     mesh: bool = False,
     mesh_voxels: int = 512,
     resume: bool = False,
-    device: Literal["auto", "cpu", "cuda"] = "auto",
     workers: Workers = -1,
     quiet: bool = False,
 ) -> None:
@@ -734,35 +701,24 @@ def train(
 
     Args:
         run_dir: Run folder written by 'wildsplat run' or 'wildsplat sfm' (then optionally 'clean').
-        model: 3dgs (Gaussians) or 2dgs (surfels, with 2DGS's normal and depth-distortion losses).
-        preset: cpu: 3,000 iterations at long side 256 with at most 200k Gaussians (fox's 50 photos: 3DGS
-            in 6.3 min on a 2-core machine); quality: the papers' 30,000 at the run's resolution.
-            --iterations, --resolution and the Gaussian budgets given with it override it.
-        iterations: Training iterations; the 3DGS schedule is scaled to this (default: 30,000, or the preset's).
-        resolution: Long side of the training images (default: 0, the run's images, or the preset's).
-        init_gaussians: The initial cloud is voxel-downsampled to about this many points (default: 100,000, or
-            the preset's).
-        max_gaussians: Densification stops growing the model here (default: 1,000,000, or the preset's).
-        sh_degree: Spherical-harmonics degree of the colours (0-3).
-        test_every: Every n-th image is held out for evaluation (0: none).
+        preset: The settings the other flags start from ('--preset cpu --help' shows them as the defaults). cpu: 3,000
+            iterations at long side 256 with at most 200k Gaussians (fox's 50 photos: 3DGS in 6.3 min on a 2-core
+            machine); quality: the papers' 30,000 at the run's resolution; none: as quality.
         mesh: 2dgs: fuse the rendered depths of the training views into a mesh (TSDF, needs wildsplat[mesh]).
         mesh_voxels: TSDF voxels across the fused depth range (twice the scene extent).
         resume: Continue the run in splats/checkpoint.pt with its own settings (iterations, schedule, resolution,
             budgets); only --workers and --device apply.
-        device: auto: CUDA through gsplat when PyTorch sees a GPU and gsplat is installed, else the CPU kernels.
         workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for the rasterizer and PyTorch.
         quiet: No progress bars.
     """
     from wildsplat.splat.mesh import MeshConfig
 
-    workers = _workers(workers)
-    check_range("mesh_voxels", mesh_voxels, 16)
-    given = {"iterations": iterations, "resolution": resolution, "init_gaussians": init_gaussians, "max_gaussians": max_gaussians}
-    cfg = TrainConfig(model=model, sh_degree=sh_degree, test_every=test_every, threads=workers, device=device)
-    cfg = resolve_config(cfg, None if preset == "none" else preset, **{k: v for k, v in given.items() if v is not None})
+    del preset  # main chose cfg's defaults by it before tyro read the flags given with it
+    cfg = replace(cfg, threads=_workers(workers))
+    mesh_cfg = MeshConfig(voxels=mesh_voxels)
     with open_run(run_dir, existing=True) as run:
         with recording_warnings(run, "train"):
-            stage_train(run, cfg, None, not quiet, resume, MeshConfig(voxels=mesh_voxels) if mesh else None)
+            stage_train(run, cfg, None, not quiet, resume, mesh_cfg if mesh else None)
         if run.sparse.is_dir():
             write_run_report(run, load_run_model(run_dir))
         metrics = run.summary()["train"]
@@ -855,19 +811,41 @@ COMMANDS: dict[str, Callable[..., None]] = {
 }
 
 
-def _deferred(command: Callable[..., None]) -> Callable[..., Callable[[], None]]:
-    """``command`` with its call put off: tyro parses the arguments, ``main`` runs it after. Its
-    docstring's ``Args:`` descriptions are joined into one line each, since tyro keeps the source's
-    line breaks and a flag's help would break mid-sentence."""
+def _deferred(command: Callable[..., None], defaults: dict[str, object]) -> Callable[..., Callable[[], None]]:
+    """``command`` with its call put off: tyro parses the arguments, ``main`` runs it after; its
+    parameters named in ``defaults`` default to those values. Its docstring's paragraphs and
+    ``Args:`` descriptions are joined into one line each, since tyro keeps the source's line
+    breaks before a line that starts with other than a letter, mid-sentence."""
 
     def parse_only(*args: Any, **kwargs: Any) -> Callable[[], None]:
         return functools.partial(command, *args, **kwargs)
 
     functools.update_wrapper(parse_only, command)
     del parse_only.__wrapped__  # type: ignore[attr-defined]  # tyro would read the wrapped docstring
-    parse_only.__signature__ = inspect.signature(command)  # type: ignore[attr-defined]
-    parse_only.__doc__ = re.sub(r"\n {12}(?=\S)", " ", command.__doc__ or "")
+    signature = inspect.signature(command)
+    parameters = [p.replace(default=defaults.get(name, p.default)) for name, p in signature.parameters.items()]
+    parse_only.__signature__ = signature.replace(parameters=parameters)  # type: ignore[attr-defined]
+    parse_only.__doc__ = re.sub(r"\n {12}(?=\S)|(?<=\S)\n {4}(?=\S)", " ", command.__doc__ or "")
     return parse_only
+
+
+def preset_defaults(args: list[str]) -> dict[str, dict[str, object]]:
+    """``train --preset NAME``: the preset's ``TrainConfig`` as the default of ``cfg``. A preset
+    is a config that the flags given with it override, so it is chosen before tyro fills in the
+    values of the flags not given."""
+    if args[:1] != ["train"]:
+        return {}
+    for i, arg in enumerate(args):
+        name = (
+            arg.partition("=")[2]
+            if arg.startswith("--preset=")
+            else args[i + 1]
+            if arg == "--preset" and i + 1 < len(args)
+            else None
+        )
+        if name in PRESETS:
+            return {"train": {"cfg": PRESETS[name]}}
+    return {}
 
 
 def usage_error(text: str) -> str:
@@ -913,14 +891,21 @@ def main(argv: list[str] | None = None) -> int:
         if not {"-h", "--help"} & set(args):  # an error is one line: tyro wraps its boxes at the terminal's width
             os.environ["COLUMNS"] = "1000"
         with redirect_stderr(captured):
+            defaults = preset_defaults(args)
             command = tyro.extras.subcommand_cli_from_dict(
-                {name: _deferred(f) for name, f in COMMANDS.items()}, prog="wildsplat", args=args
+                {name: _deferred(f, defaults.get(name, {})) for name, f in COMMANDS.items()},
+                prog="wildsplat",
+                args=args,
+                registry=REGISTRY,
             )
     except SystemExit as exc:
         if exc.code in (0, None):
             sys.stderr.write(captured.getvalue())
             return 0
         print(f"wildsplat: error: {usage_error(captured.getvalue())}", file=sys.stderr)
+        return 2
+    except WildsplatError as exc:  # a config's __post_init__, run by tyro as it builds the config
+        print(f"wildsplat: error: {exc}", file=sys.stderr)
         return 2
     finally:
         if columns is None:

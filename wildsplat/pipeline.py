@@ -36,7 +36,7 @@ from wildsplat.pipeline_clouds import stage_clean, stage_dense, stage_hybrid, st
 from wildsplat.reconstruction import Reconstruction
 from wildsplat.report import write_report
 from wildsplat.runfolder import RunFolder, input_fingerprint, open_run
-from wildsplat.splat.config import TrainConfig, resolve_config
+from wildsplat.splat.config import PRESETS, TrainConfig
 
 if TYPE_CHECKING:
     from wildsplat.splat.mesh import MeshConfig
@@ -75,7 +75,7 @@ class RunConfig:
     ``none``. ``auto`` without given masks also masks a turntable's object for the cameras."""
     turntable: TurntableConfig = field(default_factory=TurntableConfig)
     """How ``auto`` masks a turntable's object by its motion."""
-    train: TrainConfig = field(default_factory=lambda: resolve_config(TrainConfig(), "cpu"))
+    train: TrainConfig = PRESETS["cpu"]
     """Training settings; the CPU preset by default."""
     hybrid: HybridConfig | None = None
     """The hybrid method in place of the dense stage: points triangulated and stereo along the

@@ -13,6 +13,8 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image as PILImage
 
+from wildsplat.errors import check_range
+
 
 @dataclass
 class PairPointmaps:
@@ -57,3 +59,8 @@ class AlignConfig:
     """Known focal length in pixels (fixed); None estimates one per image."""
     threads: int = -1
     """PyTorch threads of the alignment (and of the DUSt3R network, which shares the process's count); -1 leaves PyTorch's own."""
+
+    def __post_init__(self) -> None:
+        check_range("iterations", self.iterations, 1)
+        check_range("lr", self.lr, 0, low_open=True)
+        check_range("focal", self.focal, 0, low_open=True)

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from wildsplat.errors import WildsplatError
+from wildsplat.errors import WildsplatError, check_range
 from wildsplat.geometry import umeyama
 from wildsplat.pointmap import AlignConfig, PairPointmaps
 from wildsplat.pointmap.graph import GraphKind, make_pairs, pairs_by_matches
@@ -76,6 +76,13 @@ class PointmapConfig:
     """DUSt3R's device: auto (CUDA when available), cpu or cuda."""
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
     """DUSt3R's arithmetic; auto: bfloat16 on CUDA and on CPUs with AMX or AVX-512 BF16, else float32."""
+
+    def __post_init__(self) -> None:
+        check_range("align_size", self.align_size, 16)
+        check_range("focal", self.focal, 0, low_open=True)
+        check_range("min_confidence", self.min_confidence, 0)
+        check_range("min_pair_coverage", self.min_pair_coverage, 0, 1)
+        check_range("max_memory_gb", self.max_memory_gb, 0, low_open=True)
 
 
 @dataclass

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from wildsplat.errors import WildsplatError, check_range
 from wildsplat.ingest import default_focal
 from wildsplat.interrupt import thread_map
 from wildsplat.pointmap import PairPointmaps, SourceFrame
@@ -74,6 +75,19 @@ class StereoConfig:
     926)."""
     threads: int = 1
     """Threads of the features, matching and verification, and pairs matched densely at once."""
+
+    def __post_init__(self) -> None:
+        check_range("min_inliers", self.min_inliers, 8)
+        check_range("max_angle", self.max_angle, 0, 180, low_open=True)
+        check_range("min_parallax", self.min_parallax, 0)
+        check_range("block_size", self.block_size, 1, 11)
+        if self.block_size % 2 == 0:  # OpenCV's SGBM takes odd blocks only
+            raise WildsplatError(f"--block-size must be odd, not {self.block_size}")
+        check_range("uniqueness", self.uniqueness, 0, 100)
+        check_range("lr_tolerance", self.lr_tolerance, 0, low_open=True)
+        check_range("min_valid", self.min_valid, 0, 1)
+        check_range("focal_search_max_images", self.focal_search_max_images, 0)
+        check_range("threads", self.threads, 1)
 
 
 @dataclass

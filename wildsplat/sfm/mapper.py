@@ -68,12 +68,14 @@ class MapperConfig:
     pair_min_inliers: int = 12
     """When no image sees enough triangulated tracks for PnP, one is registered from its verified pair
     with a registered image (``_register_from_pair``) if the pair's relative pose has this many
-    inliers,"""
+    inliers and the two thresholds below hold."""
     pair_min_support: int = 8
-    """and this many observations of tracks or matches of its other pairs fix its distance,"""
+    """Registration from a pair: observations of tracks, or matches of the image's other pairs, that
+    must fix its distance."""
     pair_min_support_ratio: float = 0.5
-    """being at least this fraction of them: most of a right pose's verified matches agree with it
-    (5 dtu24 views: the one wrong pose of 000036 from its pair with 000024 had 13 to 17 of 46)."""
+    """Registration from a pair: the share of those observations that must agree with the pose; most
+    of a right pose's verified matches do (5 dtu24 views: the one wrong pose of 000036 from its pair
+    with 000024 had 13 to 17 of 46)."""
     pair_max_bend: float = 2.0
     """Images registered from pairs are left out again when, after a global adjustment, they have
     turned two of the images that PnP registered against each other by more than this (degrees)."""

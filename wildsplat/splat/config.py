@@ -3,10 +3,10 @@ without loading PyTorch."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import Literal
 
-from wildsplat.errors import WildsplatError, check_range
+from wildsplat.errors import check_range
 
 LAMBDA_NORMAL = 0.05
 LAMBDA_DISTORTION = 1000.0
@@ -16,6 +16,10 @@ and the distortion loss from 3,000 of 30,000."""
 
 @dataclass(frozen=True)
 class TrainConfig:
+    """The schedule's steps (``*_from``, ``*_until``, ``*_every``) are those of a 30,000-iteration
+    run, scaled by ``iterations / 30000``, all but ``densify_every``; the opacity reset to no less
+    than every 1,000 iterations (the model needs that long to recover from one)."""
+
     model: Literal["3dgs", "2dgs"] = "3dgs"
     """3dgs: Gaussians (Kerbl et al. 2023); 2dgs: surfels (Huang et al. 2024)."""
     iterations: int = 30_000
@@ -31,15 +35,16 @@ class TrainConfig:
     lambda_dssim: float = 0.2
     """Weight of the D-SSIM term against L1 in the photometric loss (3DGS's 0.2)."""
     lambda_normal: float = LAMBDA_NORMAL
-    """2DGS normal consistency, from ``normal_from``."""
+    """Weight of the 2DGS normal-consistency loss, from ``normal_from``."""
     lambda_distortion: float = LAMBDA_DISTORTION
-    """2DGS depth distortion, from ``distortion_from``."""
+    """Weight of the 2DGS depth-distortion loss, from ``distortion_from``."""
     normal_from: int = 7_000
     """Iteration from which the 2DGS normal loss counts (of 30,000; scaled)."""
     distortion_from: int = 3_000
     """Iteration from which the 2DGS distortion loss counts (of 30,000; scaled)."""
     lr_means: float = 1.6e-4
-    """Times the scene extent; decays exponentially to ``lr_means_final``."""
+    """Learning rate of the positions at the start, times the scene extent; decays exponentially to
+    ``lr_means_final``."""
     lr_means_final: float = 1.6e-6
     """Learning rate of the positions at the last iteration, times the scene extent."""
     lr_sh_dc: float = 2.5e-3
@@ -57,13 +62,13 @@ class TrainConfig:
     densify_until: int = 15_000
     """Iteration at which densification stops (of 30,000; scaled)."""
     densify_every: int = 100
-    """Not scaled: the positional-gradient statistics need this many views to mean anything."""
+    """Iterations between densification steps; not scaled: the positional-gradient statistics need
+    this many views to mean anything."""
     opacity_reset_every: int = 3_000
-    """0: never reset opacities (short runs: a reset costs more than it can win back)."""
+    """Iterations between opacity resets; 0: never (short runs: a reset costs more than it can win
+    back)."""
     sh_up_every: int = 1_000
-    """Schedule steps for a 30,000-iteration run (all but ``densify_every``; the 2DGS loss starts
-    above too); scaled by ``iterations / 30000``, the opacity reset to no less than every 1,000 iterations (the model
-    needs that long to recover from one)."""
+    """Iterations between two raises of the spherical-harmonics degree."""
     densify_grad_threshold: float = 0.0002
     """Mean view-space positional gradient (NDC units, as 3DGS) above which a Gaussian densifies."""
     percent_dense: float = 0.01
@@ -96,19 +101,12 @@ class TrainConfig:
         check_range("checkpoint_every_s", self.checkpoint_every_s, 0, low_open=True)
 
 
-PRESETS: dict[str, dict[str, Any]] = {
-    "quality": {},
-    "cpu": {"iterations": 3_000, "resolution": 256, "init_gaussians": 60_000, "max_gaussians": 200_000, "opacity_reset_every": 0},
+PRESETS: dict[str, TrainConfig] = {
+    "quality": TrainConfig(),
+    "cpu": TrainConfig(iterations=3_000, resolution=256, init_gaussians=60_000, max_gaussians=200_000, opacity_reset_every=0),
 }
-"""``quality``: the papers' 30,000 iterations at the run's resolution. ``cpu``: at most 15 minutes
-on one core of the development machine (docs/BENCHMARKS.md). No opacity reset: on the synthetic
-scene a reset at iteration 1,000 of 3,000 took the held-out PSNR from 32.6 dB to 19.5 dB, and
-2,000 iterations won back only 29.2 dB."""
-
-
-def resolve_config(cfg: TrainConfig, preset: str | None, **explicit: Any) -> TrainConfig:
-    """``cfg`` with a preset's values, then the ``explicit`` ones: a preset sets defaults that
-    options given with it override (``--preset cpu --iterations 500`` trains 500 iterations)."""
-    if preset is not None and preset not in PRESETS:
-        raise WildsplatError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
-    return replace(cfg, **{**(PRESETS[preset] if preset else {}), **explicit})
+"""Starting points that options given with them override (``--preset cpu --iterations 500``
+trains 500 iterations at the CPU preset's resolution). ``quality``: the papers' 30,000 iterations
+at the run's resolution. ``cpu``: at most 15 minutes on one core of the development machine
+(docs/BENCHMARKS.md). No opacity reset: on the synthetic scene a reset at iteration 1,000 of
+3,000 took the held-out PSNR from 32.6 dB to 19.5 dB, and 2,000 iterations won back only 29.2 dB."""

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from wildsplat.errors import WildsplatError
+from wildsplat.errors import WildsplatError, check_range
 from wildsplat.io.ply import write_vertices
 
 if TYPE_CHECKING:  # core loads PyTorch, which the hybrid method's import of open3d() need not
@@ -33,6 +33,12 @@ class MeshConfig:
     """Truncation of the signed distance, in voxels (2DGS: 0.02 at 0.004 voxels)."""
     keep_clusters: int = 50
     """The largest connected pieces kept; 0 keeps all."""
+
+    def __post_init__(self) -> None:
+        check_range("mesh_voxels", self.voxels, 16)
+        check_range("depth_range", self.depth_range, 0)
+        check_range("sdf_trunc", self.sdf_trunc, 0, low_open=True)
+        check_range("keep_clusters", self.keep_clusters, 0)
 
 
 @dataclass

@@ -1,0 +1,131 @@
+"""The config dataclasses are the one home of every setting: each field documented, shown by the
+commands that read the config with that text on one line, settable there, and validated by the
+config itself, so that Python callers get the same checks as the command line."""
+
+import ast
+import dataclasses
+import importlib
+import re
+from pathlib import Path
+
+import pytest
+
+import wildsplat
+import wildsplat.cli as cli
+from wildsplat.clean import CleanConfig
+from wildsplat.cli_configs import SET_BY_COMMAND, field_help
+from wildsplat.dense import DenseConfig
+from wildsplat.errors import WildsplatError
+from wildsplat.pointmap import AlignConfig
+from wildsplat.pointmap.pipeline import PointmapConfig
+from wildsplat.pointmap.stereo import StereoConfig
+from wildsplat.sfm.mapper import MapperConfig
+from wildsplat.splat.config import PRESETS, TrainConfig
+from wildsplat.splat.mesh import MeshConfig
+
+PACKAGE = Path(wildsplat.__file__).parent
+
+
+def config_classes() -> list[type]:
+    """Every dataclass named ``...Config`` in the package."""
+    found = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        names = [
+            n.name for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.ClassDef) and n.name.endswith("Config")
+        ]
+        if names:
+            module = importlib.import_module(".".join(path.relative_to(PACKAGE.parent).with_suffix("").parts))
+            found += [getattr(module, name) for name in names if dataclasses.is_dataclass(getattr(module, name))]
+    return found
+
+
+def test_every_field_of_every_config_has_a_docstring() -> None:
+    classes = config_classes()
+    assert len(classes) >= 30 and TrainConfig in classes and MapperConfig in classes
+    missing = [f"{cls.__name__}.{f.name}" for cls in classes for f in dataclasses.fields(cls) if f.name not in field_help(cls)]
+    assert missing == []
+
+
+def help_of(command: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    assert cli.main([*command, "--help"]) == 0
+    return capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("command", "cls", "prefix"),
+    [
+        (["train"], TrainConfig, "--"),
+        (["clean"], CleanConfig, "--"),
+        (["dense"], DenseConfig, "--"),
+        (["dense"], StereoConfig, "--stereo."),
+        (["sfm"], MapperConfig, "--mapper."),
+        (["run"], MapperConfig, "--mapper."),
+    ],
+)
+def test_a_command_shows_each_field_of_its_configs_with_its_docstring_on_one_line(
+    command: list[str], cls: type, prefix: str, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("COLUMNS", "1000")
+    lines = help_of(command, capsys).splitlines()
+    hidden = SET_BY_COMMAND.get(cls, frozenset())
+    for field in dataclasses.fields(cls):
+        flag = prefix + field.name.replace("_", "-")
+        if dataclasses.is_dataclass(getattr(cls(), field.name)):
+            continue  # a nested config: a group of its own
+        shown = [ln for ln in lines if re.search(rf"{re.escape(flag)}[ ,]", ln)]
+        if field.name in hidden:
+            assert all(f"{flag} INT, --workers INT" in ln for ln in shown), flag  # only as --workers' old name
+            continue
+        assert shown, flag
+        text = field_help(cls)[field.name]
+        assert "``" not in text and "\n" not in text
+        # Wide terminals lay the groups out in columns, which wrap a long help: its start is on one line.
+        assert any(text[:40] in ln for ln in lines), (flag, text)
+
+
+def test_the_flags_of_a_config_reach_the_stage(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A nested flag sets the field it names and nothing else; a field a command sets itself
+    (the mapper's camera model, from --camera-model) keeps that command's value."""
+    seen = []
+
+    def capture(*args: object, **kwargs: object) -> dict[str, object]:
+        seen.append(args[2])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "run_pipeline", capture)
+    argv = ["sfm", str(tmp_path), "-o", str(tmp_path / "out"), "--camera-model", "SIMPLE_PINHOLE"]
+    assert cli.main([*argv, "--mapper.init-min-inliers", "40", "--mapper.bundle.loss", "huber"]) == 130
+    mapper = seen[0].cameras.own.mapper
+    assert (mapper.init_min_inliers, mapper.bundle.loss, mapper.camera_model) == (40, "huber", "SIMPLE_PINHOLE")
+    assert dataclasses.replace(mapper, init_min_inliers=50, bundle=MapperConfig().bundle) == MapperConfig(
+        camera_model="SIMPLE_PINHOLE"
+    )
+    assert cli.main([*argv[:4], "--mapper.camera-model", "SIMPLE_PINHOLE"]) == 2  # hidden: --camera-model sets it
+
+
+def test_a_preset_is_the_config_the_train_flags_start_from(capsys: pytest.CaptureFixture[str], monkeypatch) -> None:
+    monkeypatch.setenv("COLUMNS", "1000")
+    assert "--iterations INT" in (shown := help_of(["train", "--preset", "cpu"], capsys))
+    assert re.search(r"--iterations INT .*\(default: 3000\)", shown) and re.search(r"--resolution INT .*\(default: 256\)", shown)
+    assert re.search(r"--iterations INT .*\(default: 30000\)", help_of(["train"], capsys))
+    assert cli.preset_defaults(["train", "x", "--preset=cpu"]) == {"train": {"cfg": PRESETS["cpu"]}}
+    assert cli.preset_defaults(["run", "x", "--preset", "cpu"]) == {}  # run builds its TrainConfig itself
+
+
+@pytest.mark.parametrize(
+    ("make", "flag"),
+    [
+        (lambda: MeshConfig(voxels=8), "--mesh-voxels"),
+        (lambda: StereoConfig(block_size=4), "--block-size must be odd"),
+        (lambda: StereoConfig(min_valid=2.0), "--min-valid"),
+        (lambda: AlignConfig(iterations=0), "--iterations"),
+        (lambda: AlignConfig(lr=0.0), "--lr"),
+        (lambda: PointmapConfig(align_size=8), "--align-size"),
+        (lambda: PointmapConfig(focal=-1.0), "--focal"),
+        (lambda: TrainConfig(sh_degree=4), "--sh-degree"),
+        (lambda: CleanConfig(sor_std=0.0), "--sor-std"),
+    ],
+)
+def test_a_config_validates_itself_for_python_callers_too(make, flag: str) -> None:
+    with pytest.raises(WildsplatError, match=re.escape(flag)):
+        make()

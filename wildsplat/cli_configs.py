@@ -1,0 +1,96 @@
+"""How the command line reads the config dataclasses: tyro makes a flag of every field, with the
+field's docstring as its help, so that a setting is declared, documented and validated once, in
+its config (``__post_init__``), and reachable from Python and the shell alike.
+
+tyro's own dataclass rule keeps the line breaks of an indented multi-line docstring, which
+breaks a flag's help mid-sentence; this rule joins each docstring into one paragraph, and hides
+the fields that a command sets from a flag of its own (the thread counts, from ``--workers``).
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import inspect
+import itertools
+import re
+import textwrap
+import typing
+from typing import Annotated, Any
+
+import tyro
+from tyro.constructors import ConstructorRegistry, StructConstructorSpec, StructFieldSpec, StructTypeInfo
+
+from wildsplat.dense import DenseConfig
+from wildsplat.pointmap.stereo import StereoConfig
+from wildsplat.sfm.mapper import MapperConfig
+from wildsplat.splat.config import TrainConfig
+
+SET_BY_COMMAND: dict[type, frozenset[str]] = {
+    TrainConfig: frozenset({"threads"}),
+    DenseConfig: frozenset({"threads"}),
+    StereoConfig: frozenset({"threads"}),
+    MapperConfig: frozenset({"camera_mode", "camera_model", "engine"}),
+}
+"""Fields a command sets from its own flags (``--workers``; ``--camera-mode``, ``--camera-model``
+and ``--method``, which set COLMAP's too) rather than showing them twice."""
+
+
+@functools.cache
+def field_help(cls: type) -> dict[str, str]:
+    """The docstring under each field of the dataclass ``cls``, as one paragraph without the
+    reStructuredText quotes, the fields it names spelt as flags (``sh_up_every`` as sh-up-every: a
+    nested config's flags carry its prefix, which the rule does not know)."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    helps = {}
+    for stmt, after in itertools.pairwise(body):
+        if (
+            isinstance(stmt, ast.AnnAssign)
+            and isinstance(stmt.target, ast.Name)
+            and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant)
+            and isinstance(after.value.value, str)
+        ):
+            helps[stmt.target.id] = " ".join(after.value.value.split())
+    names = {f.name for f in dataclasses.fields(cls)}
+
+    def flag(match: re.Match[str]) -> str:
+        name = match.group(1)
+        return name.replace("_", "-") if name in names else name
+
+    return {field: re.sub(r"``([^`]+)``", flag, text) for field, text in helps.items()}
+
+
+def _config_rule(info: StructTypeInfo) -> StructConstructorSpec | None:
+    cls = info.type
+    if not (isinstance(cls, type) and dataclasses.is_dataclass(cls) and cls.__module__.startswith("wildsplat.")):
+        return None
+    types = typing.get_type_hints(cls, include_extras=True)
+    helps = field_help(cls)
+    hidden = SET_BY_COMMAND.get(cls, frozenset())
+    fields = []
+    for field in dataclasses.fields(cls):
+        default: Any = tyro.constructors.MISSING_NONPROP
+        if isinstance(info.default, cls):
+            default = getattr(info.default, field.name)
+        elif field.default is not dataclasses.MISSING:
+            default = field.default
+        elif field.default_factory is not dataclasses.MISSING:
+            default = field.default_factory()
+        kind: Any = Annotated[types[field.name], tyro.conf.Suppress] if field.name in hidden else types[field.name]
+        fields.append(
+            StructFieldSpec(
+                name=field.name,
+                type=kind,
+                default=default,
+                helptext=helps.get(field.name),
+            )
+        )
+    return StructConstructorSpec(instantiate=cls, fields=tuple(fields))
+
+
+REGISTRY = ConstructorRegistry()
+"""The registry ``cli.main`` hands tyro."""
+REGISTRY.struct_rule(_config_rule)
