@@ -19,7 +19,11 @@ from wildsplat.errors import WildsplatError
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.pipeline import PointmapConfig
 from wildsplat.pointmap.stereo import StereoConfig
+from wildsplat.sfm.bundle import BundleConfig
+from wildsplat.sfm.features import FeatureConfig, MatchConfig
+from wildsplat.sfm.global_mapper import GlobalMapperConfig
 from wildsplat.sfm.mapper import MapperConfig
+from wildsplat.sfm.verify import VerifyConfig
 from wildsplat.splat.config import PRESETS, TrainConfig
 from wildsplat.splat.mesh import MeshConfig
 
@@ -60,6 +64,8 @@ def help_of(command: list[str], capsys: pytest.CaptureFixture[str]) -> str:
         (["dense"], StereoConfig, "--stereo."),
         (["sfm"], MapperConfig, "--mapper."),
         (["run"], MapperConfig, "--mapper."),
+        (["pointmap"], StereoConfig, "--stereo."),
+        (["pointmap"], AlignConfig, "--align."),
     ],
 )
 def test_a_command_shows_each_field_of_its_configs_with_its_docstring_on_one_line(
@@ -101,6 +107,11 @@ def test_the_flags_of_a_config_reach_the_stage(tmp_path: Path, monkeypatch: pyte
         camera_model="SIMPLE_PINHOLE"
     )
     assert cli.main([*argv[:4], "--mapper.camera-model", "SIMPLE_PINHOLE"]) == 2  # hidden: --camera-model sets it
+    pointmap = ["pointmap", *argv[1:4], "--iterations", "50", "--align.lr", "0.02", "--stereo.block-size", "7", "--workers", "1"]
+    assert cli.main(pointmap) == 130
+    given = seen[1].cameras.pointmap
+    assert (given.align.iterations, given.align.lr, given.align.threads) == (50, 0.02, 1)
+    assert (given.stereo.block_size, given.stereo.threads, given.stereo.uniqueness) == (7, 1, StereoConfig().uniqueness)
 
 
 def test_a_preset_is_the_config_the_train_flags_start_from(capsys: pytest.CaptureFixture[str], monkeypatch) -> None:
@@ -124,6 +135,12 @@ def test_a_preset_is_the_config_the_train_flags_start_from(capsys: pytest.Captur
         (lambda: PointmapConfig(focal=-1.0), "--focal"),
         (lambda: TrainConfig(sh_degree=4), "--sh-degree"),
         (lambda: CleanConfig(sor_std=0.0), "--sor-std"),
+        (lambda: MapperConfig(pnp_min_inliers=3), "--pnp-min-inliers"),
+        (lambda: GlobalMapperConfig(max_errors=(16.0, -1.0)), "--max-errors"),
+        (lambda: BundleConfig(refine=("f", "z")), "--refine takes f, cx, cy and k, not z"),
+        (lambda: FeatureConfig(max_features=0), "--max-features"),
+        (lambda: MatchConfig(ratio=1.5), "--ratio"),
+        (lambda: VerifyConfig(confidence=0.0), "--confidence"),
     ],
 )
 def test_a_config_validates_itself_for_python_callers_too(make, flag: str) -> None:

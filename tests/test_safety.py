@@ -277,6 +277,8 @@ def test_outputs_get_the_users_umask(solved: Path) -> None:
         (["run", "IN", "-o", "OUT", "--workers", "0"], "--workers"),
         (["run", "IN", "-o", "OUT", "--reference", "r.json", "--reference-scale", "0"], "--reference-scale"),
         (["sfm", "IN", "-o", "OUT", "--max-size", "-5"], "--max-size"),
+        (["sfm", "IN", "-o", "OUT", "--mapper.pnp-min-inliers", "2"], "--pnp-min-inliers"),
+        (["run", "IN", "-o", "OUT", "--mapper.bundle.refine", "f", "q"], "--refine takes f, cx, cy and k, not q"),
         (["pointmap", "IN", "-o", "OUT", "--align-size", "8"], "--align-size"),
         (["pointmap", "IN", "-o", "OUT", "--focal", "-3"], "--focal"),
         (["pointmap", "IN", "-o", "OUT", "--iterations", "0"], "--iterations"),

@@ -395,6 +395,8 @@ def pointmap(
     fps: float = 2.0,
     refine: bool = True,
     clean: bool = True,
+    align: AlignConfig = AlignConfig(),
+    stereo: StereoConfig = StereoConfig(),
     masks: Path | None = None,
     reference: Path | None = None,
     reference_images: Path | None = None,
@@ -427,6 +429,8 @@ def pointmap(
         refine: Stereo: bundle adjustment of the aligned poses on the matches, then a second stereo pass and
             alignment along them (--no-refine keeps the aligned poses).
         clean: Statistical outlier removal (and mask filtering) of the dense cloud (--no-clean skips it).
+        align: The global alignment's optimiser (its iterations are --iterations, its focal --focal).
+        stereo: The stereo source's pairs: features, matching, verification and semi-global block matching.
         masks: Folder of object masks named <image name>.png or <image stem>.png (the cleaning and the training use them).
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
@@ -445,7 +449,8 @@ def pointmap(
     cfg = PointmapConfig(
         source=source,
         graph=graph,
-        align=AlignConfig(iterations=iterations),
+        align=replace(align, iterations=iterations),
+        stereo=stereo,
         align_size=align_size,
         min_confidence=min_confidence,
         checkpoint=checkpoint,

@@ -23,6 +23,7 @@ import tyro
 from tyro.constructors import ConstructorRegistry, StructConstructorSpec, StructFieldSpec, StructTypeInfo
 
 from wildsplat.dense import DenseConfig
+from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.stereo import StereoConfig
 from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.splat.config import TrainConfig
@@ -32,9 +33,11 @@ SET_BY_COMMAND: dict[type, frozenset[str]] = {
     DenseConfig: frozenset({"threads"}),
     StereoConfig: frozenset({"threads"}),
     MapperConfig: frozenset({"camera_mode", "camera_model", "engine"}),
+    AlignConfig: frozenset({"iterations", "focal", "threads"}),
 }
 """Fields a command sets from its own flags (``--workers``; ``--camera-mode``, ``--camera-model``
-and ``--method``, which set COLMAP's too) rather than showing them twice."""
+and ``--method``, which set COLMAP's too; the pointmap command's ``--iterations`` and ``--focal``)
+rather than showing them twice."""
 
 
 @functools.cache

@@ -30,6 +30,8 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from wildsplat.errors import WildsplatError, check_range
+
 Array = NDArray[np.float64]
 
 #: SIMPLE_RADIAL parameter order: f, cx, cy, k.
@@ -55,6 +57,14 @@ class BundleConfig:
     """Relative deviation from a camera's focal prior that costs as much as one observation off by
     one pixel (unweighted by the loss). EXIF focals are within a few percent of the truth: a
     looser prior lets a weakly observed camera wander, a tighter one overrides the photos."""
+
+    def __post_init__(self) -> None:
+        check_range("loss_scale", self.loss_scale, 0, low_open=True)
+        check_range("max_iterations", self.max_iterations, 1)
+        check_range("function_tolerance", self.function_tolerance, 0, low_open=True)
+        check_range("focal_prior_sigma", self.focal_prior_sigma, 0, low_open=True)
+        if unknown := set(self.refine) - {"f", "cx", "cy", "k"}:
+            raise WildsplatError(f"--refine takes f, cx, cy and k, not {', '.join(sorted(unknown))}")
 
 
 @dataclass

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image as PILImage
 
-from wildsplat.errors import WildsplatError
+from wildsplat.errors import WildsplatError, check_range
 from wildsplat.executor import Executor
 from wildsplat.interrupt import thread_map
 from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL
@@ -47,6 +47,12 @@ class FeatureConfig:
     contrast_threshold: float = 0.02
     """SIFT peak threshold; OpenCV's default 0.04 finds about 20% fewer features and COLMAP's
     is lower still."""
+
+    def __post_init__(self) -> None:
+        check_range("asift_max_images", self.asift_max_images, 0)
+        check_range("asift_max_tilt", self.asift_max_tilt, 1)
+        check_range("max_features", self.max_features, 1)
+        check_range("contrast_threshold", self.contrast_threshold, 0, low_open=True)
 
 
 @dataclass(frozen=True)
@@ -75,6 +81,16 @@ class MatchConfig:
     default is 20-50 neighbours): at most ``neighbours * n`` pairs instead of ``n * (n - 1) / 2``."""
     min_matches: int = 15
     """Fewest putative matches for a pair to go on to verification."""
+
+    def __post_init__(self) -> None:
+        check_range("ratio", self.ratio, 0, 1, low_open=True)
+        check_range("brute_max", self.brute_max, 0)
+        check_range("flann_checks", self.flann_checks, 1)
+        check_range("exhaustive_max", self.exhaustive_max, 0)
+        check_range("window", self.window, 1)
+        check_range("loop_candidates", self.loop_candidates, 0)
+        check_range("retrieval_neighbours", self.retrieval_neighbours, 1)
+        check_range("min_matches", self.min_matches, 1)
 
 
 @dataclass

@@ -36,6 +36,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, mini
 from scipy.sparse.linalg import spsolve
 from scipy.spatial.transform import Rotation
 
+from wildsplat.errors import check_range
 from wildsplat.interrupt import thread_map
 from wildsplat.sfm.bundle import unproject
 from wildsplat.sfm.features import Features, camera_sizes, seed_opencv
@@ -87,6 +88,20 @@ class GlobalMapperConfig:
     max_errors: tuple[float, ...] = (16.0, 8.0)
     """Outlier thresholds (pixels) of the adjustment rounds before the mapper's own ``max_error``:
     the positions from rays are degrees, not pixels, off."""
+
+    def __post_init__(self) -> None:
+        check_range("min_pair_inliers", self.min_pair_inliers, 5)
+        check_range("l1_iterations", self.l1_iterations, 0)
+        check_range("cauchy_iterations", self.cauchy_iterations, 0)
+        check_range("rotation_loss_deg", self.rotation_loss_deg, 0, low_open=True)
+        check_range("max_rotation_error", self.max_rotation_error, 0, low_open=True)
+        check_range("min_track_angle", self.min_track_angle, 0)
+        check_range("positioning_iterations", self.positioning_iterations, 1)
+        check_range("positioning_loss_deg", self.positioning_loss_deg, 0, low_open=True)
+        check_range("max_positioning_tracks", self.max_positioning_tracks, 1)
+        check_range("focal_search_pairs", self.focal_search_pairs, 1)
+        for error in self.max_errors:
+            check_range("max_errors", error, 0, low_open=True)
 
 
 @dataclass

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from wildsplat.errors import check_range
 from wildsplat.sfm.bundle import BundleConfig, BundleProblem, bundle_adjust, project, unproject
 from wildsplat.sfm.features import Features
 from wildsplat.sfm.global_mapper import GlobalMapperConfig
@@ -102,6 +103,26 @@ class MapperConfig:
     at one object are the degenerate case of pairwise self-calibration."""
     bundle: BundleConfig = field(default_factory=BundleConfig)
     """The bundle adjustment's solver, loss and refined intrinsics."""
+
+    def __post_init__(self) -> None:
+        check_range("init_min_inliers", self.init_min_inliers, 8)
+        check_range("init_min_angle", self.init_min_angle, 0)
+        check_range("relaxed_init_min_inliers", self.relaxed_init_min_inliers, 8)
+        check_range("relaxed_init_min_angle", self.relaxed_init_min_angle, 0)
+        check_range("pnp_max_error", self.pnp_max_error, 0, low_open=True)
+        check_range("pnp_min_inliers", self.pnp_min_inliers, 4)  # PnP's minimal sample plus one to check it
+        check_range("pnp_min_inlier_ratio", self.pnp_min_inlier_ratio, 0, 1)
+        check_range("pair_min_inliers", self.pair_min_inliers, 5)
+        check_range("pair_min_support", self.pair_min_support, 0)
+        check_range("pair_min_support_ratio", self.pair_min_support_ratio, 0, 1)
+        check_range("pair_max_bend", self.pair_max_bend, 0, low_open=True)
+        check_range("min_angle", self.min_angle, 0)
+        check_range("max_error", self.max_error, 0, low_open=True)
+        check_range("local_ba_images", self.local_ba_images, 1)
+        check_range("global_ba_ratio", self.global_ba_ratio, 1)
+        check_range("max_models", self.max_models, 1)
+        check_range("max_corner_distortion", self.max_corner_distortion, 0, low_open=True)
+        check_range("focal_search_max_images", self.focal_search_max_images, 0)
 
 
 class IncrementalMapper:

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from wildsplat.errors import check_range
 from wildsplat.executor import Executor
 from wildsplat.interrupt import thread_map
 from wildsplat.sfm.features import Features, Pair, chunk_images, map_pair_chunks, seed_opencv
@@ -41,6 +42,14 @@ class VerifyConfig:
     rotation_tolerance: float = 0.02
     """A degenerate pair is a pure rotation when its homography's eigenvalues are this close to
     unit modulus."""
+
+    def __post_init__(self) -> None:
+        check_range("max_error", self.max_error, 0, low_open=True)
+        check_range("confidence", self.confidence, 0, 1, low_open=True)
+        check_range("max_iters", self.max_iters, 1)
+        check_range("min_inliers", self.min_inliers, 8)  # the fundamental matrix's sample
+        check_range("homography_ratio", self.homography_ratio, 0, 1)
+        check_range("rotation_tolerance", self.rotation_tolerance, 0)
 
 
 @dataclass
