@@ -64,6 +64,8 @@ def help_of(command: list[str], capsys: pytest.CaptureFixture[str]) -> str:
         (["dense"], StereoConfig, "--stereo."),
         (["sfm"], MapperConfig, "--mapper."),
         (["run"], MapperConfig, "--mapper."),
+        (["run"], DenseConfig, "--dense."),
+        (["run"], CleanConfig, "--clean."),
         (["pointmap"], StereoConfig, "--stereo."),
         (["pointmap"], AlignConfig, "--align."),
     ],
@@ -107,9 +109,13 @@ def test_the_flags_of_a_config_reach_the_stage(tmp_path: Path, monkeypatch: pyte
         camera_model="SIMPLE_PINHOLE"
     )
     assert cli.main([*argv[:4], "--mapper.camera-model", "SIMPLE_PINHOLE"]) == 2  # hidden: --camera-model sets it
+    assert cli.main(["run", *argv[1:4], "--clean.sor-k", "12", "--dense.min-views", "3", "--workers", "1"]) == 130
+    assert (seen[1].clean.sor_k, seen[1].dense.min_views, seen[1].dense.threads) == (12, 3, 1)
+    assert dataclasses.replace(seen[1].clean, sor_k=30) == CleanConfig()
+    seen.clear()
     pointmap = ["pointmap", *argv[1:4], "--iterations", "50", "--align.lr", "0.02", "--stereo.block-size", "7", "--workers", "1"]
     assert cli.main(pointmap) == 130
-    given = seen[1].cameras.pointmap
+    given = seen[0].cameras.pointmap
     assert (given.align.iterations, given.align.lr, given.align.threads) == (50, 0.02, 1)
     assert (given.stereo.block_size, given.stereo.threads, given.stereo.uniqueness) == (7, 1, StereoConfig().uniqueness)
 

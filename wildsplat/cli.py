@@ -1,8 +1,9 @@
 """``wildsplat``: a thin command line over the Python API (tyro subcommands).
 
 Over 400 lines: one function per command, whose signature and docstring are that command's
-flags and their help (tyro reads them). Moving the flags into the config dataclasses (issue 21,
-item 1) would leave the commands a few lines each.
+flags and their help (tyro reads them); the single-stage commands take their config dataclasses
+whole (``cli_configs``), while ``run``, ``sfm``, ``pointmap`` and ``hybrid`` keep the flags that
+``_run_config`` spreads over every camera method's config.
 """
 
 from __future__ import annotations
@@ -114,6 +115,7 @@ def _run_config(
     feature_size: int | None = None,
     executor: ExecutorConfig = ExecutorConfig(),
     mapper: MapperConfig = MapperConfig(),
+    dense: DenseConfig = DenseConfig(),
 ) -> RunConfig:
     workers = _workers(workers)
     check_executor(executor)
@@ -146,7 +148,7 @@ def _run_config(
         ingest=IngestConfig(max_size=max_size, feature_size=feature_size, fps=fps),
         cameras=cameras,
         export=ExportConfig(colmap_text=colmap_text),
-        dense=DenseConfig(threads=cores(workers), stereo=StereoConfig(threads=cores(workers))),
+        dense=replace(dense, threads=cores(workers), stereo=replace(dense.stereo, threads=cores(workers))),
     )
 
 
@@ -236,6 +238,8 @@ def run(
     features: Features = "auto",
     feature_size: int | None = None,
     mapper: MapperConfig = MapperConfig(),
+    dense: DenseConfig = DenseConfig(),
+    clean: CleanConfig = CleanConfig(),
     reference: Path | None = None,
     reference_images: Path | None = None,
     reference_crop: tuple[float, float] = (0.0, 0.0),
@@ -281,6 +285,8 @@ def run(
             twice max_size, which our incremental SfM detects in again when the working images register under 80%.
         mapper: Our SfM's mapper (own, global, and auto's first try): the start, registration, triangulation and
             adjustment thresholds, the global engine's and the bundle adjustment's settings.
+        dense: The dense stage (as 'wildsplat dense').
+        clean: The cleaning (as 'wildsplat clean').
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
@@ -303,6 +309,7 @@ def run(
         feature_size=feature_size,
         executor=ExecutorConfig(executor, ray_address),
         mapper=mapper,
+        dense=dense,
     )
     if method == "hybrid":
         cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate))
@@ -310,7 +317,7 @@ def run(
     train_cfg = replace(PRESETS[preset], model=model, threads=workers)
     if iterations is not None:
         train_cfg = replace(train_cfg, iterations=iterations)
-    cfg = replace(cfg, clean_masks=clean_masks, train=train_cfg)
+    cfg = replace(cfg, clean=clean, clean_masks=clean_masks, train=train_cfg)
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
     summary = run_pipeline(input, out, cfg, ref, mask_dir, progress=not quiet, force=force)
     _print_summary(summary, out)
