@@ -56,7 +56,7 @@ def test_global_alignment_recovers_poses_and_focal(small_scene: SyntheticScene) 
     assert rec.dense is not None and len(rec.dense) == 6 * 64 * 48 - 12 * 64
 
 
-def test_global_alignment_on_two_threads_repeats_exactly() -> None:
+def test_global_alignment_on_two_threads_repeats_exactly_and_agrees_with_one_thread() -> None:
     """Two runs on two threads give the same poses and depths (advanced indexing's backward
     accumulated in a varying order: 4 runs of 5 dtu24 views gave 4 different alignments)."""
     scene = SyntheticScene(SceneConfig(num_views=8, width=96, height=72, focal=80.0))
@@ -65,6 +65,12 @@ def test_global_alignment_on_two_threads_repeats_exactly() -> None:
     for r in runs[1:]:
         assert r.losses == runs[0].losses
         assert np.array_equal(r.R, runs[0].R) and np.array_equal(r.depths, runs[0].depths)
+    # One thread sums the loss in another order (its last digits differ); the solution may move by
+    # that much only (measured: poses and depths identical, the final loss 1e-7 relative apart).
+    one = global_align(pairs, 8, AlignConfig(iterations=60, threads=1), progress=False)
+    np.testing.assert_allclose(one.losses, runs[0].losses, rtol=1e-5)
+    np.testing.assert_allclose(one.R, runs[0].R, atol=1e-5)
+    np.testing.assert_allclose(one.depths, runs[0].depths, rtol=1e-5)
 
 
 def test_known_focal_stays_fixed_and_disconnected_graphs_are_refused(small_scene: SyntheticScene) -> None:

@@ -263,11 +263,11 @@ def run(
             positioning of every image at once, then bundle adjustment). hybrid: the pointmap pipeline's cameras, then
             points triangulated and stereo along them, merged with its cloud by ICP (see 'wildsplat hybrid').
         until: The last stage to run.
-        model: 3dgs (Gaussians) or 2dgs (surfels).
+        model: 3dgs: Gaussians (Kerbl et al. 2023); 2dgs: surfels (Huang et al. 2024).
         preset: cpu: 3,000 iterations at long side 256 with at most 200k Gaussians (fox's 50 photos: 3DGS
             in 6.3 min on a 2-core machine); quality: the papers' 30,000 at the run's resolution.
             --iterations given with it overrides it.
-        iterations: Training iterations; the 3DGS schedule is scaled to this (default: 30,000, or the preset's).
+        iterations: Training steps, one view each; the schedule is scaled to them (default: the preset's).
         masks: Object masks: a folder of <image name>.png, auto (drawn from the cameras and the cloud, for the cleaning), or none.
         max_size: Long side of the working images (0 keeps the original size).
         fps: Frames per second sampled from a video.
