@@ -16,6 +16,7 @@ from wildsplat.clean import CleanConfig
 from wildsplat.cli_configs import SET_BY_COMMAND, field_help
 from wildsplat.dense import DenseConfig
 from wildsplat.errors import WildsplatError
+from wildsplat.hybrid import HybridConfig
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.pipeline import PointmapConfig
 from wildsplat.pointmap.stereo import StereoConfig
@@ -26,6 +27,8 @@ from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.sfm.verify import VerifyConfig
 from wildsplat.splat.config import PRESETS, TrainConfig
 from wildsplat.splat.mesh import MeshConfig
+from wildsplat.triangulate import TriangulateConfig
+from wildsplat.view import ViewConfig
 
 PACKAGE = Path(wildsplat.__file__).parent
 
@@ -67,6 +70,10 @@ def help_of(command: list[str], capsys: pytest.CaptureFixture[str]) -> str:
         (["run"], DenseConfig, "--dense."),
         (["run"], CleanConfig, "--clean."),
         (["pointmap"], StereoConfig, "--stereo."),
+        (["triangulate"], TriangulateConfig, "--"),
+        (["hybrid"], HybridConfig, "--"),
+        (["hybrid"], TriangulateConfig, "--"),
+        (["view"], ViewConfig, "--"),
         (["pointmap"], AlignConfig, "--align."),
     ],
 )

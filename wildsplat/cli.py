@@ -65,7 +65,8 @@ from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.sfm.own import OwnSfmConfig
 from wildsplat.splat.config import PRESETS, TrainConfig
 from wildsplat.synthetic import SceneConfig, write_scene
-from wildsplat.triangulate import TriangulateConfig, Triangulator
+from wildsplat.triangulate import TriangulateConfig
+from wildsplat.view import ViewConfig
 
 log = logging.getLogger("wildsplat")
 
@@ -482,19 +483,12 @@ def pointmap(
     _print_summary(summary, out)
 
 
-Matching = Literal["guided", "verified"]
-
-
 def hybrid(
     input: Input,
     out: Out,
     poses: str = "pointmap",
-    triangulator: Triangulator = "own",
-    matching: Matching = "guided",
-    refine_poses: bool = False,
-    features: Literal["auto", "sift", "asift"] = "auto",
+    cfg: Flat[HybridConfig] = HybridConfig(),
     focal: float | None = None,
-    min_points: int = 1000,
     until: Stage = "clean",
     masks: Path | None = None,
     max_size: int = 512,
@@ -517,16 +511,8 @@ def hybrid(
         out: Run folder to write (reruns reuse finished stages).
         poses: pointmap, own (our SfM), or a COLMAP model folder or run folder (its sparse/0) that poses the input
             images (for a run folder: its images/).
-        triangulator: own (our tracks and triangulation) or colmap (pycolmap's triangulate_points); the other one
-            runs too, for the report.
-        matching: guided (features matched near the poses' epipolar lines) or verified (ratio test and RANSAC,
-            which does not trust the poses).
-        refine_poses: Let a bundle adjustment move the poses and the focal (triangulator own; with poses degrees
-            off, --matching verified).
-        features: Features the triangulation matches (auto: ASIFT up to 12 images, else SIFT).
         focal: Known focal length in pixels of the working images, for the pointmap pipeline (default: EXIF, else
             estimated).
-        min_points: Fewer triangulated points than this fall back to the pointmap cloud.
         until: The last stage to run.
         masks: Folder of object masks named <image name>.png or <image stem>.png.
         max_size: Long side of the working images.
@@ -540,9 +526,7 @@ def hybrid(
         quiet: No progress bars.
     """
     method: MethodChoice = poses if poses in ("pointmap", "own") else "given"  # type: ignore[assignment]
-    tri = TriangulateConfig(triangulator=triangulator, matching=matching, refine_poses=refine_poses, features=features)
-    pm = PointmapConfig(focal=focal)
-    cfg = _run_config(
+    run_cfg = _run_config(
         method,
         max_size,
         fps,
@@ -551,13 +535,13 @@ def hybrid(
         workers,
         "auto",
         until=until,
-        pointmap=pm,
+        pointmap=PointmapConfig(focal=focal),
         poses=None if method != "given" else Path(poses),
-        triangulate=tri,
+        triangulate=cfg.triangulate,
     )
-    cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate, min_points=min_points))
+    run_cfg = replace(run_cfg, hybrid=replace(cfg, triangulate=run_cfg.cameras.triangulate))
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
-    summary = run_pipeline(input, out, cfg, ref, masks, progress=not quiet, force=force, command="hybrid")
+    summary = run_pipeline(input, out, run_cfg, ref, masks, progress=not quiet, force=force, command="hybrid")
     _print_summary(summary, out)
 
 
@@ -565,10 +549,7 @@ def triangulate(
     input: Input,
     poses: Path,
     out: Out,
-    triangulator: Triangulator = "own",
-    matching: Matching = "guided",
-    refine_poses: bool = False,
-    features: Literal["auto", "sift", "asift"] = "auto",
+    cfg: Flat[TriangulateConfig] = TriangulateConfig(),
     max_size: int = 512,
     workers: Workers = -1,
     colmap_text: bool = False,
@@ -583,22 +564,16 @@ def triangulate(
         input: A folder of images (matched to the model's images by file name).
         poses: COLMAP model folder (cameras, images; points are ignored) or run folder (its sparse/0).
         out: Run folder to write.
-        triangulator: own (our tracks and triangulation) or colmap (pycolmap's triangulate_points).
-        matching: guided (features matched near the poses' epipolar lines) or verified (ratio test and RANSAC).
-        refine_poses: Let a bundle adjustment move the poses and the focal (triangulator own; with poses degrees
-            off, --matching verified).
-        features: Features to match (auto: ASIFT up to 12 images, else SIFT).
         max_size: Long side of the working images (the model's cameras are scaled to them).
         workers: Parallel workers, -1 for every core (a count above the cores is clamped to them).
         colmap_text: Also write sparse/0 as text.
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
-    tri = TriangulateConfig(triangulator=triangulator, matching=matching, refine_poses=refine_poses, features=features)
-    cfg = _run_config(
-        "given", max_size, 2.0, "SIMPLE_RADIAL", "single", workers, "auto", colmap_text, poses=poses, triangulate=tri
+    run_cfg = _run_config(
+        "given", max_size, 2.0, "SIMPLE_RADIAL", "single", workers, "auto", colmap_text, poses=poses, triangulate=cfg
     )
-    summary = run_pipeline(input, out, cfg, progress=not quiet, force=force, command="triangulate")
+    summary = run_pipeline(input, out, run_cfg, progress=not quiet, force=force, command="triangulate")
     _print_summary(summary, out)
 
 
@@ -743,20 +718,17 @@ def train(
         print(f"mesh: {run_dir / 'splats' / 'mesh.ply'} ({m['vertices']} vertices, {m['faces']} triangles)")
 
 
-def view(run_dir: Input, port: int = 8080, host: str = "127.0.0.1") -> None:
+def view(run_dir: Input, cfg: Flat[ViewConfig] = ViewConfig()) -> None:
     """Look at a run folder in the browser: its cameras with their photos, the sparse and dense clouds
     and the trained splats (viser; needs the 'view' extra: pip install -e '.[view]'). Serves until
     Ctrl-C; only reads the run folder.
 
     Args:
         run_dir: Run folder written by 'wildsplat run' (any stage finished).
-        port: Port of the local web server.
-        host: Address to listen on (0.0.0.0 lets other machines connect).
     """
-    from wildsplat.view import ViewConfig
     from wildsplat.view import view as serve
 
-    serve(run_dir, ViewConfig(port=port, host=host))
+    serve(run_dir, cfg)
 
 
 def bench(

@@ -23,13 +23,16 @@ import tyro
 from tyro.constructors import ConstructorRegistry, StructConstructorSpec, StructFieldSpec, StructTypeInfo
 
 from wildsplat.dense import DenseConfig
+from wildsplat.hybrid import HybridConfig
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.stereo import StereoConfig
 from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.splat.config import TrainConfig
+from wildsplat.triangulate import TriangulateConfig
 
 SET_BY_COMMAND: dict[type, frozenset[str]] = {
     TrainConfig: frozenset({"threads"}),
+    TriangulateConfig: frozenset({"num_threads"}),
     DenseConfig: frozenset({"threads"}),
     StereoConfig: frozenset({"threads"}),
     MapperConfig: frozenset({"camera_mode", "camera_model", "engine"}),
@@ -38,6 +41,9 @@ SET_BY_COMMAND: dict[type, frozenset[str]] = {
 """Fields a command sets from its own flags (``--workers``; ``--camera-mode``, ``--camera-model``
 and ``--method``, which set COLMAP's too; the pointmap command's ``--iterations`` and ``--focal``)
 rather than showing them twice."""
+FLATTENED: dict[type, frozenset[str]] = {HybridConfig: frozenset({"triangulate"})}
+"""Nested configs whose fields are flags of the config's own level: the hybrid's triangulation
+(``wildsplat hybrid --triangulator colmap``, as ``wildsplat triangulate``)."""
 
 
 @functools.cache
@@ -82,7 +88,11 @@ def _config_rule(info: StructTypeInfo) -> StructConstructorSpec | None:
             default = field.default
         elif field.default_factory is not dataclasses.MISSING:
             default = field.default_factory()
-        kind: Any = Annotated[types[field.name], tyro.conf.Suppress] if field.name in hidden else types[field.name]
+        kind: Any = types[field.name]
+        if field.name in hidden:
+            kind = Annotated[kind, tyro.conf.Suppress]
+        elif field.name in FLATTENED.get(cls, ()):
+            kind = Annotated[kind, tyro.conf.arg(name="")]
         fields.append(
             StructFieldSpec(
                 name=field.name,
