@@ -159,3 +159,23 @@ def test_a_preset_is_the_config_the_train_flags_start_from(capsys: pytest.Captur
 def test_a_config_validates_itself_for_python_callers_too(make, flag: str) -> None:
     with pytest.raises(WildsplatError, match=re.escape(flag)):
         make()
+
+
+def test_a_flag_that_means_the_same_in_several_commands_has_one_help() -> None:
+    """The commands' own flags (their docstrings' Args): one text per flag, except those whose
+    meaning is the command's (what its input or output is, what its iterations count; pointmap's
+    --clean is a switch, run's --clean.* the cleaning's settings)."""
+    import docstring_parser
+
+    own_meaning = {"input", "out", "run_dir", "masks", "method", "iterations", "until", "views", "poses", "preset", "clean"}
+    texts: dict[str, dict[str, str]] = {}
+    for name, command in cli.COMMANDS.items():
+        for param in docstring_parser.parse(command.__doc__ or "").params:
+            texts.setdefault(param.arg_name, {})[name] = " ".join((param.description or "").split())
+    differing = {
+        flag: per
+        for flag, per in texts.items()
+        if flag not in own_meaning and len(set(per.values()) - {texts["workers"]["bench"]}) > 1
+    }
+    assert differing == {}
+    assert len([flag for flag, per in texts.items() if len(per) > 1]) >= 15

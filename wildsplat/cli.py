@@ -274,7 +274,8 @@ def run(
         fps: Frames per second sampled from a video.
         camera_model: Camera model to estimate (own: SIMPLE_RADIAL or SIMPLE_PINHOLE).
         camera_mode: One camera for all images (one per image size; ours: per size, either way up, and lens), or one per image.
-        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for every stage.
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
+            every stage the command runs.
         executor: Where our SfM's features, matching and verification run: local (threads of this process) or ray
             (Ray tasks, the [distributed] extra: a cluster on this machine with --workers CPUs, or --ray-address).
         ray_address: The Ray cluster to join, HOST:PORT as 'ray start --head' prints it (its workers must see the run
@@ -354,7 +355,8 @@ def sfm(
         fps: Frames per second sampled from a video.
         camera_model: Camera model to estimate (own: SIMPLE_RADIAL or SIMPLE_PINHOLE).
         camera_mode: One camera for all images (one per image size; ours: per size, either way up, and lens), or one per image.
-        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for the camera solver.
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
+            every stage the command runs.
         executor: Where our SfM's features, matching and verification run: local (threads of this process) or ray
             (Ray tasks, the [distributed] extra: a cluster on this machine with --workers CPUs, or --ray-address).
         ray_address: The Ray cluster to join, HOST:PORT as 'ray start --head' prints it (its workers must see the run
@@ -426,13 +428,14 @@ def pointmap(
         graph: Pair graph: auto (complete up to 20 images, then matches-5, or swin-5 with dust3r), complete, swin-K,
             logwin-K, oneref[-R], or matches-K (stereo: each image with the K it shares the most verified matches
             with; for videos and larger sets).
-        focal: Known focal length in pixels of the working images (fixed); default: EXIF, else estimated.
+        focal: Known focal length in pixels of the working images, for the pointmap pipeline (default: EXIF, else
+            estimated).
         align_size: Long side of the grid the global alignment runs on.
         iterations: Global alignment iterations (cosine schedule).
         min_confidence: Confidence a pixel needs to enter the dense cloud (default: 0 stereo, 3 dust3r).
         device: DUSt3R device: auto, cpu, cuda.
         precision: DUSt3R arithmetic (auto: bfloat16 where the hardware has it).
-        max_size: Long side of the working images.
+        max_size: Long side of the working images (0 keeps the original size).
         fps: Frames per second sampled from a video.
         refine: Stereo: bundle adjustment of the aligned poses on the matches, then a second stereo pass and
             alignment along them (--no-refine keeps the aligned poses).
@@ -444,8 +447,8 @@ def pointmap(
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
         reference_scale: For cameras.npz: scale from original to reference_images.
-        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for stereo matching
-            and PyTorch.
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
+            every stage the command runs.
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
@@ -515,13 +518,14 @@ def hybrid(
             estimated).
         until: The last stage to run.
         masks: Folder of object masks named <image name>.png or <image stem>.png.
-        max_size: Long side of the working images.
+        max_size: Long side of the working images (0 keeps the original size).
         fps: Frames per second sampled from a video.
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
         reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
         reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
         reference_scale: For cameras.npz: scale from original to reference_images.
-        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for every stage.
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
+            every stage the command runs.
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
@@ -562,10 +566,12 @@ def triangulate(
 
     Args:
         input: A folder of images (matched to the model's images by file name).
-        poses: COLMAP model folder (cameras, images; points are ignored) or run folder (its sparse/0).
+        poses: COLMAP model folder (cameras, images; points are ignored) or run folder (its sparse/0); its cameras are
+            scaled to the working images.
         out: Run folder to write.
-        max_size: Long side of the working images (the model's cameras are scaled to them).
-        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them).
+        max_size: Long side of the working images (0 keeps the original size).
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
+            every stage the command runs.
         colmap_text: Also write sparse/0 as text.
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
@@ -655,7 +661,8 @@ def dense(run_dir: Input, cfg: Flat[DenseConfig] = DenseConfig(), workers: Worke
 
     Args:
         run_dir: Run folder with the exported model (sparse/0) and its images (images/).
-        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): depth maps computed at once.
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
+            every stage the command runs.
         quiet: No progress bars.
     """
     threads = cores(_workers(workers))
@@ -695,7 +702,8 @@ def train(
         mesh_voxels: TSDF voxels across the fused depth range (twice the scene extent).
         resume: Continue the run in splats/checkpoint.pt with its own settings (iterations, schedule, resolution,
             budgets); only --workers and --device apply.
-        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for the rasterizer and PyTorch.
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
+            every stage the command runs.
         quiet: No progress bars.
     """
     from wildsplat.splat.mesh import MeshConfig
@@ -759,7 +767,10 @@ def bench(
         timeout: Seconds one method run may take; a run stopped is a row with its time.
         workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): for every run; 1
             makes COLMAP's mappers repeat their results exactly.
-        feature_size: Long side of the copies our SfM detects features in (wildsplat run --feature-size; default: the run's).
+        feature_size: Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
+            above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
+            keypoints are scaled to the working images). 0: the working images. Default: with --masks DIR, copies at
+            twice max_size, which our incremental SfM detects in again when the working images register under 80%.
         config: Dataset descriptions (TOML); default: the project's benchmarks/datasets.toml.
     """
     cfg = BenchConfig(
