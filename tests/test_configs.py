@@ -67,6 +67,8 @@ def help_of(command: list[str], capsys: pytest.CaptureFixture[str]) -> str:
         (["dense"], StereoConfig, "--stereo."),
         (["sfm"], MapperConfig, "--mapper."),
         (["run"], MapperConfig, "--mapper."),
+        (["sfm"], MatchConfig, "--matching."),
+        (["run"], VerifyConfig, "--verify."),
         (["run"], DenseConfig, "--dense."),
         (["run"], CleanConfig, "--clean."),
         (["pointmap"], StereoConfig, "--stereo."),
@@ -109,7 +111,8 @@ def test_the_flags_of_a_config_reach_the_stage(tmp_path: Path, monkeypatch: pyte
 
     monkeypatch.setattr(cli, "run_pipeline", capture)
     argv = ["sfm", str(tmp_path), "-o", str(tmp_path / "out"), "--camera-model", "SIMPLE_PINHOLE"]
-    assert cli.main([*argv, "--mapper.init-min-inliers", "40", "--mapper.bundle.loss", "huber"]) == 130
+    assert cli.main([*argv, "--mapper.init-min-inliers", "40", "--mapper.bundle.loss", "huber", "--matching.ratio", "0.8"]) == 130
+    assert (seen[0].cameras.own.matching.ratio, seen[0].cameras.own.verify) == (0.8, VerifyConfig())
     mapper = seen[0].cameras.own.mapper
     assert (mapper.init_min_inliers, mapper.bundle.loss, mapper.camera_model) == (40, "huber", "SIMPLE_PINHOLE")
     assert dataclasses.replace(mapper, init_min_inliers=50, bundle=MapperConfig().bundle) == MapperConfig(

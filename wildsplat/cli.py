@@ -60,9 +60,10 @@ from wildsplat.posecheck import PoseCheckConfig
 from wildsplat.report import summary_tables
 from wildsplat.runfolder import RunFolder, library_versions, open_run
 from wildsplat.sfm.colmap import ColmapConfig
-from wildsplat.sfm.features import FeatureConfig
+from wildsplat.sfm.features import FeatureConfig, MatchConfig
 from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.sfm.own import OwnSfmConfig
+from wildsplat.sfm.verify import VerifyConfig
 from wildsplat.splat.config import PRESETS, TrainConfig
 from wildsplat.synthetic import SceneConfig, write_scene
 from wildsplat.triangulate import TriangulateConfig
@@ -115,6 +116,8 @@ def _run_config(
     triangulate: TriangulateConfig | None = None,
     feature_size: int | None = None,
     executor: ExecutorConfig = ExecutorConfig(),
+    matching: MatchConfig = MatchConfig(),
+    verify: VerifyConfig = VerifyConfig(),
     mapper: MapperConfig = MapperConfig(),
     dense: DenseConfig = DenseConfig(),
 ) -> RunConfig:
@@ -136,6 +139,8 @@ def _run_config(
         colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=workers),
         own=OwnSfmConfig(
             features=FeatureConfig(kind=features),
+            matching=matching,
+            verify=verify,
             mapper=mapper,
             num_threads=workers,
             executor=executor,
@@ -238,6 +243,8 @@ def run(
     ray_address: str | None = None,
     features: Features = "auto",
     feature_size: int | None = None,
+    matching: MatchConfig = MatchConfig(),
+    verify: VerifyConfig = VerifyConfig(),
     mapper: MapperConfig = MapperConfig(),
     dense: DenseConfig = DenseConfig(),
     clean: CleanConfig = CleanConfig(),
@@ -285,6 +292,8 @@ def run(
             above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
             keypoints are scaled to the working images). 0: the working images. Default: with --masks DIR, copies at
             twice max_size, which our incremental SfM detects in again when the working images register under 80%.
+        matching: Our SfM's matching (own, global, and auto's first try): which pairs, Lowe's ratio, the matcher.
+        verify: Our SfM's geometric verification of the matches.
         mapper: Our SfM's mapper (own, global, and auto's first try): the start, registration, triangulation and
             adjustment thresholds, the global engine's and the bundle adjustment's settings.
         dense: The dense stage (as 'wildsplat dense').
@@ -310,6 +319,8 @@ def run(
         until,
         feature_size=feature_size,
         executor=ExecutorConfig(executor, ray_address),
+        matching=matching,
+        verify=verify,
         mapper=mapper,
         dense=dense,
     )
@@ -338,6 +349,8 @@ def sfm(
     ray_address: str | None = None,
     features: Features = "auto",
     feature_size: int | None = None,
+    matching: MatchConfig = MatchConfig(),
+    verify: VerifyConfig = VerifyConfig(),
     mapper: MapperConfig = MapperConfig(),
     masks: Path | None = None,
     force: bool = False,
@@ -366,6 +379,8 @@ def sfm(
             above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
             keypoints are scaled to the working images). 0: the working images. Default: with --masks DIR, copies at
             twice max_size, which our incremental SfM detects in again when the working images register under 80%.
+        matching: Our SfM's matching (own, global, and auto's first try): which pairs, Lowe's ratio, the matcher.
+        verify: Our SfM's geometric verification of the matches.
         mapper: Our SfM's mapper (own, global, and auto's first try): the start, registration, triangulation and
             adjustment thresholds, the global engine's and the bundle adjustment's settings.
         masks: Folder of object masks named <image name>.png or <image stem>.png (a model that fails the pose
@@ -383,6 +398,8 @@ def sfm(
         features,
         feature_size=feature_size,
         executor=ExecutorConfig(executor, ray_address),
+        matching=matching,
+        verify=verify,
         mapper=mapper,
     )
     summary = run_pipeline(input, out, cfg, masks=masks, progress=not quiet, force=force, command="sfm")
