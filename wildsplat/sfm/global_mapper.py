@@ -22,6 +22,10 @@ of the view graph at once, so it needs no seed pair that meets thresholds:
    triangulated afresh, global adjustment with the Cauchy loss at an outlier threshold that
    tightens round by round, PnP re-registration of images whose position settled wrong and of
    images outside the component.
+
+Over 400 lines: the steps are plain functions over one view graph and one config, in the order
+they run, read top to bottom; the config with its documented fields and its validation is 60 of
+the lines.
 """
 
 from __future__ import annotations
