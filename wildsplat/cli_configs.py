@@ -3,8 +3,9 @@ field's docstring as its help, so that a setting is declared, documented and val
 its config (``__post_init__``), and reachable from Python and the shell alike.
 
 tyro's own dataclass rule keeps the line breaks of an indented multi-line docstring, which
-breaks a flag's help mid-sentence; this rule joins each docstring into one paragraph, and hides
-the fields that a command sets from a flag of its own (the thread counts, from ``--workers``).
+breaks a flag's help mid-sentence; this rule joins each docstring into one paragraph, hides the
+fields that a command sets from a flag of its own (the thread counts, from ``--workers``), and
+lifts a nested config's fields to its parent's level where the command line always had them so.
 """
 
 from __future__ import annotations
