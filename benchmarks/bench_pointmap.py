@@ -53,7 +53,10 @@ def align() -> None:
     m = pose_metrics(result.reconstruction(names, images), scene.reconstruction)
     focal_err = float(np.max(np.abs(result.focals / 105.0 - 1)) * 100)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    print("| pairs | ATE (% diam.) | rot. err. (deg) | max focal err. | time (s) | of it, init (s) | peak memory (GiB) |")
+    print(
+        "| pairs | ATE (% diam.) | rot. err. (deg) | max focal err. | time (s) | of it, spanning-tree start (s) "
+        "| peak memory (GiB) |"
+    )
     print("|---|---|---|---|---|---|---|")
     print(
         f"| {len(pairs)} | {m.ate_rmse_pct:.4f}% | {m.rot_error_mean_deg:.4f} | {focal_err:.3f}% | {seconds:.1f} | "
