@@ -12,15 +12,19 @@ import pytest
 
 import wildsplat
 import wildsplat.cli as cli
+from wildsplat.cameras import CamerasConfig
 from wildsplat.clean import CleanConfig
 from wildsplat.cli_configs import SET_BY_COMMAND, field_help
 from wildsplat.dense import DenseConfig
 from wildsplat.errors import WildsplatError
 from wildsplat.hybrid import HybridConfig
+from wildsplat.ingest import IngestConfig
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.pipeline import PointmapConfig
 from wildsplat.pointmap.stereo import StereoConfig
+from wildsplat.posecheck import PoseCheckConfig
 from wildsplat.sfm.bundle import BundleConfig
+from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.features import FeatureConfig, MatchConfig
 from wildsplat.sfm.global_mapper import GlobalMapperConfig
 from wildsplat.sfm.mapper import MapperConfig
@@ -69,6 +73,10 @@ def help_of(command: list[str], capsys: pytest.CaptureFixture[str]) -> str:
         (["run"], MapperConfig, "--mapper."),
         (["sfm"], MatchConfig, "--matching."),
         (["run"], VerifyConfig, "--verify."),
+        (["sfm"], CamerasConfig, "--cameras."),
+        (["run"], PoseCheckConfig, "--cameras.check."),
+        (["sfm"], ColmapConfig, "--cameras.colmap."),
+        (["run"], IngestConfig, "--ingest."),
         (["run"], DenseConfig, "--dense."),
         (["run"], CleanConfig, "--clean."),
         (["pointmap"], StereoConfig, "--stereo."),
@@ -113,6 +121,12 @@ def test_the_flags_of_a_config_reach_the_stage(tmp_path: Path, monkeypatch: pyte
     argv = ["sfm", str(tmp_path), "-o", str(tmp_path / "out"), "--camera-model", "SIMPLE_PINHOLE"]
     assert cli.main([*argv, "--mapper.init-min-inliers", "40", "--mapper.bundle.loss", "huber", "--matching.ratio", "0.8"]) == 130
     assert (seen[0].cameras.own.matching.ratio, seen[0].cameras.own.verify) == (0.8, VerifyConfig())
+    assert (
+        cli.main([*argv, "--cameras.no-run-check", "--cameras.check.max-disagreeing", "0.02", "--ingest.max-frames", "90"]) == 130
+    )
+    given = seen.pop()
+    assert (given.cameras.run_check, given.cameras.check.max_disagreeing, given.ingest.max_frames) == (False, 0.02, 90)
+    assert given.cameras.colmap.camera_model == "SIMPLE_PINHOLE" and given.ingest.max_size == 512
     mapper = seen[0].cameras.own.mapper
     assert (mapper.init_min_inliers, mapper.bundle.loss, mapper.camera_model) == (40, "huber", "SIMPLE_PINHOLE")
     assert dataclasses.replace(mapper, init_min_inliers=50, bundle=MapperConfig().bundle) == MapperConfig(
@@ -157,6 +171,8 @@ def test_a_preset_is_the_config_the_train_flags_start_from(capsys: pytest.Captur
         (lambda: FeatureConfig(max_features=0), "--max-features"),
         (lambda: MatchConfig(ratio=1.5), "--ratio"),
         (lambda: VerifyConfig(confidence=0.0), "--confidence"),
+        (lambda: PoseCheckConfig(max_disagreeing=1.5), "--max-disagreeing"),
+        (lambda: ColmapConfig(max_num_features=0), "--max-num-features"),
     ],
 )
 def test_a_config_validates_itself_for_python_callers_too(make, flag: str) -> None:

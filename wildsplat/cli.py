@@ -56,10 +56,8 @@ from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.pipeline import PointmapConfig, Source
 from wildsplat.pointmap.refine import RefineConfig
 from wildsplat.pointmap.stereo import StereoConfig
-from wildsplat.posecheck import PoseCheckConfig
 from wildsplat.report import summary_tables
 from wildsplat.runfolder import RunFolder, library_versions, open_run
-from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.features import FeatureConfig, MatchConfig
 from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.sfm.own import OwnSfmConfig
@@ -120,6 +118,8 @@ def _run_config(
     verify: VerifyConfig = VerifyConfig(),
     mapper: MapperConfig = MapperConfig(),
     dense: DenseConfig = DenseConfig(),
+    base: CamerasConfig = CamerasConfig(),
+    ingest: IngestConfig = IngestConfig(),
 ) -> RunConfig:
     workers = _workers(workers)
     check_executor(executor)
@@ -132,11 +132,12 @@ def _run_config(
     if camera_model == "SIMPLE_PINHOLE":
         own_model = "SIMPLE_PINHOLE"
     mapper = replace(mapper, camera_mode=camera_mode, camera_model=own_model)
-    cameras = CamerasConfig(
+    cameras = replace(
+        base,
         method=method,
         poses=poses,
         triangulate=replace(triangulate or TriangulateConfig(), num_threads=workers),
-        colmap=ColmapConfig(camera_model=camera_model, camera_mode=camera_mode, num_threads=workers),
+        colmap=replace(base.colmap, camera_model=camera_model, camera_mode=camera_mode, num_threads=workers),
         own=OwnSfmConfig(
             features=FeatureConfig(kind=features),
             matching=matching,
@@ -147,11 +148,11 @@ def _run_config(
             larger_features="retry" if feature_size is None else "first",
         ),
         pointmap=replace(pm, stereo=replace(pm.stereo, threads=cores(workers)), align=replace(pm.align, threads=workers)),
-        check=PoseCheckConfig(threads=workers),
+        check=replace(base.check, threads=workers),
     )
     return RunConfig(
         until=until,
-        ingest=IngestConfig(max_size=max_size, feature_size=feature_size, fps=fps),
+        ingest=replace(ingest, max_size=max_size, feature_size=feature_size, fps=fps),
         cameras=cameras,
         export=ExportConfig(colmap_text=colmap_text),
         dense=replace(dense, threads=cores(workers), stereo=replace(dense.stereo, threads=cores(workers))),
@@ -246,6 +247,8 @@ def run(
     matching: MatchConfig = MatchConfig(),
     verify: VerifyConfig = VerifyConfig(),
     mapper: MapperConfig = MapperConfig(),
+    cameras: CamerasConfig = CamerasConfig(),
+    ingest: IngestConfig = IngestConfig(),
     dense: DenseConfig = DenseConfig(),
     clean: CleanConfig = CleanConfig(),
     reference: Path | None = None,
@@ -296,6 +299,8 @@ def run(
         verify: Our SfM's geometric verification of the matches.
         mapper: Our SfM's mapper (own, global, and auto's first try): the start, registration, triangulation and
             adjustment thresholds, the global engine's and the bundle adjustment's settings.
+        cameras: The camera stage: the pose check, auto's threshold, the masks' use, COLMAP's features.
+        ingest: The photos' and the video's intake beyond the working size and the frame rate.
         dense: The dense stage (as 'wildsplat dense').
         clean: The cleaning (as 'wildsplat clean').
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
@@ -306,9 +311,9 @@ def run(
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
-    cameras: MethodChoice = "pointmap" if method == "hybrid" else method
+    solver: MethodChoice = "pointmap" if method == "hybrid" else method
     cfg = _run_config(
-        cameras,
+        solver,
         max_size,
         fps,
         camera_model,
@@ -323,6 +328,8 @@ def run(
         verify=verify,
         mapper=mapper,
         dense=dense,
+        base=cameras,
+        ingest=ingest,
     )
     if method == "hybrid":
         cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate))
@@ -352,6 +359,8 @@ def sfm(
     matching: MatchConfig = MatchConfig(),
     verify: VerifyConfig = VerifyConfig(),
     mapper: MapperConfig = MapperConfig(),
+    cameras: CamerasConfig = CamerasConfig(),
+    ingest: IngestConfig = IngestConfig(),
     masks: Path | None = None,
     force: bool = False,
     quiet: bool = False,
@@ -383,6 +392,8 @@ def sfm(
         verify: Our SfM's geometric verification of the matches.
         mapper: Our SfM's mapper (own, global, and auto's first try): the start, registration, triangulation and
             adjustment thresholds, the global engine's and the bundle adjustment's settings.
+        cameras: The camera stage: the pose check, auto's threshold, the masks' use, COLMAP's features.
+        ingest: The photos' and the video's intake beyond the working size and the frame rate.
         masks: Folder of object masks named <image name>.png or <image stem>.png (a model that fails the pose
             check is solved again with features inside them).
         force: Replace the outputs of a run folder that holds a run of another input.
@@ -401,6 +412,8 @@ def sfm(
         matching=matching,
         verify=verify,
         mapper=mapper,
+        base=cameras,
+        ingest=ingest,
     )
     summary = run_pipeline(input, out, cfg, masks=masks, progress=not quiet, force=force, command="sfm")
     _print_summary(summary, out)

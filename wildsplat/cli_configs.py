@@ -23,10 +23,14 @@ from typing import Annotated, Any
 import tyro
 from tyro.constructors import ConstructorRegistry, StructConstructorSpec, StructFieldSpec, StructTypeInfo
 
+from wildsplat.cameras import CamerasConfig
 from wildsplat.dense import DenseConfig
 from wildsplat.hybrid import HybridConfig
+from wildsplat.ingest import IngestConfig
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.stereo import StereoConfig
+from wildsplat.posecheck import PoseCheckConfig
+from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.splat.config import TrainConfig
 from wildsplat.triangulate import TriangulateConfig
@@ -38,9 +42,14 @@ SET_BY_COMMAND: dict[type, frozenset[str]] = {
     StereoConfig: frozenset({"threads"}),
     MapperConfig: frozenset({"camera_mode", "camera_model", "engine"}),
     AlignConfig: frozenset({"iterations", "focal", "threads"}),
+    CamerasConfig: frozenset({"method", "poses", "triangulate", "own", "pointmap"}),
+    ColmapConfig: frozenset({"mapper", "camera_model", "camera_mode", "num_threads"}),
+    PoseCheckConfig: frozenset({"threads"}),
+    IngestConfig: frozenset({"max_size", "feature_size", "fps"}),
 }
 """Fields a command sets from its own flags (``--workers``; ``--camera-mode``, ``--camera-model``
-and ``--method``, which set COLMAP's too; the pointmap command's ``--iterations`` and ``--focal``)
+and ``--method``, which set COLMAP's too; ``--max-size``, ``--feature-size`` and ``--fps``; the
+pointmap command's ``--iterations`` and ``--focal``) or from a group of its own (``--mapper.*``)
 rather than showing them twice."""
 FLATTENED: dict[type, frozenset[str]] = {HybridConfig: frozenset({"triangulate"})}
 """Nested configs whose fields are flags of the config's own level: the hybrid's triangulation

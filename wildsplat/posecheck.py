@@ -72,10 +72,10 @@ class PoseCheckConfig:
     """The model fails when more than this fraction of the checked pairs between its
     uncontradicted images disagree (right models measured at 0-0.36%: fox, dtu24, sceaux and
     every passing model of the 2026-12-17 bench; a wrong COLMAP global model of fox, 15.6% ATE
-    without its 10 contradicted frames, at 2.0% of 409 pairs) ..."""
+    without its 10 contradicted frames, at 2.0% of 409 pairs)."""
     max_contradicted: float = 0.25
-    """... or more than this fraction of its images are contradicted (most of their pairs
-    disagree): beyond it the agreeing majority is too small to trust."""
+    """The model also fails when more than this fraction of its images are contradicted (most of
+    their pairs disagree): beyond it the agreeing majority is too small to trust."""
     min_pairs: int = 3
     """With fewer checked pairs the check cannot judge the model, and does not pass it."""
     conclusive_pairs_per_image: float = 1.5
@@ -84,19 +84,22 @@ class PoseCheckConfig:
     10 fox views 2.0, ethiopian_head inside its masks 1.9, 5 sceaux views 1.6; passing wrong ones,
     on 5 fox and ethiopian_head views, 1.0, 41 to 177 degrees off; 3 views give at most 1.0)."""
     agree_rotation_deg: float = 5.0
-    """Two models agree on an image pair when their relative rotations differ by at most this ...
-    (right models of 5 and 10 dtu24, fox and sceaux views: at most 4.9 degrees from each other and
-    5.9 from the reference; wrong ones 11-177 degrees, medians over their pairs) ..."""
+    """Two models agree on an image pair when their relative rotations differ by at most this many
+    degrees (right models of 5 and 10 dtu24, fox and sceaux views: at most 4.9 degrees from each
+    other and 5.9 from the reference; wrong ones 11-177 degrees, medians over their pairs) and
+    ``agree_direction_deg`` holds."""
     agree_direction_deg: float = 10.0
-    """... and the directions from one camera centre to the other by at most this (right models: at
-    most 5.8 degrees from each other, 6.4 from the reference)."""
+    """Two models that agree on an image pair also put the direction from one camera centre to the
+    other within this many degrees (right models: at most 5.8 degrees from each other, 6.4 from the
+    reference)."""
     second_motion_inliers: int = 30
     """A pair holds a second motion when the matches its first essential matrix leaves out fit a
-    second one with at least this many inliers ..."""
+    second one with at least this many inliers, ``second_motion_share`` of the first one's, whose
+    rotation differs from the first one's by more than ``second_motion_deg``."""
     second_motion_share: float = 0.2
-    """... and this fraction of the first one's ..."""
+    """A second motion's inliers as a fraction of the first one's, at least."""
     second_motion_deg: float = 2.0
-    """... whose rotation differs from the first one's by more than this."""
+    """Degrees by which a second motion's rotation differs from the first one's, at least."""
     max_second_motion_pairs: float = 0.04
     """A capture with more such pairs among the checked ones has two motions."""
     max_pairs: int = 1500
@@ -109,6 +112,15 @@ class PoseCheckConfig:
     def __post_init__(self) -> None:
         check_range("max_pairs", self.max_pairs, 1)
         check_range("min_inliers", self.min_inliers, 5)
+        check_range("max_error_px", self.max_error_px, 0, low_open=True)
+        for name in ("min_explained", "max_disagreeing", "max_contradicted", "second_motion_share", "max_second_motion_pairs"):
+            check_range(name, getattr(self, name), 0, 1)
+        check_range("min_pairs", self.min_pairs, 1)
+        check_range("conclusive_pairs_per_image", self.conclusive_pairs_per_image, 0)
+        check_range("agree_rotation_deg", self.agree_rotation_deg, 0, 180, low_open=True)
+        check_range("agree_direction_deg", self.agree_direction_deg, 0, 180, low_open=True)
+        check_range("second_motion_inliers", self.second_motion_inliers, 5)
+        check_range("second_motion_deg", self.second_motion_deg, 0)
 
 
 @dataclass

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from wildsplat.errors import WildsplatError
+from wildsplat.errors import WildsplatError, check_range
 from wildsplat.io.colmap import read_model
 from wildsplat.reconstruction import Reconstruction
 
@@ -38,6 +38,9 @@ class ColmapConfig:
     """Threads for extraction, matching and mapping; -1 uses every core."""
     seed: int = 0
     """pycolmap's random seed (its mappers repeat their results exactly only on one thread)."""
+
+    def __post_init__(self) -> None:
+        check_range("max_num_features", self.max_num_features, 1)
 
 
 @dataclass
