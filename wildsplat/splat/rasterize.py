@@ -12,6 +12,11 @@ every pixel still sees its splats in depth order, so the result is the pixel-maj
 backward pass walks the splats back to front and rebuilds the transmittance by division, as the
 CUDA code does. Each (tile, Gaussian) entry owns its own gradient slot, so tiles run in
 parallel without atomics; the slots are summed per Gaussian afterwards.
+
+Along a row of a footprint the exponent is a quadratic in x, so its ``exp`` is carried from
+pixel to pixel by two products (``_row_start``): three ``exp`` a row instead of one a pixel, which
+took a third off both passes (docs/BENCHMARKS.md) and left the step's image and gradients the
+same to the last float32 bit.
 """
 
 from __future__ import annotations
@@ -119,6 +124,27 @@ def _footprint(means2d, conics, opacity, g, x_lo, x_hi, y_lo, y_hi):  # type: ig
     return x0, x1, y0, y1, -0.5 * r2 - 1e-4
 
 
+@numba.njit(cache=True, inline="always")
+def _row_steps(conics, g):  # type: ignore[no-untyped-def]
+    """The conic of splat ``g`` in float64, and ``exp(-a)``: along a row of pixels the exponent
+    is a quadratic in x whose step changes by ``-a`` a pixel, so ``exp`` of it is a product of
+    factors that change by ``exp(-a)`` (``_row_start``)."""
+    ca, cb, cc = np.float64(conics[g, 0]), np.float64(conics[g, 1]), np.float64(conics[g, 2])
+    return ca, cb, cc, np.exp(-ca)
+
+
+@numba.njit(cache=True, inline="always")
+def _row_start(means2d, ca, cb, cc, g, x0, py):  # type: ignore[no-untyped-def]
+    """At pixel ``(x0, py)``: the exponent, its step to the next pixel of the row, its ``exp``
+    and the step's ``exp``. Three ``exp`` a row instead of one a pixel; the products drift from
+    ``exp`` of the exponent by a few float64 roundings over a tile's 16 pixels. The forward and
+    the backward pass take the same steps, so they see the same alpha bit for bit."""
+    dx, dy = np.float64(means2d[g, 0]) - (x0 + 0.5), np.float64(means2d[g, 1]) - (py + 0.5)
+    power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+    step = ca * dx - 0.5 * ca + cb * dy
+    return power, step, np.exp(power), np.exp(step)
+
+
 @numba.njit(parallel=True, cache=True, fastmath=True)
 def _forward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opacities, background):  # type: ignore[no-untyped-def]
     image = np.zeros((height, width, 3), np.float32)
@@ -138,16 +164,20 @@ def _forward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opaci
             g = ids[k]
             op = opacities[g]
             x0, x1, y0, y1, floor = _footprint(means2d, conics, op, g, X0, X1, Y0, Y1)
+            if x0 > x1 or y0 > y1:
+                continue  # its alpha reaches 1/255 nowhere in this tile
+            ca, cb, cc, q = _row_steps(conics, g)
             for py in range(y0, y1 + 1):
+                power, step, G, ratio = _row_start(means2d, ca, cb, cc, g, x0, py)
                 for px in range(x0, x1 + 1):
+                    here, G_here = power, G
+                    power, step, G, ratio = power + step, step - ca, G * ratio, ratio * q
                     i = (py - Y0) * TILE + (px - X0)
                     if done[i]:
                         continue
-                    dx, dy = means2d[g, 0] - (px + 0.5), means2d[g, 1] - (py + 0.5)
-                    power = -0.5 * (conics[g, 0] * dx * dx + conics[g, 2] * dy * dy) - conics[g, 1] * dx * dy
-                    if power > 0.0 or power < floor:
+                    if here > 0.0 or here < floor:
                         continue
-                    alpha = min(ALPHA_MAX, op * np.exp(power))
+                    alpha = min(ALPHA_MAX, op * G_here)
                     if alpha < ALPHA_MIN:
                         continue
                     test_t = T[i] * (1.0 - alpha)
@@ -202,17 +232,21 @@ def _backward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opac
             g = ids[k]
             op = opacities[g]
             x0, x1, y0, y1, floor = _footprint(means2d, conics, op, g, X0, X1, Y0, Y1)
+            if x0 > x1 or y0 > y1:
+                continue  # its alpha reaches 1/255 nowhere in this tile
+            ca, cb, cc, q = _row_steps(conics, g)
             gm0 = gm1 = gc0 = gc1 = gc2 = gr = gg = gb = go = 0.0
             for py in range(y0, y1 + 1):
+                power, step, E, ratio = _row_start(means2d, ca, cb, cc, g, x0, py)
                 for px in range(x0, x1 + 1):
+                    here, G = power, E
+                    power, step, E, ratio = power + step, step - ca, E * ratio, ratio * q
                     i = (py - Y0) * TILE + (px - X0)
                     if k >= stop[i]:
                         continue
-                    dx, dy = means2d[g, 0] - (px + 0.5), means2d[g, 1] - (py + 0.5)
-                    power = -0.5 * (conics[g, 0] * dx * dx + conics[g, 2] * dy * dy) - conics[g, 1] * dx * dy
-                    if power > 0.0 or power < floor:
+                    if here > 0.0 or here < floor:
                         continue
-                    G = np.exp(power)
+                    dx, dy = means2d[g, 0] - (px + 0.5), means2d[g, 1] - (py + 0.5)
                     raw = op * G
                     alpha = min(ALPHA_MAX, raw)
                     if alpha < ALPHA_MIN:
