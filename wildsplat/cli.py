@@ -118,9 +118,12 @@ def _run_config(
     verify: VerifyConfig = VerifyConfig(),
     mapper: MapperConfig = MapperConfig(),
     dense: DenseConfig = DenseConfig(),
-    base: CamerasConfig = CamerasConfig(),
+    cameras: CamerasConfig = CamerasConfig(),
     ingest: IngestConfig = IngestConfig(),
 ) -> RunConfig:
+    """The chain's config for a command's flags: each flag spread over every config that has it
+    (one ``--camera-mode`` for COLMAP and our SfM, one ``--workers`` for every stage), over the
+    configs given whole (``cameras``: the camera stage's own settings)."""
     workers = _workers(workers)
     check_executor(executor)
     pm = pointmap or PointmapConfig()
@@ -132,12 +135,12 @@ def _run_config(
     if camera_model == "SIMPLE_PINHOLE":
         own_model = "SIMPLE_PINHOLE"
     mapper = replace(mapper, camera_mode=camera_mode, camera_model=own_model)
-    cameras = replace(
-        base,
+    camera_stage = replace(
+        cameras,
         method=method,
         poses=poses,
         triangulate=replace(triangulate or TriangulateConfig(), num_threads=workers),
-        colmap=replace(base.colmap, camera_model=camera_model, camera_mode=camera_mode, num_threads=workers),
+        colmap=replace(cameras.colmap, camera_model=camera_model, camera_mode=camera_mode, num_threads=workers),
         own=OwnSfmConfig(
             features=FeatureConfig(kind=features),
             matching=matching,
@@ -148,12 +151,12 @@ def _run_config(
             larger_features="retry" if feature_size is None else "first",
         ),
         pointmap=replace(pm, stereo=replace(pm.stereo, threads=cores(workers)), align=replace(pm.align, threads=workers)),
-        check=replace(base.check, threads=workers),
+        check=replace(cameras.check, threads=workers),
     )
     return RunConfig(
         until=until,
         ingest=replace(ingest, max_size=max_size, feature_size=feature_size, fps=fps),
-        cameras=cameras,
+        cameras=camera_stage,
         export=ExportConfig(colmap_text=colmap_text),
         dense=replace(dense, threads=cores(workers), stereo=replace(dense.stereo, threads=cores(workers))),
     )
@@ -328,7 +331,7 @@ def run(
         verify=verify,
         mapper=mapper,
         dense=dense,
-        base=cameras,
+        cameras=cameras,
         ingest=ingest,
     )
     if method == "hybrid":
@@ -412,7 +415,7 @@ def sfm(
         matching=matching,
         verify=verify,
         mapper=mapper,
-        base=cameras,
+        cameras=cameras,
         ingest=ingest,
     )
     summary = run_pipeline(input, out, cfg, masks=masks, progress=not quiet, force=force, command="sfm")
