@@ -48,13 +48,13 @@ from wildsplat.splat.config import PRESETS, TrainConfig
 from wildsplat.splat.mesh import MeshConfig, extract_mesh
 from wildsplat.splat.model import Gaussians
 from wildsplat.splat.render import project_torch
+from wildsplat.splat.ssim import ssim_torch
 from wildsplat.splat.torch_raster import rasterize_torch
 from wildsplat.splat.train import (
     Trainer,
     View,
     load_views,
     scene_extent,
-    ssim_torch,
     train,
     view_camera,
 )

@@ -26,9 +26,10 @@ from wildsplat.splat.config import TrainConfig
 from wildsplat.splat.core import RenderCamera
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import Gaussians
+from wildsplat.splat.ssim import ssim_loss, ssim_torch
 from wildsplat.splat.strategy import schedule
 from wildsplat.splat.surfel import render_surfels
-from wildsplat.splat.train import Trainer, View, load_views, resolve_device, ssim_torch, train
+from wildsplat.splat.train import Trainer, View, load_views, resolve_device, train
 from wildsplat.synthetic import SceneConfig, write_training_run
 
 SMALL = SceneConfig(num_views=9, width=128, height=96, focal=105.0)
@@ -185,6 +186,20 @@ def test_the_ssim_loss_is_the_gaussian_window_ssim_with_zero_padding() -> None:
         values.append(((2 * mu_a * mu_b + 1e-4) * (2 * cov + 9e-4)) / ((mu_a**2 + mu_b**2 + 1e-4) * (var_a + var_b + 9e-4)))
     expected = float(np.mean(values))
     assert abs(float(ssim_torch(torch.tensor(img), torch.tensor(ref))) - expected) < 1e-9 and 0.5 < expected < 0.99
+
+
+def test_the_cpu_ssim_kernels_and_their_backward_match_the_pytorch_ops() -> None:
+    """The training loss's numba SSIM against ``ssim_torch`` (autograd): the value, and the
+    gradient with respect to the render, on an image whose border the window overhangs."""
+    rng = np.random.default_rng(5)
+    ref = torch.from_numpy(rng.uniform(0, 1, (37, 61, 3)).astype(np.float32))
+    start = (ref + torch.from_numpy(rng.normal(0, 0.1, (37, 61, 3)).astype(np.float32))).clamp(0, 1)
+    ours, theirs = start.clone().requires_grad_(True), start.clone().requires_grad_(True)
+    (2.0 * (1 - ssim_loss(ours, ref))).backward()
+    (2.0 * (1 - ssim_torch(theirs, ref))).backward()
+    assert abs(float(ssim_loss(start, ref)) - float(ssim_torch(start, ref))) < 1e-6
+    assert ours.grad is not None and theirs.grad is not None
+    np.testing.assert_allclose(ours.grad.numpy(), theirs.grad.numpy(), rtol=1e-4, atol=1e-5 * float(theirs.grad.abs().max()))
 
 
 def densify_trainer(max_gaussians: int = 1_000) -> Trainer:

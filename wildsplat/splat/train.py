@@ -21,7 +21,6 @@ import cv2
 import numba
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from wildsplat.clean import budget_cloud
@@ -41,6 +40,7 @@ from wildsplat.splat.gsplat_backend import gsplat
 from wildsplat.splat.mesh import MeshConfig, extract_mesh, open3d
 from wildsplat.splat.model import Gaussians
 from wildsplat.splat.render import render
+from wildsplat.splat.ssim import ssim_loss
 from wildsplat.splat.strategy import DensifyStats, densify, reset_opacity, scaled, schedule
 from wildsplat.splat.surfel import normal_consistency, render_surfels
 
@@ -107,22 +107,6 @@ def load_views(run_dir: Path, resolution: int, background: tuple[float, float, f
             rgb = torch.where(inside, rgb, torch.tensor(background, dtype=rgb.dtype))
         views.append(View(im.name, view_camera(rec, iid, w, h), rgb))
     return views
-
-
-def ssim_torch(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """Differentiable SSIM (11x11 Gaussian window, sigma 1.5, zero padding as 3DGS's loss)."""
-    x = img.permute(2, 0, 1)[None]
-    y = ref.permute(2, 0, 1)[None]
-    g = torch.exp(-((torch.arange(11, dtype=x.dtype, device=x.device) - 5) ** 2) / (2 * 1.5**2))
-    g = g / g.sum()
-    # Five maps blurred at once, the separable window as two 1-D passes.
-    stack = torch.cat([x, y, x * x, y * y, x * y], 1)
-    rows = g.reshape(1, 1, 1, 11).expand(15, 1, 1, 11).contiguous()
-    blurred = F.conv2d(F.conv2d(stack, rows, padding=(0, 5), groups=15), rows.transpose(2, 3), padding=(5, 0), groups=15)
-    mu_x, mu_y, exx, eyy, exy = blurred.split(3, 1)
-    sxx, syy, sxy = exx - mu_x**2, eyy - mu_y**2, exy - mu_x * mu_y
-    c1, c2 = 0.01**2, 0.03**2
-    return (((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))).mean()
 
 
 @dataclass
@@ -206,7 +190,7 @@ class Trainer:
         view = self.train[int(self.rng.integers(len(self.train)))]
         image, info, surf = self.render(view.camera)
         l1 = (image - view.image).abs().mean()
-        loss = (1 - cfg.lambda_dssim) * l1 + cfg.lambda_dssim * (1 - ssim_torch(image, view.image))
+        loss = (1 - cfg.lambda_dssim) * l1 + cfg.lambda_dssim * (1 - ssim_loss(image, view.image))
         if surf is not None:
             if self.iteration > scaled(cfg, cfg.normal_from):
                 loss = loss + cfg.lambda_normal * normal_consistency(view.camera, surf)
