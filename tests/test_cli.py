@@ -407,8 +407,16 @@ def test_the_command_line_loads_neither_pytorch_nor_viser_nor_numba():
 
 
 def test_every_commands_help_reads_whole_sentences_and_no_flag_is_doubly_negated(capsys, monkeypatch):
-    """On a wide terminal (no wrapping) a flag's help is one line: the docstrings' line breaks
-    do not reach it; booleans that default to true read --refine/--no-refine."""
+    """A flag's help reaches tyro as one line (the docstrings' line breaks do not), and on a wide
+    terminal tyro shows it so (within a column: with many groups it lays them out side by side and
+    wraps there); booleans that default to true read --refine/--no-refine."""
+    import docstring_parser
+
+    from wildsplat.cli import COMMANDS, _deferred
+
+    for name, command in COMMANDS.items():
+        for param in docstring_parser.parse(_deferred(command, {}).__doc__ or "").params:
+            assert "\n" not in (param.description or ""), (name, param.arg_name)
     monkeypatch.setenv("COLUMNS", "1000")
     commands = ["run", "demo", "sfm", "pointmap", "hybrid", "triangulate", "dense", "clean", "train", "eval", "export"]
     outputs = {}
@@ -418,5 +426,5 @@ def test_every_commands_help_reads_whole_sentences_and_no_flag_is_doubly_negated
         assert "--no-no-" not in outputs[command]
     assert "then a second stereo pass and alignment along them (--no-refine keeps" in outputs["pointmap"]
     assert "--refine, --no-refine" in outputs["pointmap"] and "--clean, --no-clean" in outputs["pointmap"]
-    preset = "with at most 200k Gaussians (fox's 50 photos: 3DGS in 6.3 min on a 2-core machine); quality: the papers'"
+    preset = "with at most 200k Gaussians (fox's 50 photos: 3DGS in 6.3 min on a 2-core machine); quality: the"
     assert preset in outputs["train"] and preset in outputs["run"]
