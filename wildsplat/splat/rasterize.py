@@ -167,6 +167,7 @@ def _forward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opaci
             if x0 > x1 or y0 > y1:
                 continue  # its alpha reaches 1/255 nowhere in this tile
             ca, cb, cc, q = _row_steps(conics, g)
+            c0, c1, c2 = colors[g, 0], colors[g, 1], colors[g, 2]  # loaded once, not once a pixel
             for py in range(y0, y1 + 1):
                 power, step, G, ratio = _row_start(means2d, ca, cb, cc, g, x0, py)
                 for px in range(x0, x1 + 1):
@@ -186,9 +187,9 @@ def _forward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opaci
                         n_done += 1
                         continue
                     w = alpha * T[i]
-                    acc[i, 0] += colors[g, 0] * w
-                    acc[i, 1] += colors[g, 1] * w
-                    acc[i, 2] += colors[g, 2] * w
+                    acc[i, 0] += c0 * w
+                    acc[i, 1] += c1 * w
+                    acc[i, 2] += c2 * w
                     T[i] = test_t
                     stop[i] = k + 1
             if n_done == npix:
@@ -235,6 +236,8 @@ def _backward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opac
             if x0 > x1 or y0 > y1:
                 continue  # its alpha reaches 1/255 nowhere in this tile
             ca, cb, cc, q = _row_steps(conics, g)
+            mx, my = means2d[g, 0], means2d[g, 1]
+            col = (colors[g, 0], colors[g, 1], colors[g, 2])
             gm0 = gm1 = gc0 = gc1 = gc2 = gr = gg = gb = go = 0.0
             for py in range(y0, y1 + 1):
                 power, step, E, ratio = _row_start(means2d, ca, cb, cc, g, x0, py)
@@ -246,7 +249,7 @@ def _backward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opac
                         continue
                     if here > 0.0 or here < floor:
                         continue
-                    dx, dy = means2d[g, 0] - (px + 0.5), means2d[g, 1] - (py + 0.5)
+                    dx, dy = mx - (px + 0.5), my - (py + 0.5)
                     raw = op * G
                     alpha = min(ALPHA_MAX, raw)
                     if alpha < ALPHA_MIN:
@@ -261,15 +264,15 @@ def _backward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opac
                     d_alpha = 0.0
                     for ch in range(3):
                         acc[i, ch] = la * last_color[i, ch] + (1.0 - la) * acc[i, ch]
-                        last_color[i, ch] = colors[g, ch]
-                        d_alpha += (colors[g, ch] - acc[i, ch]) * dpix[i, ch]
+                        last_color[i, ch] = col[ch]
+                        d_alpha += (col[ch] - acc[i, ch]) * dpix[i, ch]
                     last_alpha[i] = alpha
                     d_alpha = d_alpha * T[i] - t_final[i] / (1.0 - alpha) * bg_dot[i]
                     if raw >= ALPHA_MAX:
                         continue  # clamped: alpha does not depend on the splat
                     d_power = G * op * d_alpha
-                    gm0 += d_power * -(conics[g, 0] * dx + conics[g, 1] * dy)
-                    gm1 += d_power * -(conics[g, 2] * dy + conics[g, 1] * dx)
+                    gm0 += d_power * -(ca * dx + cb * dy)
+                    gm1 += d_power * -(cc * dy + cb * dx)
                     gc0 += d_power * (-0.5 * dx * dx)
                     gc1 += d_power * (-dx * dy)
                     gc2 += d_power * (-0.5 * dy * dy)
