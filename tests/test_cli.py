@@ -426,5 +426,5 @@ def test_every_commands_help_reads_whole_sentences_and_no_flag_is_doubly_negated
         assert "--no-no-" not in outputs[command]
     assert "then a second stereo pass and alignment along them (--no-refine keeps" in outputs["pointmap"]
     assert "--refine, --no-refine" in outputs["pointmap"] and "--clean, --no-clean" in outputs["pointmap"]
-    preset = "with at most 200k Gaussians (fox's 50 photos: 3DGS in 6.3 min on a 2-core machine); quality: the"
+    preset = "with at most 200k Gaussians (fox's 50 photos: 3DGS in 5.2 min on a 2-core machine); quality: the"
     assert preset in outputs["train"] and preset in outputs["run"]

@@ -279,7 +279,7 @@ def run(
         until: The last stage to run.
         model: 3dgs: Gaussians (Kerbl et al. 2023); 2dgs: surfels (Huang et al. 2024).
         preset: cpu: 3,000 iterations at long side 256 with at most 200k Gaussians (fox's 50 photos: 3DGS
-            in 6.3 min on a 2-core machine); quality: the papers' 30,000 at the run's resolution.
+            in 5.2 min on a 2-core machine); quality: the papers' 30,000 at the run's resolution.
             --iterations given with it overrides it.
         iterations: Training steps, one view each; the schedule is scaled to them (default: the preset's).
         masks: Object masks: a folder of <image name>.png, auto (drawn from the cameras and the cloud, for the cleaning), or none.
@@ -729,7 +729,7 @@ def train(
     Args:
         run_dir: Run folder written by 'wildsplat run' or 'wildsplat sfm' (then optionally 'clean').
         preset: The settings the other flags start from ('--preset cpu --help' shows them as the defaults). cpu: 3,000
-            iterations at long side 256 with at most 200k Gaussians (fox's 50 photos: 3DGS in 6.3 min on a 2-core
+            iterations at long side 256 with at most 200k Gaussians (fox's 50 photos: 3DGS in 5.2 min on a 2-core
             machine); quality: the papers' 30,000 at the run's resolution; none: as quality.
         mesh: 2dgs: fuse the rendered depths of the training views into a mesh (TSDF, needs wildsplat[mesh]).
         mesh_voxels: TSDF voxels across the fused depth range (twice the scene extent).
