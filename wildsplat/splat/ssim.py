@@ -3,10 +3,9 @@
 ``ssim_torch`` is the PyTorch ops (CUDA, and the reference); ``ssim_loss`` on CPU tensors runs
 numba kernels with a hand-written backward instead, since PyTorch's grouped convolutions took
 53-59 ms of a 0.44-0.49 s step on one core, the kernels 15-18 ms (docs/BENCHMARKS.md). The
-window is separable and symmetric, so
-each blur is two 1-D passes, and the adjoint of the zero-padded blur is the blur itself: the
-gradient with respect to the image is three more blurs,
-``blur(dS/dmu_x) + 2 x blur(dS/dE[xx]) + y blur(dS/dE[xy])``.
+window is separable and symmetric, so each blur is two 1-D passes, and the adjoint of the
+zero-padded blur is the blur itself: the gradient with respect to the image is three more
+blurs, ``blur(dS/dmu_x) + 2 x blur(dS/dE[xx]) + y blur(dS/dE[xy])``.
 """
 
 from __future__ import annotations
