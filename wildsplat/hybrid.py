@@ -59,8 +59,9 @@ class HybridConfig:
     cloud too."""
     min_agreement: float = 0.15
     """A stereo whose views agree on less than this mean share of an image's depths (``agreement``)
-    falls back to the pointmap cloud too, when that cloud does not cover it either (``min_overlap``): its views
-    must agree within 1 px, which poses that disagree with each other leave nothing to agree on.
+    falls back to the pointmap cloud too, when that cloud does not cover it either
+    (``min_overlap``): its views must agree within 1 px, which poses that disagree with each
+    other leave nothing to agree on.
     Where the pointmap cloud still covers the stereo, the two are merged. dtu24, 10 views: 0.39 at
     the true poses, 0.41 at the pointmap poses, 0.10 and 0.03 with 0.1 and 0.5 degrees of noise on
     the true poses (docs/BENCHMARKS.md)."""

@@ -22,10 +22,11 @@ C1, C2 = 0.01**2, 0.03**2
 """SSIM's constants for images in [0, 1] (Wang et al. 2004: K1 = 0.01, K2 = 0.03)."""
 
 
-def window() -> NDArray[np.float32]:
-    """The 1-D Gaussian of the separable 11x11 window, summing to 1."""
+def window() -> NDArray[np.float64]:
+    """The 1-D Gaussian of the separable 11x11 window, summing to 1 (float64: each caller rounds
+    it to its images' precision, so float64 images keep a float64 window)."""
     g = np.exp(-((np.arange(2 * RADIUS + 1) - RADIUS) ** 2) / (2 * SIGMA**2))
-    return (g / g.sum()).astype(np.float32)
+    return g / g.sum()
 
 
 def ssim_torch(img: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
@@ -127,7 +128,7 @@ class _Ssim(torch.autograd.Function):
     @staticmethod
     def forward(ctx, img, ref):  # type: ignore[no-untyped-def, override]
         x, y = _channels(img), _channels(ref)
-        w = window()
+        w = window().astype(np.float32)
         value, grads = _ssim_maps(x, y, _blur(x, y, FIVE, w))
         ctx.saved = (x, y, grads, w)
         return torch.tensor(value, dtype=img.dtype)
