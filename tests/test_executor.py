@@ -174,13 +174,13 @@ def test_more_workers_than_cores_are_clamped_with_a_warning(caplog: pytest.LogCa
 def test_workers_set_the_threads_of_every_stage_of_the_camera_methods() -> None:
     """``--workers 1`` reaches our SfM, COLMAP, the pose check, the stereo pointmaps and their
     alignment (the alignment's PyTorch threads once took every core whatever --workers said)."""
-    from wildsplat.cli import _run_config
+    from wildsplat.cli import CameraFlags, _run_config
     from wildsplat.pointmap import AlignConfig
     from wildsplat.pointmap.pipeline import PointmapConfig
 
-    cfg = _run_config("pointmap", 512, 2.0, "SIMPLE_RADIAL", "single", 1, "auto").cameras
+    cfg = _run_config("pointmap", CameraFlags(workers=1)).cameras
     assert cfg.own.num_threads == cfg.colmap.num_threads == cfg.check.threads == 1
     assert cfg.pointmap.stereo.threads == cfg.pointmap.align.threads == 1
     given = PointmapConfig(focal=300.0, align=AlignConfig(iterations=7))  # the pointmap and hybrid commands' own
-    pm = _run_config("pointmap", 512, 2.0, "SIMPLE_RADIAL", "single", 1, "auto", pointmap=given).cameras.pointmap
+    pm = _run_config("pointmap", CameraFlags(workers=1), pointmap=given).cameras.pointmap
     assert pm.stereo.threads == pm.align.threads == 1 and pm.align.iterations == 7 and pm.focal == 300.0

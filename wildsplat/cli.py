@@ -19,7 +19,7 @@ import re
 import sys
 from collections.abc import Callable
 from contextlib import redirect_stderr
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
@@ -99,42 +99,74 @@ CameraMode = Literal["single", "per-image"]
 Features = Literal["auto", "sift", "asift", "orb"]
 
 
+@dataclass(frozen=True)
+class CameraFlags:
+    """The flags of the images' intake and the camera stage that ``run`` and ``sfm`` share; the
+    single-stage commands set the first few and leave the rest at their defaults."""
+
+    max_size: int = 512
+    """Long side of the working images (0 keeps the original size)."""
+    fps: float = 2.0
+    """Frames per second sampled from a video."""
+    camera_model: str = "SIMPLE_RADIAL"
+    """Camera model to estimate (own: SIMPLE_RADIAL or SIMPLE_PINHOLE)."""
+    camera_mode: CameraMode = "single"
+    """One camera for all images (one per image size; ours: per size, either way up, and lens), or one per image."""
+    workers: Workers = -1
+    """Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
+    every stage the command runs."""
+    executor: ExecutorKind = "local"
+    """Where our SfM's features, matching and verification run: local (threads of this process) or ray
+    (Ray tasks, the [distributed] extra: a cluster on this machine with --workers CPUs, or --ray-address)."""
+    ray_address: str | None = None
+    """The Ray cluster to join, HOST:PORT as 'ray start --head' prints it (its workers must see the run
+    folder under the same path), or auto."""
+    features: Features = "auto"
+    """Local features of our SfM (auto: ASIFT up to 12 images, else SIFT)."""
+    feature_size: int | None = None
+    """Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
+    above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
+    keypoints are scaled to the working images). 0: the working images. Default: with --masks DIR, copies at
+    twice max_size, which our incremental SfM detects in again when the working images register under 80%."""
+    matching: MatchConfig = field(default_factory=MatchConfig)
+    """Our SfM's matching (own, global, and auto's first try): which pairs, Lowe's ratio, the matcher."""
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    """Our SfM's geometric verification of the matches."""
+    mapper: MapperConfig = field(default_factory=MapperConfig)
+    """Our SfM's mapper (own, global, and auto's first try): the start, registration, triangulation and
+    adjustment thresholds, the global engine's and the bundle adjustment's settings."""
+    cameras: CamerasConfig = field(default_factory=CamerasConfig)
+    """The camera stage: the pose check, auto's threshold, the masks' use, COLMAP's features."""
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+    """The photos' and the video's intake beyond the working size and the frame rate."""
+
+
 def _run_config(
     method: MethodChoice,
-    max_size: int,
-    fps: float,
-    camera_model: str,
-    camera_mode: CameraMode,
-    workers: int,
-    features: Features,
+    flags: CameraFlags,
     colmap_text: bool = False,
     until: Stage = "export",
     pointmap: PointmapConfig | None = None,
     poses: Path | None = None,
     triangulate: TriangulateConfig | None = None,
-    feature_size: int | None = None,
-    executor: ExecutorConfig = ExecutorConfig(),
-    matching: MatchConfig = MatchConfig(),
-    verify: VerifyConfig = VerifyConfig(),
-    mapper: MapperConfig = MapperConfig(),
     dense: DenseConfig = DenseConfig(),
-    cameras: CamerasConfig = CamerasConfig(),
-    ingest: IngestConfig = IngestConfig(),
 ) -> RunConfig:
     """The chain's config for a command's flags: each flag spread over every config that has it
     (one ``--camera-mode`` for COLMAP and our SfM, one ``--workers`` for every stage), over the
-    configs given whole (``cameras``: the camera stage's own settings)."""
-    workers = _workers(workers)
+    configs given whole (``flags.cameras``: the camera stage's own settings)."""
+    workers = _workers(flags.workers)
+    executor = ExecutorConfig(flags.executor, flags.ray_address)
     check_executor(executor)
     pm = pointmap or PointmapConfig()
     if poses is not None and not poses.exists():
         raise WildsplatError(f"poses {poses} do not exist")
+    camera_model, camera_mode, cameras = flags.camera_model, flags.camera_mode, flags.cameras
     if method in ("own", "global", "auto") and camera_model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
         raise WildsplatError(f"--method {method} (our SfM) estimates SIMPLE_RADIAL or SIMPLE_PINHOLE cameras, not {camera_model}")
     own_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE"] = "SIMPLE_RADIAL"
     if camera_model == "SIMPLE_PINHOLE":
         own_model = "SIMPLE_PINHOLE"
-    mapper = replace(mapper, camera_mode=camera_mode, camera_model=own_model)
+    mapper = replace(flags.mapper, camera_mode=camera_mode, camera_model=own_model)
     camera_stage = replace(
         cameras,
         method=method,
@@ -142,20 +174,21 @@ def _run_config(
         triangulate=replace(triangulate or TriangulateConfig(), num_threads=workers),
         colmap=replace(cameras.colmap, camera_model=camera_model, camera_mode=camera_mode, num_threads=workers),
         own=OwnSfmConfig(
-            features=FeatureConfig(kind=features),
-            matching=matching,
-            verify=verify,
+            features=FeatureConfig(kind=flags.features),
+            matching=flags.matching,
+            verify=flags.verify,
             mapper=mapper,
             num_threads=workers,
             executor=executor,
-            larger_features="retry" if feature_size is None else "first",
+            larger_features="retry" if flags.feature_size is None else "first",
         ),
         pointmap=replace(pm, stereo=replace(pm.stereo, threads=cores(workers)), align=replace(pm.align, threads=workers)),
         check=replace(cameras.check, threads=workers),
     )
+    ingest = replace(flags.ingest, max_size=flags.max_size, feature_size=flags.feature_size, fps=flags.fps)
     return RunConfig(
         until=until,
-        ingest=replace(ingest, max_size=max_size, feature_size=feature_size, fps=fps),
+        ingest=ingest,
         cameras=camera_stage,
         export=ExportConfig(colmap_text=colmap_text),
         dense=replace(dense, threads=cores(workers), stereo=replace(dense.stereo, threads=cores(workers))),
@@ -199,7 +232,7 @@ def demo(out: Out = Path("demo_run"), views: int = 16, iterations: int = DEMO_IT
             with run.writing(scene_dir):
                 write_scene(scene_dir, cfg, progress=not quiet)
         reference = ReferenceSpec(scene_dir / "transforms.json")
-        run_cfg = _run_config("auto", 512, 2.0, "SIMPLE_RADIAL", "single", -1, "auto", until="train")
+        run_cfg = _run_config("auto", CameraFlags(), until="train")
         train_cfg = replace(PRESETS["cpu"], iterations=iterations, resolution=DEMO_RESOLUTION)
         summary = run_pipeline(
             scene_dir / "images",
@@ -238,20 +271,7 @@ def run(
     preset: Preset = "cpu",
     iterations: int | None = None,
     masks: str | None = None,
-    max_size: int = 512,
-    fps: float = 2.0,
-    camera_model: str = "SIMPLE_RADIAL",
-    camera_mode: CameraMode = "single",
-    workers: Workers = -1,
-    executor: ExecutorKind = "local",
-    ray_address: str | None = None,
-    features: Features = "auto",
-    feature_size: int | None = None,
-    matching: MatchConfig = MatchConfig(),
-    verify: VerifyConfig = VerifyConfig(),
-    mapper: MapperConfig = MapperConfig(),
-    cameras: CamerasConfig = CamerasConfig(),
-    ingest: IngestConfig = IngestConfig(),
+    flags: Flat[CameraFlags] = CameraFlags(),
     dense: DenseConfig = DenseConfig(),
     clean: CleanConfig = CleanConfig(),
     reference: Path | None = None,
@@ -283,27 +303,6 @@ def run(
             --iterations given with it overrides it.
         iterations: Training steps, one view each; the schedule is scaled to them (default: the preset's).
         masks: Object masks: a folder of <image name>.png, auto (drawn from the cameras and the cloud, for the cleaning), or none.
-        max_size: Long side of the working images (0 keeps the original size).
-        fps: Frames per second sampled from a video.
-        camera_model: Camera model to estimate (own: SIMPLE_RADIAL or SIMPLE_PINHOLE).
-        camera_mode: One camera for all images (one per image size; ours: per size, either way up, and lens), or one per image.
-        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
-            every stage the command runs.
-        executor: Where our SfM's features, matching and verification run: local (threads of this process) or ray
-            (Ray tasks, the [distributed] extra: a cluster on this machine with --workers CPUs, or --ray-address).
-        ray_address: The Ray cluster to join, HOST:PORT as 'ray start --head' prints it (its workers must see the run
-            folder under the same path), or auto.
-        features: Local features of our SfM (auto: ASIFT up to 12 images, else SIFT).
-        feature_size: Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
-            above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
-            keypoints are scaled to the working images). 0: the working images. Default: with --masks DIR, copies at
-            twice max_size, which our incremental SfM detects in again when the working images register under 80%.
-        matching: Our SfM's matching (own, global, and auto's first try): which pairs, Lowe's ratio, the matcher.
-        verify: Our SfM's geometric verification of the matches.
-        mapper: Our SfM's mapper (own, global, and auto's first try): the start, registration, triangulation and
-            adjustment thresholds, the global engine's and the bundle adjustment's settings.
-        cameras: The camera stage: the pose check, auto's threshold, the masks' use, COLMAP's features.
-        ingest: The photos' and the video's intake beyond the working size and the frame rate.
         dense: The dense stage (as 'wildsplat dense').
         clean: The cleaning (as 'wildsplat clean').
         reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
@@ -315,29 +314,11 @@ def run(
         quiet: No progress bars.
     """
     solver: MethodChoice = "pointmap" if method == "hybrid" else method
-    cfg = _run_config(
-        solver,
-        max_size,
-        fps,
-        camera_model,
-        camera_mode,
-        workers,
-        features,
-        colmap_text,
-        until,
-        feature_size=feature_size,
-        executor=ExecutorConfig(executor, ray_address),
-        matching=matching,
-        verify=verify,
-        mapper=mapper,
-        dense=dense,
-        cameras=cameras,
-        ingest=ingest,
-    )
+    cfg = _run_config(solver, flags, colmap_text, until, dense=dense)
     if method == "hybrid":
         cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate))
     mask_dir, clean_masks = _masks_option(masks)
-    train_cfg = replace(PRESETS[preset], model=model, threads=workers)
+    train_cfg = replace(PRESETS[preset], model=model, threads=flags.workers)
     if iterations is not None:
         train_cfg = replace(train_cfg, iterations=iterations)
     cfg = replace(cfg, clean=clean, clean_masks=clean_masks, train=train_cfg)
@@ -350,20 +331,7 @@ def sfm(
     input: Input,
     out: Out,
     method: Method = "own",
-    max_size: int = 512,
-    fps: float = 2.0,
-    camera_model: str = "SIMPLE_RADIAL",
-    camera_mode: CameraMode = "single",
-    workers: Workers = -1,
-    executor: ExecutorKind = "local",
-    ray_address: str | None = None,
-    features: Features = "auto",
-    feature_size: int | None = None,
-    matching: MatchConfig = MatchConfig(),
-    verify: VerifyConfig = VerifyConfig(),
-    mapper: MapperConfig = MapperConfig(),
-    cameras: CamerasConfig = CamerasConfig(),
-    ingest: IngestConfig = IngestConfig(),
+    flags: Flat[CameraFlags] = CameraFlags(),
     masks: Path | None = None,
     force: bool = False,
     quiet: bool = False,
@@ -376,48 +344,12 @@ def sfm(
         out: Run folder to write.
         method: Camera solver: our own incremental (own) or global (global) SfM, COLMAP (incremental / global)
             through pycolmap, or the pointmap pipeline.
-        max_size: Long side of the working images (0 keeps the original size).
-        fps: Frames per second sampled from a video.
-        camera_model: Camera model to estimate (own: SIMPLE_RADIAL or SIMPLE_PINHOLE).
-        camera_mode: One camera for all images (one per image size; ours: per size, either way up, and lens), or one per image.
-        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
-            every stage the command runs.
-        executor: Where our SfM's features, matching and verification run: local (threads of this process) or ray
-            (Ray tasks, the [distributed] extra: a cluster on this machine with --workers CPUs, or --ray-address).
-        ray_address: The Ray cluster to join, HOST:PORT as 'ray start --head' prints it (its workers must see the run
-            folder under the same path), or auto.
-        features: Local features of our SfM (auto: ASIFT up to 12 images, else SIFT).
-        feature_size: Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
-            above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
-            keypoints are scaled to the working images). 0: the working images. Default: with --masks DIR, copies at
-            twice max_size, which our incremental SfM detects in again when the working images register under 80%.
-        matching: Our SfM's matching (own, global, and auto's first try): which pairs, Lowe's ratio, the matcher.
-        verify: Our SfM's geometric verification of the matches.
-        mapper: Our SfM's mapper (own, global, and auto's first try): the start, registration, triangulation and
-            adjustment thresholds, the global engine's and the bundle adjustment's settings.
-        cameras: The camera stage: the pose check, auto's threshold, the masks' use, COLMAP's features.
-        ingest: The photos' and the video's intake beyond the working size and the frame rate.
         masks: Folder of object masks named <image name>.png or <image stem>.png (a model that fails the pose
             check is solved again with features inside them).
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
-    cfg = _run_config(
-        method,
-        max_size,
-        fps,
-        camera_model,
-        camera_mode,
-        workers,
-        features,
-        feature_size=feature_size,
-        executor=ExecutorConfig(executor, ray_address),
-        matching=matching,
-        verify=verify,
-        mapper=mapper,
-        cameras=cameras,
-        ingest=ingest,
-    )
+    cfg = _run_config(method, flags)
     summary = run_pipeline(input, out, cfg, masks=masks, progress=not quiet, force=force, command="sfm")
     _print_summary(summary, out)
 
@@ -504,17 +436,8 @@ def pointmap(
         refine=RefineConfig(enabled=refine),
     )
     ref = _reference(reference, reference_images, reference_crop, reference_scale)
-    run_cfg = _run_config(
-        "pointmap",
-        max_size,
-        fps,
-        "SIMPLE_RADIAL",
-        "single",
-        workers,
-        "auto",
-        until="clean" if clean else "export",
-        pointmap=cfg,
-    )
+    flags = CameraFlags(max_size=max_size, fps=fps, workers=workers)
+    run_cfg = _run_config("pointmap", flags, until="clean" if clean else "export", pointmap=cfg)
     summary = run_pipeline(input, out, run_cfg, ref, masks, progress=not quiet, force=force, command="pointmap")
     _print_summary(summary, out)
 
@@ -565,12 +488,7 @@ def hybrid(
     method: MethodChoice = poses if poses in ("pointmap", "own") else "given"  # type: ignore[assignment]
     run_cfg = _run_config(
         method,
-        max_size,
-        fps,
-        "SIMPLE_RADIAL",
-        "single",
-        workers,
-        "auto",
+        CameraFlags(max_size=max_size, fps=fps, workers=workers),
         until=until,
         pointmap=PointmapConfig(focal=focal),
         poses=None if method != "given" else Path(poses),
@@ -609,9 +527,8 @@ def triangulate(
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
-    run_cfg = _run_config(
-        "given", max_size, 2.0, "SIMPLE_RADIAL", "single", workers, "auto", colmap_text, poses=poses, triangulate=cfg
-    )
+    flags = CameraFlags(max_size=max_size, workers=workers)
+    run_cfg = _run_config("given", flags, colmap_text, poses=poses, triangulate=cfg)
     summary = run_pipeline(input, out, run_cfg, progress=not quiet, force=force, command="triangulate")
     _print_summary(summary, out)
 

@@ -75,7 +75,8 @@ def _pnp(
     )
     if not found or inliers is None or len(inliers) < 12:
         return None
-    rvec, tvec = cv2.solvePnPRefineLM(obj[inliers[:, 0]], img[inliers[:, 0]], K, None, rvec, tvec)
+    keep = np.asarray(inliers, np.intp)[:, 0]
+    rvec, tvec = cv2.solvePnPRefineLM(obj[keep], img[keep], K, None, rvec, tvec)
     R = np.asarray(cv2.Rodrigues(rvec)[0], np.float64)
     return R.T, -R.T @ np.asarray(tvec, np.float64).ravel()
 

@@ -378,7 +378,7 @@ class StereoSource:
         cols = np.arange(w)[None, :]
         rows = np.arange(h)[:, None].repeat(w, 1)
 
-        def consistent(d: Array, other: Array, sign: int) -> Array:
+        def consistent(d: Array, other: Array, sign: int) -> NDArray[np.bool_]:
             target = np.round(cols + sign * np.nan_to_num(d, nan=-1e6)).astype(np.int64)
             inside = np.isfinite(d) & (target >= 0) & (target < w)
             back = np.full_like(d, np.nan)
