@@ -15,7 +15,7 @@ from wildsplat.geometry import rotation_about_axis
 from wildsplat.ingest import IngestConfig, ingest
 from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics
-from wildsplat.posecheck import PairMatches, PoseCheck, both_checks, check_poses, compare_models, match_photos
+from wildsplat.posecheck import PairMatches, PoseCheck, PoseCheckConfig, both_checks, check_poses, compare_models, match_photos
 from wildsplat.reconstruction import Camera, Image, Point3D, Reconstruction
 from wildsplat.sfm.colmap import ColmapConfig
 from wildsplat.sfm.features import Features
@@ -145,22 +145,27 @@ def _solved(name: str, images: str, method: str, tmp_path):
 
 @pytest.mark.slow
 def test_fox_colmap_global_models_are_judged_right_and_ours_passes(tmp_path):
-    """COLMAP's global mapper on fox is a coin flip: of 20 runs measured, 11 posed all 50 frames at
+    """COLMAP's global mapper on fox is a coin flip: of 22 runs measured, 11 posed all 50 frames at
     0.15-0.28% ATE, the others at 7-39% of the trajectory diameter, with a reprojection error of
     0.5 px. Seven wrong ones passed once the frames most of their pairs contradict (1 to 11) were
-    left out, and the rest was at 0.13-0.16%; the others failed. A model passes exactly when what
-    it keeps is right."""
+    left out, and the rest was at 0.13-0.16%; the others failed: one (CI, stop 40) had 14 of its
+    50 frames contradicted and the rest right at 0.14% (more than a quarter had to go), one kept a
+    rest at 2.4% with 2.0% of its pairs disagreeing. A model passes exactly when what it keeps is
+    right (under 1%, against 0.13-0.28% for right models) and it keeps at least three quarters of
+    its checked frames."""
     work, names, ours = _solved("fox", "images", "own", tmp_path)
     ref = read_reference(dataset("fox") / "transforms.json")
     photos = match_photos(work, names, progress=False)
-    good = check_poses(ours, photos)
+    limits = PoseCheckConfig()
+    good = check_poses(ours, photos, limits)
     assert good.passed and not good.contradicted, good.reason  # measured: 0.35% of 566 pairs disagree
     for k in range(4):
         _, _, theirs = _solved("fox", "images", "colmap-global", tmp_path / f"global{k}")
-        verdict = check_poses(theirs, photos)
+        verdict = check_poses(theirs, photos, limits)
         kept = pose_metrics(theirs.without_images(verdict.contradicted), ref).ate_rmse_pct
-        assert verdict.passed == (kept < 5.0), (kept, verdict.reason)
-        if pose_metrics(theirs, ref).ate_rmse_pct >= 5.0:
+        few_left_out = len(verdict.contradicted) <= limits.max_contradicted * verdict.figures.get("images_checked", len(names))
+        assert verdict.passed == (kept < 1.0 and few_left_out), (kept, verdict.reason)
+        if pose_metrics(theirs, ref).ate_rmse_pct >= 1.0:
             return  # a wrong model, judged right: refused, or kept without the frames placed wrong
     pytest.skip("COLMAP's global mapper got fox right in all 4 runs: no wrong model to find the wrong frames of")
 
