@@ -204,6 +204,30 @@ def _forward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opaci
     return image, final_t, last
 
 
+@numba.njit(cache=True, inline="always", fastmath=True)
+def backward_tile_state(X0, Y0, X1, Y1, start, final_t, last, grad, background):  # type: ignore[no-untyped-def]
+    """A tile's per-pixel state for the backward pass, from the forward's outputs: the
+    transmittance (which the pass divides back through the splats) and its final value, the
+    list end, the gradient of the ``grad.shape[2]`` output channels and that of the colour
+    channels dotted with the background; and the end of the tile's longest list."""
+    T = np.ones(TILE * TILE)
+    t_final = np.ones(TILE * TILE)
+    stop = np.zeros(TILE * TILE, np.int64)
+    dpix = np.zeros((TILE * TILE, grad.shape[2]))
+    bg_dot = np.zeros(TILE * TILE)
+    end = start
+    for py in range(Y0, Y1 + 1):
+        for px in range(X0, X1 + 1):
+            i = (py - Y0) * TILE + (px - X0)
+            T[i] = t_final[i] = final_t[py, px]
+            stop[i] = last[py, px]
+            end = max(end, stop[i])
+            for c in range(grad.shape[2]):
+                dpix[i, c] = grad[py, px, c]
+            bg_dot[i] = background[0] * dpix[i, 0] + background[1] * dpix[i, 1] + background[2] * dpix[i, 2]
+    return T, t_final, stop, dpix, bg_dot, end
+
+
 @numba.njit(parallel=True, cache=True, fastmath=True)
 def _backward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opacities, background, final_t, last, grad_image):  # type: ignore[no-untyped-def]
     # Per entry: d mean (2), d conic (3), d colour (3), d opacity (1).
@@ -211,24 +235,10 @@ def _backward(ids, ranges, tiles_x, width, height, means2d, conics, colors, opac
     for t in numba.prange(ranges.shape[0]):
         start = ranges[t, 0]
         X0, Y0, X1, Y1 = tile_box(t, tiles_x, width, height)
-        T = np.ones(TILE * TILE)
-        t_final = np.ones(TILE * TILE)
-        stop = np.zeros(TILE * TILE, np.int64)
-        dpix = np.zeros((TILE * TILE, 3))
-        bg_dot = np.zeros(TILE * TILE)
+        T, t_final, stop, dpix, bg_dot, end = backward_tile_state(X0, Y0, X1, Y1, start, final_t, last, grad_image, background)
         acc = np.zeros((TILE * TILE, 3))
         last_alpha = np.zeros(TILE * TILE)
         last_color = np.zeros((TILE * TILE, 3))
-        end = start
-        for py in range(Y0, Y1 + 1):
-            for px in range(X0, X1 + 1):
-                i = (py - Y0) * TILE + (px - X0)
-                T[i] = t_final[i] = final_t[py, px]
-                stop[i] = last[py, px]
-                end = max(end, stop[i])
-                for ch in range(3):
-                    dpix[i, ch] = grad_image[py, px, ch]
-                bg_dot[i] = background[0] * dpix[i, 0] + background[1] * dpix[i, 1] + background[2] * dpix[i, 2]
         for k in range(end - 1, start - 1, -1):
             g = ids[k]
             op = opacities[g]

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wildsplat.splat.core import ALPHA_MAX, ALPHA_MIN, FILTER, NEAR, T_MIN, TILE
-from wildsplat.splat.rasterize import Binning, bin_tiles, reduce_entries, tile_box
+from wildsplat.splat.rasterize import Binning, backward_tile_state, bin_tiles, reduce_entries, tile_box
 
 FAR = 100.0
 """Far plane of the NDC depth mapping ``m = FAR / (FAR - NEAR) (1 - NEAR / z)`` (2DGS's values)."""
@@ -142,28 +142,15 @@ def _backward(  # type: ignore[no-untyped-def]
     for t in numba.prange(ranges.shape[0]):
         start = ranges[t, 0]
         X0, Y0, X1, Y1 = tile_box(t, tiles_x, width, height)
-        T = np.ones(TILE * TILE)
-        t_final = np.ones(TILE * TILE)
-        stop = np.zeros(TILE * TILE, np.int64)
-        dpix = np.zeros((TILE * TILE, CHANNELS))
-        # What the final transmittance multiplies: the background seen, minus the alpha's gradient.
-        bg_dot = np.zeros(TILE * TILE)
+        T, t_final, stop, dpix, bg_dot, end = backward_tile_state(X0, Y0, X1, Y1, start, final_t, last, grad_maps, background)
+        for py in range(Y0, Y1 + 1):  # the final transmittance multiplies the background seen, minus the alpha
+            for px in range(X0, X1 + 1):
+                bg_dot[(py - Y0) * TILE + (px - X0)] -= grad_alpha[py, px]
         acc = np.zeros((TILE * TILE, CHANNELS))
         last_alpha = np.zeros(TILE * TILE)
         last_f = np.zeros((TILE * TILE, CHANNELS))
         f = np.zeros(CHANNELS)
         gk = np.zeros(18)
-        end = start
-        for py in range(Y0, Y1 + 1):
-            for px in range(X0, X1 + 1):
-                i = (py - Y0) * TILE + (px - X0)
-                T[i] = t_final[i] = final_t[py, px]
-                stop[i] = last[py, px]
-                end = max(end, stop[i])
-                for c in range(CHANNELS):
-                    dpix[i, c] = grad_maps[py, px, c]
-                bg_dot[i] = background[0] * dpix[i, 0] + background[1] * dpix[i, 1] + background[2] * dpix[i, 2]
-                bg_dot[i] -= grad_alpha[py, px]
         for k in range(end - 1, start - 1, -1):
             g = ids[k]
             op = opacities[g]
