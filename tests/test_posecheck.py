@@ -145,14 +145,15 @@ def _solved(name: str, images: str, method: str, tmp_path):
 
 @pytest.mark.slow
 def test_fox_colmap_global_models_are_judged_right_and_ours_passes(tmp_path):
-    """COLMAP's global mapper on fox is a coin flip: of 22 runs measured, 11 posed all 50 frames at
-    0.15-0.28% ATE, the others at 7-39% of the trajectory diameter, with a reprojection error of
-    0.5 px. Seven wrong ones passed once the frames most of their pairs contradict (1 to 11) were
-    left out, and the rest was at 0.13-0.16%; the others failed: one (CI, stop 40) had 14 of its
-    50 frames contradicted and the rest right at 0.14% (more than a quarter had to go), one kept a
-    rest at 2.4% with 2.0% of its pairs disagreeing. A model passes exactly when what it keeps is
-    right (under 1%, against 0.13-0.28% for right models) and it keeps at least three quarters of
-    its checked frames."""
+    """COLMAP's global mapper on fox is a coin flip. Of 32 runs measured (20 on 2026-12-17, 12 on
+    2026-12-22), 17 posed all 50 frames at 0.15-0.83% ATE, the others at 7-39% of the trajectory
+    diameter with a reprojection error of 0.5 px. Ten wrong ones passed once the frames most of
+    their pairs contradict (1 to 11) were left out, and the rest was at 0.13-0.16%; five failed.
+    Two more, in this test: one (CI at stop 40) had 14 of its 50 frames contradicted and the rest
+    right at 0.14%, refused as more than a quarter had to go; one kept a rest at 2.4% with 2.0% of
+    its pairs disagreeing, refused. A model passes exactly when what it keeps is right (under 1.5%:
+    passing rests measured at up to 0.83%, refused ones from 2.4%) and it keeps at least three
+    quarters of its checked frames."""
     work, names, ours = _solved("fox", "images", "own", tmp_path)
     ref = read_reference(dataset("fox") / "transforms.json")
     photos = match_photos(work, names, progress=False)
@@ -164,8 +165,8 @@ def test_fox_colmap_global_models_are_judged_right_and_ours_passes(tmp_path):
         verdict = check_poses(theirs, photos, limits)
         kept = pose_metrics(theirs.without_images(verdict.contradicted), ref).ate_rmse_pct
         few_left_out = len(verdict.contradicted) <= limits.max_contradicted * verdict.figures.get("images_checked", len(names))
-        assert verdict.passed == (kept < 1.0 and few_left_out), (kept, verdict.reason)
-        if pose_metrics(theirs, ref).ate_rmse_pct >= 1.0:
+        assert verdict.passed == (kept < 1.5 and few_left_out), (kept, verdict.reason)
+        if pose_metrics(theirs, ref).ate_rmse_pct >= 1.5:
             return  # a wrong model, judged right: refused, or kept without the frames placed wrong
     pytest.skip("COLMAP's global mapper got fox right in all 4 runs: no wrong model to find the wrong frames of")
 
