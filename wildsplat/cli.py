@@ -79,8 +79,23 @@ Flat = Annotated[Config, tyro.conf.arg(name="")]
 nested configs keep their prefix (``--stereo.block-size``)."""
 
 
-def _reference(path: Path | None, images: Path | None, crop: tuple[float, float], scale: float) -> ReferenceSpec | None:
-    return None if path is None else ReferenceSpec(path, images, crop, scale)
+@dataclass(frozen=True)
+class ReferenceFlags:
+    """The reference cameras that ``run``, ``pointmap`` and ``hybrid`` evaluate their cameras against."""
+
+    reference: Path | None = None
+    """Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy)."""
+    reference_images: Path | None = None
+    """Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to."""
+    reference_crop: tuple[float, float] = (0.0, 0.0)
+    """For cameras.npz: LEFT TOP crop in original pixels."""
+    reference_scale: float = 1.0
+    """For cameras.npz: scale from original to reference_images."""
+
+    def spec(self) -> ReferenceSpec | None:
+        if self.reference is None:
+            return None
+        return ReferenceSpec(self.reference, self.reference_images, self.reference_crop, self.reference_scale)
 
 
 def _workers(workers: int) -> int:
@@ -274,10 +289,7 @@ def run(
     flags: Flat[CameraFlags] = CameraFlags(),
     dense: DenseConfig = DenseConfig(),
     clean: CleanConfig = CleanConfig(),
-    reference: Path | None = None,
-    reference_images: Path | None = None,
-    reference_crop: tuple[float, float] = (0.0, 0.0),
-    reference_scale: float = 1.0,
+    reference: Flat[ReferenceFlags] = ReferenceFlags(),
     colmap_text: bool = False,
     force: bool = False,
     quiet: bool = False,
@@ -305,10 +317,6 @@ def run(
         masks: Object masks: a folder of <image name>.png, auto (drawn from the cameras and the cloud, for the cleaning), or none.
         dense: The dense stage (as 'wildsplat dense').
         clean: The cleaning (as 'wildsplat clean').
-        reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
-        reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
-        reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
-        reference_scale: For cameras.npz: scale from original to reference_images.
         colmap_text: Also write sparse/0 as text.
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
@@ -322,7 +330,7 @@ def run(
     if iterations is not None:
         train_cfg = replace(train_cfg, iterations=iterations)
     cfg = replace(cfg, clean=clean, clean_masks=clean_masks, train=train_cfg)
-    ref = _reference(reference, reference_images, reference_crop, reference_scale)
+    ref = reference.spec()
     summary = run_pipeline(input, out, cfg, ref, mask_dir, progress=not quiet, force=force)
     _print_summary(summary, out)
 
@@ -373,10 +381,7 @@ def pointmap(
     align: AlignConfig = AlignConfig(),
     stereo: StereoConfig = StereoConfig(),
     masks: Path | None = None,
-    reference: Path | None = None,
-    reference_images: Path | None = None,
-    reference_crop: tuple[float, float] = (0.0, 0.0),
-    reference_scale: float = 1.0,
+    reference: Flat[ReferenceFlags] = ReferenceFlags(),
     workers: Workers = -1,
     force: bool = False,
     quiet: bool = False,
@@ -408,10 +413,6 @@ def pointmap(
         align: The global alignment's optimiser (its iterations are --iterations, its focal --focal).
         stereo: The stereo source's pairs: features, matching, verification and semi-global block matching.
         masks: Folder of object masks named <image name>.png or <image stem>.png (the cleaning and the training use them).
-        reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
-        reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
-        reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
-        reference_scale: For cameras.npz: scale from original to reference_images.
         workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
             every stage the command runs.
         force: Replace the outputs of a run folder that holds a run of another input.
@@ -435,7 +436,7 @@ def pointmap(
         focal=focal,
         refine=RefineConfig(enabled=refine),
     )
-    ref = _reference(reference, reference_images, reference_crop, reference_scale)
+    ref = reference.spec()
     flags = CameraFlags(max_size=max_size, fps=fps, workers=workers)
     run_cfg = _run_config("pointmap", flags, until="clean" if clean else "export", pointmap=cfg)
     summary = run_pipeline(input, out, run_cfg, ref, masks, progress=not quiet, force=force, command="pointmap")
@@ -452,10 +453,7 @@ def hybrid(
     masks: Path | None = None,
     max_size: int = 512,
     fps: float = 2.0,
-    reference: Path | None = None,
-    reference_images: Path | None = None,
-    reference_crop: tuple[float, float] = (0.0, 0.0),
-    reference_scale: float = 1.0,
+    reference: Flat[ReferenceFlags] = ReferenceFlags(),
     workers: Workers = -1,
     force: bool = False,
     quiet: bool = False,
@@ -476,10 +474,6 @@ def hybrid(
         masks: Folder of object masks named <image name>.png or <image stem>.png.
         max_size: Long side of the working images (0 keeps the original size).
         fps: Frames per second sampled from a video.
-        reference: Reference cameras for evaluation (COLMAP folder, transforms.json, cameras.npz, poses_bounds.npy).
-        reference_images: Image folder that a numbered reference (cameras.npz, poses_bounds.npy) refers to.
-        reference_crop: For cameras.npz: LEFT TOP crop in original pixels.
-        reference_scale: For cameras.npz: scale from original to reference_images.
         workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
             every stage the command runs.
         force: Replace the outputs of a run folder that holds a run of another input.
@@ -495,7 +489,7 @@ def hybrid(
         triangulate=cfg.triangulate,
     )
     run_cfg = replace(run_cfg, hybrid=replace(cfg, triangulate=run_cfg.cameras.triangulate))
-    ref = _reference(reference, reference_images, reference_crop, reference_scale)
+    ref = reference.spec()
     summary = run_pipeline(input, out, run_cfg, ref, masks, progress=not quiet, force=force, command="hybrid")
     _print_summary(summary, out)
 
