@@ -2,8 +2,8 @@
 
 Over 400 lines: one function per command, whose signature and docstring are that command's
 flags and their help (tyro reads them); the single-stage commands take their config dataclasses
-whole (``cli_configs``), while ``run``, ``sfm``, ``pointmap`` and ``hybrid`` keep the flags that
-``_run_config`` spreads over every camera method's config.
+whole (``cli_configs``), and the camera commands the flags that ``_run_config`` spreads over
+every camera method's config (``CameraFlags``, read whole by ``run`` and ``sfm``).
 """
 
 from __future__ import annotations
