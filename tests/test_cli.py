@@ -343,6 +343,10 @@ def test_a_bench_row_carries_the_runs_figures(demo_run):
     assert (row["psnr"], row["ssim"]) == (summary["train"]["test"]["psnr"], summary["train"]["test"]["ssim"])
     assert row["dense_points"] == summary["counts"]["dense_points"] and row["points_cleaned"] > 0
     assert row["stages"]["dense"] == summary["timings"]["dense.total"]
+    # The camera stage's column is its whole wall time: the tries and the pose checks between them.
+    timings, tried = summary["timings"], sum(t["seconds"] for t in summary["cameras"]["tried"])
+    assert row["stages"]["cameras"] == timings["cameras.total"] >= tried + timings["cameras.pose_check"]
+    assert timings["cameras.pose_check"] > 0 and timings["cameras.total"] > timings["cameras.mapping"]
     assert row["stages"]["train"] == pytest.approx(sum(v for k, v in summary["timings"].items() if k.startswith("train.")))
     machine = {"cpu": "test", "cores": 2, "memory_gb": 1.0}
     md = markdown(

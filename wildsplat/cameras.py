@@ -201,6 +201,14 @@ class Choice:
     """The pose check's matches of the whole photos, when it made them."""
     vouched: list[str] = field(default_factory=list)
     """The kept model's images that its conclusive check or another method's model vouches for."""
+    seconds: float = 0.0
+    """Wall time of the whole choice: every try, the pose checks and the comparisons of models."""
+
+    @property
+    def check_seconds(self) -> float:
+        """The part of ``seconds`` outside the tries: the pose check's photo matches (when no
+        solver made them), the checks and the comparisons."""
+        return max(self.seconds - sum(t.seconds for t in self.trials), 0.0)
 
     @property
     def method(self) -> Method:
@@ -256,6 +264,7 @@ def solve_checked(
     whole photos by their background, 48% ATE and 133 degrees off, and all 340 checked pairs of
     whole photos agreed; 19.5% of the 123 pairs inside the masks did not. ``stop_on_two_motions``:
     return the first model whose check finds two rigid motions, for the caller to mask the object."""
+    started = time.perf_counter()
     photos: dict[bool, PairMatches] = {}
 
     def matched(masked: bool) -> PairMatches:
@@ -328,13 +337,15 @@ def solve_checked(
         trials.append(trial)
         found.append((trial, result))
         if stop_on_two_motions and trial.check is not None and trial.check.two_motions:
-            return Choice(result, trial, trials, f"{trial.label}: {trial.check.reason}", photos.get(False))
+            why = f"{trial.label}: {trial.check.reason}"
+            return Choice(result, trial, trials, why, photos.get(False), seconds=time.perf_counter() - started)
         if cfg.run_check:
             _compare_new(found, matched(prior.masks is not None), cfg.check)
         best = _best(found)
         vouched, disputed = _standing(*best)
         if best[0].eligible and len(vouched) >= max(wanted, 1) and not disputed:
-            return Choice(best[1], best[0], trials, _why_kept(best, trials, len(names)), photos.get(False), vouched)
+            why = _why_kept(best, trials, len(names))
+            return Choice(best[1], best[0], trials, why, photos.get(False), vouched, time.perf_counter() - started)
     if not found:
         raise WildsplatError("no camera method gave a model: " + "; ".join(_trial_line(t) for t in trials))
     best_trial, best_result = _best(found)
@@ -342,7 +353,8 @@ def solve_checked(
         why = _why_kept((best_trial, best_result), trials, len(names))
     else:
         why = "no model passed the pose check: " + "; ".join(_trial_line(t) for t in trials)
-    return Choice(best_result, best_trial, trials, why, photos.get(False), _standing(best_trial, best_result)[0])
+    vouched = _standing(best_trial, best_result)[0]
+    return Choice(best_result, best_trial, trials, why, photos.get(False), vouched, time.perf_counter() - started)
 
 
 def _compare_new(found: list[tuple[Trial, SolverResult]], photos: PairMatches, cfg: PoseCheckConfig) -> None:

@@ -64,7 +64,9 @@ def stage_cameras(
         run.input_features if any(i.feature_size for i in ingested.images) else None,
     )
     turning = turntable is not None and prior.masks is None
+    started = time.perf_counter()
     choice = solve_checked(cfg.method, run.input, names, cfg, prior, progress, stop_on_two_motions=turning)
+    check_seconds = choice.check_seconds
     if turning and choice.check is not None and choice.check.two_motions and choice.photos is not None:
         assert turntable is not None
         figures = choice.check.figures
@@ -88,6 +90,7 @@ def stage_cameras(
         params, after = inputs()
         prior = replace(prior, masks=run.input_masks)
         choice = solve_checked(cfg.method, run.input, names, replace(cfg, mask_features="always"), prior, progress)
+        check_seconds += choice.check_seconds
     rec = choice.result.reconstruction
     passed = choice.trial.eligible
     folder = run.cameras if passed or cfg.method != "auto" else run.failed_cameras
@@ -98,7 +101,13 @@ def stage_cameras(
     result = choice.result
     errors = rec.reprojection_errors()
     summary = {
-        "timings": {f"cameras.{k}": v for k, v in result.timings.items()},
+        # The kept solver's parts, and the stage's whole wall time: every method tried, the pose
+        # checks (the bench's column for the stage) and a turntable's second solve.
+        "timings": {
+            **{f"cameras.{k}": v for k, v in result.timings.items() if k != "total"},
+            "cameras.pose_check": check_seconds,
+            "cameras.total": time.perf_counter() - started,
+        },
         "parameters": {"cameras": cfg},
         "unregistered": result.unregistered,
         "unregistered_why": result.unregistered_why,
