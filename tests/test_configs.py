@@ -150,7 +150,29 @@ def test_a_preset_is_the_config_the_train_flags_start_from(capsys: pytest.Captur
     assert re.search(r"--iterations INT .*\(default: 3000\)", shown) and re.search(r"--resolution INT .*\(default: 256\)", shown)
     assert re.search(r"--iterations INT .*\(default: 30000\)", help_of(["train"], capsys))
     assert cli.preset_defaults(["train", "x", "--preset=cpu"]) == {"train": {"cfg": PRESETS["cpu"]}}
-    assert cli.preset_defaults(["run", "x", "--preset", "cpu"]) == {}  # run builds its TrainConfig itself
+    run_help = help_of(["run", "--preset", "quality"], capsys)
+    assert re.search(r"--train.resolution INT[^\n]*\n[^\n]*images\. \(default: 0\)", run_help)
+
+
+def test_run_trains_with_its_preset_and_the_train_flags_given_with_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``run``'s ``--train.*`` start from ``--preset``'s settings wherever it stands; ``--model``
+    and ``--iterations`` stay ``run``'s own flags (``--train.model`` is not one); the chain gets a
+    ``TrainConfig``, as from Python."""
+    seen = []
+
+    def capture(*args: object, **kwargs: object) -> dict[str, object]:
+        seen.append(args[2].train)  # type: ignore[attr-defined]
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "run_pipeline", capture)
+    argv = ["run", str(tmp_path), "-o", str(tmp_path / "out"), "--workers", "1"]
+    assert cli.main([*argv, "--train.lr-means", "0.0005", "--model", "2dgs", "--preset", "quality", "--iterations", "7"]) == 130
+    assert cli.main([*argv, "--train.max-gaussians", "5000"]) == 130
+    assert cli.main([*argv, "--train.model", "2dgs"]) == 2
+    quality, cpu = seen
+    assert type(quality) is TrainConfig and type(cpu) is TrainConfig
+    assert quality == dataclasses.replace(PRESETS["quality"], lr_means=0.0005, model="2dgs", iterations=7, threads=1)
+    assert cpu == dataclasses.replace(PRESETS["cpu"], max_gaussians=5000, threads=1)
 
 
 @pytest.mark.parametrize(
@@ -183,10 +205,23 @@ def test_a_config_validates_itself_for_python_callers_too(make, flag: str) -> No
 def test_a_flag_that_means_the_same_in_several_commands_has_one_help() -> None:
     """The commands' own flags (their docstrings' Args): one text per flag, except those whose
     meaning is the command's (what its input or output is, what its iterations count; pointmap's
-    --clean is a switch, run's --clean.* the cleaning's settings)."""
+    --clean and bench's --train are switches, run's --clean.* and --train.* the stages' settings)."""
     import docstring_parser
 
-    own_meaning = {"input", "out", "run_dir", "masks", "method", "iterations", "until", "views", "poses", "preset", "clean"}
+    own_meaning = {
+        "input",
+        "out",
+        "run_dir",
+        "masks",
+        "method",
+        "iterations",
+        "until",
+        "views",
+        "poses",
+        "preset",
+        "clean",
+        "train",
+    }
     texts: dict[str, dict[str, str]] = {}
     for name, command in cli.COMMANDS.items():
         for param in docstring_parser.parse(command.__doc__ or "").params:

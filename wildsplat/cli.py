@@ -31,7 +31,7 @@ from wildsplat.bench_datasets import PROJECT_DATASETS, find_datasets
 from wildsplat.bench_table import markdown
 from wildsplat.cameras import CamerasConfig, Method, MethodChoice
 from wildsplat.clean import CleanConfig, removal_table
-from wildsplat.cli_configs import REGISTRY
+from wildsplat.cli_configs import REGISTRY, RunTrainConfig
 from wildsplat.dense import DenseConfig
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.executor import ExecutorConfig, ExecutorKind, check_executor
@@ -274,6 +274,9 @@ def _masks_option(masks: str | None) -> tuple[Path | None, str | None]:
     return (None if masks is None else Path(masks)), None
 
 
+RUN_TRAINING = RunTrainConfig.of(PRESETS["cpu"])
+"""``run``'s training without ``--preset``: the CPU preset, its default."""
+
 RunMethod = Literal["auto", "own", "global", "colmap", "colmap-global", "pointmap", "hybrid"]
 
 
@@ -289,6 +292,7 @@ def run(
     flags: Flat[CameraFlags] = CameraFlags(),
     dense: DenseConfig = DenseConfig(),
     clean: CleanConfig = CleanConfig(),
+    train: RunTrainConfig = RUN_TRAINING,
     reference: Flat[ReferenceFlags] = ReferenceFlags(),
     colmap_text: bool = False,
     force: bool = False,
@@ -312,11 +316,12 @@ def run(
         model: 3dgs: Gaussians (Kerbl et al. 2023); 2dgs: surfels (Huang et al. 2024).
         preset: cpu: 3,000 iterations at long side 256 with at most 200k Gaussians (fox's 50 photos: 3DGS
             in 5.2 min on a 2-core machine); quality: the papers' 30,000 at the run's resolution.
-            --iterations given with it overrides it.
+            --iterations and the --train.* flags given with it override it.
         iterations: Training steps, one view each; the schedule is scaled to them (default: the preset's).
         masks: Object masks: a folder of <image name>.png, auto (drawn from the cameras and the cloud, for the cleaning), or none.
         dense: The dense stage (as 'wildsplat dense').
         clean: The cleaning (as 'wildsplat clean').
+        train: The training (as 'wildsplat train'), from --preset's settings ('--preset quality --help' shows them).
         colmap_text: Also write sparse/0 as text.
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
@@ -326,7 +331,8 @@ def run(
     if method == "hybrid":
         cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate))
     mask_dir, clean_masks = _masks_option(masks)
-    train_cfg = replace(PRESETS[preset], model=model, threads=flags.workers)
+    del preset  # main chose train's defaults by it before tyro read the flags given with it
+    train_cfg = replace(train.train_config(), model=model, threads=flags.workers)
     if iterations is not None:
         train_cfg = replace(train_cfg, iterations=iterations)
     cfg = replace(cfg, clean=clean, clean_masks=clean_masks, train=train_cfg)
@@ -769,10 +775,10 @@ def _deferred(command: Callable[..., None], defaults: dict[str, object]) -> Call
 
 
 def preset_defaults(args: list[str]) -> dict[str, dict[str, object]]:
-    """``train --preset NAME``: the preset's ``TrainConfig`` as the default of ``cfg``. A preset
-    is a config that the flags given with it override, so it is chosen before tyro fills in the
-    values of the flags not given."""
-    if args[:1] != ["train"]:
+    """``train --preset NAME``: the preset's ``TrainConfig`` as the default of ``cfg`` (``run
+    --preset NAME``: of ``train``). A preset is a config that the flags given with it override,
+    so it is chosen before tyro fills in the values of the flags not given."""
+    if args[:1] not in (["train"], ["run"]):
         return {}
     for i, arg in enumerate(args):
         name = (
@@ -783,6 +789,8 @@ def preset_defaults(args: list[str]) -> dict[str, dict[str, object]]:
             else None
         )
         if name in PRESETS:
+            if args[0] == "run":
+                return {"run": {"train": RunTrainConfig.of(PRESETS[name])}}
             return {"train": {"cfg": PRESETS[name]}}
     return {}
 

@@ -35,8 +35,25 @@ from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.splat.config import TrainConfig
 from wildsplat.triangulate import TriangulateConfig
 
+
+@dataclasses.dataclass(frozen=True)
+class RunTrainConfig(TrainConfig):
+    """``TrainConfig`` as ``run`` reads it (``--train.*``): its model and iterations are ``run``'s
+    ``--model`` and ``--iterations``, which the command had before the group, so the group hides
+    them (the struct rule hides fields by class)."""
+
+    @classmethod
+    def of(cls, cfg: TrainConfig) -> RunTrainConfig:
+        return cls(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(TrainConfig)})
+
+    def train_config(self) -> TrainConfig:
+        """The same settings as the ``TrainConfig`` the chain takes."""
+        return TrainConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(TrainConfig)})
+
+
 SET_BY_COMMAND: dict[type, frozenset[str]] = {
     TrainConfig: frozenset({"threads"}),
+    RunTrainConfig: frozenset({"threads", "model", "iterations"}),
     TriangulateConfig: frozenset({"num_threads"}),
     DenseConfig: frozenset({"threads"}),
     StereoConfig: frozenset({"threads"}),
@@ -58,21 +75,22 @@ FLATTENED: dict[type, frozenset[str]] = {HybridConfig: frozenset({"triangulate"}
 
 @functools.cache
 def field_help(cls: type) -> dict[str, str]:
-    """The docstring under each field of the dataclass ``cls``, as one paragraph without the
-    reStructuredText quotes, the fields it names spelt as flags (``sh_up_every`` as sh-up-every: a
-    nested config's flags carry its prefix, which the rule does not know)."""
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body  # type: ignore[attr-defined]
+    """The docstring under each field of the dataclass ``cls`` (or of the dataclass it extends),
+    as one paragraph without the reStructuredText quotes, the fields it names spelt as flags
+    (``sh_up_every`` as sh-up-every: a nested config's flags carry its prefix, which the rule does
+    not know)."""
     helps = {}
-    for stmt, after in itertools.pairwise(body):
-        if (
-            isinstance(stmt, ast.AnnAssign)
-            and isinstance(stmt.target, ast.Name)
-            and isinstance(after, ast.Expr)
-            and isinstance(after.value, ast.Constant)
-            and isinstance(after.value.value, str)
-        ):
-            helps[stmt.target.id] = " ".join(after.value.value.split())
+    for base in reversed([c for c in cls.__mro__ if dataclasses.is_dataclass(c)]):
+        body = ast.parse(textwrap.dedent(inspect.getsource(base))).body[0].body  # type: ignore[attr-defined]
+        for stmt, after in itertools.pairwise(body):
+            if (
+                isinstance(stmt, ast.AnnAssign)
+                and isinstance(stmt.target, ast.Name)
+                and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)
+            ):
+                helps[stmt.target.id] = " ".join(after.value.value.split())
     names = {f.name for f in dataclasses.fields(cls)}
 
     def flag(match: re.Match[str]) -> str:
