@@ -3,6 +3,7 @@ commands that read the config with that text on one line, settable there, and va
 config itself, so that Python callers get the same checks as the command line."""
 
 import ast
+import contextlib
 import dataclasses
 import importlib
 import re
@@ -21,6 +22,7 @@ from wildsplat.hybrid import HybridConfig
 from wildsplat.ingest import IngestConfig
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.pipeline import PointmapConfig
+from wildsplat.pointmap.refine import RefineConfig
 from wildsplat.pointmap.stereo import StereoConfig
 from wildsplat.posecheck import PoseCheckConfig
 from wildsplat.sfm.bundle import BundleConfig
@@ -142,6 +144,36 @@ def test_the_flags_of_a_config_reach_the_stage(tmp_path: Path, monkeypatch: pyte
     given = seen[0].cameras.pointmap
     assert (given.align.iterations, given.align.lr, given.align.threads) == (50, 0.02, 1)
     assert (given.stereo.block_size, given.stereo.threads, given.stereo.uniqueness) == (7, 1, StereoConfig().uniqueness)
+
+
+def test_the_groups_beside_a_flag_of_the_same_config_reach_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--extraction.*`` beside ``--features``, ``--refinement.*`` beside ``--refine``, ``--tsdf.*``
+    beside ``--mesh-voxels``: the group sets the rest of the config the flag has a field of; the
+    stage gets the config itself (not the command's subclass); the stereo's own feature kind stays."""
+    seen: list[object] = []
+
+    def capture(*args: object, **kwargs: object) -> dict[str, object]:
+        seen.append(args[2] if len(args) < 6 else args[5])  # run_pipeline's config, stage_train's mesh
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "run_pipeline", capture)
+    io = [str(tmp_path), "-o", str(tmp_path / "out")]
+    assert cli.main(["sfm", *io, "--features", "sift", "--extraction.max-features", "4000"]) == 130
+    assert cli.main(["run", *io, "--dense.stereo.features.kind", "orb", "--extraction.contrast-threshold", "0.03"]) == 130
+    assert cli.main(["pointmap", *io, "--no-refine", "--refinement.min-points", "80"]) == 130
+    assert cli.main(["sfm", *io, "--extraction.kind", "orb"]) == 2  # hidden: --features sets it
+    sfm, run, pointmap = seen
+    assert sfm.cameras.own.features == FeatureConfig(kind="sift", max_features=4000)  # type: ignore[attr-defined]
+    assert type(sfm.cameras.own.features) is FeatureConfig  # type: ignore[attr-defined]
+    assert run.cameras.own.features == FeatureConfig(contrast_threshold=0.03)  # type: ignore[attr-defined]
+    assert run.dense.stereo.features.kind == "orb"  # type: ignore[attr-defined]
+    assert pointmap.cameras.pointmap.refine == RefineConfig(enabled=False, min_points=80)  # type: ignore[attr-defined]
+    for name in ("open_run", "recording_warnings"):
+        monkeypatch.setattr(cli, name, lambda *a, **k: contextlib.nullcontext())
+    monkeypatch.setattr(cli, "stage_train", capture)
+    assert cli.main(["train", str(tmp_path), "--mesh", "--mesh-voxels", "64", "--tsdf.keep-clusters", "3"]) == 130
+    assert seen[-1] == MeshConfig(voxels=64, keep_clusters=3)
+    assert cli.main(["train", str(tmp_path), "--tsdf.sdf-trunc", "0"]) == 2
 
 
 def test_a_preset_is_the_config_the_train_flags_start_from(capsys: pytest.CaptureFixture[str], monkeypatch) -> None:

@@ -31,7 +31,7 @@ from wildsplat.bench_datasets import PROJECT_DATASETS, find_datasets
 from wildsplat.bench_table import markdown
 from wildsplat.cameras import CamerasConfig, Method, MethodChoice
 from wildsplat.clean import CleanConfig, removal_table
-from wildsplat.cli_configs import REGISTRY, RunTrainConfig
+from wildsplat.cli_configs import REGISTRY, RunTrainConfig, SfmFeatureConfig, recast
 from wildsplat.dense import DenseConfig
 from wildsplat.errors import WildsplatError, check_range
 from wildsplat.executor import ExecutorConfig, ExecutorKind, check_executor
@@ -63,6 +63,7 @@ from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.sfm.own import OwnSfmConfig
 from wildsplat.sfm.verify import VerifyConfig
 from wildsplat.splat.config import PRESETS, TrainConfig
+from wildsplat.splat.mesh import MeshConfig
 from wildsplat.synthetic import SceneConfig, write_scene
 from wildsplat.triangulate import TriangulateConfig
 from wildsplat.view import ViewConfig
@@ -138,6 +139,9 @@ class CameraFlags:
     folder under the same path), or auto."""
     features: Features = "auto"
     """Local features of our SfM (auto: ASIFT up to 12 images, else SIFT)."""
+    extraction: SfmFeatureConfig = field(default_factory=SfmFeatureConfig)
+    """Our SfM's feature extraction beyond its kind (--features): where auto takes ASIFT, its tilts,
+    the budget per image, SIFT's threshold."""
     feature_size: int | None = None
     """Long side of the copies our SfM (own, global, and auto's first try) detects features in, when
     above max_size (for example 1600: photos taken far apart often match only at a higher resolution; the
@@ -189,7 +193,7 @@ def _run_config(
         triangulate=replace(triangulate or TriangulateConfig(), num_threads=workers),
         colmap=replace(cameras.colmap, camera_model=camera_model, camera_mode=camera_mode, num_threads=workers),
         own=OwnSfmConfig(
-            features=FeatureConfig(kind=flags.features),
+            features=replace(recast(flags.extraction, FeatureConfig), kind=flags.features),
             matching=flags.matching,
             verify=flags.verify,
             mapper=mapper,
@@ -274,7 +278,7 @@ def _masks_option(masks: str | None) -> tuple[Path | None, str | None]:
     return (None if masks is None else Path(masks)), None
 
 
-RUN_TRAINING = RunTrainConfig.of(PRESETS["cpu"])
+RUN_TRAINING = recast(PRESETS["cpu"], RunTrainConfig)
 """``run``'s training without ``--preset``: the CPU preset, its default."""
 
 RunMethod = Literal["auto", "own", "global", "colmap", "colmap-global", "pointmap", "hybrid"]
@@ -332,7 +336,7 @@ def run(
         cfg = replace(cfg, hybrid=HybridConfig(triangulate=cfg.cameras.triangulate))
     mask_dir, clean_masks = _masks_option(masks)
     del preset  # main chose train's defaults by it before tyro read the flags given with it
-    train_cfg = replace(train.train_config(), model=model, threads=flags.workers)
+    train_cfg = replace(recast(train, TrainConfig), model=model, threads=flags.workers)
     if iterations is not None:
         train_cfg = replace(train_cfg, iterations=iterations)
     cfg = replace(cfg, clean=clean, clean_masks=clean_masks, train=train_cfg)
@@ -383,6 +387,7 @@ def pointmap(
     max_size: int = 512,
     fps: float = 2.0,
     refine: bool = True,
+    refinement: RefineConfig = RefineConfig(),
     clean: bool = True,
     align: AlignConfig = AlignConfig(),
     stereo: StereoConfig = StereoConfig(),
@@ -415,6 +420,7 @@ def pointmap(
         fps: Frames per second sampled from a video.
         refine: Stereo: bundle adjustment of the aligned poses on the matches, then a second stereo pass and
             alignment along them (--no-refine keeps the aligned poses).
+        refinement: That bundle adjustment's rounds and what it keeps.
         clean: Statistical outlier removal (and mask filtering) of the dense cloud (--no-clean skips it).
         align: The global alignment's optimiser (its iterations are --iterations, its focal --focal).
         stereo: The stereo source's pairs: features, matching, verification and semi-global block matching.
@@ -440,7 +446,7 @@ def pointmap(
         device=device,
         precision=precision,
         focal=focal,
-        refine=RefineConfig(enabled=refine),
+        refine=replace(refinement, enabled=refine),
     )
     ref = reference.spec()
     flags = CameraFlags(max_size=max_size, fps=fps, workers=workers)
@@ -633,6 +639,7 @@ def train(
     cfg: Flat[TrainConfig] = TrainConfig(),
     mesh: bool = False,
     mesh_voxels: int = 512,
+    tsdf: MeshConfig = MeshConfig(),
     resume: bool = False,
     workers: Workers = -1,
     quiet: bool = False,
@@ -650,17 +657,16 @@ def train(
             machine); quality: the papers' 30,000 at the run's resolution; none: as quality.
         mesh: 2dgs: fuse the rendered depths of the training views into a mesh (TSDF, needs wildsplat[mesh]).
         mesh_voxels: TSDF voxels across the fused depth range (twice the scene extent).
+        tsdf: The depth fusion's range, truncation and the pieces it keeps.
         resume: Continue the run in splats/checkpoint.pt with its own settings (iterations, schedule, resolution,
             budgets); only --workers and --device apply.
         workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
             every stage the command runs.
         quiet: No progress bars.
     """
-    from wildsplat.splat.mesh import MeshConfig
-
     del preset  # main chose cfg's defaults by it before tyro read the flags given with it
     cfg = replace(cfg, threads=_workers(workers))
-    mesh_cfg = MeshConfig(voxels=mesh_voxels)
+    mesh_cfg = replace(tsdf, voxels=mesh_voxels)
     with open_run(run_dir, existing=True) as run:
         with recording_warnings(run, "train"):
             stage_train(run, cfg, None, not quiet, resume, mesh_cfg if mesh else None)
@@ -790,7 +796,7 @@ def preset_defaults(args: list[str]) -> dict[str, dict[str, object]]:
         )
         if name in PRESETS:
             if args[0] == "run":
-                return {"run": {"train": RunTrainConfig.of(PRESETS[name])}}
+                return {"run": {"train": recast(PRESETS[name], RunTrainConfig)}}
             return {"train": {"cfg": PRESETS[name]}}
     return {}
 

@@ -28,12 +28,23 @@ from wildsplat.dense import DenseConfig
 from wildsplat.hybrid import HybridConfig
 from wildsplat.ingest import IngestConfig
 from wildsplat.pointmap import AlignConfig
+from wildsplat.pointmap.refine import RefineConfig
 from wildsplat.pointmap.stereo import StereoConfig
 from wildsplat.posecheck import PoseCheckConfig
 from wildsplat.sfm.colmap import ColmapConfig
+from wildsplat.sfm.features import FeatureConfig
 from wildsplat.sfm.mapper import MapperConfig
 from wildsplat.splat.config import TrainConfig
+from wildsplat.splat.mesh import MeshConfig
 from wildsplat.triangulate import TriangulateConfig
+
+Config = typing.TypeVar("Config")
+
+
+def recast(cfg: object, cls: type[Config]) -> Config:
+    """``cfg``'s settings as a ``cls``: between a config and a command's subclass of it (below),
+    which adds no field."""
+    return cls(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cls)})  # type: ignore[arg-type]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,13 +53,11 @@ class RunTrainConfig(TrainConfig):
     ``--model`` and ``--iterations``, which the command had before the group, so the group hides
     them (the struct rule hides fields by class)."""
 
-    @classmethod
-    def of(cls, cfg: TrainConfig) -> RunTrainConfig:
-        return cls(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(TrainConfig)})
 
-    def train_config(self) -> TrainConfig:
-        """The same settings as the ``TrainConfig`` the chain takes."""
-        return TrainConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(TrainConfig)})
+@dataclasses.dataclass(frozen=True)
+class SfmFeatureConfig(FeatureConfig):
+    """``FeatureConfig`` as ``run`` and ``sfm`` read it for our SfM (``--extraction.*``): its kind
+    is ``--features``; the stereo source's ``--stereo.features.*`` keep theirs."""
 
 
 SET_BY_COMMAND: dict[type, frozenset[str]] = {
@@ -63,11 +72,15 @@ SET_BY_COMMAND: dict[type, frozenset[str]] = {
     ColmapConfig: frozenset({"mapper", "camera_model", "camera_mode", "num_threads"}),
     PoseCheckConfig: frozenset({"threads"}),
     IngestConfig: frozenset({"max_size", "feature_size", "fps"}),
+    SfmFeatureConfig: frozenset({"kind"}),
+    RefineConfig: frozenset({"enabled"}),
+    MeshConfig: frozenset({"voxels"}),
 }
 """Fields a command sets from its own flags (``--workers``; ``--camera-mode``, ``--camera-model``
 and ``--method``, which set COLMAP's too; ``--max-size``, ``--feature-size`` and ``--fps``; the
-pointmap command's ``--iterations`` and ``--focal``) or from a group of its own (``--mapper.*``)
-rather than showing them twice."""
+pointmap command's ``--iterations`` and ``--focal``; ``--features``, ``--refine`` and
+``--mesh-voxels``, which stand beside the groups of their configs; ``run``'s ``--model`` and
+``--iterations``) or from a group of its own (``--mapper.*``) rather than showing them twice."""
 FLATTENED: dict[type, frozenset[str]] = {HybridConfig: frozenset({"triangulate"})}
 """Nested configs whose fields are flags of the config's own level: the hybrid's triangulation
 (``wildsplat hybrid --triangulator colmap``, as ``wildsplat triangulate``)."""
