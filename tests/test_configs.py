@@ -20,6 +20,7 @@ from wildsplat.dense import DenseConfig
 from wildsplat.errors import WildsplatError
 from wildsplat.hybrid import HybridConfig
 from wildsplat.ingest import IngestConfig
+from wildsplat.masks import TurntableConfig
 from wildsplat.pointmap import AlignConfig
 from wildsplat.pointmap.pipeline import PointmapConfig
 from wildsplat.pointmap.refine import RefineConfig
@@ -159,14 +160,15 @@ def test_the_groups_beside_a_flag_of_the_same_config_reach_it(tmp_path: Path, mo
     monkeypatch.setattr(cli, "run_pipeline", capture)
     io = [str(tmp_path), "-o", str(tmp_path / "out")]
     assert cli.main(["sfm", *io, "--features", "sift", "--extraction.max-features", "4000"]) == 130
-    assert cli.main(["run", *io, "--dense.stereo.features.kind", "orb", "--extraction.contrast-threshold", "0.03"]) == 130
+    run_flags = ["--dense.stereo.features.kind", "orb", "--extraction.contrast-threshold", "0.03", "--turntable.reach", "0.05"]
+    assert cli.main(["run", *io, *run_flags]) == 130
     assert cli.main(["pointmap", *io, "--no-refine", "--refinement.min-points", "80"]) == 130
     assert cli.main(["sfm", *io, "--extraction.kind", "orb"]) == 2  # hidden: --features sets it
     sfm, run, pointmap = seen
     assert sfm.cameras.own.features == FeatureConfig(kind="sift", max_features=4000)  # type: ignore[attr-defined]
     assert type(sfm.cameras.own.features) is FeatureConfig  # type: ignore[attr-defined]
     assert run.cameras.own.features == FeatureConfig(contrast_threshold=0.03)  # type: ignore[attr-defined]
-    assert run.dense.stereo.features.kind == "orb"  # type: ignore[attr-defined]
+    assert run.dense.stereo.features.kind == "orb" and run.turntable == TurntableConfig(reach=0.05)  # type: ignore[attr-defined]
     assert pointmap.cameras.pointmap.refine == RefineConfig(enabled=False, min_points=80)  # type: ignore[attr-defined]
     for name in ("open_run", "recording_warnings"):
         monkeypatch.setattr(cli, name, lambda *a, **k: contextlib.nullcontext())

@@ -40,6 +40,7 @@ from wildsplat.hybrid import HybridConfig
 from wildsplat.ingest import IngestConfig
 from wildsplat.interrupt import cores
 from wildsplat.io.reference import ReferenceSpec
+from wildsplat.masks import TurntableConfig
 from wildsplat.pipeline import (
     RunConfig,
     Stage,
@@ -297,6 +298,7 @@ def run(
     dense: DenseConfig = DenseConfig(),
     clean: CleanConfig = CleanConfig(),
     train: RunTrainConfig = RUN_TRAINING,
+    turntable: TurntableConfig = TurntableConfig(),
     reference: Flat[ReferenceFlags] = ReferenceFlags(),
     colmap_text: bool = False,
     force: bool = False,
@@ -326,6 +328,8 @@ def run(
         dense: The dense stage (as 'wildsplat dense').
         clean: The cleaning (as 'wildsplat clean').
         train: The training (as 'wildsplat train'), from --preset's settings ('--preset quality --help' shows them).
+        turntable: With --masks auto: how a turntable's object is masked by its motion, when the first model's pose
+            check finds two rigid motions.
         colmap_text: Also write sparse/0 as text.
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
@@ -339,7 +343,7 @@ def run(
     train_cfg = replace(recast(train, TrainConfig), model=model, threads=flags.workers)
     if iterations is not None:
         train_cfg = replace(train_cfg, iterations=iterations)
-    cfg = replace(cfg, clean=clean, clean_masks=clean_masks, train=train_cfg)
+    cfg = replace(cfg, clean=clean, clean_masks=clean_masks, train=train_cfg, turntable=turntable)
     ref = reference.spec()
     summary = run_pipeline(input, out, cfg, ref, mask_dir, progress=not quiet, force=force)
     _print_summary(summary, out)
