@@ -164,8 +164,7 @@ def test_unrelated_images_register_nothing_and_leave_no_output(tmp_path, capsys,
 
 
 @pytest.mark.slow
-def test_clean_starts_from_the_dense_cloud_and_counts_stages(demo_run, capsys, monkeypatch):
-    from wildsplat import masks as masks_module
+def test_clean_starts_from_the_dense_cloud_and_counts_stages(demo_run, capsys):
     from wildsplat.io.ply import read_cloud
 
     raw = len(read_cloud(demo_run / "dense" / "points.ply"))
@@ -194,11 +193,12 @@ def test_clean_starts_from_the_dense_cloud_and_counts_stages(demo_run, capsys, m
     before = (demo_run / "masks_auto" / "view_000.png.png").read_bytes()
     assert main(["clean", str(demo_run), "--masks", str(demo_run / "masks_auto")]) == 0
     assert (demo_run / "masks_auto" / "view_000.png.png").read_bytes() == before
-    # Cameras that do not converge: cleaned without masks, the reason in the summary and the report.
-    monkeypatch.setattr(masks_module, "convergence", lambda rec, cfg: (np.zeros(3), "the cameras look in parallel directions"))
-    assert main(["clean", str(demo_run), "--masks", "auto", "--sor-k", "12"]) == 0
+    # Cameras that do not converge (by the auto masks' own setting): cleaned without masks, the reason in the
+    # summary and the report.
+    assert main(["clean", str(demo_run), "--masks", "auto", "--sor-k", "12", "--auto-masks.min-spread-deg", "90"]) == 0
     summary = json.loads((demo_run / "summary.json").read_text())
-    assert "not an object-centric capture (the cameras look in parallel" in summary["clean"]["auto_masks"]["skipped"]
+    assert "not an object-centric capture (they see it from directions only" in summary["clean"]["auto_masks"]["skipped"]
+    assert summary["parameters"]["clean"]["auto_masks"]["min_spread_deg"] == 90
     assert list(summary["clean"]["counts"]) == ["raw", "sor"] and not (demo_run / "masks_auto").exists()
     assert "cleaned without masks" in (demo_run / "report.md").read_text()
     # A new export writes the cameras' own cloud; cleaning still starts from the dense cloud.

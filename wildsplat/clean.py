@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from wildsplat.errors import WildsplatError, check_range
+from wildsplat.masks import AutoMaskConfig
 from wildsplat.reconstruction import DenseCloud, Reconstruction
 
 log = logging.getLogger(__name__)
@@ -50,6 +51,8 @@ class CleanConfig:
     """Radius outlier removal: neighbours within ``radius`` a point needs to stay."""
     voxel: float = 0.0
     """Voxel size for downsampling after cleaning (points averaged per voxel); 0 keeps all."""
+    auto_masks: AutoMaskConfig = field(default_factory=AutoMaskConfig)
+    """With masks auto: how the object's masks are drawn from the cameras and the cloud."""
 
     def __post_init__(self) -> None:
         check_range("dilate", self.dilate, 0)

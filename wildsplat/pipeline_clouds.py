@@ -24,7 +24,7 @@ from wildsplat.ingest import IngestResult
 from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import read_model, write_model
 from wildsplat.io.ply import read_cloud, write_cloud
-from wildsplat.masks import geometric_masks
+from wildsplat.masks import AutoMaskConfig, geometric_masks
 from wildsplat.metrics import reprojection_stats
 from wildsplat.pointmap.pipeline import PointmapConfig, run_pointmaps
 from wildsplat.reconstruction import DenseCloud, Reconstruction
@@ -242,12 +242,12 @@ def clean_mask_folder(run: RunFolder, masks: str | None) -> Path | None:
 
 
 def _auto_masks(
-    run: RunFolder, rec: Reconstruction, cloud: DenseCloud, progress: bool
+    run: RunFolder, rec: Reconstruction, cloud: DenseCloud, cfg: AutoMaskConfig, progress: bool
 ) -> tuple[dict[int, Mask] | None, dict[str, Any]]:
     """Geometric object masks of the exported images, written to ``masks_auto/``; None (and
     the reason, in a warning and in the summary) when the capture is not object-centric."""
     try:
-        result = geometric_masks(rec, run.images, cloud.xyz, progress=progress)
+        result = geometric_masks(rec, run.images, cloud.xyz, cfg, progress)
     except WildsplatError as exc:
         log.warning("clean: %s; the cloud is cleaned without masks", exc)
         with run.writing(run.masks_auto):
@@ -297,7 +297,7 @@ def stage_clean(
     missing: list[str] = []
     auto: dict[str, Any] = {}
     if masks == "auto":
-        mask_dict, auto = _auto_masks(run, rec, cloud, progress)
+        mask_dict, auto = _auto_masks(run, rec, cloud, cfg.auto_masks, progress)
     elif folder is not None and (masks is not None or folder.is_dir()):  # the run's own masks/ are optional
         mask_dict, missing = load_masks(rec, folder)
         if not mask_dict:
