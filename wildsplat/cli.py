@@ -706,7 +706,7 @@ def bench(
     methods: str = ",".join(METHODS),
     until: Literal["cameras", "dense"] = "dense",
     train: bool = False,
-    timeout: float = 1800.0,
+    timeout: float = BenchConfig.timeout,
     workers: Workers = -1,
     feature_size: int | None = None,
     config: Path | None = None,
