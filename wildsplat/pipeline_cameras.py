@@ -66,7 +66,7 @@ def stage_cameras(
     turning = turntable is not None and prior.masks is None
     started = time.perf_counter()
     choice = solve_checked(cfg.method, run.input, names, cfg, prior, progress, stop_on_two_motions=turning)
-    check_seconds = choice.check_seconds
+    check_seconds, masking = choice.check_seconds, 0.0
     if turning and choice.check is not None and choice.check.two_motions and choice.photos is not None:
         assert turntable is not None
         figures = choice.check.figures
@@ -84,9 +84,8 @@ def stage_cameras(
         with run.writing(run.input_masks), atomic_dir(run.input_masks) as tmp:
             write_masks(moving, tmp)
         run.mark_done("masks", {"auto": "turntable", "config": turntable}, after=["ingest"])
-        run.update_summary(
-            masks={"source": "auto: turntable (the object's motion)", "why": why}, timings={"masks": time.perf_counter() - t0}
-        )
+        masking = time.perf_counter() - t0
+        run.update_summary(masks={"source": "auto: turntable (the object's motion)", "why": why}, timings={"masks": masking})
         params, after = inputs()
         prior = replace(prior, masks=run.input_masks)
         choice = solve_checked(cfg.method, run.input, names, replace(cfg, mask_features="always"), prior, progress)
@@ -102,11 +101,12 @@ def stage_cameras(
     errors = rec.reprojection_errors()
     summary = {
         # The kept solver's parts, and the stage's whole wall time: every method tried, the pose
-        # checks (the bench's column for the stage) and a turntable's second solve.
+        # checks (the bench's column for the stage) and a turntable's second solve; its masking
+        # is the masks stage's time, not counted twice.
         "timings": {
             **{f"cameras.{k}": v for k, v in result.timings.items() if k != "total"},
             "cameras.pose_check": check_seconds,
-            "cameras.total": time.perf_counter() - started,
+            "cameras.total": time.perf_counter() - started - masking,
         },
         "parameters": {"cameras": cfg},
         "unregistered": result.unregistered,
