@@ -16,6 +16,11 @@ loss uses (``sum_ij w_i w_j (m_i - m_j)^2 / 2 = A M2 - M1^2`` with ``A`` the alp
 is a function of the channels and needs no pass of its own). The median depth (where the
 transmittance crosses 1/2) is returned too, without gradient. The compositing rules, the tiles,
 the depth order (of surfel centres) and the backward recursion are those of ``rasterize.py``.
+
+A surfel's matrix is read into float64 locals once per tile rather than once a pixel, a row's
+share of the intersection (``_row``) once a row, and a pixel whose ``rho`` is surely past the
+1/255 cut skips its ``exp``: a fifth off the forward pass and the backward one
+(docs/BENCHMARKS.md), the maps the same to the float32 bit.
 """
 
 from __future__ import annotations
@@ -40,22 +45,44 @@ M_SCALE = FAR / (FAR - NEAR)
 F32 = NDArray[np.float32]
 
 
-@numba.njit(cache=True, inline="always", fastmath=True)
-def _intersect(tmat, center, g, x, y):  # type: ignore[no-untyped-def]
+@numba.njit(cache=True)
+def _surfel(tmat, center, opacities, g):  # type: ignore[no-untyped-def]
+    """Surfel ``g``'s rows ``Tu``, ``Tv``, ``Tw`` and centre in float64, loaded once a surfel
+    rather than once a pixel, and the ``rho`` beyond which its alpha is surely below 1/255
+    (``2 ln(255 opacity)``, plus a margin of 1e-4 so the exact test after the ``exp`` decides
+    at the border)."""
+    tu = (np.float64(tmat[g, 0]), np.float64(tmat[g, 1]), np.float64(tmat[g, 2]))
+    tv = (np.float64(tmat[g, 3]), np.float64(tmat[g, 4]), np.float64(tmat[g, 5]))
+    tw = (np.float64(tmat[g, 6]), np.float64(tmat[g, 7]), np.float64(tmat[g, 8]))
+    cut = 2.0 * np.log(255.0 * max(opacities[g], 1e-30)) + 1e-4
+    return tu, tv, tw, np.float64(center[g, 0]), np.float64(center[g, 1]), cut
+
+
+@numba.njit(cache=True)
+def _row(tu, tv, tw, cy, y):  # type: ignore[no-untyped-def]
+    """What a row ``y`` of pixels shares: ``ky = y Tw - Tv``, and ``Tw x ky``, ``Tu x ky``, with
+    which ``p = kx x ky`` is ``x (Tw x ky) - Tu x ky`` (``kx = x Tw - Tu``): three products a
+    pixel instead of two vectors and a cross product; and the row's part of the filter's ``rho``."""
+    ky = (y * tw[0] - tv[0], y * tw[1] - tv[1], y * tw[2] - tv[2])
+    a = (tw[1] * ky[2] - tw[2] * ky[1], tw[2] * ky[0] - tw[0] * ky[2], tw[0] * ky[1] - tw[1] * ky[0])
+    b = (tu[1] * ky[2] - tu[2] * ky[1], tu[2] * ky[0] - tu[0] * ky[2], tu[0] * ky[1] - tu[1] * ky[0])
+    return ky, a, b, FILTER * (cy - y) * (cy - y)
+
+
+@numba.njit(cache=True, fastmath=True)
+def _intersect(a, b, tw, cx, rho_row, x):  # type: ignore[no-untyped-def]
     """``rho``, depth, whether the 3D term won, ``u``, ``v``, and ``p2`` (the homogeneous scale of
-    the intersection, which the backward pass divides by) of surfel ``g`` at pixel ``(x, y)``."""
-    kx0, kx1, kx2 = x * tmat[g, 6] - tmat[g, 0], x * tmat[g, 7] - tmat[g, 1], x * tmat[g, 8] - tmat[g, 2]
-    ky0, ky1, ky2 = y * tmat[g, 6] - tmat[g, 3], y * tmat[g, 7] - tmat[g, 4], y * tmat[g, 8] - tmat[g, 5]
-    p0, p1, p2 = kx1 * ky2 - kx2 * ky1, kx2 * ky0 - kx0 * ky2, kx0 * ky1 - kx1 * ky0
-    dx, dy = center[g, 0] - x, center[g, 1] - y
-    rho2 = FILTER * (dx * dx + dy * dy)
+    the intersection, which the backward pass divides by) at ``x`` on a row set up by ``_row``.
+    The forward and the backward pass call it alike, so they see the same alpha bit for bit."""
+    p0, p1, p2 = x * a[0] - b[0], x * a[1] - b[1], x * a[2] - b[2]
+    rho2 = FILTER * (cx - x) * (cx - x) + rho_row
     if p2 == 0.0:
-        return rho2, tmat[g, 8], False, 0.0, 0.0, p2
+        return rho2, tw[2], False, 0.0, 0.0, p2
     u, v = p0 / p2, p1 / p2
     rho3 = u * u + v * v
     if rho3 <= rho2:
-        return rho3, u * tmat[g, 6] + v * tmat[g, 7] + tmat[g, 8], True, u, v, p2
-    return rho2, tmat[g, 8], False, u, v, p2
+        return rho3, u * tw[0] + v * tw[1] + tw[2], True, u, v, p2
+    return rho2, tw[2], False, u, v, p2
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
@@ -77,13 +104,19 @@ def _forward(ids, ranges, tiles_x, width, height, tmat, center, rects, opacities
         for k in range(start, end):
             g = ids[k]
             op = opacities[g]
-            for py in range(max(Y0, rects[g, 2]), min(Y1, rects[g, 3]) + 1):
-                for px in range(max(X0, rects[g, 0]), min(X1, rects[g, 1]) + 1):
+            x0, x1, y0, y1 = max(X0, rects[g, 0]), min(X1, rects[g, 1]), max(Y0, rects[g, 2]), min(Y1, rects[g, 3])
+            if x0 > x1 or y0 > y1:
+                continue
+            tu, tv, tw, cx, cy, cut = _surfel(tmat, center, opacities, g)
+            f = (feats[g, 0], feats[g, 1], feats[g, 2], feats[g, 3], feats[g, 4], feats[g, 5])
+            for py in range(y0, y1 + 1):
+                _, a, b, rho_row = _row(tu, tv, tw, cy, py + 0.5)
+                for px in range(x0, x1 + 1):
                     i = (py - Y0) * TILE + (px - X0)
                     if done[i]:
                         continue
-                    rho, z, _, _, _, _ = _intersect(tmat, center, g, px + 0.5, py + 0.5)
-                    if z < NEAR:
+                    rho, z, _, _, _, _ = _intersect(a, b, tw, cx, rho_row, px + 0.5)
+                    if z < NEAR or rho > cut:
                         continue
                     alpha = min(ALPHA_MAX, op * np.exp(-0.5 * rho))
                     if alpha < ALPHA_MIN:
@@ -95,7 +128,7 @@ def _forward(ids, ranges, tiles_x, width, height, tmat, center, rects, opacities
                         continue
                     w = alpha * T[i]
                     for c in range(FEATS):
-                        acc[i, c] += feats[g, c] * w
+                        acc[i, c] += f[c] * w
                     m = M_SCALE * (1.0 - NEAR / z)
                     acc[i, FEATS] += z * w
                     acc[i, FEATS + 1] += m * w
@@ -146,79 +179,84 @@ def _backward(  # type: ignore[no-untyped-def]
         for py in range(Y0, Y1 + 1):  # the final transmittance multiplies the background seen, minus the alpha
             for px in range(X0, X1 + 1):
                 bg_dot[(py - Y0) * TILE + (px - X0)] -= grad_alpha[py, px]
-        acc = np.zeros((TILE * TILE, CHANNELS))
-        last_alpha = np.zeros(TILE * TILE)
-        last_f = np.zeros((TILE * TILE, CHANNELS))
+        # What the splats behind have added to each channel, in the pixel's weights: what a
+        # splat's alpha covers of them is this over the splat's (1 - alpha).
+        behind = np.zeros((TILE * TILE, CHANNELS))
         f = np.zeros(CHANNELS)
-        gk = np.zeros(18)
         for k in range(end - 1, start - 1, -1):
             g = ids[k]
             op = opacities[g]
-            for c in range(18):
-                gk[c] = 0.0
-            Tw0, Tw1, Tw2 = tmat[g, 6], tmat[g, 7], tmat[g, 8]
-            for py in range(max(Y0, rects[g, 2]), min(Y1, rects[g, 3]) + 1):
-                for px in range(max(X0, rects[g, 0]), min(X1, rects[g, 1]) + 1):
+            x0, x1, y0, y1 = max(X0, rects[g, 0]), min(X1, rects[g, 1]), max(Y0, rects[g, 2]), min(Y1, rects[g, 3])
+            if x0 > x1 or y0 > y1:
+                continue
+            tu, tv, tw, cx, cy, cut = _surfel(tmat, center, opacities, g)
+            for c in range(FEATS):
+                f[c] = feats[g, c]
+            # The entry's gradient in scalars, which stay in registers: T (9), centre, opacity, features.
+            gt0 = gt1 = gt2 = gt3 = gt4 = gt5 = gt6 = gt7 = gt8 = gcx = gcy = gop = 0.0
+            gf0 = gf1 = gf2 = gf3 = gf4 = gf5 = 0.0
+            for py in range(y0, y1 + 1):
+                y = py + 0.5
+                ky, a, b, rho_row = _row(tu, tv, tw, cy, y)
+                for px in range(x0, x1 + 1):
                     i = (py - Y0) * TILE + (px - X0)
                     if k >= stop[i]:
                         continue
-                    x, y = px + 0.5, py + 0.5
-                    rho, z, is3d, u, v, p2 = _intersect(tmat, center, g, x, y)
-                    if z < NEAR:
+                    x = px + 0.5
+                    rho, z, is3d, u, v, p2 = _intersect(a, b, tw, cx, rho_row, x)
+                    if z < NEAR or rho > cut:
                         continue
                     G = np.exp(-0.5 * rho)
                     raw = op * G
                     alpha = min(ALPHA_MAX, raw)
                     if alpha < ALPHA_MIN:
                         continue
-                    T[i] = T[i] / (1.0 - alpha)
+                    keep = 1.0 / (1.0 - alpha)
+                    T[i] *= keep
                     w = alpha * T[i]
                     m = M_SCALE * (1.0 - NEAR / z)
-                    for c in range(FEATS):
-                        f[c] = feats[g, c]
-                        gk[12 + c] += w * dpix[i, c]
+                    gf0 += w * dpix[i, 0]
+                    gf1 += w * dpix[i, 1]
+                    gf2 += w * dpix[i, 2]
+                    gf3 += w * dpix[i, 3]
+                    gf4 += w * dpix[i, 4]
+                    gf5 += w * dpix[i, 5]
                     f[FEATS], f[FEATS + 1], f[FEATS + 2] = z, m, m * m
-                    la = last_alpha[i]
-                    d_alpha = 0.0
+                    d_alpha = -t_final[i] * keep * bg_dot[i]
                     for c in range(CHANNELS):
-                        acc[i, c] = la * last_f[i, c] + (1.0 - la) * acc[i, c]
-                        last_f[i, c] = f[c]
-                        d_alpha += (f[c] - acc[i, c]) * dpix[i, c]
-                    last_alpha[i] = alpha
-                    d_alpha = d_alpha * T[i] - t_final[i] / (1.0 - alpha) * bg_dot[i]
+                        d_alpha += (f[c] * T[i] - behind[i, c] * keep) * dpix[i, c]
+                        behind[i, c] += f[c] * w
                     dm = M_SCALE * NEAR / (z * z)
                     dz = w * (dpix[i, FEATS] + dm * (dpix[i, FEATS + 1] + 2.0 * m * dpix[i, FEATS + 2]))
                     d_rho = 0.0
                     if raw < ALPHA_MAX:  # clamped: alpha does not depend on the surfel
                         d_rho = -0.5 * op * G * d_alpha
-                        gk[11] += G * d_alpha
+                        gop += G * d_alpha
                     if is3d:
-                        du = 2.0 * u * d_rho + dz * Tw0
-                        dv = 2.0 * v * d_rho + dz * Tw1
-                        gk[6] += dz * u
-                        gk[7] += dz * v
-                        gk[8] += dz
+                        du = 2.0 * u * d_rho + dz * tw[0]
+                        dv = 2.0 * v * d_rho + dz * tw[1]
                         # (u, v) = (p0, p1) / p2 with p = kx x ky, kx = x Tw - Tu, ky = y Tw - Tv.
                         g0, g1, g2 = du / p2, dv / p2, -(du * u + dv * v) / p2
-                        kx0, kx1, kx2 = x * Tw0 - tmat[g, 0], x * Tw1 - tmat[g, 1], x * Tw2 - tmat[g, 2]
-                        ky0, ky1, ky2 = y * Tw0 - tmat[g, 3], y * Tw1 - tmat[g, 4], y * Tw2 - tmat[g, 5]
-                        dkx0, dkx1, dkx2 = ky1 * g2 - ky2 * g1, ky2 * g0 - ky0 * g2, ky0 * g1 - ky1 * g0
+                        kx0, kx1, kx2 = x * tw[0] - tu[0], x * tw[1] - tu[1], x * tw[2] - tu[2]
+                        dkx0, dkx1, dkx2 = ky[1] * g2 - ky[2] * g1, ky[2] * g0 - ky[0] * g2, ky[0] * g1 - ky[1] * g0
                         dky0, dky1, dky2 = g1 * kx2 - g2 * kx1, g2 * kx0 - g0 * kx2, g0 * kx1 - g1 * kx0
-                        gk[0] -= dkx0
-                        gk[1] -= dkx1
-                        gk[2] -= dkx2
-                        gk[3] -= dky0
-                        gk[4] -= dky1
-                        gk[5] -= dky2
-                        gk[6] += x * dkx0 + y * dky0
-                        gk[7] += x * dkx1 + y * dky1
-                        gk[8] += x * dkx2 + y * dky2
+                        gt0 -= dkx0
+                        gt1 -= dkx1
+                        gt2 -= dkx2
+                        gt3 -= dky0
+                        gt4 -= dky1
+                        gt5 -= dky2
+                        gt6 += x * dkx0 + y * dky0 + dz * u
+                        gt7 += x * dkx1 + y * dky1 + dz * v
+                        gt8 += x * dkx2 + y * dky2 + dz
                     else:
-                        gk[8] += dz
-                        gk[9] += d_rho * 2.0 * FILTER * (center[g, 0] - x)
-                        gk[10] += d_rho * 2.0 * FILTER * (center[g, 1] - y)
-            for c in range(18):
-                grads[k, c] = gk[c]
+                        gt8 += dz
+                        gcx += d_rho * 2.0 * FILTER * (cx - x)
+                        gcy += d_rho * 2.0 * FILTER * (cy - y)
+            grads[k, 0], grads[k, 1], grads[k, 2], grads[k, 3], grads[k, 4] = gt0, gt1, gt2, gt3, gt4
+            grads[k, 5], grads[k, 6], grads[k, 7], grads[k, 8], grads[k, 9] = gt5, gt6, gt7, gt8, gcx
+            grads[k, 10], grads[k, 11], grads[k, 12], grads[k, 13], grads[k, 14] = gcy, gop, gf0, gf1, gf2
+            grads[k, 15], grads[k, 16], grads[k, 17] = gf3, gf4, gf5
     return grads
 
 
