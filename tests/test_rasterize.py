@@ -8,6 +8,7 @@ import torch
 
 from wildsplat.geometry import rotation_about_axis
 from wildsplat.splat.core import RenderCamera, sh_basis
+from wildsplat.splat.rasterize import depth_order
 from wildsplat.splat.render import project_torch, rasterize, render
 from wildsplat.splat.torch_raster import rasterize_torch
 
@@ -60,6 +61,19 @@ def test_gradients_match_autograd_reference(seed: int) -> None:
         rel = (ours - ref).norm() / ref.norm()
         assert ref.norm() > 0, name
         assert rel < 1e-4, (name, float(rel))
+
+
+def test_the_depth_order_is_a_stable_argsort_of_the_gaussians_in_tiles() -> None:
+    """The reference rasterizer bins with the same order, so only numpy's sort can judge it: ties
+    (which must keep their index order), negative depths and Gaussians in no tile."""
+    rng = np.random.default_rng(3)
+    n = 50_000
+    depths = rng.normal(2.0, 3.0, n).astype(np.float32)
+    depths[: n // 4] = rng.choice(depths[n // 4 :], n // 4)
+    rects = rng.integers(0, 3, (n, 4))
+    in_tiles = (rects[:, 0] < rects[:, 1]) & (rects[:, 2] < rects[:, 3])
+    expected = np.argsort(depths, kind="stable")
+    np.testing.assert_array_equal(depth_order(depths, rects), expected[in_tiles[expected]])
 
 
 def test_opaque_splats_stop_compositing_and_clamp_alpha() -> None:

@@ -69,9 +69,10 @@ class DensifyStats:
         """One view's radii (pixels, 0 where unseen) and gradient w.r.t. the screen positions (pixels)."""
         visible = radii > 0
         ndc = torch.stack([screen_grad[:, 0] * width / 2, screen_grad[:, 1] * height / 2], 1).norm(dim=1)
-        self.grad_accum[visible] += ndc[visible]
-        self.denom[visible] += 1
-        self.max_radii[visible] = torch.maximum(self.max_radii[visible], radii[visible].float())
+        # Whole-tensor ops rather than boolean indexing, which gathers and scatters (a third of the time).
+        self.grad_accum += torch.where(visible, ndc, 0.0)
+        self.denom += visible
+        torch.maximum(self.max_radii, radii.float(), out=self.max_radii)  # an unseen one's radius is 0
 
 
 @torch.no_grad()
