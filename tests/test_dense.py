@@ -99,6 +99,11 @@ def test_fusion_keeps_what_views_agree_on_and_drops_a_wrong_view(small):
     assert agreement[5] < 0.01 and min(a for i, a in agreement.items() if i != 5) > 0.5  # measured 0.35%
     # Each surface point enters once, not once per view: fewer points than the views' pixels with a depth.
     assert len(cloud) < 0.5 * sum((dm.depth > 0).sum() for dm in depths.values())
+    # The agreements run on threads a few images ahead of the ordered claiming: the same cloud
+    # (3 threads: batches of 6 of the 16 images, the last one short).
+    threaded, _ = fuse(rec, depths, neighbours, images, DenseConfig(threads=3))
+    for a, b in zip(cloud.__dict__.values(), threaded.__dict__.values(), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_memory_estimate_refuses_before_starting(small, small_images):

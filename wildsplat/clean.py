@@ -160,25 +160,25 @@ def mask_filter(
     return outside <= cfg.min_outside_fraction * np.maximum(seen, 1)
 
 
-def _knn_mean_distance(xyz: NDArray[np.floating], k: int) -> NDArray[np.float64]:
-    """Mean distance of every point to its k nearest other points."""
+def _knn_mean_distance(xyz: NDArray[np.floating], k: int, workers: int = -1) -> NDArray[np.float64]:
+    """Mean distance of every point to its k nearest other points (queried on ``workers`` threads, -1: every core)."""
     # An unbalanced, non-compacted tree builds faster and also queries faster on dense
     # surface clouds: 18.8 s instead of 21.4 s for 1.5M points, k = 30, one core.
     tree = cKDTree(xyz, balanced_tree=False, compact_nodes=False)
-    dist, _ = tree.query(xyz, k=k + 1, workers=-1)
+    dist, _ = tree.query(xyz, k=k + 1, workers=workers)
     return np.asarray(dist[:, 1:].mean(axis=1))
 
 
-def statistical_outliers(xyz: NDArray[np.floating], k: int = 30, std_ratio: float = 2.0) -> NDArray[np.bool_]:
+def statistical_outliers(xyz: NDArray[np.floating], k: int = 30, std_ratio: float = 2.0, workers: int = -1) -> NDArray[np.bool_]:
     """Keep-mask: mean distance to the k nearest neighbours at most mean + std_ratio * std
     (Open3D's and PCL's rule)."""
     if len(xyz) <= k:
         return np.ones(len(xyz), dtype=bool)
-    d = _knn_mean_distance(xyz, k)
+    d = _knn_mean_distance(xyz, k, workers)
     return d <= d.mean() + std_ratio * d.std()
 
 
-def adaptive_outliers(xyz: NDArray[np.floating], k: int = 30, mads: float = 5.0) -> NDArray[np.bool_]:
+def adaptive_outliers(xyz: NDArray[np.floating], k: int = 30, mads: float = 5.0, workers: int = -1) -> NDArray[np.bool_]:
     """Keep-mask with a threshold set from robust statistics of the cloud itself.
 
     The fixed rule's mean and standard deviation are inflated by the very outliers it hunts, so
@@ -187,15 +187,15 @@ def adaptive_outliers(xyz: NDArray[np.floating], k: int = 30, mads: float = 5.0)
     """
     if len(xyz) <= k:
         return np.ones(len(xyz), dtype=bool)
-    d = _knn_mean_distance(xyz, k)
+    d = _knn_mean_distance(xyz, k, workers)
     med = float(np.median(d))
     mad = 1.4826 * float(np.median(np.abs(d - med)))
     return d <= med + mads * max(mad, 1e-12)
 
 
-def radius_outliers(xyz: NDArray[np.floating], radius: float, min_points: int) -> NDArray[np.bool_]:
+def radius_outliers(xyz: NDArray[np.floating], radius: float, min_points: int, workers: int = -1) -> NDArray[np.bool_]:
     """Keep-mask: at least ``min_points`` other points within ``radius``."""
-    counts = cKDTree(xyz).query_ball_point(xyz, r=radius, return_length=True, workers=-1)
+    counts = cKDTree(xyz).query_ball_point(xyz, r=radius, return_length=True, workers=workers)
     return np.asarray(counts) - 1 >= min_points
 
 
@@ -259,8 +259,10 @@ def clean_cloud(
     masks: dict[int, Mask] | None,
     cfg: CleanConfig = CleanConfig(),
     progress: bool = True,
+    workers: int = -1,
 ) -> CleanResult:
-    """Run mask filter -> SOR (or adaptive SOR) -> radius filter -> voxels, counting each stage.
+    """Run mask filter -> SOR (or adaptive SOR) -> radius filter -> voxels, counting each stage;
+    the neighbour queries on ``workers`` threads (-1: every core), which change no result.
 
     Raises ``WildsplatError`` naming the stage and setting when nothing is left.
     """
@@ -281,14 +283,15 @@ def clean_cloud(
     if cfg.sor_k > 0:
         t0 = time.perf_counter()
         if cfg.adaptive:
-            keep = adaptive_outliers(result.cloud.xyz, cfg.sor_k, cfg.adaptive_mads)
+            keep = adaptive_outliers(result.cloud.xyz, cfg.sor_k, cfg.adaptive_mads, workers)
             step("adaptive_sor", f"--sor-k {cfg.sor_k} --adaptive", keep, t0)
         else:
-            keep = statistical_outliers(result.cloud.xyz, cfg.sor_k, cfg.sor_std)
+            keep = statistical_outliers(result.cloud.xyz, cfg.sor_k, cfg.sor_std, workers)
             step("sor", f"--sor-k {cfg.sor_k} --sor-std {cfg.sor_std}", keep, t0)
     if cfg.radius > 0:
         t0 = time.perf_counter()
-        step("radius", f"--radius {cfg.radius}", radius_outliers(result.cloud.xyz, cfg.radius, cfg.radius_min_points), t0)
+        keep = radius_outliers(result.cloud.xyz, cfg.radius, cfg.radius_min_points, workers)
+        step("radius", f"--radius {cfg.radius}", keep, t0)
     if cfg.voxel > 0:
         t0 = time.perf_counter()
         result.cloud = voxel_downsample(result.cloud, cfg.voxel)

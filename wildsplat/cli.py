@@ -212,6 +212,7 @@ def _run_config(
         cameras=camera_stage,
         export=ExportConfig(colmap_text=colmap_text),
         dense=replace(dense, threads=cores(workers), stereo=replace(dense.stereo, threads=cores(workers))),
+        clean_workers=workers,
     )
 
 
@@ -595,12 +596,14 @@ def export_cmd(
     print(f"exported {len(rec.images)} cameras to {out or run_dir}")
 
 
-def clean(run_dir: Input, cfg: Flat[CleanConfig] = CleanConfig(), masks: str | None = None) -> None:
+def clean(run_dir: Input, cfg: Flat[CleanConfig] = CleanConfig(), masks: str | None = None, workers: Workers = -1) -> None:
     """Remove background and floaters from a run's point cloud (points3D.ply, in place).
 
     Args:
         run_dir: Run folder with sparse/0 and points3D.ply.
         masks: Mask folder (<image name>.png), 'auto' (drawn from the cameras and the cloud), 'none'; default: the run's.
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
+            every stage the command runs.
     """
     mask_folder = clean_mask_folder(RunFolder(run_dir), masks)
     own = RunFolder(run_dir)
@@ -609,7 +612,7 @@ def clean(run_dir: Input, cfg: Flat[CleanConfig] = CleanConfig(), masks: str | N
     with open_run(run_dir, [mask_folder], existing=True) as run:
         rec = load_run_model(run_dir)
         with recording_warnings(run, "clean"):
-            result = stage_clean(run, rec, cfg, masks)
+            result = stage_clean(run, rec, cfg, masks, workers=_workers(workers))
         write_run_report(run, rec)
     for stage, points, removed in removal_table(result.counts):
         print(f"  {stage:<14} {points:>10}  {removed:6.2f}% removed")

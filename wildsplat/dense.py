@@ -370,6 +370,55 @@ def _normals(depth: NDArray[np.float32], rays: Array) -> Array:
     return n
 
 
+@dataclass
+class _Agreement:
+    """What the other views say of one image's depths: its pixels with a depth (``sel``), each
+    one's summed 3D point over the agreeing views and their number, the partners' pixels and
+    which agree, and the depth map's normals (world frame)."""
+
+    sel: NDArray[np.int64]
+    total: Array
+    count: NDArray[np.int64]
+    partners: list[tuple[int, NDArray[np.int64], NDArray[np.bool_]]]
+    normals: Array
+
+
+def _agreement(rec: Reconstruction, depths: dict[int, DepthMap], neighbours: list[int], iid: int, cfg: DenseConfig) -> _Agreement:
+    im = rec.images[iid]
+    cam = rec.cameras[im.camera_id]
+    dm = depths[iid]
+    h, w = dm.depth.shape
+    pix = _pixels(h, w)
+    z = dm.depth.ravel().astype(np.float64)
+    sel = np.flatnonzero(z > 0)
+    rays = cam.pixels_to_rays(pix)
+    X = im.backproject(cam, pix[sel], z[sel])
+    total = X.copy()
+    count = np.zeros(len(sel), np.int64)
+    partners = []
+    for j in neighbours:
+        if j not in depths:
+            continue
+        other, cam_j = rec.images[j], rec.cameras[rec.images[j].camera_id]
+        with np.errstate(divide="ignore", invalid="ignore"):  # points behind the other camera: dropped below
+            q, zj = other.project(cam_j, X)
+        qi = np.floor(q).astype(np.int64)  # COLMAP pixel (x, y) lies in pixel floor(x), floor(y)
+        inside = (zj > 0) & (qi[:, 0] >= 0) & (qi[:, 0] < cam_j.width) & (qi[:, 1] >= 0) & (qi[:, 1] < cam_j.height)
+        flat = np.where(inside, qi[:, 1] * cam_j.width + qi[:, 0], 0)
+        dj = np.where(inside, depths[j].depth.ravel()[flat], 0.0).astype(np.float64)
+        has = dj > 0
+        Xj = np.zeros_like(X)
+        Xj[has] = other.backproject(cam_j, qi[has] + OPENCV_TO_COLMAP_PIXEL, dj[has])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            back, zb = im.project(cam, Xj)
+        agree = has & (np.linalg.norm(back - pix[sel], axis=1) <= cfg.pixel_tolerance)
+        agree &= np.abs(zb - z[sel]) <= cfg.depth_tolerance * z[sel]
+        total[agree] += Xj[agree]
+        count += agree
+        partners.append((j, flat, agree))
+    return _Agreement(sel, total, count, partners, _normals(dm.depth, rays)[sel] @ im.R)
+
+
 def fuse(
     rec: Reconstruction,
     depths: dict[int, DepthMap],
@@ -377,59 +426,36 @@ def fuse(
     images: dict[int, NDArray[np.uint8]],
     cfg: DenseConfig,
 ) -> tuple[DenseCloud, dict[int, float]]:
-    """The fused cloud and, per image, the fraction of its depths that ``min_views`` views agree with."""
+    """The fused cloud and, per image, the fraction of its depths that ``min_views`` views agree with.
+
+    Images in name order claim their agreeing pixels and their partners' (``used``), so a surface
+    point is fused once. That claiming is the only ordered part: the agreements, nearly all of the
+    time, run on ``cfg.threads`` threads, a few images ahead of the claiming so that the partners'
+    pixel lists of only those are held."""
     used = {iid: np.zeros(dm.depth.size, bool) for iid, dm in depths.items()}
     parts: list[tuple[Array, NDArray[np.uint8], Array, NDArray[np.float32], NDArray[np.uint8]]] = []
     agreement = {}
-    for iid in sorted(depths, key=lambda i: rec.images[i].name):
-        im = rec.images[iid]
-        cam = rec.cameras[im.camera_id]
-        dm = depths[iid]
-        h, w = dm.depth.shape
-        pix = _pixels(h, w)
-        z = dm.depth.ravel().astype(np.float64)
-        sel = np.flatnonzero(z > 0)
-        rays = cam.pixels_to_rays(pix)
-        X = im.backproject(cam, pix[sel], z[sel])
-        total = X.copy()
-        count = np.zeros(len(sel), np.int64)
-        partners = []
-        for j in neighbours.get(iid, []):
-            if j not in depths:
-                continue
-            other, cam_j = rec.images[j], rec.cameras[rec.images[j].camera_id]
-            with np.errstate(divide="ignore", invalid="ignore"):  # points behind the other camera: dropped below
-                q, zj = other.project(cam_j, X)
-            qi = np.floor(q).astype(np.int64)  # COLMAP pixel (x, y) lies in pixel floor(x), floor(y)
-            inside = (zj > 0) & (qi[:, 0] >= 0) & (qi[:, 0] < cam_j.width) & (qi[:, 1] >= 0) & (qi[:, 1] < cam_j.height)
-            flat = np.where(inside, qi[:, 1] * cam_j.width + qi[:, 0], 0)
-            dj = np.where(inside, depths[j].depth.ravel()[flat], 0.0).astype(np.float64)
-            has = dj > 0
-            Xj = np.zeros_like(X)
-            Xj[has] = other.backproject(cam_j, qi[has] + OPENCV_TO_COLMAP_PIXEL, dj[has])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                back, zb = im.project(cam, Xj)
-            agree = has & (np.linalg.norm(back - pix[sel], axis=1) <= cfg.pixel_tolerance)
-            agree &= np.abs(zb - z[sel]) <= cfg.depth_tolerance * z[sel]
-            total[agree] += Xj[agree]
-            count += agree
-            partners.append((j, flat, agree))
-        kept = count >= cfg.min_views
-        agreement[iid] = float(kept.mean()) if len(sel) else 0.0
-        fresh = kept & ~used[iid][sel]
-        for j, flat, agree in partners:
-            used[j][flat[agree & fresh]] = True
-        used[iid][sel[fresh]] = True
-        normals = _normals(dm.depth, rays)[sel[fresh]] @ im.R
-        parts.append(
-            (
-                total[fresh] / (count[fresh] + 1)[:, None],
-                images[iid].reshape(-1, 3)[sel[fresh]],
-                normals,
-                dm.score.ravel()[sel[fresh]],
-                np.minimum(count[fresh], 255).astype(np.uint8),
+    order = sorted(depths, key=lambda i: rec.images[i].name)
+    ahead = 2 * cfg.threads  # estimate_dense_memory counts the fusion's arrays of this many images
+    for start in range(0, len(order), ahead):
+        batch = order[start : start + ahead]
+        found = thread_map(lambda i: _agreement(rec, depths, neighbours.get(i, []), i, cfg), batch, cfg.threads)
+        for iid, a in zip(batch, found, strict=True):
+            kept = a.count >= cfg.min_views
+            agreement[iid] = float(kept.mean()) if len(a.sel) else 0.0
+            fresh = kept & ~used[iid][a.sel]
+            for j, flat, agree in a.partners:
+                used[j][flat[agree & fresh]] = True
+            used[iid][a.sel[fresh]] = True
+            parts.append(
+                (
+                    a.total[fresh] / (a.count[fresh] + 1)[:, None],
+                    images[iid].reshape(-1, 3)[a.sel[fresh]],
+                    a.normals[fresh],
+                    depths[iid].score.ravel()[a.sel[fresh]],
+                    np.minimum(a.count[fresh], 255).astype(np.uint8),
+                )
             )
-        )
     if not parts:
         return DenseCloud(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)), agreement
     xyz, rgb, nrm, score, views = (np.concatenate(c) for c in zip(*parts, strict=True))
@@ -438,12 +464,12 @@ def fuse(
 
 def estimate_dense_memory(rec: Reconstruction, cfg: DenseConfig) -> float:
     """Peak memory estimate in GB: every image in colour, grey and depth, the fusion's per-pixel
-    arrays of one image, and each running depth map's working arrays."""
+    arrays of the images it holds at once (``fuse``), and each running depth map's working arrays."""
     pixels = [rec.cameras[im.camera_id].width * rec.cameras[im.camera_id].height for im in rec.images.values()]
     largest = max(pixels, default=0)
     held = sum(pixels) * (3 + 4 + 8 + 1)
     per_map = largest * 4 * (30 + cfg.best_of) if cfg.method == "planesweep" else largest * 200
-    fusion = largest * 8 * 30
+    fusion = largest * 8 * 30 * 2 * cfg.threads
     return (held + cfg.threads * per_map + fusion) / 1e9
 
 

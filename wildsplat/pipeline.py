@@ -80,6 +80,10 @@ class RunConfig:
     hybrid: HybridConfig | None = None
     """The hybrid method in place of the dense stage: points triangulated and stereo along the
     exported cameras, merged with the pointmap cloud (``hybrid.hybrid_cloud``)."""
+    clean_workers: int = -1
+    """Threads of the cleaning's neighbour queries, -1 for every core: ``--workers``, which the
+    other stages take in their configs. Apart from ``clean``, since the stage's result, and so
+    whether a rerun reuses it, does not depend on it."""
 
     def runs(self, stage: Stage) -> bool:
         return STAGES.index(stage) <= STAGES.index(self.until)
@@ -304,7 +308,7 @@ def run_pipeline(
                     cloud_stage = "dense"
         if cfg.runs("clean"):
             with recording_warnings(run, "clean"):
-                result = stage_clean(run, ideal, cfg.clean, cfg.clean_masks, progress)
+                result = stage_clean(run, ideal, cfg.clean, cfg.clean_masks, progress, cfg.clean_workers)
             run.update_summary(counts={"points_cleaned": len(result.cloud)})
             cloud_stage = "clean"
         if cfg.runs("train"):

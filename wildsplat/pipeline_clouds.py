@@ -265,7 +265,7 @@ def _auto_masks(
 
 
 def stage_clean(
-    run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: str | None = None, progress: bool = True
+    run: RunFolder, rec: Reconstruction, cfg: CleanConfig, masks: str | None = None, progress: bool = True, workers: int = -1
 ) -> CleanResult:
     """Clean the cloud of the run whose exported model is ``rec`` into ``points3D.ply``; it starts
     from the dense stage's ``dense/points.ply``, or in a run without one from the exported cloud,
@@ -304,7 +304,7 @@ def stage_clean(
             raise WildsplatError(f"{folder} has no mask named <image name>.png for any image of the model")
     if missing:
         log.warning("no mask for %d image(s), they do not vote: %s", len(missing), ", ".join(missing))
-    result = clean_cloud(cloud, rec, mask_dict, cfg, progress)
+    result = clean_cloud(cloud, rec, mask_dict, cfg, progress, workers)
     with run.writing(run.ply, run.sparse / "points3D.ply"):
         write_init_cloud(run.root, result.cloud)
     run.mark_done("clean", params, after)
