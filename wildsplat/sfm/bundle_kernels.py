@@ -105,36 +105,45 @@ def normal_equations(Jc, Jp, res, cols, slots, obs_point, n_pts, nc):  # type: i
 def schur_terms(W, Vinv, gp, cols, slots, by_point, starts, nc):  # type: ignore[no-untyped-def]
     """What eliminating the points takes from the camera system: ``sum_p W_p V_p^-1 W_p^T``
     ``(nc, nc)`` and ``sum_p W_p V_p^-1 gp_p`` ``(nc,)``, point by point over its observations
-    with free camera parameters (``_observation_layout``). A local adjustment fixes most images,
-    and a point's pairs of observations cost the square of its track length."""
+    with free camera parameters (``_observation_layout``). A point's blocks that fall in the same
+    column (a shared camera's intrinsics, in every one of its observations) are summed first, so
+    the point costs the square of its distinct columns (6 an image and 4 a camera, where it was
+    10 an image: a long track of one camera's images costs a third of what it did)."""
     Z, z = np.zeros((nc, nc)), np.zeros(nc)
-    Y = np.empty((10, 3))
+    longest = 0
     for q in range(len(starts) - 1):
+        longest = max(longest, starts[q + 1] - starts[q])
+    row_of = np.full(nc, -1, np.int64)
+    rows, M, Y = np.empty(10 * longest, np.int64), np.empty((10 * longest, 3)), np.empty((10 * longest, 3))
+    for q in range(len(starts) - 1):
+        m = 0
         for ia in range(starts[q], starts[q + 1]):
             a = by_point[ia]
             for i in range(10):
                 si = slots[a, i]
                 if si < 0:
                     break
+                c = cols[a, si]
+                r = row_of[c]
+                if r < 0:
+                    r, row_of[c], rows[m] = m, m, c
+                    M[m, 0] = M[m, 1] = M[m, 2] = 0.0
+                    m += 1
                 for k in range(3):
-                    Y[i, k] = W[a, si, 0] * Vinv[q, 0, k] + W[a, si, 1] * Vinv[q, 1, k] + W[a, si, 2] * Vinv[q, 2, k]
-                z[cols[a, si]] += Y[i, 0] * gp[q, 0] + Y[i, 1] * gp[q, 1] + Y[i, 2] * gp[q, 2]
-            # Z is symmetric: the block of (a, b) is the transpose of (b, a)'s.
-            for ib in range(ia, starts[q + 1]):
-                b = by_point[ib]
-                for i in range(10):
-                    si = slots[a, i]
-                    if si < 0:
-                        break
-                    ci = cols[a, si]
-                    for j in range(10):
-                        sj = slots[b, j]
-                        if sj < 0:
-                            break
-                        s = Y[i, 0] * W[b, sj, 0] + Y[i, 1] * W[b, sj, 1] + Y[i, 2] * W[b, sj, 2]
-                        Z[ci, cols[b, sj]] += s
-                        if ib != ia:
-                            Z[cols[b, sj], ci] += s
+                    M[r, k] += W[a, si, k]
+        for r in range(m):
+            row_of[rows[r]] = -1
+            for k in range(3):
+                Y[r, k] = M[r, 0] * Vinv[q, 0, k] + M[r, 1] * Vinv[q, 1, k] + M[r, 2] * Vinv[q, 2, k]
+            z[rows[r]] += Y[r, 0] * gp[q, 0] + Y[r, 1] * gp[q, 1] + Y[r, 2] * gp[q, 2]
+        # Z is symmetric (so is V_p^-1): each pair of rows once, mirrored.
+        for r in range(m):
+            cr = rows[r]
+            for s in range(r, m):
+                v = Y[r, 0] * M[s, 0] + Y[r, 1] * M[s, 1] + Y[r, 2] * M[s, 2]
+                Z[cr, rows[s]] += v
+                if s != r:
+                    Z[rows[s], cr] += v
     return Z, z
 
 
