@@ -6,12 +6,13 @@ import copy
 import math
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 from conftest import dataset
 
 from wildsplat.cameras import CamerasConfig, Prior, solve, solve_checked
-from wildsplat.geometry import rotation_about_axis
+from wildsplat.geometry import rotation_about_axis, rotation_angle_deg
 from wildsplat.ingest import IngestConfig, ingest
 from wildsplat.io.reference import read_reference
 from wildsplat.metrics import pose_metrics
@@ -240,6 +241,61 @@ def test_an_object_that_turns_against_its_background_is_two_motions():
     turning = check_poses(*_two_motion_capture(12.0))
     assert not turning.passed and "second rigid motion" in turning.reason
     assert turning.figures["second_motion_pairs_fraction"] >= 0.5  # measured: 0.6 (0.2 at 6 degrees, 0.8 at 20)
+
+
+def _planar_ambiguity(outliers: int = 0):
+    """Four cameras 15 degrees apart on an arc, 5 units from a wall (300 points) with 200 points
+    in front of it; the last camera sees the others' points only with the third (its one pair),
+    plus ``outliers`` random matches there. The true cameras, and a model whose last camera is
+    posed by the wall's homography's other decomposition: 13 degrees off, and the epipolar
+    geometry of the wall (60% of the pair's matches) is still right."""
+    rng = np.random.default_rng(0)
+    cam = Camera(1, "PINHOLE", 640, 480, np.array([500.0, 500.0, 320.0, 240.0]))
+    K = cam.K
+    up = np.array([0.0, 1.0, 0.0])
+    images = {}
+    for k in range(4):
+        images[k + 1] = Image.from_Rt(
+            k + 1, f"{k}.png", 1, rotation_about_axis(up, math.radians(15 * k)), np.array([0.0, 0.0, 5.0])
+        )
+    wall = np.c_[rng.uniform(-1.5, 1.5, (300, 2)), np.full(300, 0.5)]
+    points = np.concatenate([wall, rng.uniform([-1.2, -1.2, -2.5], [1.2, 1.2, 0.0], (200, 3))])
+    a, b = images[3], images[4]
+    R_rel = b.R @ a.R.T
+    t_rel = b.tvec - R_rel @ a.tvec
+    n = a.R @ np.array([0.0, 0.0, 1.0])  # the wall z = 0.5 in camera a's frame: n.X = d
+    H = K @ (R_rel + np.outer(t_rel, n) / (0.5 + n @ a.tvec)) @ np.linalg.inv(K)
+    _, Rs, ts, _ = cv2.decomposeHomographyMat(H, K)
+    k = int(np.argmax([rotation_angle_deg(R @ R_rel.T) for R in Rs]))
+    t_other = ts[k].ravel() * np.linalg.norm(t_rel) / np.linalg.norm(ts[k])
+    other = Image.from_Rt(4, "3.png", 1, Rs[k] @ a.R, Rs[k] @ a.tvec + t_other)
+    features = []
+    for im in images.values():
+        xy, _ = im.project(cam, points)
+        xy = np.concatenate([xy + rng.normal(0, 0.3, xy.shape), rng.uniform([0, 0], [640, 480], (outliers, 2))])
+        features.append(Features(xy, np.zeros((len(xy), 128), np.float32), np.zeros((len(xy), 3), np.uint8), (640, 480)))
+    every = np.stack([np.arange(len(points))] * 2, axis=1)
+    wrong = np.arange(len(points), len(points) + outliers)
+    matches = {(0, 1): every, (0, 2): every, (1, 2): every, (2, 3): np.concatenate([every, np.c_[wrong, rng.permutation(wrong)]])}
+    photos = PairMatches([f"{k}.png" for k in range(4)], features, matches)
+    truth = Reconstruction({1: cam}, images)
+    return truth, Reconstruction({1: cam}, {**images, 4: other}), photos, rotation_angle_deg(Rs[k] @ R_rel.T)
+
+
+def test_a_pose_turned_from_its_pairs_own_is_contradicted_though_a_plane_half_fits_it():
+    """Our SfM once posed a frame of 10 fox views 72 degrees off, and its only checked pair's
+    inliers were half on the model's epipolar lines (50.5%): the pair's own pose, which explains
+    nearly all its matches and turns 65 degrees from the model's, says it is wrong."""
+    truth, wrong, photos, off = _planar_ambiguity()
+    assert off > 10  # measured 13.3 degrees; the model explains 68% of the pair's inliers
+    assert check_poses(truth, photos).contradicted == []
+    found = check_poses(wrong, photos)
+    assert found.passed and found.contradicted == ["3.png"], found.reason
+    blind = check_poses(wrong, photos, PoseCheckConfig(min_explained_turned=0.0))  # half explained is enough
+    assert blind.passed and blind.contradicted == [], blind.reason
+    # A fifth of the pair's matches outliers: its own pose is not decisive, and the turn is no evidence.
+    truth, wrong, photos, _ = _planar_ambiguity(outliers=150)
+    assert check_poses(truth, photos).contradicted == check_poses(wrong, photos).contradicted == []
 
 
 def test_our_sfm_hands_the_check_the_matches_it_made(tmp_path, monkeypatch):

@@ -7,7 +7,10 @@ does not trust the solver's matches. It matches the registered images afresh (SI
 test, every pair up to a budget), fits an essential matrix to each pair with the model's own
 intrinsics, and compares that relative pose with the model's: the share of the pair's own inliers
 that the model's epipolar geometry explains too. A pair disagrees when the model explains
-less than half; an image is contradicted when most of its pairs disagree.
+less than half; or less than 80% when the pair's own pose, which then explains nearly all of its
+matches, turns from the model's by more than 5 degrees (a near-planar pair's matches fit more
+than one pose: on 10 fox views our SfM posed a frame 72 degrees off, and the model explained 50.5%
+of its only checked pair's inliers). An image is contradicted when most of its pairs disagree.
 
 A model passes when the pairs between its other images agree: its contradicted images (a quarter at
 most) are then the ones it placed wrong, and the caller leaves them out. On fox, COLMAP's global
@@ -68,6 +71,20 @@ class PoseCheckConfig:
     """A pair disagrees with the model when the model's epipolar geometry explains less than this
     fraction of what the pair's own essential matrix explains (fox: own SfM 0.4% of 566 pairs below
     0.5, COLMAP global's wrong model 20%)."""
+    min_explained_turned: float = 0.8
+    """A pair whose own relative rotation is more than ``agree_rotation_deg`` from the model's, and
+    whose own pose is decisive (``decisive_share``), also disagrees when the model explains less
+    than this fraction of its inliers: the two poses cannot both be right, and where the pair's is
+    the wrong one (a near-planar pair, whose matches fit more than one pose) the right model
+    explains as much as it or nearly (45 models of fox, dtu24 and ethiopian_head, 2,451 pairs
+    right: 0.93 at the least on the decisive pairs so turned; 5 of 29 wrong pairs caught beyond
+    ``min_explained``, among them the only pair of a frame of 10 fox views that our SfM posed
+    72 degrees off, at 0.505; docs/BENCHMARKS.md)."""
+    decisive_share: float = 0.8
+    """A pair's own pose is decisive when its inliers are at least this share of its matches; with
+    more outliers its essential matrix may be fitted to them (the same pairs: 9 right ones turned
+    and explained below 0.8, all at 0.61-0.74 with their own poses 38-112 degrees off; the 5 wrong
+    ones caught at 0.86-0.93)."""
     max_disagreeing: float = 0.01
     """The model fails when more than this fraction of the checked pairs between its
     uncontradicted images disagree (right models measured at 0-0.36%: fox, dtu24, sceaux and
@@ -113,7 +130,8 @@ class PoseCheckConfig:
         check_range("max_pairs", self.max_pairs, 1)
         check_range("min_inliers", self.min_inliers, 5)
         check_range("max_error_px", self.max_error_px, 0, low_open=True)
-        for name in ("min_explained", "max_disagreeing", "max_contradicted", "second_motion_share", "max_second_motion_pairs"):
+        shares = ("min_explained", "min_explained_turned", "decisive_share", "max_disagreeing", "max_contradicted")
+        for name in (*shares, "second_motion_share", "max_second_motion_pairs"):
             check_range(name, getattr(self, name), 0, 1)
         check_range("min_pairs", self.min_pairs, 1)
         check_range("conclusive_pairs_per_image", self.conclusive_pairs_per_image, 0)
@@ -248,9 +266,9 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
     by_name = rec.image_by_name()
     todo = [p for p in photos.matches if photos.names[p[0]] in by_name and photos.names[p[1]] in by_name]
 
-    def one(p: tuple[int, int]) -> tuple[float, float, bool] | None:
+    def one(p: tuple[int, int]) -> tuple[float, float, bool, bool] | None:
         """The share of the pair's own inliers the model explains, the rotation between the
-        two, and whether the pair holds a second motion."""
+        two, whether the pair holds a second motion, and whether the pair disagrees."""
         seed_opencv(*p)
         r1, r2, threshold, R_model, t_model = _pair_rays(rec, by_name, photos, p, cfg)
         pose = relative_pose(r1, r2, threshold)
@@ -263,9 +281,11 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
         two = second is not None and second[2].sum() >= enough and rotation_angle_deg(second[0] @ R.T) > cfg.second_motion_deg
         turn = rotation_angle_deg(R @ R_model.T)
         if np.linalg.norm(t_model) < 1e-12:  # the model says pure rotation: only the rotation can be compared
-            return float(turn <= 2.0), turn, two
-        model_inliers = _explained(R_model, t_model, r1, r2, threshold)
-        return min(float(model_inliers.sum() / inl.sum()), 1.0), turn, two
+            return float(turn <= 2.0), turn, two, turn > 2.0
+        explained = min(float(_explained(R_model, t_model, r1, r2, threshold).sum() / inl.sum()), 1.0)
+        decisive = inl.sum() >= cfg.decisive_share * len(r1)
+        turned = decisive and turn > cfg.agree_rotation_deg and explained < cfg.min_explained_turned
+        return explained, turn, two, explained < cfg.min_explained or turned
 
     results = thread_map(one, todo, cores(cfg.threads))
     checked = [(p, r) for p, r in zip(todo, results, strict=True) if r is not None]
@@ -293,7 +313,7 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
         )
     explained = np.array([r[0] for _, r in checked])
     rotation = np.array([r[1] for _, r in checked])
-    bad = explained < cfg.min_explained
+    bad = np.array([r[3] for _, r in checked])
     votes: dict[str, list[bool]] = {}
     for (p, _), is_bad in zip(checked, bad, strict=True):
         for k in p:
@@ -326,8 +346,9 @@ def check_poses(rec: Reconstruction, photos: PairMatches, cfg: PoseCheckConfig =
             False,
             f"{100 * bad.mean():.1f}% of {len(checked)} image pairs disagree with the poses "
             f"({100 * rest_bad:.1f}% of those between uncontradicted images; the poses explain less "
-            f"than {100 * cfg.min_explained:.0f}% of their two-view inliers; at most "
-            f"{100 * cfg.max_disagreeing:.0f}% may)",
+            f"than {100 * cfg.min_explained:.0f}% of their two-view inliers, or less than "
+            f"{100 * cfg.min_explained_turned:.0f}% turned more than {cfg.agree_rotation_deg:g} degrees from "
+            f"their own; at most {100 * cfg.max_disagreeing:.0f}% may)",
             figures,
             contradicted,
         )
