@@ -73,6 +73,11 @@ def test_rerun_reuses_finished_stages(demo_run, caplog):
     )
     assert "plan: ingest -> masks -> cameras (auto) -> export -> dense -> clean -> train (3dgs, 500 iterations" in caplog.text
     assert (demo_run / "cameras" / "images.bin").stat().st_mtime_ns == before
+    # Threads compute what every core computed: no stage depends on how many there are.
+    caplog.clear()
+    with caplog.at_level(logging.INFO):
+        assert main(["demo", "-o", str(demo_run), "--quiet", "--workers", "1"]) == 0
+    assert all(f"{stage}: reusing" in caplog.text for stage in ("cameras", "dense", "clean", "train")), caplog.text
 
 
 @pytest.mark.slow

@@ -232,7 +232,9 @@ DEMO_RESOLUTION = 256
 chain in a few minutes on two cores (docs/BENCHMARKS.md)."""
 
 
-def demo(out: Out = Path("demo_run"), views: int = 16, iterations: int = DEMO_ITERATIONS, quiet: bool = False) -> None:
+def demo(
+    out: Out = Path("demo_run"), views: int = 16, iterations: int = DEMO_ITERATIONS, workers: Workers = -1, quiet: bool = False
+) -> None:
     """Render the synthetic ground-truth scene and run the whole chain on it (--method auto, dense stereo,
     cleaning with its masks, a short 3DGS training), then print the ATE and the held-out PSNR.
 
@@ -240,6 +242,8 @@ def demo(out: Out = Path("demo_run"), views: int = 16, iterations: int = DEMO_IT
         out: Run folder to write.
         views: Number of synthetic views on the orbit.
         iterations: Training iterations.
+        workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
+            every stage the command runs.
         quiet: No progress bars.
     """
     check_range("views", views, 3)
@@ -253,8 +257,8 @@ def demo(out: Out = Path("demo_run"), views: int = 16, iterations: int = DEMO_IT
             with run.writing(scene_dir):
                 write_scene(scene_dir, cfg, progress=not quiet)
         reference = ReferenceSpec(scene_dir / "transforms.json")
-        run_cfg = _run_config("auto", CameraFlags(), until="train")
-        train_cfg = replace(PRESETS["cpu"], iterations=iterations, resolution=DEMO_RESOLUTION)
+        run_cfg = _run_config("auto", CameraFlags(workers=workers), until="train")
+        train_cfg = replace(PRESETS["cpu"], iterations=iterations, resolution=DEMO_RESOLUTION, threads=_workers(workers))
         summary = run_pipeline(
             scene_dir / "images",
             out,
