@@ -73,7 +73,7 @@ def test_rerun_reuses_finished_stages(demo_run, caplog):
     )
     assert "plan: ingest -> masks -> cameras (auto) -> export -> dense -> clean -> train (3dgs, 500 iterations" in caplog.text
     assert (demo_run / "cameras" / "images.bin").stat().st_mtime_ns == before
-    # Threads compute what every core computed: no stage depends on how many there are.
+    # The demo ran on every core; on one it reuses every stage: thread counts are no stage's setting.
     caplog.clear()
     with caplog.at_level(logging.INFO):
         assert main(["demo", "-o", str(demo_run), "--quiet", "--workers", "1"]) == 0
