@@ -82,8 +82,8 @@ class RunConfig:
     exported cameras, merged with the pointmap cloud (``hybrid.hybrid_cloud``)."""
     clean_workers: int = -1
     """Threads of the cleaning's neighbour queries, -1 for every core: ``--workers``, which the
-    other stages take in their configs. Apart from ``clean``, since the stage's result, and so
-    whether a rerun reuses it, does not depend on it."""
+    other stages take in their configs (``CleanConfig`` is the ``clean`` command's flags, which
+    take ``--workers`` apart)."""
 
     def runs(self, stage: Stage) -> bool:
         return STAGES.index(stage) <= STAGES.index(self.until)
@@ -206,8 +206,8 @@ def stage_train(
         *(["masks"] if run.masks.is_dir() else []),
     ]
 
-    def key(c: TrainConfig) -> dict[str, Any]:  # threads and device do not change the result
-        return {"config": replace(c, threads=-1, device="auto"), "masks": run.masks.is_dir(), "mesh": mesh}
+    def key(c: TrainConfig) -> dict[str, Any]:  # the device does not change the result (nor threads: THREAD_FIELDS)
+        return {"config": replace(c, device="auto"), "masks": run.masks.is_dir(), "mesh": mesh}
 
     outputs = [run.splats / "point_cloud.ply"]
     if not resume and run.is_done("train", key(cfg), outputs, inputs):

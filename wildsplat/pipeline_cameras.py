@@ -172,19 +172,9 @@ def _unregistered_lines(result: SolverResult, most: int = 10) -> str:
 
 def _cameras_params(cfg: CamerasConfig) -> dict[str, Any]:
     """What the camera stage's result depends on: a chosen method's settings (and the check's),
-    all of them for ``auto``; not where the jobs run, nor on how many threads, so that a rerun with
-    other ``--workers`` reuses the stage (our SfM computes the same on Ray's workers and on any
-    number of threads: tests/test_executor.py, and fox end to end on 1 and 2 workers,
-    docs/BENCHMARKS.md; COLMAP's mappers on several threads give a model as good, not the same)."""
-    pm = cfg.pointmap
-    cfg = replace(
-        cfg,
-        own=replace(cfg.own, executor=ExecutorConfig(), num_threads=1),
-        check=replace(cfg.check, threads=1),
-        colmap=replace(cfg.colmap, num_threads=1),
-        triangulate=replace(cfg.triangulate, num_threads=1),
-        pointmap=replace(pm, stereo=replace(pm.stereo, threads=1), align=replace(pm.align, threads=1)),
-    )
+    all of them for ``auto``; not where our SfM's jobs run (Ray's workers compute what threads here
+    do), nor, as for every stage, on how many threads (``runfolder.THREAD_FIELDS``)."""
+    cfg = replace(cfg, own=replace(cfg.own, executor=ExecutorConfig()))
     check = cfg.check if cfg.run_check else None
     if cfg.method == "auto":
         return {"method": "auto", "config": cfg}

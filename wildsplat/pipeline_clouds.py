@@ -98,19 +98,13 @@ def _forget_hybrid(run: RunFolder, ideal: Reconstruction) -> None:
         )
 
 
-def _dense_settings(cfg: DenseConfig) -> DenseConfig:
-    """What the dense stage's result depends on: not its threads, which give the same depth maps and
-    the same fused cloud (tests/test_dense.py), so a rerun with other ``--workers`` reuses it."""
-    return replace(cfg, threads=1, stereo=replace(cfg.stereo, threads=1))
-
-
 def stage_dense(run: RunFolder, ideal: Reconstruction, cfg: DenseConfig, progress: bool = True) -> DenseCloud | None:
     """The dense cloud in ``dense/points.ply`` (the depth maps in ``dense/depth/``), also written as
     the splats' start (``points3D.ply``): the method's own when it made one (pointmaps), else
     multi-view stereo along the exported cameras, restricted to the run's masks when it has them.
     None when the stereo fails or fuses fewer than ``cfg.min_points``: the splats then start from
     the sparse points, with the reason in ``summary.json`` (``dense.failed``)."""
-    params = {"config": _dense_settings(cfg), "method_cloud": ideal.dense is not None}
+    params = {"config": cfg, "method_cloud": ideal.dense is not None}
     after = ["export", *(["masks"] if run.masks.is_dir() else [])]
     failed = run.summary().get("dense", {}).get("failed")
     if run.is_done("dense", params, [run.ply] if failed else [run.dense_ply, run.ply], after):
@@ -190,7 +184,7 @@ def stage_hybrid(
     on the exported images. Returns the exported model with the points and the merged cloud."""
     params = {
         "hybrid": cfg,
-        "dense": _dense_settings(dense),
+        "dense": dense,
         "method_cloud": ideal.dense is not None,
         "pointmap": None if ideal.dense is not None else pointmap,
     }

@@ -103,8 +103,25 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+THREAD_FIELDS = frozenset({"threads", "num_threads"})
+"""The config fields that say how many threads a stage runs on (``--workers``). No stage's key
+holds them, so a rerun with other workers reuses what finished: our SfM, the check, the dense
+stage and the training compute the same on any number (tests/test_executor.py, tests/test_dense.py),
+the pointmap alignment the same to 1e-7 (tests/test_pointmap.py), and COLMAP's mappers on several
+threads a model as good, not the same one."""
+
+
+def _without_threads(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _without_threads(v) for k, v in obj.items() if k not in THREAD_FIELDS}
+    if isinstance(obj, list):
+        return [_without_threads(v) for v in obj]
+    return obj
+
+
 def params_key(params: Any) -> str:
-    return hashlib.sha1(json.dumps(_jsonable(params), sort_keys=True).encode()).hexdigest()
+    """The hash of a stage's settings, its thread counts left out (``THREAD_FIELDS``)."""
+    return hashlib.sha1(json.dumps(_without_threads(_jsonable(params)), sort_keys=True).encode()).hexdigest()
 
 
 def input_fingerprint(path: Path) -> list[Any]:
