@@ -419,6 +419,11 @@ def _agreement(rec: Reconstruction, depths: dict[int, DepthMap], neighbours: lis
     return _Agreement(sel, total, count, partners, _normals(dm.depth, rays)[sel] @ im.R)
 
 
+def _fusion_batch(cfg: DenseConfig) -> int:
+    """Images whose agreements ``fuse`` holds at once (and ``estimate_dense_memory`` counts)."""
+    return 2 * cfg.threads
+
+
 def fuse(
     rec: Reconstruction,
     depths: dict[int, DepthMap],
@@ -436,7 +441,7 @@ def fuse(
     parts: list[tuple[Array, NDArray[np.uint8], Array, NDArray[np.float32], NDArray[np.uint8]]] = []
     agreement = {}
     order = sorted(depths, key=lambda i: rec.images[i].name)
-    ahead = 2 * cfg.threads  # estimate_dense_memory counts the fusion's arrays of this many images
+    ahead = _fusion_batch(cfg)
     for start in range(0, len(order), ahead):
         batch = order[start : start + ahead]
         found = thread_map(lambda i: _agreement(rec, depths, neighbours.get(i, []), i, cfg), batch, cfg.threads)
@@ -469,7 +474,7 @@ def estimate_dense_memory(rec: Reconstruction, cfg: DenseConfig) -> float:
     largest = max(pixels, default=0)
     held = sum(pixels) * (3 + 4 + 8 + 1)
     per_map = largest * 4 * (30 + cfg.best_of) if cfg.method == "planesweep" else largest * 200
-    fusion = largest * 8 * 30 * 2 * cfg.threads
+    fusion = largest * 8 * 30 * _fusion_batch(cfg)
     return (held + cfg.threads * per_map + fusion) / 1e9
 
 
