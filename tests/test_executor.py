@@ -1,5 +1,5 @@
-"""Our SfM's per-image and per-pair jobs on Ray give what the local threads give, bit for bit,
-also when a worker dies mid-task; the executor's faults are one-line errors."""
+"""Our SfM's and the dense stage's per-image and per-pair jobs on Ray give what the local threads
+give, bit for bit, also when a worker dies mid-task; the executor's faults are one-line errors."""
 
 from __future__ import annotations
 
@@ -11,10 +11,12 @@ from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from wildsplat.cli import _workers, main
+from wildsplat.dense import DenseConfig, dense_cloud
 from wildsplat.errors import WildsplatError
 from wildsplat.executor import Executor, ExecutorConfig
 from wildsplat.io.reference import read_reference, sorted_image_names
@@ -31,6 +33,7 @@ from wildsplat.sfm.features import (
 )
 from wildsplat.sfm.own import OwnSfmConfig, run_own
 from wildsplat.sfm.verify import TwoView, verify_pairs
+from wildsplat.synthetic import SceneConfig, SyntheticScene
 
 ray = pytest.importorskip("ray", reason="Ray is not installed (the [distributed] extra)")
 
@@ -103,6 +106,23 @@ def test_the_cli_runs_our_sfm_on_ray_and_a_rerun_on_threads_reuses_its_cameras(
     with caplog.at_level(logging.INFO):
         assert main([*args, "--executor", "local"]) == 0
     assert "cameras: reusing" in caplog.text  # where the jobs ran is not part of the stage's settings
+
+
+@pytest.mark.slow
+def test_dense_stereo_on_ray_fuses_the_cloud_of_the_threads(tmp_path: Path, cluster: Executor) -> None:
+    """Both kinds of depth map: at 256x192 the SGBM pairs leave seven of the 16 images to the
+    plane sweep (tests/test_dense.py)."""
+    scene = SyntheticScene(SceneConfig(num_views=16, width=256, height=192, focal=210.0))
+    rec = scene.sparse_model(per_view=200)
+    for iid, im in rec.images.items():
+        cv2.imwrite(str(tmp_path / im.name), cv2.cvtColor(scene.render(iid)[0], cv2.COLOR_RGB2BGR))
+    local = dense_cloud(rec, tmp_path, DenseConfig(threads=2), progress=False)
+    ray_jobs = ExecutorConfig(kind="ray")
+    on_ray = DenseConfig(threads=2, executor=ray_jobs, stereo=replace(DenseConfig().stereo, threads=2, executor=ray_jobs))
+    remote = dense_cloud(rec, tmp_path, on_ray, progress=False)
+    assert local.counts == remote.counts and local.counts["depth_maps"] == 16 and local.counts["dense_points"] > 80_000
+    assert all(np.array_equal(local.depths[n].depth, remote.depths[n].depth) for n in local.depths)
+    assert np.array_equal(local.cloud.xyz, remote.cloud.xyz) and np.array_equal(local.cloud.rgb, remote.cloud.rgb)
 
 
 @pytest.mark.slow

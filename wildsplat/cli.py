@@ -133,8 +133,9 @@ class CameraFlags:
     """Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
     every stage the command runs."""
     executor: ExecutorKind = "local"
-    """Where our SfM's features, matching and verification run: local (threads of this process) or ray
-    (Ray tasks, the [distributed] extra: a cluster on this machine with --workers CPUs, or --ray-address)."""
+    """Where the per-image and per-pair jobs run (our SfM's features, matching and verification, the stereo
+    pairs, the plane sweep's depth maps): local (threads of this process) or ray (Ray tasks, the [distributed]
+    extra: a cluster on this machine with --workers CPUs, or --ray-address)."""
     ray_address: str | None = None
     """The Ray cluster to join, HOST:PORT as 'ray start --head' prints it (its workers must see the run
     folder under the same path), or auto."""
@@ -202,7 +203,9 @@ def _run_config(
             executor=executor,
             larger_features="retry" if flags.feature_size is None else "first",
         ),
-        pointmap=replace(pm, stereo=replace(pm.stereo, threads=cores(workers)), align=replace(pm.align, threads=workers)),
+        pointmap=replace(
+            pm, stereo=replace(pm.stereo, threads=cores(workers), executor=executor), align=replace(pm.align, threads=workers)
+        ),
         check=replace(cameras.check, threads=workers),
     )
     ingest = replace(flags.ingest, max_size=flags.max_size, feature_size=flags.feature_size, fps=flags.fps)
@@ -211,9 +214,14 @@ def _run_config(
         ingest=ingest,
         cameras=camera_stage,
         export=ExportConfig(colmap_text=colmap_text),
-        dense=replace(dense, threads=cores(workers), stereo=replace(dense.stereo, threads=cores(workers))),
+        dense=_placed(dense, cores(workers), executor),
         clean_workers=workers,
     )
+
+
+def _placed(cfg: DenseConfig, threads: int, executor: ExecutorConfig) -> DenseConfig:
+    """The dense stage's config on ``threads`` threads, its jobs (and its stereo pairs') on ``executor``."""
+    return replace(cfg, threads=threads, executor=executor, stereo=replace(cfg.stereo, threads=threads, executor=executor))
 
 
 def _print_summary(summary: dict[str, object], out: Path) -> None:
@@ -403,6 +411,8 @@ def pointmap(
     masks: Path | None = None,
     reference: Flat[ReferenceFlags] = ReferenceFlags(),
     workers: Workers = -1,
+    executor: ExecutorKind = "local",
+    ray_address: str | None = None,
     force: bool = False,
     quiet: bool = False,
 ) -> None:
@@ -436,6 +446,9 @@ def pointmap(
         masks: Folder of object masks named <image name>.png or <image stem>.png (the cleaning and the training use them).
         workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
             every stage the command runs.
+        executor: Where the per-image and per-pair jobs run (features, matches, stereo pairs, depth maps): local
+            (threads of this process) or ray (Ray tasks, the [distributed] extra; the same results).
+        ray_address: The Ray cluster to join, HOST:PORT as 'ray start --head' prints it, or auto.
         force: Replace the outputs of a run folder that holds a run of another input.
         quiet: No progress bars.
     """
@@ -458,7 +471,7 @@ def pointmap(
         refine=replace(refinement, enabled=refine),
     )
     ref = reference.spec()
-    flags = CameraFlags(max_size=max_size, fps=fps, workers=workers)
+    flags = CameraFlags(max_size=max_size, fps=fps, workers=workers, executor=executor, ray_address=ray_address)
     run_cfg = _run_config("pointmap", flags, until="clean" if clean else "export", pointmap=cfg)
     summary = run_pipeline(input, out, run_cfg, ref, masks, progress=not quiet, force=force, command="pointmap")
     _print_summary(summary, out)
@@ -622,7 +635,14 @@ def clean(run_dir: Input, cfg: Flat[CleanConfig] = CleanConfig(), masks: str | N
         print(f"  {stage:<14} {points:>10}  {removed:6.2f}% removed")
 
 
-def dense(run_dir: Input, cfg: Flat[DenseConfig] = DenseConfig(), workers: Workers = -1, quiet: bool = False) -> None:
+def dense(
+    run_dir: Input,
+    cfg: Flat[DenseConfig] = DenseConfig(),
+    workers: Workers = -1,
+    executor: ExecutorKind = "local",
+    ray_address: str | None = None,
+    quiet: bool = False,
+) -> None:
     """Multi-view stereo along a run's exported cameras: a depth map per image (dense/depth/) and
     the fused cloud (dense/points.ply, also the splats' start points3D.ply). The run command's dense stage.
 
@@ -630,10 +650,14 @@ def dense(run_dir: Input, cfg: Flat[DenseConfig] = DenseConfig(), workers: Worke
         run_dir: Run folder with the exported model (sparse/0) and its images (images/).
         workers: Parallel workers, -1 for every core (a count above the cores is clamped to them): the threads of
             every stage the command runs.
+        executor: Where the per-image and per-pair jobs run (features, matches, stereo pairs, depth maps): local
+            (threads of this process) or ray (Ray tasks, the [distributed] extra; the same results).
+        ray_address: The Ray cluster to join, HOST:PORT as 'ray start --head' prints it, or auto.
         quiet: No progress bars.
     """
-    threads = cores(_workers(workers))
-    cfg = replace(cfg, threads=threads, stereo=replace(cfg.stereo, threads=threads))
+    placement = ExecutorConfig(executor, ray_address)
+    check_executor(placement)
+    cfg = _placed(cfg, cores(_workers(workers)), placement)
     with open_run(run_dir, existing=True) as run:
         rec = load_run_model(run_dir)
         with recording_warnings(run, "dense"):

@@ -64,8 +64,8 @@ SET_BY_COMMAND: dict[type, frozenset[str]] = {
     TrainConfig: frozenset({"threads"}),
     RunTrainConfig: frozenset({"threads", "model", "iterations"}),
     TriangulateConfig: frozenset({"num_threads"}),
-    DenseConfig: frozenset({"threads"}),
-    StereoConfig: frozenset({"threads"}),
+    DenseConfig: frozenset({"threads", "executor"}),
+    StereoConfig: frozenset({"threads", "executor"}),
     MapperConfig: frozenset({"camera_mode", "camera_model", "engine"}),
     AlignConfig: frozenset({"iterations", "focal", "threads"}),
     CamerasConfig: frozenset({"method", "poses", "triangulate", "own", "pointmap"}),
@@ -76,7 +76,7 @@ SET_BY_COMMAND: dict[type, frozenset[str]] = {
     RefineConfig: frozenset({"enabled"}),
     MeshConfig: frozenset({"voxels"}),
 }
-"""Fields a command sets from its own flags (``--workers``; ``--camera-mode``, ``--camera-model``
+"""Fields a command sets from its own flags (``--workers`` and ``--executor``; ``--camera-mode``, ``--camera-model``
 and ``--method``, which set COLMAP's too; ``--max-size``, ``--feature-size`` and ``--fps``; the
 pointmap command's ``--iterations`` and ``--focal``; ``--features``, ``--refine`` and
 ``--mesh-voxels``, which stand beside the groups of their configs; ``run``'s ``--model`` and

@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 
 from wildsplat.clean import Mask, budget_cloud
 from wildsplat.errors import WildsplatError, check_range
+from wildsplat.executor import Executor, ExecutorConfig
 from wildsplat.interrupt import thread_map
 from wildsplat.pointmap.stereo import StereoConfig, StereoSource
 from wildsplat.reconstruction import OPENCV_TO_COLMAP_PIXEL, DenseCloud, Reconstruction
@@ -95,6 +96,9 @@ class DenseConfig:
     """Configurations whose estimated peak memory exceeds this are refused before they start."""
     threads: int = 1
     """Depth maps computed at once."""
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    """Where the plane sweep's depth maps are computed: threads here, or Ray tasks (the same maps);
+    the ``sgbm`` pairs run where ``stereo.executor`` says."""
     stereo: StereoConfig = field(default_factory=StereoConfig)
     """The ``sgbm`` method's pair stereo."""
 
@@ -317,6 +321,21 @@ def _camera_key(rec: Reconstruction, iid: int) -> tuple[int, int, float, float]:
     return c.width, c.height, round(c.focal[0], 3), round(c.focal[1], 3)
 
 
+def _depth_job(
+    rec: Reconstruction,
+    iid: int,
+    srcs: list[int],
+    pyramid: list[dict[int, NDArray[np.float32]]],
+    cfg: DenseConfig,
+    mask: Mask | None,
+) -> DepthMap | str:
+    """Image ``iid``'s plane-sweep depth map, or why it has none: one job of ``dense_cloud``."""
+    bounds = depth_range(rec, iid)
+    if bounds is None:
+        return "it sees fewer than 10 sparse points: no depth range"
+    return depth_map(rec, iid, srcs, pyramid, bounds, cfg, mask)
+
+
 def sgbm_depths(
     rec: Reconstruction,
     ids: list[int],
@@ -332,16 +351,16 @@ def sgbm_depths(
     stereo = StereoSource(cfg.stereo, focal_prior=rec.cameras[rec.images[ids[0]].camera_id].focal[0])
     poses = {index[i]: (rec.images[i].R, rec.images[i].tvec) for i in ids}
     wanted = [(index[i], index[s]) for i in ids for s in sources.get(i, [])]
-    predicted = stereo.predict([images[i] for i in ids], wanted, progress, poses)
+    predicted = stereo.depths([images[i] for i in ids], wanted, progress, poses)
     per_image: dict[int, list[NDArray[np.float32]]] = {}
     conf: dict[int, NDArray[np.float32]] = {}
-    for pm in predicted:
-        a = ids[pm.i]
-        (R1, t1), (R2, t2) = poses[pm.i], poses[pm.j]
-        baseline = float(np.linalg.norm(t2 - R2 @ R1.T @ t1))  # the pointmaps have a unit baseline
-        z = baseline * pm.pts_i[..., 2]
-        per_image.setdefault(a, []).append(np.where((pm.conf_i > 0) & np.isfinite(z), z, np.nan).astype(np.float32))
-        conf[a] = np.maximum(conf.get(a, 0.0), pm.conf_i)
+    for pd in predicted:
+        a = ids[pd.i]
+        (R1, t1), (R2, t2) = poses[pd.i], poses[pd.j]
+        baseline = float(np.linalg.norm(t2 - R2 @ R1.T @ t1))  # the pairs' depths have a unit baseline
+        z = baseline * pd.depth
+        per_image.setdefault(a, []).append(np.where((pd.conf > 0) & np.isfinite(z), z, np.nan).astype(np.float32))
+        conf[a] = np.maximum(conf.get(a, 0.0), pd.conf)
     out, why = {}, {}
     for iid in ids:
         if iid not in per_image:
@@ -518,13 +537,10 @@ def dense_cloud(
         for _ in range(cfg.levels - 1):
             pyramid.append({i: np.asarray(cv2.pyrDown(g), np.float32) for i, g in pyramid[-1].items()})
 
-        def one(iid: int) -> DepthMap | str:
-            bounds = depth_range(rec, iid)
-            if bounds is None:
-                return "it sees fewer than 10 sparse points: no depth range"
-            return depth_map(rec, iid, sources[iid], pyramid, bounds, cfg, None if masks is None else masks.get(iid))
-
-        for iid, res in zip(todo, thread_map(one, todo, cfg.threads, "depth maps", progress), strict=True):
+        executor = Executor(cfg.executor, cfg.threads)
+        shared, levels = executor.put(rec), executor.put(pyramid)
+        jobs = [(shared, iid, sources[iid], levels, cfg, None if masks is None else masks.get(iid)) for iid in todo]
+        for iid, res in zip(todo, executor.map(_depth_job, jobs, "depth maps", progress), strict=True):
             if isinstance(res, str):
                 dropped[iid] = res
             else:

@@ -206,7 +206,7 @@ def stage_train(
         *(["masks"] if run.masks.is_dir() else []),
     ]
 
-    def key(c: TrainConfig) -> dict[str, Any]:  # the device does not change the result (nor threads: THREAD_FIELDS)
+    def key(c: TrainConfig) -> dict[str, Any]:  # the device does not change the result (nor threads: PLACEMENT_FIELDS)
         return {"config": replace(c, device="auto"), "masks": run.masks.is_dir(), "mesh": mesh}
 
     outputs = [run.splats / "point_cloud.ply"]

@@ -14,7 +14,6 @@ from typing import TYPE_CHECKING, Any
 from wildsplat.cameras import CamerasConfig, Prior, solve_checked
 from wildsplat.clean import write_masks
 from wildsplat.errors import ResultKept
-from wildsplat.executor import ExecutorConfig
 from wildsplat.ingest import VIDEO_SUFFIXES, IngestResult
 from wildsplat.io.atomic import atomic_dir
 from wildsplat.io.colmap import find_model, read_model, write_model
@@ -172,9 +171,8 @@ def _unregistered_lines(result: SolverResult, most: int = 10) -> str:
 
 def _cameras_params(cfg: CamerasConfig) -> dict[str, Any]:
     """What the camera stage's result depends on: a chosen method's settings (and the check's),
-    all of them for ``auto``; not where our SfM's jobs run (Ray's workers compute what threads here
-    do), nor, as for every stage, on how many threads (``runfolder.THREAD_FIELDS``)."""
-    cfg = replace(cfg, own=replace(cfg.own, executor=ExecutorConfig()))
+    all of them for ``auto``; as for every stage, not where its jobs run (Ray's workers compute what
+    threads here do) nor on how many threads (``runfolder.PLACEMENT_FIELDS``)."""
     check = cfg.check if cfg.run_check else None
     if cfg.method == "auto":
         return {"method": "auto", "config": cfg}

@@ -103,25 +103,26 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-THREAD_FIELDS = frozenset({"threads", "num_threads"})
-"""The config fields that say how many threads a stage runs on (``--workers``). No stage's key
-holds them, so a rerun with other workers reuses what finished: our SfM, the check, the dense
-stage and the training compute the same on any number (tests/test_executor.py, tests/test_dense.py),
-the pointmap alignment the same to 1e-7 (tests/test_pointmap.py), and COLMAP's mappers on several
-threads a model as good, not the same one."""
+PLACEMENT_FIELDS = frozenset({"threads", "num_threads", "executor"})
+"""The config fields that say how many threads a stage runs on (``--workers``) and where its jobs
+run (``--executor``). No stage's key holds them, so a rerun with other workers or on Ray reuses
+what finished: our SfM, the check, the dense stage and the training compute the same on any number
+and on Ray's workers (tests/test_executor.py, tests/test_dense.py), the pointmap alignment the same
+to 1e-7 (tests/test_pointmap.py), and COLMAP's mappers on several threads a model as good, not the
+same one."""
 
 
-def _without_threads(obj: Any) -> Any:
+def _without_placement(obj: Any) -> Any:
     if isinstance(obj, dict):
-        return {k: _without_threads(v) for k, v in obj.items() if k not in THREAD_FIELDS}
+        return {k: _without_placement(v) for k, v in obj.items() if k not in PLACEMENT_FIELDS}
     if isinstance(obj, list):
-        return [_without_threads(v) for v in obj]
+        return [_without_placement(v) for v in obj]
     return obj
 
 
 def params_key(params: Any) -> str:
-    """The hash of a stage's settings, its thread counts left out (``THREAD_FIELDS``)."""
-    return hashlib.sha1(json.dumps(_without_threads(_jsonable(params)), sort_keys=True).encode()).hexdigest()
+    """The hash of a stage's settings, without where and on how many threads it runs (``PLACEMENT_FIELDS``)."""
+    return hashlib.sha1(json.dumps(_without_placement(_jsonable(params)), sort_keys=True).encode()).hexdigest()
 
 
 def input_fingerprint(path: Path) -> list[Any]:

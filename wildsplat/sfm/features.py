@@ -193,11 +193,15 @@ def read_mask(path: Path) -> NDArray[np.uint8] | None:
 
 
 def detect_features(
-    images: list[NDArray[np.uint8]], cfg: FeatureConfig = FeatureConfig(), threads: int = 1, progress: bool = True
+    images: list[NDArray[np.uint8]],
+    cfg: FeatureConfig = FeatureConfig(),
+    threads: int = 1,
+    progress: bool = True,
+    executor: Executor | None = None,
 ) -> list[Features]:
-    """Features of RGB images already in memory."""
+    """Features of RGB images already in memory; on ``executor`` (None: ``threads`` threads here)."""
     kind = _kind(cfg, len(images))
-    return thread_map(lambda k: _detect(images[k], kind, cfg), range(len(images)), threads, "features", progress)
+    return (executor or Executor(workers=threads)).map(_detect, [(im, kind, cfg) for im in images], "features", progress)
 
 
 def _kind(cfg: FeatureConfig, n: int) -> str:
