@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from wildsplat.cli import main
-from wildsplat.dense import DenseConfig, DepthMap, dense_cloud, fuse, source_views
+from wildsplat.dense import DenseConfig, DepthMap, dense_cloud, depth_range, fuse, plane_sweep, source_views
 from wildsplat.errors import WildsplatError
 from wildsplat.io.colmap import write_model
 from wildsplat.io.ply import read_cloud
@@ -47,6 +47,26 @@ def test_source_views_are_neighbours_on_the_orbit(small):
     for iid, srcs in sources.items():
         steps = {min((s - iid) % 16, (iid - s) % 16) for s in srcs}
         assert steps <= {1, 2} and 1 in steps  # 22.5 and 45 degrees along the orbit; never the far side
+
+
+def test_the_plane_sweep_gives_the_same_depths_however_many_threads_opencv_has(small):
+    """With ``cv2.warpPerspective`` the source images were warped slightly differently with the
+    number of threads OpenCV split them over: with 3 threads instead of 1, one pixel of images 2
+    and 3 took another depth (and under load, a depth map of a run could differ from a rerun's)."""
+    scene, rec = small
+    cfg = DenseConfig()
+    sources, _ = source_views(rec, cfg)
+    grey = {i: np.asarray(cv2.cvtColor(scene.render(i)[0], cv2.COLOR_RGB2GRAY), np.float32) / np.float32(255) for i in rec.images}
+    before = cv2.getNumThreads()
+    maps = {}
+    try:
+        for threads in (1, 3):
+            cv2.setNumThreads(threads)
+            maps[threads] = [plane_sweep(rec, i, sources[i], grey, depth_range(rec, i), cfg).depth for i in (2, 3)]
+    finally:
+        cv2.setNumThreads(before)
+    assert all(np.array_equal(a, b) for a, b in zip(maps[1], maps[3], strict=True))
+    assert all((d > 0).mean() > 0.5 for d in maps[1])
 
 
 @pytest.mark.slow

@@ -237,11 +237,15 @@ def plane_sweep(
     Rr, tr = rec.images[iid].R, rec.images[iid].tvec
     inv_depths = np.linspace(1 / bounds[0], 1 / bounds[1], cfg.planes)
     k = min(cfg.best_of, len(srcs))
-    relative = []
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    pixels = np.stack([xs, ys, np.ones_like(xs)]).reshape(3, -1)
+    relative = []  # per source: A p for every reference pixel p, and Ks t (kernels.plane_maps)
     for s in srcs:
         Rs, ts = rec.images[s].R, rec.images[s].tvec
         R = Rs @ Rr.T
-        relative.append((_opencv_K(rec, s, scale), R, ts - R @ tr))
+        Ks = _opencv_K(rec, s, scale)
+        relative.append(((Ks @ R @ Kr_inv @ pixels).reshape(3, h, w), Ks @ (ts - R @ tr)))
+    mx, my = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
     # The best plane so far per pixel, its score and its neighbours' (for the parabola); no cost
     # volume is kept: reading one across its planes costs more than the sweep.
     s0, sm, sp, prev = (np.full((h, w), -1.0, np.float32) for _ in range(4))
@@ -249,18 +253,11 @@ def plane_sweep(
     best = np.empty((k, h, w), np.float32)
     for d, inv in enumerate(inv_depths):
         best.fill(-1.0)
-        for n, (Ks, R, t) in enumerate(relative):
-            # Pixels of the plane z = 1 / inv in the reference map to the source by this homography.
-            H = Ks @ (R + np.outer(t, [0.0, 0.0, inv])) @ Kr_inv
+        for n, (a, c) in enumerate(relative):
+            # Pixels of the plane z = 1 / inv in the reference map to the source by a homography.
+            dense_kernels.plane_maps(a, c, inv, mx, my)
             warped = np.asarray(
-                cv2.warpPerspective(
-                    grays[srcs[n]],
-                    H,
-                    (w, h),
-                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                    borderMode=cv2.BORDER_CONSTANT,
-                    borderValue=-1.0,
-                ),
+                cv2.remap(grays[srcs[n]], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0),
                 np.float32,
             )
             # One three-channel box filter instead of three: the source's mean, its square's and the product's.
@@ -492,7 +489,8 @@ def estimate_dense_memory(rec: Reconstruction, cfg: DenseConfig) -> float:
     pixels = [rec.cameras[im.camera_id].width * rec.cameras[im.camera_id].height for im in rec.images.values()]
     largest = max(pixels, default=0)
     held = sum(pixels) * (3 + 4 + 8 + 1)
-    per_map = largest * 4 * (30 + cfg.best_of) if cfg.method == "planesweep" else largest * 200
+    sweep = largest * (4 * (30 + cfg.best_of) + 24 * cfg.sources + 8)  # + each source's pixel map (plane_sweep)
+    per_map = sweep if cfg.method == "planesweep" else largest * 200
     fusion = largest * 8 * 30 * _fusion_batch(cfg)
     return (held + cfg.threads * per_map + fusion) / 1e9
 

@@ -60,3 +60,24 @@ def keep_best_plane(
             if score > s0[y, x]:
                 sm[y, x], s0[y, x], idx[y, x], sp[y, x] = prev[y, x], score, d, -1.0
             prev[y, x] = score
+
+
+@numba.njit(cache=True, nogil=True)
+def plane_maps(
+    a: NDArray[np.float64], c: NDArray[np.float64], inv: float, mx: NDArray[np.float32], my: NDArray[np.float32]
+) -> None:
+    """Where the plane of inverse depth ``inv`` takes each reference pixel in a source image, for
+    ``cv2.remap``: the homography ``A + inv Ks t e3^T Kr^-1`` applied to the pixel ``p`` is
+    ``a(p) + inv c`` (``a``: ``A p`` per pixel, ``(3, H, W)``; ``c = Ks t``, since ``e3^T Kr^-1 p = 1``).
+    Pixels whose ray is parallel to the source's image plane map outside it. (``cv2.warpPerspective``
+    does the same, but rounds a few coordinates differently with the number of threads it splits
+    the image over, which made the depth maps depend on the load.)"""
+    _, h, w = a.shape
+    for y in range(h):
+        for x in range(w):
+            z = a[2, y, x] + inv * c[2]
+            if z == 0.0:
+                mx[y, x] = my[y, x] = -1.0
+                continue
+            mx[y, x] = (a[0, y, x] + inv * c[0]) / z
+            my[y, x] = (a[1, y, x] + inv * c[1]) / z
