@@ -239,7 +239,7 @@ def plane_sweep(
     k = min(cfg.best_of, len(srcs))
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
     pixels = np.stack([xs, ys, np.ones_like(xs)]).reshape(3, -1)
-    relative = []  # per source: A p for every reference pixel p, and Ks t (kernels.plane_maps)
+    relative = []  # per source: Ks R Kr^-1 p for every reference pixel p, and Ks t (dense_kernels.plane_maps)
     for s in srcs:
         Rs, ts = rec.images[s].R, rec.images[s].tvec
         R = Rs @ Rr.T
