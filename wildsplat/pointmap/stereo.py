@@ -111,7 +111,7 @@ class _Rectified:
 @dataclass
 class PairDepth:
     """What the dense stage keeps of the pair (i, j)'s pointmaps: image i's depths (unit baseline,
-    NaN where stereo found none) and their confidence, a sixth of the pointmaps' bytes."""
+    NaN where stereo found none) and their confidence, a quarter of the pointmaps' bytes."""
 
     i: int
     j: int
@@ -215,7 +215,7 @@ class StereoSource:
         poses: dict[int, tuple[Array, Array]] | None = None,
     ) -> list[PairDepth]:
         """``predict``, but of each pair only its first image's depths: what a pair's job hands
-        back (through Ray's object store, when it runs there) is a sixth of its pointmaps."""
+        back (through Ray's object store, when it runs there) is a quarter of its pointmaps."""
         return cast(list[PairDepth], self._run(images, pairs, progress, poses, depth_only=True))
 
     def _run(
